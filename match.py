@@ -1,0 +1,162 @@
+"""Match two images with GIMS or a baseline, print a summary, save the matches.
+
+    python match.py                                   # demo on a built-in pair
+    python match.py --image0 a.jpg --image1 b.jpg --method gims --output out.npz --viz out.png
+
+The npz holds keypoints0 (N,2), keypoints1 (M,2) in the input images' pixels, matches (N,)
+(index into keypoints1 or -1), match_confidence (N,), homography (3,3; NaN if none), inliers (N,)
+and, for gims/dgims, the graphs (edges0/1 in keypoint indices, kept0/1).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+os.environ.setdefault("DGLBACKEND", "pytorch")
+
+from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
+from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
+from matching.viz import draw_matches  # noqa: E402
+
+DEMO_DIR = Path("outputs")
+# A known homography for the demo: rotation, zoom, shear and a little perspective.
+DEMO_H = np.array([[1.05, -0.38, 140.0], [0.33, 1.02, -90.0], [2.0e-4, -1.5e-4, 1.0]])
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--image0", help="first image (omit both images for the demo)")
+    p.add_argument("--image1", help="second image")
+    p.add_argument("--method", choices=METHODS, default=None,
+                   help="matcher (default gims; the demo picks the best one with weights)")
+    p.add_argument("--output", help="write matches to this .npz")
+    p.add_argument("--viz", help="write a picture of the matches (.png/.jpg)")
+    p.add_argument("--max_keypoints", type=int, default=10_000, help="0 keeps all (default 10000)")
+    p.add_argument("--resize", type=int, nargs=2, metavar=("W", "H"),
+                   help="match at this size (coordinates still reported in input pixels)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--weights", help="folder with the weight files (default: weights/)")
+    p.add_argument("--mutual", action="store_true", help="ssn/scn: mutual nearest neighbours only")
+    p.add_argument("--beta", type=float, default=15.0, help="AGC radius in px (default 15)")
+    p.add_argument("--alpha", type=float, default=2.0, help="AGC percentile (default 2)")
+    p.add_argument("--theta", type=int, default=7, help="AGC minimum subgraph size (default 7)")
+    p.add_argument("--match_threshold", type=float, help="GNN match confidence threshold")
+    p.add_argument("--graph_viz", help="gims/dgims: write a picture of image0's graph")
+    p.add_argument("--debug", action="store_true", help="show full tracebacks")
+    args = p.parse_args(argv)
+    if (args.image0 is None) != (args.image1 is None):
+        p.error("give both --image0 and --image1, or neither for the demo")
+    for flag in ("output", "viz", "graph_viz"):
+        path = getattr(args, flag)
+        if path and Path(path).is_dir():
+            p.error(f"--{flag} {path} is a folder; give a file name")
+    if args.output and not args.output.endswith(".npz"):
+        p.error("--output must end in .npz")
+    if args.graph_viz and args.method not in ("gims", "dgims", None):
+        p.error("--graph_viz needs --method gims or dgims")
+    return args
+
+
+def demo_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """scikit-image's astronaut photograph and its warp by DEMO_H."""
+    from skimage import data
+    image0 = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+    h, w = image0.shape[:2]
+    image1 = cv2.warpPerspective(image0, DEMO_H, (w, h))
+    return image0, image1, DEMO_H
+
+
+def demo_method(weights_dir) -> str:
+    """The best method whose weights exist: gims, else scn, else ssn."""
+    from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE, WEIGHTS_DIR
+    folder = Path(weights_dir or WEIGHTS_DIR)
+    if (folder / CARHYNET_FILE).is_file():
+        return "gims" if (folder / GNN_MATCHER_FILE).is_file() else "scn"
+    return "ssn"
+
+
+def correct_matches(result: MatchResult, H: np.ndarray, thresh: float = 3.0) -> int:
+    """Matches whose image-1 point lies within ``thresh`` px of the true reprojection."""
+    idx = np.flatnonzero(result.matches >= 0)
+    if len(idx) == 0:
+        return 0
+    p = np.c_[result.keypoints0[idx], np.ones(len(idx))] @ H.T
+    proj = p[:, :2] / p[:, 2:]
+    err = np.linalg.norm(proj - result.keypoints1[result.matches[idx]], axis=1)
+    return int((err < thresh).sum())
+
+
+def summary(result: MatchResult, true_H=None) -> list[str]:
+    lines = [f"method {result.method}: {len(result.keypoints0)} + {len(result.keypoints1)} keypoints, "
+             f"{result.num_matches} matches, {result.num_inliers} RANSAC inliers"]
+    if true_H is not None:
+        lines.append(f"correct matches under the true homography (<3 px): "
+                     f"{correct_matches(result, true_H)}")
+    if result.graph0 is not None:
+        g0, g1 = result.graph0, result.graph1
+        lines.append(f"graphs: {g0.num_kept}/{g0.num_points} and {g1.num_kept}/{g1.num_points} "
+                     f"vertices kept, {g0.num_edges} and {g1.num_edges} edges")
+    stages = ", ".join(f"{k} {v:.2f}s" for k, v in result.timings.items())
+    lines.append(f"time: {stages}")
+    return lines
+
+
+def run(args: argparse.Namespace) -> int:
+    true_H = None
+    if args.image0 is None:
+        image0, image1, true_H = demo_pair()
+        method = args.method or demo_method(args.weights)
+        print(f"demo: scikit-image 'astronaut' and its warp by a known homography, method {method}")
+        args.viz = args.viz or str(DEMO_DIR / "demo_matches.png")
+        args.output = args.output or str(DEMO_DIR / "demo_matches.npz")
+    else:
+        image0, image1 = load_image(args.image0), load_image(args.image1)
+        method = args.method or "gims"
+    opts = MatchOptions(method=method, max_keypoints=args.max_keypoints,
+                        resize=tuple(args.resize) if args.resize else None, device=args.device,
+                        mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
+                        match_threshold=args.match_threshold)
+    result = Matcher(opts, weights_dir=args.weights).match(image0, image1)
+    for note in result.notices:
+        print(f"notice: {note}")
+    lines = summary(result, true_H)
+    print("\n".join(lines))
+    if args.output:
+        save_npz(args.output, **result.arrays())
+        print(f"wrote {args.output}")
+    if args.viz:
+        label = [f"{method.upper()}: {result.num_inliers} inliers / {result.num_matches} matches",
+                 f"keypoints {len(result.keypoints0)} / {len(result.keypoints1)}"]
+        picture = draw_matches(image0, image1, result.keypoints0, result.keypoints1,
+                               result.matches, result.inliers, label)
+        save_image(args.viz, picture)
+        print(f"wrote {args.viz}")
+    if args.graph_viz and result.graph0 is not None:
+        from graph.draw import draw_graph
+        draw_graph(image0, result.keypoints0, result.graph0, args.graph_viz,
+                   title=f"{method} graph of image0")
+        print(f"wrote {args.graph_viz}")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        return run(args)
+    except (ImageError, FileNotFoundError, ValueError, RuntimeError, OSError) as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,94 @@
+"""Reading images and writing results safely.
+
+Every image becomes BGR uint8 (H,W,3): grey is expanded, alpha dropped, 16-bit scaled to 8-bit.
+Outputs are written to a temporary file beside the target and renamed into place, so a failed or
+interrupted run never leaves a half-written file.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+MIN_SIDE = 64        # smaller images hold too little for a 64x64 patch recipe
+MAX_SIDE = 1600      # larger images are downscaled before matching (coordinates stay in input px)
+
+
+class ImageError(ValueError):
+    """An input image is missing, unreadable, or unusable."""
+
+
+def to_bgr_uint8(image: np.ndarray) -> np.ndarray:
+    """Any grey / BGR / BGRA array of 8 or 16 bits (or float in [0,1]) -> (H,W,3) uint8 BGR."""
+    if image.dtype == np.uint16:
+        image = (image.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+    elif image.dtype in (np.float32, np.float64):
+        image = (np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise ImageError(f"unsupported pixel type {image.dtype}")
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.ndim == 3 and image.shape[2] == 1:
+        return cv2.cvtColor(image[:, :, 0], cv2.COLOR_GRAY2BGR)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return np.ascontiguousarray(image[:, :, :3])
+    if image.ndim == 3 and image.shape[2] == 3:
+        return image
+    raise ImageError(f"unsupported image shape {image.shape}")
+
+
+def check_size(image: np.ndarray, name: str = "image") -> None:
+    h, w = image.shape[:2]
+    if min(h, w) < MIN_SIDE:
+        raise ImageError(f"{name} is {w}x{h} px; at least {MIN_SIDE} px per side is needed")
+
+
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image file as (H,W,3) BGR uint8, or raise ImageError with a one-line reason."""
+    path = Path(path)
+    if not path.exists():
+        raise ImageError(f"image not found: {path}")
+    if not path.is_file():
+        raise ImageError(f"not a file: {path}")
+    data = np.fromfile(str(path), dtype=np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise ImageError(f"cannot decode {path} as an image")
+    image = to_bgr_uint8(image)
+    check_size(image, str(path))
+    return image
+
+
+def _atomic_write(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_npz(path: str | os.PathLike, **arrays) -> None:
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    _atomic_write(Path(path), write)
+
+
+def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
+    path = Path(path)
+    ext = path.suffix.lower() or ".png"
+
+    def write(tmp):
+        ok, buf = cv2.imencode(ext, image)
+        if not ok:
+            raise ImageError(f"cannot encode an image as {ext}")
+        buf.tofile(tmp)
+    _atomic_write(path, write)

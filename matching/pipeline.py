@@ -1,0 +1,252 @@
+"""Two images in, matches out: the GIMS pipeline and its baselines behind one API.
+
+Methods (the paper's Table "combination"):
+  ssn    SIFT keypoints + SIFT descriptors + NNDR (0.8)
+  scn    SIFT keypoints + CAR-HyNet descriptors + NNDR
+  dgims  SIFT + CAR-HyNet + Delaunay graph + GNNMatcher
+  gims   SIFT + CAR-HyNet + adaptive graph construction (AGC) + GNNMatcher
+followed by RANSAC homography verification for every method.
+
+Coordinates: images may be resized inside (``resize`` or the ``max_side`` cap); every output
+coordinate and the homography are in the pixels of the images as they were passed in.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from features.patches import extract_patches
+from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
+from matching.io import MAX_SIDE, check_size, to_bgr_uint8
+from matching.nndr import DEFAULT_RATIO, nndr_match
+from matching.ransac import RANSAC_THRESHOLD, ransac_homography
+
+METHODS = ("ssn", "scn", "dgims", "gims")
+GRAPH_METHODS = {"gims": "agc", "dgims": "delaunay"}
+
+
+@dataclass
+class MatchOptions:
+    method: str = "gims"
+    max_keypoints: int = DEFAULT_MAX_KEYPOINTS
+    resize: tuple[int, int] | None = None       # (W, H) to match at, like the paper's 800x600
+    max_side: int = MAX_SIDE                    # larger inputs are downscaled (with a notice)
+    device: str = "cpu"
+    ratio: float = DEFAULT_RATIO                # NNDR methods
+    mutual: bool = False                        # NNDR methods: keep mutual nearest neighbours only
+    beta: float = 15.0                          # AGC radius in working-image px
+    alpha: float = 2.0                          # AGC percentile
+    theta: int = 7                              # AGC minimum component size
+    match_threshold: float | None = None        # GNNMatcher; None = the weights' own setting
+    initial_blur: bool = True                   # SIFT-consistent pyramid (reference: False)
+    ransac_threshold: float = RANSAC_THRESHOLD
+
+    def validate(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        if self.max_keypoints is not None and self.max_keypoints < 0:
+            raise ValueError("max_keypoints must be >= 0 (0 keeps all)")
+        if self.resize is not None and min(self.resize) < 64:
+            raise ValueError("resize needs W and H of at least 64 px")
+        if not 0 < self.ratio <= 1:
+            raise ValueError("ratio must be in (0, 1]")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError("--device cuda asked for, but this torch build sees no CUDA device")
+        if self.beta <= 0 or not 0 <= self.alpha <= 100 or self.theta < 0:
+            raise ValueError("AGC needs beta > 0, 0 <= alpha <= 100 and theta >= 0")
+
+
+@dataclass
+class ImageFeatures:
+    """One image's keypoints and descriptors in the working frame (after any internal resize)."""
+
+    kpts: Keypoints
+    descriptors: np.ndarray          # (N,128) float32
+    size: tuple[int, int]            # working (W, H)
+    to_input: tuple[float, float]    # multiply working px by this to get input px
+    graph: object | None = None      # graph.types.Graph for gims / dgims
+
+
+@dataclass
+class MatchResult:
+    """keypoints0 (N,2) / keypoints1 (M,2) in input px; matches (N,) index into keypoints1 or -1;
+    match_confidence (N,); H (3,3) image0->image1 in input px or None; inliers (N,) bool."""
+
+    method: str
+    keypoints0: np.ndarray
+    keypoints1: np.ndarray
+    matches: np.ndarray
+    match_confidence: np.ndarray
+    H: np.ndarray | None
+    inliers: np.ndarray
+    timings: dict = field(default_factory=dict)
+    notices: list = field(default_factory=list)
+    graph0: object | None = None
+    graph1: object | None = None
+
+    @property
+    def num_matches(self) -> int:
+        return int((self.matches >= 0).sum())
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+    def arrays(self) -> dict:
+        """Everything worth saving, as plain arrays (for np.savez)."""
+        out = dict(method=np.array(self.method), keypoints0=self.keypoints0.astype(np.float32),
+                   keypoints1=self.keypoints1.astype(np.float32), matches=self.matches,
+                   match_confidence=self.match_confidence.astype(np.float32),
+                   homography=self.H if self.H is not None else np.full((3, 3), np.nan),
+                   inliers=self.inliers)
+        for k, g in (("0", self.graph0), ("1", self.graph1)):
+            if g is not None:
+                out[f"edges{k}"] = g.edges
+                out[f"kept{k}"] = g.kept
+        return out
+
+
+def _working_image(image: np.ndarray, opts: MatchOptions, notices: list, name: str):
+    """Resize for matching; returns (image, (sx, sy) working->input scale)."""
+    h, w = image.shape[:2]
+    if opts.resize is not None:
+        tw, th = opts.resize
+    elif opts.max_side and max(w, h) > opts.max_side:
+        s = opts.max_side / max(w, h)
+        tw, th = max(64, int(round(w * s))), max(64, int(round(h * s)))
+        notices.append(f"{name} is {w}x{h}: matched at {tw}x{th}, coordinates reported in {w}x{h}")
+    else:
+        return image, (1.0, 1.0)
+    interp = cv2.INTER_AREA if tw * th < w * h else cv2.INTER_LINEAR
+    return cv2.resize(image, (tw, th), interpolation=interp), (w / tw, h / th)
+
+
+class Matcher:
+    """Holds the networks a method needs, so that many pairs reuse them.
+
+    carhynet / gnn: pass modules explicitly (tests build random ones); otherwise they are loaded
+    from ``weights_dir`` (default: the repository's weights/), and a missing file is an error.
+    """
+
+    def __init__(self, options: MatchOptions | None = None, carhynet=None, gnn=None,
+                 weights_dir=None):
+        self.opts = options or MatchOptions()
+        self.opts.validate()
+        self.sift = create_sift()
+        self.carhynet = carhynet
+        self.gnn = gnn
+        method = self.opts.method
+        if method != "ssn" and self.carhynet is None:
+            from models.weights import load_carhynet
+            self.carhynet = load_carhynet(weights_dir, self.opts.device)
+        if method in GRAPH_METHODS and self.gnn is None:
+            from models.gnn_matcher import load_gnn_matcher
+            from models.weights import GNN_MATCHER_FILE, weight_path
+            self.gnn = load_gnn_matcher(weight_path(GNN_MATCHER_FILE, weights_dir), self.opts.device)
+        for net in (self.carhynet, self.gnn):
+            if net is not None:
+                net.to(self.opts.device).eval()
+        if self.gnn is not None and self.opts.match_threshold is not None:
+            self.gnn.config.match_threshold = float(self.opts.match_threshold)
+
+    # --- per image -------------------------------------------------------------------------
+    def features(self, image: np.ndarray, timings: dict, notices: list, name: str) -> ImageFeatures:
+        image = to_bgr_uint8(image)
+        check_size(image, name)
+        work, to_input = _working_image(image, self.opts, notices, name)
+        t = time.perf_counter()
+        kpts = detect_sift(work, self.opts.max_keypoints, self.sift)
+        _add(timings, "detection", t)
+        if self.opts.method == "ssn":
+            t = time.perf_counter()
+            desc = sift_descriptors(work, kpts, self.sift)
+            _add(timings, "descriptors", t)
+        else:
+            desc = self._carhynet_descriptors(work, kpts, timings)
+        feats = ImageFeatures(kpts, desc, (work.shape[1], work.shape[0]), to_input)
+        if self.opts.method in GRAPH_METHODS:
+            t = time.perf_counter()
+            feats.graph = self._graph(feats)
+            _add(timings, "graph", t)
+        return feats
+
+    def _carhynet_descriptors(self, work, kpts, timings) -> np.ndarray:
+        from models.carhynet import describe_patches
+        t = time.perf_counter()
+        patches = extract_patches(work, kpts, self.opts.initial_blur)
+        _add(timings, "patches", t)
+        t = time.perf_counter()
+        desc = describe_patches(self.carhynet, patches, self.opts.device)
+        _add(timings, "descriptors", t)
+        return desc
+
+    def _graph(self, feats: ImageFeatures):
+        from graph.builders import build_graph
+        o = self.opts
+        builder = GRAPH_METHODS[o.method]
+        params = dict(beta=o.beta, alpha=o.alpha, theta=o.theta) if builder == "agc" else {}
+        return build_graph(builder, feats.kpts.xy, feats.descriptors, **params)
+
+    # --- per pair --------------------------------------------------------------------------
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> MatchResult:
+        timings, notices = {}, []
+        t0 = time.perf_counter()
+        f0 = self.features(image0, timings, notices, "image0")
+        f1 = self.features(image1, timings, notices, "image1")
+        t = time.perf_counter()
+        if self.opts.method in GRAPH_METHODS:
+            matches, conf = self._gnn_match(f0, f1)
+        else:
+            matches, conf = nndr_match(f0.descriptors, f1.descriptors, self.opts.ratio,
+                                       self.opts.mutual)
+        _add(timings, "matching", t)
+        k0 = f0.kpts.xy * np.array(f0.to_input, np.float32)
+        k1 = f1.kpts.xy * np.array(f1.to_input, np.float32)
+        t = time.perf_counter()
+        valid = np.flatnonzero(matches >= 0)
+        ransac = ransac_homography(k0[valid], k1[matches[valid]], self.opts.ransac_threshold)
+        inliers = np.zeros(len(k0), bool)
+        inliers[valid] = ransac.inliers
+        _add(timings, "ransac", t)
+        timings["total"] = time.perf_counter() - t0
+        return MatchResult(self.opts.method, k0, k1, matches, conf, ransac.H, inliers, timings,
+                           notices, f0.graph, f1.graph)
+
+    @torch.no_grad()
+    def _gnn_match(self, f0: ImageFeatures, f1: ImageFeatures) -> tuple[np.ndarray, np.ndarray]:
+        """GNNMatcher on the kept vertices; removed keypoints stay unmatched (-1)."""
+        dev = self.opts.device
+        g0, g1 = f0.graph, f1.graph
+        data = {}
+        for k, f, g in (("0", f0, g0), ("1", f1, g1)):
+            data[f"keypoints{k}"] = torch.from_numpy(f.kpts.xy[g.kept]).float().to(dev)
+            data[f"descriptors{k}"] = torch.from_numpy(f.descriptors[g.kept]).float().to(dev)
+            data[f"edges{k}"] = torch.from_numpy(g.local_edges()).to(dev)
+            data[f"image_size{k}"] = f.size
+        out = self.gnn(data)
+        m_local = out["matches0"].cpu().numpy()
+        c_local = out["matching_scores0"].float().cpu().numpy()
+        matches = np.full(len(f0.kpts), -1, np.int64)
+        conf = np.zeros(len(f0.kpts), np.float32)
+        ok = m_local >= 0
+        matches[g0.kept[ok]] = g1.kept[m_local[ok]]
+        conf[g0.kept[ok]] = c_local[ok]
+        return matches, conf
+
+
+def _add(timings: dict, key: str, start: float) -> None:
+    timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
+
+
+def match_pair(image0: np.ndarray, image1: np.ndarray, method: str = "gims", carhynet=None,
+               gnn=None, weights_dir=None, **options) -> MatchResult:
+    """One-shot API: ``match_pair(img0, img1, method='scn', max_keypoints=2048)``.
+
+    Images: (H,W,3) BGR or (H,W) grey, uint8/uint16. For many pairs build a ``Matcher`` once.
+    """
+    return Matcher(MatchOptions(method=method, **options), carhynet, gnn, weights_dir).match(
+        image0, image1)

@@ -1,0 +1,52 @@
+"""Match pictures as in the paper's figures: the two images side by side, correct
+(RANSAC-inlier) matches as red lines, and the counts written on the picture."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+RED, GREEN, BLUE, BLACK, WHITE = (0, 0, 255), (0, 200, 0), (255, 0, 0), (0, 0, 0), (255, 255, 255)
+
+
+def side_by_side(image0: np.ndarray, image1: np.ndarray, gap: int = 10) -> tuple[np.ndarray, int]:
+    """(H,W0+gap+W1,3) canvas and the x offset of image1."""
+    h = max(image0.shape[0], image1.shape[0])
+    canvas = np.full((h, image0.shape[1] + gap + image1.shape[1], 3), 255, np.uint8)
+    canvas[:image0.shape[0], :image0.shape[1]] = image0
+    off = image0.shape[1] + gap
+    canvas[:image1.shape[0], off:off + image1.shape[1]] = image1
+    return canvas, off
+
+
+def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray,
+                 matches: np.ndarray, inliers: np.ndarray, lines: list[str],
+                 max_lines: int = 400) -> np.ndarray:
+    """Draw inlier matches (image0 index i -> image1 index matches[i], inliers[i] True).
+
+    kpts0 (N,2), kpts1 (M,2) in the images' pixels; lines: text rows for the label box.
+    """
+    canvas, off = side_by_side(image0, image1)
+    idx = np.flatnonzero(inliers & (matches >= 0))
+    if len(idx) > max_lines:  # keep the picture readable; the counts say how many there are
+        idx = idx[np.linspace(0, len(idx) - 1, max_lines).astype(int)]
+    for i in idx:
+        p = tuple(int(round(v)) for v in kpts0[i])
+        q = kpts1[matches[i]]
+        q = (int(round(q[0])) + off, int(round(q[1])))
+        cv2.line(canvas, p, q, RED, 1, cv2.LINE_AA)
+        cv2.circle(canvas, p, 2, GREEN, -1, cv2.LINE_AA)
+        cv2.circle(canvas, q, 2, BLUE, -1, cv2.LINE_AA)
+    _label(canvas, lines)
+    return canvas
+
+
+def _label(canvas: np.ndarray, lines: list[str]) -> None:
+    scale = max(0.5, canvas.shape[0] / 900)
+    thick = max(1, int(round(scale * 1.5)))
+    step = int(30 * scale)
+    width = max((cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)[0][0] for t in lines),
+                default=0)
+    cv2.rectangle(canvas, (5, 5), (15 + width, 10 + step * len(lines)), WHITE, -1)
+    for k, text in enumerate(lines):
+        cv2.putText(canvas, text, (10, 5 + step * (k + 1) - int(8 * scale)),
+                    cv2.FONT_HERSHEY_SIMPLEX, scale, BLACK, thick, cv2.LINE_AA)

@@ -1,0 +1,27 @@
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+os.environ.setdefault("DGLBACKEND", "pytorch")
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+@pytest.fixture(scope="session")
+def photo_bgr() -> np.ndarray:
+    """scikit-image's astronaut photograph (512x512), BGR uint8."""
+    from skimage import data
+    return cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+
+
+@pytest.fixture(scope="session")
+def warped_pair(photo_bgr):
+    """(image0, image1, H): the photo and its warp by a known homography."""
+    H = np.array([[0.95, -0.20, 60.0], [0.18, 0.93, -20.0], [1e-4, -5e-5, 1.0]])
+    h, w = photo_bgr.shape[:2]
+    return photo_bgr, cv2.warpPerspective(photo_bgr, H, (w, h)), H

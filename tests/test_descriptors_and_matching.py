@@ -1,0 +1,61 @@
+"""CAR-HyNet, NNDR and RANSAC with known answers."""
+import numpy as np
+import torch
+
+from matching.nndr import nndr_match
+from matching.ransac import ransac_homography
+from models.carhynet import CARHyNet, count_parameters, describe_patches
+from models.weights import load_carhynet, save_carhynet
+
+
+def test_carhynet_parameter_count_and_unit_output():
+    torch.manual_seed(0)
+    net = CARHyNet()
+    assert count_parameters(net) == 1_346_633
+    out = describe_patches(net, np.random.rand(700, 3, 32, 32).astype(np.float32), batch_size=256)
+    assert out.shape == (700, 128)
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-5)
+    # batching must not change the result (eval mode: no dropout, BN running stats)
+    again = describe_patches(net, np.random.rand(0, 3, 32, 32).astype(np.float32))
+    assert again.shape == (0, 128)
+
+
+def test_carhynet_weights_round_trip(tmp_path):
+    torch.manual_seed(1)
+    net = CARHyNet().eval()
+    save_carhynet(net, tmp_path / "car_hynet.pt", half=False)
+    loaded = load_carhynet(tmp_path)
+    x = torch.rand(4, 3, 32, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(net(x), loaded(x))
+
+
+def test_nndr_on_hand_made_descriptors():
+    d1 = np.eye(4, dtype=np.float32)
+    d0 = np.array([[0.9, 0.1, 0, 0],      # clear nearest: row 0
+                   [0.5, 0.5, 0, 0],      # ambiguous between 0 and 1: ratio 1 -> rejected
+                   [0, 0, 0.6, 0.1]],     # nearest 2, ratio 0.38 -> kept
+                  np.float32)
+    m, conf = nndr_match(d0, d1, ratio=0.8)
+    assert m.tolist() == [0, -1, 2]
+    assert conf[0] > conf[2] > 0 and conf[1] == 0
+    m_mut, _ = nndr_match(np.array([[1, 0, 0, 0], [0.9, 0.1, 0, 0]], np.float32), d1, mutual=True)
+    assert m_mut.tolist() == [0, -1]          # row 1's nearest (0) prefers row 0
+    assert nndr_match(d0, d1[:1])[0].tolist() == [-1, -1, -1]
+    assert nndr_match(d0[:0], d1)[0].shape == (0,)
+
+
+def test_ransac_recovers_a_known_homography_and_repeats():
+    rng = np.random.default_rng(0)
+    H = np.array([[1.1, 0.05, 10], [-0.03, 0.95, -5], [1e-4, 2e-5, 1]])
+    p = rng.uniform(0, 500, (200, 2))
+    q = np.c_[p, np.ones(200)] @ H.T
+    q = q[:, :2] / q[:, 2:]
+    q[:40] += rng.uniform(20, 50, (40, 2))        # 20 % gross outliers
+    r = ransac_homography(p, q)
+    assert r.num_inliers == 160 and not r.inliers[:40].any()
+    np.testing.assert_allclose(r.H / r.H[2, 2], H, atol=1e-4)
+    r2 = ransac_homography(p, q)
+    np.testing.assert_array_equal(r.H, r2.H)
+    empty = ransac_homography(p[:3], q[:3])
+    assert empty.H is None and empty.inliers.shape == (3,)

@@ -1,0 +1,187 @@
+"""match.py end to end, and every kind of bad input it must survive."""
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import match
+from models.carhynet import CARHyNet
+from models.weights import save_carhynet
+
+KEYS = {"keypoints0", "keypoints1", "matches", "match_confidence", "homography", "inliers"}
+
+
+def run_cli(*args):
+    return match.main([str(a) for a in args])
+
+
+@pytest.fixture
+def pair_files(tmp_path, warped_pair):
+    img0, img1, H = warped_pair
+    p0, p1 = tmp_path / "a.png", tmp_path / "b.png"
+    cv2.imwrite(str(p0), img0)
+    cv2.imwrite(str(p1), img1)
+    return p0, p1, H
+
+
+@pytest.fixture(scope="module")
+def random_carhynet_dir(tmp_path_factory):
+    """An explicitly random CAR-HyNet saved where --weights can find it."""
+    folder = tmp_path_factory.mktemp("weights")
+    torch.manual_seed(0)
+    save_carhynet(CARHyNet(), folder / "car_hynet.pt")
+    return folder
+
+
+def test_ssn_end_to_end_writes_npz_and_picture(tmp_path, pair_files):
+    p0, p1, H = pair_files
+    out, viz = tmp_path / "out.npz", tmp_path / "out.png"
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--output", out,
+                   "--viz", viz, "--max_keypoints", 2000) == 0
+    z = np.load(out)
+    assert KEYS <= set(z.files)
+    n, m = len(z["keypoints0"]), len(z["keypoints1"])
+    assert z["keypoints0"].shape == (n, 2) and z["matches"].shape == (n,)
+    assert z["matches"].max() < m and z["inliers"].shape == (n,)
+    assert z["inliers"].sum() > 200
+    # the estimated homography agrees with the true one on the image corners
+    corners = np.array([[0, 0, 1], [511, 0, 1], [511, 511, 1], [0, 511, 1]], float)
+    est, ref = corners @ z["homography"].T, corners @ H.T
+    err = np.linalg.norm(est[:, :2] / est[:, 2:] - ref[:, :2] / ref[:, 2:], axis=1)
+    assert err.mean() < 3.0
+    assert cv2.imread(str(viz)) is not None
+
+
+def test_scn_with_explicit_random_carhynet(tmp_path, pair_files, random_carhynet_dir):
+    p0, p1, _ = pair_files
+    out = tmp_path / "scn.npz"
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "scn", "--output", out,
+                   "--weights", random_carhynet_dir, "--max_keypoints", 500) == 0
+    z = np.load(out)
+    assert KEYS <= set(z.files) and len(z["keypoints0"]) == 500
+
+
+def test_resize_reports_input_pixel_coordinates(tmp_path, pair_files):
+    p0, p1, _ = pair_files
+    out = tmp_path / "r.npz"
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--resize", 256, 256,
+                   "--output", out) == 0
+    k = np.load(out)["keypoints0"]
+    assert k[:, 0].max() > 300            # detected at 256 px, reported in the 512 px input
+
+
+def test_missing_weights_is_a_clear_error(tmp_path, pair_files, capsys):
+    p0, p1, _ = pair_files
+    out = tmp_path / "g.npz"
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "gims", "--weights", tmp_path,
+                   "--output", out) == 2
+    err = capsys.readouterr().err
+    assert "weight file" in err and "not found" in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kind", ["grey", "rgba", "16bit"])
+def test_grey_rgba_and_16bit_images_are_accepted(tmp_path, photo_bgr, kind):
+    img = photo_bgr
+    if kind == "grey":
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    elif kind == "rgba":
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2BGRA)
+    else:
+        img = img.astype(np.uint16) * 257
+    path = tmp_path / f"{kind}.png"
+    cv2.imwrite(str(path), img)
+    out = tmp_path / f"{kind}.npz"
+    assert run_cli("--image0", path, "--image1", path, "--method", "ssn", "--output", out,
+                   "--max_keypoints", 300) == 0
+    assert (np.load(out)["matches"] >= 0).sum() > 100
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "image not found"),
+    ("not_image", "cannot decode"),
+    ("empty_file", "cannot decode"),
+    ("tiny", "at least 64 px"),
+])
+def test_unusable_files_give_one_line_errors(tmp_path, pair_files, capsys, case, message):
+    p0, _, _ = pair_files
+    bad = tmp_path / f"{case}.png"
+    if case == "not_image":
+        bad.write_text("this is not a picture")
+    elif case == "empty_file":
+        bad.write_bytes(b"")
+    elif case == "tiny":
+        cv2.imwrite(str(bad), np.full((40, 80, 3), 128, np.uint8))
+    out = tmp_path / "o.npz"
+    assert run_cli("--image0", p0, "--image1", bad, "--method", "ssn", "--output", out) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_blank_image_gives_a_valid_empty_result(tmp_path, pair_files):
+    p0, _, _ = pair_files
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((200, 300, 3), 90, np.uint8))
+    out = tmp_path / "blank.npz"
+    for method_args in (["--method", "ssn"],):
+        assert run_cli("--image0", blank, "--image1", p0, *method_args, "--output", out) == 0
+        z = np.load(out)
+        assert z["keypoints0"].shape == (0, 2) and z["matches"].shape == (0,)
+        assert np.isnan(z["homography"]).all()
+
+
+def test_single_keypoint_gives_a_valid_result(tmp_path, pair_files, random_carhynet_dir):
+    p0, p1, _ = pair_files
+    for method in ("ssn", "scn"):
+        out = tmp_path / f"one_{method}.npz"
+        assert run_cli("--image0", p0, "--image1", p1, "--method", method, "--max_keypoints", 1,
+                       "--weights", random_carhynet_dir, "--output", out) == 0
+        z = np.load(out)
+        assert z["keypoints0"].shape == (1, 2)
+        assert (z["matches"] >= 0).sum() == 0   # a ratio test needs two candidates
+
+
+def test_very_large_image_is_downscaled_with_a_notice(tmp_path, photo_bgr, capsys):
+    big = cv2.resize(photo_bgr, (2400, 1800), interpolation=cv2.INTER_LINEAR)
+    path = tmp_path / "big.jpg"
+    cv2.imwrite(str(path), big)
+    out = tmp_path / "big.npz"
+    assert run_cli("--image0", path, "--image1", path, "--method", "ssn", "--output", out,
+                   "--max_keypoints", 1000) == 0
+    assert "matched at 1600x1200" in capsys.readouterr().out
+    assert np.load(out)["keypoints0"][:, 0].max() > 1700
+
+
+@pytest.mark.parametrize("args", [
+    ["--image0", "a.png"],                                  # second image missing
+    ["--method", "nope"],
+    ["--max_keypoints", "lots"],
+    ["--output", "out.txt"],
+])
+def test_bad_flags_exit_with_usage_error(args):
+    with pytest.raises(SystemExit) as exc:
+        match.parse_args(args)
+    assert exc.value.code == 2
+
+
+def test_bad_flag_values_are_one_line_errors(tmp_path, pair_files, capsys):
+    p0, p1, _ = pair_files
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--resize", 10, 10) == 2
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--max_keypoints", -3) == 2
+    err = capsys.readouterr().err
+    assert err.count("error:") == 2 and "Traceback" not in err
+    with pytest.raises(SystemExit):                   # an output path that is a folder
+        match.parse_args(["--image0", str(p0), "--image1", str(p1), "--output", str(tmp_path)])
+
+
+def test_demo_runs_without_arguments(tmp_path):
+    proc = subprocess.run([sys.executable, str(match.__file__), "--method", "ssn",
+                           "--viz", str(tmp_path / "d.png"), "--output", str(tmp_path / "d.npz")],
+                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "demo:" in proc.stdout and "correct matches" in proc.stdout
+    assert (tmp_path / "d.png").is_file() and (tmp_path / "d.npz").is_file()
