@@ -136,9 +136,12 @@ class CARHyNet(nn.Module):
         x = self.layer7(self.layer6(self.layer5(x)))
         return x.flatten(1)
 
-    def forward(self, patches: torch.Tensor) -> torch.Tensor:
-        raw = self.raw_descriptors(patches)
-        return raw / torch.sqrt(raw.pow(2).sum(dim=1, keepdim=True) + 1e-10)
+    def forward(self, patches: torch.Tensor, raw: bool = False) -> torch.Tensor:
+        """raw=True returns the unnormalised output (for the training loss)."""
+        out = self.raw_descriptors(patches)
+        if raw:
+            return out
+        return out / torch.sqrt(out.pow(2).sum(dim=1, keepdim=True) + 1e-10)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -1,0 +1,157 @@
+"""Benchmark the GNN matcher forward pass on CPU (eval, no_grad, 20 Sinkhorn iterations).
+
+Each size runs in a fresh subprocess, so peak memory is not polluted by earlier sizes:
+    peak RSS   = resource.getrusage(RUSAGE_SELF).ru_maxrss after the timed forwards (whole process:
+                 Python, torch, dgl, the 12.2 M-parameter model and the inputs included);
+    forward    = peak RSS minus the RSS high-water mark just before the first forward.
+Inputs: random keypoints in an 800x600 image, random L2-normalised 128-D descriptors, and a
+sparse spatial graph (each vertex linked to its nearest neighbours, about 8 edges per vertex on
+average), like the AGC graphs the matcher sees. Timings are wall-clock medians.
+
+Usage:  python benchmarks/bench_matcher.py [--sizes 2000 10000] [--repeats 3 1] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from typing import Dict, List
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+IMAGE_SIZE = (800, 600)
+
+
+def max_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def spatial_graph(kpts, neighbours: int):
+    """Undirected (E, 2) edges, i < j, linking each vertex to its ``neighbours`` nearest ones."""
+    import numpy as np
+    import torch
+    from scipy.spatial import cKDTree
+
+    _, index = cKDTree(kpts.numpy()).query(kpts.numpy(), k=neighbours + 1)
+    src = np.repeat(np.arange(len(kpts)), neighbours)
+    pairs = np.sort(np.stack([src, index[:, 1:].reshape(-1)], axis=1), axis=1)
+    pairs = np.unique(pairs[pairs[:, 0] < pairs[:, 1]], axis=0)
+    return torch.from_numpy(pairs).long()
+
+
+def make_inputs(n: int, seed: int) -> Dict:
+    import torch
+    from torch.nn import functional as F
+
+    gen = torch.Generator().manual_seed(seed)
+    data = {}
+    for k in (0, 1):
+        kpts = torch.rand(n, 2, generator=gen) * torch.tensor(IMAGE_SIZE, dtype=torch.float32)
+        data[f"keypoints{k}"] = kpts
+        data[f"descriptors{k}"] = F.normalize(torch.randn(n, 128, generator=gen), dim=1)
+        data[f"edges{k}"] = spatial_graph(kpts, neighbours=7)  # mean degree ~8 once deduplicated
+        data[f"image_size{k}"] = IMAGE_SIZE
+    return data
+
+
+def time_module(module, store: List[float]) -> None:
+    """Accumulate the wall time of every call of ``module`` into store[-1]."""
+    def pre(*_):
+        module._bench_start = time.perf_counter()
+
+    def post(*_):
+        store[-1] += time.perf_counter() - module._bench_start
+    module.register_forward_pre_hook(pre)
+    module.register_forward_hook(post)
+
+
+def worker(n: int, repeats: int, threads: int, warmup: bool) -> Dict:
+    """Run in the subprocess: build model and inputs, then time ``repeats`` forwards."""
+    import torch
+
+    sys.path.insert(0, ROOT)
+    from models.gnn_matcher import GNNMatcher
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    model = GNNMatcher().eval()
+    data = make_inputs(n, seed=n)
+    sage_t: List[float] = []
+    gnn_t: List[float] = []
+    time_module(model.sage, sage_t)
+    time_module(model.gnn, gnn_t)
+    degree = 2 * data["edges0"].shape[0] / n
+    rss_before = max_rss_mb()
+    totals = []
+    with torch.no_grad():
+        for run in range(repeats + int(warmup)):
+            sage_t.append(0.0)
+            gnn_t.append(0.0)
+            start = time.perf_counter()
+            out = model(data)
+            totals.append(time.perf_counter() - start)
+            del out
+    skip = int(warmup)
+    total, sage, gnn = (statistics.median(x[skip:]) for x in (totals, sage_t, gnn_t))
+    return {
+        "keypoints": n, "repeats": repeats, "threads": threads, "mean_degree": round(degree, 2),
+        "sage_backend": model.sage.resolve_backend(torch.device("cpu")),
+        "median_s": round(total, 3), "sage_s": round(sage, 3), "attention_s": round(gnn, 3),
+        "sinkhorn_and_rest_s": round(total - sage - gnn, 3),
+        "peak_rss_mb": round(max_rss_mb(), 1),
+        "forward_peak_mb": round(max_rss_mb() - rss_before, 1),
+    }
+
+
+def run_size(n: int, repeats: int, threads: int, warmup: bool) -> Dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", str(n),
+           "--repeats", str(repeats), "--threads", str(threads)]
+    if not warmup:
+        cmd.append("--no-warmup")
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[2000, 10000],
+                        help="keypoints per image")
+    parser.add_argument("--repeats", type=int, nargs="+", default=[3, 1],
+                        help="timed forwards per size (last value reused for extra sizes)")
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    parser.add_argument("--no-warmup", action="store_true",
+                        help="skip the untimed first forward (default: warm up for sizes "
+                             "< 5000 only, the large size is too slow to run twice)")
+    parser.add_argument("--json", help="also write the results to this file")
+    parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+
+    if args.worker is not None:
+        warm = not args.no_warmup and args.worker < 5000
+        print(json.dumps(worker(args.worker, args.repeats[0], args.threads, warm)))
+        return
+
+    results = []
+    for i, n in enumerate(args.sizes):
+        repeats = args.repeats[min(i, len(args.repeats) - 1)]
+        result = run_size(n, repeats, args.threads, warmup=not args.no_warmup)
+        results.append(result)
+        print(f"{n:>6} + {n:<6} kpts | median {result['median_s']:8.2f} s "
+              f"(sage {result['sage_s']:.2f}, attention {result['attention_s']:.2f}, "
+              f"sinkhorn+rest {result['sinkhorn_and_rest_s']:.2f}) | "
+              f"peak RSS {result['peak_rss_mb']:7.0f} MB, "
+              f"forward {result['forward_peak_mb']:7.0f} MB"
+              f" | degree {result['mean_degree']}, {result['sage_backend']}, "
+              f"{result['threads']} threads, {repeats} runs", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,131 @@
+"""Precomputed training pairs: the frozen front end run once, so a 2-core CPU can train.
+
+SIFT, the pyramid and patch cutting are frozen during training (and CAR-HyNet too when the
+matcher trains), yet they cost more than a training step. ``build_cache`` makes one homography
+pair per image (``HomographyPairDataset``: seeded per (seed, epoch, index)), detects SIFT on both
+views, cuts every keypoint's 32x32 colour patch and computes the ground truth, and stores it all
+in one ``.npz`` per pair:
+
+    kpts0 (N,2) float32, kpts1 (M,2), patches0 (N,3,32,32) uint8, patches1 (M,3,32,32) uint8,
+    gt0 (N,) int64, gt1 (M,), H (3,3) float64, size (2,) = (W, H)
+
+``add_descriptors`` later appends CAR-HyNet descriptors desc0 (N,128) / desc1 (M,128) float16
+computed by a given network, for the matcher's training.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+from pathlib import Path
+
+import numpy as np
+
+from datasets.errors import DatasetError
+
+CACHE_VERSION = 1
+
+
+def split_images(paths: list[Path], heldout: int, val: int, seed: int = 0) -> dict[str, list[Path]]:
+    """Seeded split of a sorted listing into heldout (never trained on), val and train."""
+    paths = sorted(paths)
+    order = np.random.default_rng(seed).permutation(len(paths))
+    if heldout + val >= len(paths):
+        raise DatasetError(f"{len(paths)} images cannot give {heldout} held out + {val} val + train")
+    pick = [paths[i] for i in order]
+    return {"heldout": pick[:heldout], "val": pick[heldout:heldout + val],
+            "train": pick[heldout + val:]}
+
+
+def _pair_record(dataset, index: int, max_keypoints: int) -> dict:
+    from datasets.ground_truth import gt_matches
+    from features.patches import extract_patches
+    from features.sift import detect_sift
+
+    item = dataset[index]
+    out = {"H": item["H_0to1"].numpy()}
+    size = dataset.size
+    kpts = []
+    for k in ("0", "1"):
+        image = item[f"image{k}"].numpy()
+        kp = detect_sift(image, max_keypoints)
+        patches = extract_patches(image, kp)
+        out[f"kpts{k}"] = kp.xy.astype(np.float32)
+        out[f"patches{k}"] = np.round(patches * 255).astype(np.uint8)
+        kpts.append(kp.xy)
+    out["gt0"], out["gt1"] = gt_matches(kpts[0], kpts[1], out["H"], size, size)
+    out["size"] = np.array(size, np.int32)
+    return out
+
+
+def _worker(args):
+    paths, indices, folder, seed, size, max_keypoints, photometric = args
+    import cv2
+    cv2.setNumThreads(1)
+    from datasets.homographies import TRAIN_PRESET
+    from datasets.pairs import HomographyPairDataset
+    ds = HomographyPairDataset(paths, TRAIN_PRESET, size, photometric=photometric, seed=seed)
+    done = 0
+    for i in indices:
+        target = Path(folder) / f"{i:06d}.npz"
+        if target.exists():
+            continue
+        record = _pair_record(ds, i, max_keypoints)
+        tmp = target.with_suffix(".tmp.npz")
+        np.savez(tmp, **record)
+        os.replace(tmp, target)
+        done += 1
+    return done
+
+
+def cache_key(paths: list[Path], seed: int, size, max_keypoints: int, photometric: bool) -> str:
+    """Settings and image list fingerprint; a changed setting means a new cache folder."""
+    blob = json.dumps({"v": CACHE_VERSION, "paths": [str(p) for p in paths], "seed": seed,
+                       "size": list(size), "k": max_keypoints, "photo": photometric})
+    return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def build_cache(paths: list[Path], folder: str | Path, seed: int = 0, size=(640, 480),
+                max_keypoints: int = 1024, photometric: bool = True, workers: int = 2) -> Path:
+    """Fill ``folder/<key>/`` with one npz per image; resumable (existing pairs are kept)."""
+    if not paths:
+        raise DatasetError("no training images to cache")
+    key = cache_key(paths, seed, size, max_keypoints, photometric)
+    target = Path(folder) / key
+    target.mkdir(parents=True, exist_ok=True)
+    (target / "settings.json").write_text(json.dumps(
+        {"seed": seed, "size": list(size), "max_keypoints": max_keypoints,
+         "photometric": photometric, "images": [str(p) for p in paths]}, indent=1))
+    chunks = [list(range(w, len(paths), workers)) for w in range(workers)]
+    jobs = [(paths, c, str(target), seed, tuple(size), max_keypoints, photometric) for c in chunks]
+    if workers <= 1:
+        _worker(jobs[0])
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            pool.map(_worker, jobs)
+    return target
+
+
+def cached_pairs(folder: str | Path) -> list[Path]:
+    files = sorted(p for p in Path(folder).glob("*.npz") if not p.name.endswith(".tmp.npz"))
+    if not files:
+        raise DatasetError(f"no cached pairs in {folder}")
+    return files
+
+
+def add_descriptors(folder: str | Path, model, device: str = "cpu", tag: str = "desc") -> int:
+    """Append CAR-HyNet descriptors ``{tag}0/{tag}1`` (float16) to every cached pair."""
+    from models.carhynet import describe_patches
+    count = 0
+    for path in cached_pairs(folder):
+        with np.load(path) as z:
+            record = dict(z)
+        for k in ("0", "1"):
+            patches = record[f"patches{k}"].astype(np.float32) / 255.0
+            record[f"{tag}{k}"] = describe_patches(model, patches, device).astype(np.float16)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **record)
+        os.replace(tmp, path)
+        count += 1
+    return count

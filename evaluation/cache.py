@@ -1,0 +1,165 @@
+"""Caches for evaluation runs: per-pair predictions and per-image features, as npz files.
+
+Prediction cache: ``<cache>/predictions/<method>/<settings key>/<pair>-<pair digest>.npz``.
+The settings key is the sha1 of everything a method's output depends on: the method, the
+weights fingerprint (sha1 of the weight files, or of the state dict of networks passed in),
+every MatchOptions field the method uses (max_keypoints, resize, AGC β/α/θ, NNDR ratio,
+RANSAC threshold, device, …), the RANSAC iteration/confidence/seed constants and the SIFT
+settings. The pair digest is the sha1 of the two images as the methods see them and of the
+true H, so a changed pair list or image can never hit a stale file. Changing only the
+protocol (AUC thresholds, minimum matches, correctness threshold) keeps every key: metrics
+are recomputed from the cached predictions.
+
+Feature cache: ``<cache>/features/<key[:2]>/<key>.npz`` holds one image's SIFT keypoints and
+descriptors (SIFT or CAR-HyNet), keyed by the image's pixels, ``Matcher.descriptor_settings()``
+and, for CAR-HyNet, the network fingerprint. scn, dgims and gims share the CAR-HyNet entries,
+and a parameter sweep reuses them for every graph setting.
+
+All writes are atomic (matching/io.save_npz), so parallel workers and interrupted runs never
+leave half-written files.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from features import sift as sift_mod
+from features.sift import Keypoints
+from matching import ransac as ransac_mod
+from matching.io import save_npz
+
+PREDICTION_VERSION = 1   # bump when the pipeline's output changes for the same settings
+FEATURE_VERSION = 1
+
+# MatchOptions fields a method does not read (changing them must not invalidate its cache).
+UNUSED_OPTIONS = {
+    "ssn": {"beta", "alpha", "theta", "match_threshold", "initial_blur"},
+    "scn": {"beta", "alpha", "theta", "match_threshold"},
+    "dgims": {"beta", "alpha", "theta", "ratio", "mutual"},
+    "gims": {"ratio", "mutual"},
+}
+
+_FILE_SHA1: dict[tuple, str] = {}
+
+
+def sha1_text(text: str) -> str:
+    return hashlib.sha1(text.encode()).hexdigest()
+
+
+def file_sha1(path: str | Path) -> str:
+    """sha1 of a file's bytes (memoised per path, size and mtime)."""
+    path = Path(path)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _FILE_SHA1:
+        h = hashlib.sha1()
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        _FILE_SHA1[key] = h.hexdigest()
+    return _FILE_SHA1[key]
+
+
+def state_fingerprint(module) -> str:
+    """sha1 of a torch module's state dict (names, dtypes, shapes and values)."""
+    h = hashlib.sha1()
+    for name, tensor in sorted(module.state_dict().items()):
+        t = tensor.detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def array_digest(*arrays: np.ndarray) -> str:
+    """sha1 over arrays' dtype, shape and bytes."""
+    h = hashlib.sha1()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def sift_settings() -> dict:
+    return dict(contrast=sift_mod.SIFT_CONTRAST_THRESHOLD, edge=sift_mod.SIFT_EDGE_THRESHOLD,
+                sigma=sift_mod.SIFT_SIGMA, layers=sift_mod.SIFT_LAYERS)
+
+
+def prediction_settings(method: str, options, weights_fingerprint: str) -> dict:
+    """Everything that determines a method's predictions, as a JSON-able dict."""
+    opts = {k: v for k, v in asdict(options).items() if k not in UNUSED_OPTIONS[method]}
+    opts["device"] = str(opts["device"]).split(":")[0]
+    return dict(version=PREDICTION_VERSION, method=method, weights=weights_fingerprint,
+                options=opts, sift=sift_settings(),
+                ransac=dict(iterations=ransac_mod.RANSAC_ITERATIONS,
+                            confidence=ransac_mod.RANSAC_CONFIDENCE, seed=ransac_mod.RANSAC_SEED))
+
+
+class PredictionCache:
+    """Folder of per-pair npz predictions for one method and one settings dict."""
+
+    def __init__(self, root: str | Path, settings: dict):
+        self.settings = settings
+        self.key = sha1_text(json.dumps(settings, sort_keys=True))[:16]
+        self.folder = Path(root) / "predictions" / settings["method"] / self.key
+
+    def path(self, pair_stem: str, pair_digest: str) -> Path:
+        return self.folder / f"{pair_stem}-{pair_digest[:16]}.npz"
+
+    def write_settings(self) -> None:
+        """settings.json beside the predictions, to tell what a key stands for."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        target = self.folder / "settings.json"
+        if not target.is_file():
+            target.write_text(json.dumps(self.settings, indent=2, sort_keys=True))
+
+
+def load_npz(path: Path) -> dict | None:
+    """All arrays of an npz file, or None when it is missing or unreadable."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError):
+        return None
+
+
+class FeatureCache:
+    """Per-image keypoints + descriptors (the ``feature_cache`` hook of matching.Matcher)."""
+
+    def __init__(self, root: str | Path, carhynet_fingerprint: str | None = None):
+        self.folder = Path(root) / "features"
+        self.carhynet_fingerprint = carhynet_fingerprint
+        self.hits = 0
+        self.misses = 0
+
+    def key(self, image: np.ndarray, settings: dict) -> str:
+        parts = dict(settings, version=FEATURE_VERSION, sift=sift_settings(),
+                     image=array_digest(image))
+        if settings.get("descriptor") == "carhynet":
+            if not self.carhynet_fingerprint:
+                raise ValueError("a CAR-HyNet feature cache needs the network fingerprint")
+            parts["carhynet"] = self.carhynet_fingerprint
+        return sha1_text(json.dumps(parts, sort_keys=True))
+
+    def _path(self, key: str) -> Path:
+        return self.folder / key[:2] / f"{key}.npz"
+
+    def load(self, image: np.ndarray, settings: dict) -> tuple[Keypoints, np.ndarray] | None:
+        z = load_npz(self._path(self.key(image, settings)))
+        if z is None:
+            self.misses += 1
+            return None
+        self.hits += 1
+        kpts = Keypoints(z["xy"], z["size"], z["angle"], z["response"], z["octave"])
+        return kpts, z["descriptors"]
+
+    def save(self, image: np.ndarray, settings: dict, kpts: Keypoints,
+             descriptors: np.ndarray) -> None:
+        save_npz(self._path(self.key(image, settings)), xy=kpts.xy, size=kpts.size,
+                 angle=kpts.angle, response=kpts.response, octave=kpts.octave,
+                 descriptors=descriptors)

@@ -1,0 +1,168 @@
+"""The evaluation's figures (matplotlib, headless: ``matplotlib.figure.Figure`` saved with Agg).
+
+* ``plot_match_numbers``: Fig. "Match Number" — every method's per-pair match numbers (RANSAC
+  inliers), sorted, plus the GT-correct matches;
+* ``compare_graphs`` + ``draw_graph_comparison``: Fig. "Comparison of graph construction
+  methods" (a)–(h) on one image, with per-panel statistics;
+* ``plot_param_grid``: the β/α/θ parameter analysis (Figs. "parameter1/2");
+* ``draw_pair_pictures``: match pictures (RANSAC inliers as red lines, matching/viz).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from evaluation.paper_numbers import PAPER_LABEL
+
+CGM_TITLES = {
+    "a": "SIFT keypoints",
+    "b": "within the SIFT size circle",
+    "c": "within a fixed distance β",
+    "d": "within min(SIFT size, β)",
+    "e": "Delaunay triangulation",
+    "f": "to stronger responses within β",
+    "g": "above the local mean response",
+    "h": "AGC (ours)",
+}
+BUILDER_PARAMS = {"radius": ("beta",), "size_or_radius": ("beta",),
+                  "stronger_response": ("beta",), "above_local_mean": ("beta",),
+                  "agc": ("beta", "alpha", "theta")}
+
+
+def label(method: str) -> str:
+    return PAPER_LABEL.get(method, method)
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    return path
+
+
+def plot_match_numbers(records: dict, path: Path, title: str) -> Path:
+    """records: method -> list of PairRecord. Per-pair counts sorted ascending, one line each."""
+    fig = Figure(figsize=(11, 4.2))
+    axes = fig.subplots(1, 2)
+    for ax, key, name in ((axes[0], "inliers", "match number (RANSAC inliers)"),
+                          (axes[1], "correct", "GT-correct matches (< 3 px)")):
+        for method, recs in records.items():
+            values = np.sort([getattr(r, key) for r in recs])
+            ax.plot(np.arange(1, len(values) + 1), values, marker="." if len(values) < 40 else None,
+                    label=f"{label(method)} (mean {values.mean():.0f})" if len(values) else method)
+        ax.set_xlabel("pairs, sorted by the count")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def graph_stats(graph) -> dict:
+    """Counts that tell the constructions apart: isolated vertices and components."""
+    kept = graph.kept
+    local = graph.local_edges()
+    k = len(kept)
+    degree = np.bincount(local.ravel(), minlength=k) if k else np.zeros(0, int)
+    if k:
+        adj = coo_matrix((np.ones(len(local)), (local[:, 0], local[:, 1])), shape=(k, k))
+        n_comp, labels = connected_components(adj, directed=False)
+        largest = int(np.bincount(labels).max())
+    else:
+        n_comp, largest = 0, 0
+    return dict(vertices=k, removed=graph.num_points - k, edges=graph.num_edges,
+                isolated=int((degree == 0).sum()), components=int(n_comp),
+                largest_component=largest, mean_degree=float(degree.mean()) if k else 0.0)
+
+
+def compare_graphs(points, descriptors, sizes, responses, beta=15.0, alpha=2.0, theta=7) -> list[dict]:
+    """Every construction of Fig. "cgm" on one keypoint set: letter, builder, graph, time, stats."""
+    from graph.builders import CGM_PANELS, build_graph
+    params = dict(beta=float(beta), alpha=float(alpha), theta=int(theta))
+    panels = []
+    for letter, builder in CGM_PANELS.items():
+        kwargs = {k: params[k] for k in BUILDER_PARAMS.get(builder, ())}
+        t = time.perf_counter()
+        graph = build_graph(builder, points, descriptors, sizes=sizes, responses=responses, **kwargs)
+        panels.append(dict(letter=letter, builder=builder, title=CGM_TITLES[letter], graph=graph,
+                           seconds=time.perf_counter() - t, **graph_stats(graph)))
+    return panels
+
+
+def draw_graph_comparison(image, points, panels: list[dict], path: Path) -> Path:
+    """A 2×4 grid of the panels over the image, each titled with its statistics."""
+    from graph.draw import draw_graph_grid
+    graphs = {}
+    for p in panels:
+        stats = (f"{p['vertices']} v, {p['edges']} e, {p['isolated']} isolated, "
+                 f"{p['components']} comp.")
+        graphs[f"({p['letter']}) {p['title']}\n{stats}"] = None if p["letter"] == "a" else p["graph"]
+    return draw_graph_grid(image, points, graphs, path, ncols=4)
+
+
+def plot_param_grid(rows: list[dict], path: Path, defaults=(15.0, 2.0, 7), title: str = "") -> Path:
+    """Per parameter: inliers (others at their defaults where the grid has them; best and mean
+    over the others) and the mean graph+matching+RANSAC time; plus time vs inliers."""
+    rows = [r for r in rows if not r.get("error")]
+    fig = Figure(figsize=(15, 3.8))
+    axes = fig.subplots(1, 4)
+    names = ("beta", "alpha", "theta")
+    default = dict(zip(names, defaults))
+    symbols = {"beta": "β (px)", "alpha": "α (percentile)", "theta": "θ (vertices)"}
+    for ax, name in zip(axes, names):
+        others = [n for n in names if n != name]
+        values = sorted({r[name] for r in rows})
+        best = [max(r["inliers"] for r in rows if r[name] == v) for v in values]
+        mean = [np.mean([r["inliers"] for r in rows if r[name] == v]) for v in values]
+        at_default = [next((r["inliers"] for r in rows if r[name] == v
+                            and all(r[o] == default[o] for o in others)), np.nan) for v in values]
+        ax.plot(values, best, "^-", label="best over the others")
+        ax.plot(values, mean, "o-", label="mean over the others")
+        if np.isfinite(at_default).any():
+            ax.plot(values, at_default, "s--", label="others at default")
+        ax.set_xlabel(symbols[name])
+        ax.set_ylabel("matches (RANSAC inliers)")
+        ax.grid(alpha=0.3)
+        twin = ax.twinx()
+        twin.plot(values, [np.mean([r["time_s"] for r in rows if r[name] == v]) for v in values],
+                  color="grey", alpha=0.6, label="time")
+        twin.set_ylabel("graph+matching+RANSAC s", color="grey")
+        ax.legend(fontsize=7)
+    ax = axes[3]
+    ax.scatter([r["time_s"] for r in rows], [r["inliers"] for r in rows], s=8, alpha=0.6)
+    d = [r for r in rows if (r["beta"], r["alpha"], r["theta"]) == tuple(defaults)]
+    if d:
+        ax.scatter([d[0]["time_s"]], [d[0]["inliers"]], s=60, c="red",
+                   label=f"default {tuple(defaults)}")
+        ax.legend(fontsize=7)
+    ax.set_xlabel("graph+matching+RANSAC s")
+    ax.set_ylabel("matches (RANSAC inliers)")
+    ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def draw_pair_pictures(pair, predictions: dict, folder: Path) -> list[Path]:
+    """predictions: method -> (PairRecord, cached arrays). One PNG per method."""
+    from matching.io import save_image
+    from matching.viz import draw_matches
+    image0, image1, _ = pair.load()
+    written = []
+    for method, (rec, z) in predictions.items():
+        lines = [f"{label(method)}: {rec.inliers} inliers / {rec.matches} matches",
+                 f"GT-correct {rec.correct}, keypoints {rec.keypoints0}/{rec.keypoints1}"]
+        picture = draw_matches(image0, image1, z["keypoints0"], z["keypoints1"], z["matches"],
+                               z["inliers"], lines)
+        path = Path(folder) / f"{pair.file_stem}__{method}.png"
+        save_image(path, picture)
+        written.append(path)
+    return written

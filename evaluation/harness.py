@@ -1,0 +1,309 @@
+"""One implementation of the evaluation protocol, used by every method.
+
+Stage 1, predictions: every (method, pair) task loads the pair, looks up the prediction cache
+(evaluation/cache.py) and otherwise runs ``matching.Matcher`` and stores the result. Tasks run
+in this process (``workers=1``) or in a spawn pool of worker processes, with a tqdm bar.
+
+Stage 2, protocol: each prediction becomes a ``PairRecord`` under a ``Protocol`` (SPEC
+"Evaluation protocol"):
+
+* the homography estimate is the pipeline's seeded RANSAC (3 px); the error is the mean
+  distance of the 4 image corners warped by the estimate and by the true H;
+* a pair is a failure when RANSAC gives no H or there are fewer than ``min_matches`` matches
+  (the reference's --min_matches 12); failures count as infinite error (ours) or are dropped
+  (the reference's convention) — both are reported;
+* match number = RANSAC inliers (the paper's MN, AMN = mean over pairs); GT-correct = predicted
+  matches whose reprojection under the true H is closer than ``correct_threshold`` (3 px).
+
+Changing the protocol recomputes stage 2 only: the predictions come from the cache.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+from dataclasses import asdict, dataclass, field, replace
+from itertools import product
+from pathlib import Path
+
+import numpy as np
+
+from datasets.errors import DatasetError
+from datasets.ground_truth import correct_matches
+from evaluation.cache import (FeatureCache, PredictionCache, array_digest, file_sha1, load_npz,
+                              prediction_settings, state_fingerprint)
+from evaluation.metrics import AUC_THRESHOLDS, auc_table, average_match_number, corner_error
+from evaluation.sets import PairSpec
+from matching.io import ImageError, save_npz
+from matching.pipeline import GRAPH_METHODS, METHODS, MatchOptions, Matcher
+from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE, WeightsNotFoundError, weight_path
+
+MIN_MATCHES = 12          # the reference's --min_matches
+CORRECT_THRESHOLD = 3.0   # px, GT-correct matches
+
+# weight files and in-process network names each method needs
+NEEDS = {"ssn": (), "scn": (("carhynet", CARHYNET_FILE),),
+         "dgims": (("carhynet", CARHYNET_FILE), ("gnn", GNN_MATCHER_FILE)),
+         "gims": (("carhynet", CARHYNET_FILE), ("gnn", GNN_MATCHER_FILE))}
+
+COARSE_GRID = dict(beta=(10, 15, 20, 30), alpha=(0, 2, 5, 10), theta=(0, 3, 7, 10))
+FULL_GRID = dict(beta=tuple(range(10, 31)), alpha=tuple(range(0, 11)), theta=tuple(range(0, 11)))
+
+
+@dataclass(frozen=True)
+class Protocol:
+    thresholds: tuple[float, ...] = AUC_THRESHOLDS
+    min_matches: int = MIN_MATCHES
+    correct_threshold: float = CORRECT_THRESHOLD
+
+
+@dataclass
+class MethodSpec:
+    """A method that can run: its weights fingerprint and, optionally, in-process networks."""
+
+    name: str
+    weights_fingerprint: str = ""
+    carhynet_fingerprint: str | None = None
+    weights_dir: str | None = None
+    nets: dict | None = None          # {"carhynet": module, "gnn": module}; else from files
+
+
+def resolve_methods(names, weights_dir=None, nets: dict | None = None
+                    ) -> tuple[list[MethodSpec], dict[str, str]]:
+    """Split methods into runnable specs and skipped ones ({method: reason}).
+
+    A network in ``nets`` is used as given (fingerprint: its state dict); otherwise its weight
+    file must exist (fingerprint: the file's sha1).
+    """
+    specs, skipped = [], {}
+    nets = nets or {}
+    for name in names:
+        if name not in METHODS:
+            raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
+        prints, given = {}, {}
+        try:
+            for net, filename in NEEDS[name]:
+                if nets.get(net) is not None:
+                    given[net] = nets[net]
+                    prints[net] = "state:" + state_fingerprint(nets[net])
+                else:
+                    prints[net] = "file:" + file_sha1(weight_path(filename, weights_dir))
+        except WeightsNotFoundError as exc:
+            skipped[name] = str(exc)
+            continue
+        specs.append(MethodSpec(name, "+".join(f"{k}={v}" for k, v in sorted(prints.items())),
+                                prints.get("carhynet"),
+                                str(weights_dir) if weights_dir else None, given or None))
+    return specs, skipped
+
+
+@dataclass
+class PairRecord:
+    """One method on one pair, under one protocol."""
+
+    pair: str
+    method: str
+    scene: str = ""
+    k: int = 0
+    keypoints0: int = 0
+    keypoints1: int = 0
+    kept0: int = 0                 # graph vertices left after AGC (= keypoints otherwise)
+    kept1: int = 0
+    matches: int = 0
+    inliers: int = 0
+    correct: int = 0
+    corner_error: float = float("inf")
+    failed: bool = True
+    timings: dict = field(default_factory=dict)
+    cached: bool = False
+    feature_hits: int = 0
+    error: str = ""
+    path: str = ""
+
+    @property
+    def time_total(self) -> float:
+        return float(self.timings.get("total", float("nan")))
+
+
+def prediction_arrays(result, H_true: np.ndarray, shape0, shape1) -> dict:
+    """What the cache keeps of a MatchResult, plus what the protocol needs of the pair."""
+    out = result.arrays()
+    out.update(H_true=np.asarray(H_true, np.float64),
+               size0=np.array([shape0[1], shape0[0]]), size1=np.array([shape1[1], shape1[0]]),
+               timings=np.array(json.dumps(result.timings)))
+    return out
+
+
+def evaluate_prediction(z: dict, pair: PairSpec, method: str, protocol: Protocol) -> PairRecord:
+    """Stage 2: the protocol's numbers for one cached prediction."""
+    k0, k1, matches = z["keypoints0"], z["keypoints1"], z["matches"]
+    H_est = z["homography"]
+    H_est = None if not np.isfinite(H_est).all() else H_est
+    n_matches = int((matches >= 0).sum())
+    failed = H_est is None or n_matches < protocol.min_matches
+    w0, h0 = (int(v) for v in z["size0"])
+    err = float("inf") if failed else corner_error(H_est, z["H_true"], w0, h0)
+    correct = correct_matches(k0, k1, matches, z["H_true"], protocol.correct_threshold)
+    kept0 = len(z["kept0"]) if "kept0" in z else len(k0)
+    kept1 = len(z["kept1"]) if "kept1" in z else len(k1)
+    return PairRecord(pair.name, method, pair.scene, pair.k, len(k0), len(k1), kept0, kept1,
+                      n_matches, int(z["inliers"].sum()), int(correct.sum()), err,
+                      failed or not np.isfinite(err), json.loads(str(z["timings"])))
+
+
+# --- stage 1: predictions, in this process or in workers -------------------------------------
+_WORKER: dict = {}
+
+
+def _init_worker(spec: MethodSpec, cache_root: str, protocol: Protocol, overwrite: bool,
+                 threads: int | None = None) -> None:
+    if threads:
+        import cv2
+        import torch
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
+    _WORKER.clear()
+    _WORKER.update(spec=spec, cache_root=cache_root, protocol=protocol, overwrite=overwrite,
+                   nets={}, matchers={},
+                   features=FeatureCache(cache_root, spec.carhynet_fingerprint))
+
+
+def load_networks(spec: MethodSpec, device: str = "cpu"):
+    """(carhynet, gnn) a method needs (None where it needs none): given, or from its files."""
+    from models.gnn_matcher import load_gnn_matcher
+    from models.weights import load_carhynet
+    given = spec.nets or {}
+    carhynet = gnn = None
+    if spec.name != "ssn":
+        carhynet = given.get("carhynet") or load_carhynet(spec.weights_dir, device)
+    if spec.name in GRAPH_METHODS:
+        gnn = given.get("gnn") or load_gnn_matcher(
+            weight_path(GNN_MATCHER_FILE, spec.weights_dir), device)
+    return carhynet, gnn
+
+
+def _networks(device: str):
+    """load_networks for the worker's method, once per process and device."""
+    if device not in _WORKER["nets"]:
+        _WORKER["nets"][device] = load_networks(_WORKER["spec"], device)
+    return _WORKER["nets"][device]
+
+
+def _matcher(options: MatchOptions) -> Matcher:
+    key = json.dumps(asdict(options), sort_keys=True)
+    if key not in _WORKER["matchers"]:
+        carhynet, gnn = _networks(options.device)
+        _WORKER["matchers"][key] = Matcher(options, carhynet, gnn, _WORKER["spec"].weights_dir,
+                                           feature_cache=_WORKER["features"])
+    return _WORKER["matchers"][key]
+
+
+def _predict(task: tuple[PairSpec, MatchOptions]) -> PairRecord:
+    """One (pair, options) task of the method the worker was set up for."""
+    pair, options = task
+    spec, protocol = _WORKER["spec"], _WORKER["protocol"]
+    try:
+        image0, image1, H = pair.load()
+        settings = prediction_settings(spec.name, options, spec.weights_fingerprint)
+        cache = PredictionCache(_WORKER["cache_root"], settings)
+        path = cache.path(pair.file_stem, array_digest(image0, image1, H))
+        z = None if _WORKER["overwrite"] else load_npz(path)
+        cached = z is not None
+        hits = _WORKER["features"].hits
+        if z is None:
+            result = _matcher(options).match(image0, image1)
+            z = prediction_arrays(result, H, image0.shape, image1.shape)
+            cache.write_settings()
+            save_npz(path, **z)
+        record = evaluate_prediction(z, pair, spec.name, protocol)
+        return replace(record, cached=cached, feature_hits=_WORKER["features"].hits - hits,
+                       path=str(path))
+    except (DatasetError, ImageError, RuntimeError, ValueError, OSError) as exc:
+        return PairRecord(pair.name, spec.name, pair.scene, pair.k,
+                          error=f"{type(exc).__name__}: {exc}")
+
+
+def run_tasks(spec: MethodSpec, tasks: list[tuple[PairSpec, MatchOptions]], cache_root,
+              protocol: Protocol = Protocol(), workers: int = 1, overwrite: bool = False,
+              desc: str | None = None, progress: bool = True) -> list[PairRecord]:
+    """Run (pair, options) tasks for one method; records come back in task order."""
+    from tqdm import tqdm
+    bar = dict(total=len(tasks), desc=desc or spec.name, disable=not progress, unit="pair")
+    args = (spec, str(cache_root), protocol, overwrite)
+    if workers <= 1 or len(tasks) <= 1:
+        _init_worker(*args)
+        return [_predict(t) for t in tqdm(tasks, **bar)]
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    with mp.get_context("spawn").Pool(workers, _init_worker, args + (threads,)) as pool:
+        return list(tqdm(pool.imap(_predict, tasks), **bar))
+
+
+def run_method(spec: MethodSpec, pairs: list[PairSpec], options: MatchOptions, cache_root,
+               protocol: Protocol = Protocol(), workers: int = 1, overwrite: bool = False,
+               progress: bool = True) -> list[PairRecord]:
+    """All pairs of a set with one method."""
+    options = replace(options, method=spec.name)
+    return run_tasks(spec, [(p, options) for p in pairs], cache_root, protocol, workers,
+                     overwrite, progress=progress)
+
+
+def summarize(records: list[PairRecord], protocol: Protocol = Protocol()) -> dict:
+    """Per-method numbers of the AUC table (means over all pairs; failures count)."""
+    t = auc_table([r.corner_error for r in records], protocol.thresholds)
+    mean = lambda key: float(np.mean([getattr(r, key) for r in records])) if records else float("nan")  # noqa: E731
+    times = [r.time_total for r in records if np.isfinite(r.time_total)]
+    return dict(pairs=t.n_pairs, failed=t.n_failed, auc=t.failures_as_inf,
+                auc_dropped=t.failures_dropped,
+                amn=average_match_number([r.inliers for r in records]),
+                correct=mean("correct"), matches=mean("matches"), keypoints0=mean("keypoints0"),
+                keypoints1=mean("keypoints1"), time=float(np.mean(times)) if times else float("nan"),
+                errors=sum(bool(r.error) for r in records),
+                cached=sum(r.cached for r in records))
+
+
+# --- parameter analysis -----------------------------------------------------------------------
+def parse_grid(name: str = "coarse", beta=None, alpha=None, theta=None) -> dict:
+    """β/α/θ value lists: the coarse or full (paper: 21×11×11) grid, any axis overridden."""
+    base = dict(COARSE_GRID if name == "coarse" else FULL_GRID)
+    for key, values in (("beta", beta), ("alpha", alpha), ("theta", theta)):
+        if values:
+            base[key] = tuple(values)
+    return base
+
+
+def run_param_grid(spec: MethodSpec, pair: PairSpec, options: MatchOptions, grid: dict,
+                   cache_root, protocol: Protocol = Protocol(), workers: int = 1,
+                   overwrite: bool = False, progress: bool = True) -> list[dict]:
+    """GIMS on one pair for every (β, α, θ); rows with matches and the time the graph,
+    matching and RANSAC stages took (keypoints and descriptors are computed once and reused)."""
+    settings = list(product(grid["beta"], grid["alpha"], grid["theta"]))
+    tasks = [(pair, replace(options, method=spec.name, beta=float(b), alpha=float(a), theta=int(t)))
+             for b, a, t in settings]
+    records = run_tasks(spec, tasks, cache_root, protocol, workers, overwrite,
+                        desc=f"{spec.name} β/α/θ grid", progress=progress)
+    rows = []
+    for (b, a, t), r in zip(settings, records):
+        stage = sum(r.timings.get(k, 0.0) for k in ("graph", "matching", "ransac"))
+        rows.append(dict(beta=b, alpha=a, theta=t, inliers=r.inliers, correct=r.correct,
+                         matches=r.matches, kept0=r.kept0, kept1=r.kept1,
+                         keypoints0=r.keypoints0, keypoints1=r.keypoints1,
+                         graph_s=r.timings.get("graph", float("nan")),
+                         matching_s=r.timings.get("matching", float("nan")),
+                         time_s=stage if r.timings else float("nan"), cached=r.cached,
+                         features_cached=r.feature_hits, error=r.error))
+    return rows
+
+
+def find_pair(pairs: list[PairSpec], name: str | None) -> PairSpec:
+    """The pair called ``name`` (default: the first)."""
+    if not name:
+        return pairs[0]
+    for p in pairs:
+        if p.name == name or p.file_stem == name:
+            return p
+    raise DatasetError(f"no pair named {name!r} in this set (first ones: "
+                       f"{', '.join(p.name for p in pairs[:5])})")
+
+
+def read_prediction(record: PairRecord) -> dict | None:
+    return load_npz(Path(record.path)) if record.path else None

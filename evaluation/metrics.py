@@ -1,0 +1,129 @@
+"""Homography-estimation metrics of the evaluation protocol (reference §5.1, SPEC "Evaluation").
+
+* corner error: mean L2 distance between the image corners (0,0), (W,0), (W,H), (0,H) warped by
+  the estimated and by the true homography; a missing estimate is a failure (inf);
+* AUC@t: area under the cumulative error curve up to t, divided by t, in percent (SuperGlue's
+  `pose_auc` formula: sorted errors, recall k/n, the point (0, 0) prepended, the curve cut at t
+  with the point (t, last recall) appended, trapezoidal rule);
+* two conventions for failures: counted as infinite error (ours, the default) or dropped from
+  the list before the AUC (the reference's eval_homography, labelled as such);
+* match counts: AMN (mean over pairs) and the reference's per-pair precision / recall.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from datasets.homographies import image_corners, warp_points
+
+AUC_THRESHOLDS = (5, 10, 25)
+
+
+def corner_error(H_est: np.ndarray | None, H_true: np.ndarray, width: float, height: float) -> float:
+    """Mean distance (px) between the 4 image corners warped by H_est and by H_true.
+
+    Args:
+        H_est: (3, 3) estimate, or None when estimation failed.
+        H_true: (3, 3) true homography image 0 → image 1.
+        width, height: size of image 0 in the pixels both homographies use.
+    Returns:
+        the error; inf when H_est is None or gives non-finite corners.
+    """
+    if H_est is None:
+        return float("inf")
+    corners = image_corners(width, height)
+    diff = warp_points(H_est, corners) - warp_points(H_true, corners)
+    err = float(np.linalg.norm(diff, axis=1).mean())
+    return err if np.isfinite(err) else float("inf")
+
+
+def pose_auc(errors: Sequence[float], thresholds: Sequence[float] = AUC_THRESHOLDS) -> list[float]:
+    """AUC of the cumulative error curve at each threshold, in percent.
+
+    Args:
+        errors: (n,) per-pair errors; inf or nan means failure (it lowers the recall).
+    Returns:
+        one value per threshold in [0, 100]; nan for each when errors is empty.
+    """
+    errors = np.asarray(errors, dtype=np.float64).reshape(-1)
+    if errors.size == 0:
+        return [float("nan")] * len(thresholds)
+    errors = np.sort(np.where(np.isnan(errors), np.inf, errors))
+    recall = np.arange(1, errors.size + 1) / errors.size
+    errors = np.concatenate([[0.0], errors])
+    recall = np.concatenate([[0.0], recall])
+    aucs = []
+    for t in thresholds:
+        last = int(np.searchsorted(errors, t))   # errors[:last] < t
+        e = np.concatenate([errors[:last], [t]])
+        r = np.concatenate([recall[:last], [recall[last - 1]]])
+        aucs.append(float(np.trapz(r, x=e) / t * 100.0))
+    return aucs
+
+
+def homography_auc(errors: Sequence[float], drop_failures: bool,
+                   thresholds: Sequence[float] = AUC_THRESHOLDS) -> list[float]:
+    """pose_auc with failures (non-finite errors) counted as inf, or dropped (the reference)."""
+    errors = np.asarray(errors, dtype=np.float64).reshape(-1)
+    if drop_failures:
+        errors = errors[np.isfinite(errors)]
+    return pose_auc(errors, thresholds)
+
+
+@dataclass
+class AUCTable:
+    """AUC in percent under both failure conventions, plus the pair counts."""
+
+    thresholds: tuple[float, ...]
+    failures_as_inf: list[float]     # every pair counts; failed pairs have infinite error
+    failures_dropped: list[float]    # the reference's convention: failed pairs removed
+    n_pairs: int
+    n_failed: int
+
+    def format(self) -> str:
+        """Two labelled text rows, e.g. for a results file."""
+        head = " / ".join(f"@{t:g}" for t in self.thresholds)
+        row = lambda v: " / ".join(f"{x:.2f}" for x in v)  # noqa: E731
+        return (f"AUC {head} (failures as inf, {self.n_pairs} pairs): {row(self.failures_as_inf)}\n"
+                f"AUC {head} (failures dropped [reference], {self.n_pairs - self.n_failed} pairs): "
+                f"{row(self.failures_dropped)}")
+
+
+def auc_table(errors: Sequence[float], thresholds: Sequence[float] = AUC_THRESHOLDS) -> AUCTable:
+    """AUC under both conventions for one list of per-pair errors (inf/nan = failure)."""
+    errors = np.asarray(errors, dtype=np.float64).reshape(-1)
+    return AUCTable(thresholds=tuple(thresholds),
+                    failures_as_inf=homography_auc(errors, False, thresholds),
+                    failures_dropped=homography_auc(errors, True, thresholds),
+                    n_pairs=int(errors.size), n_failed=int((~np.isfinite(errors)).sum()))
+
+
+def average_match_number(counts: Sequence[int]) -> float:
+    """AMN: mean of per-pair match counts (a failed pair should be passed as 0); nan if empty."""
+    counts = np.asarray(counts, dtype=np.float64).reshape(-1)
+    return float(counts.mean()) if counts.size else float("nan")
+
+
+def match_precision_recall(matches0: np.ndarray, gt0: np.ndarray) -> tuple[float, float]:
+    """The reference's per-pair precision and recall of predicted matches.
+
+    precision = #correct / #predicted; recall = #correct / (#correct + #FN), where correct means
+    the predicted partner equals the GT partner and FN are keypoints predicted unmatched that
+    have a GT partner (reference §5.1, item 11).
+
+    Args:
+        matches0: (N,) predicted partner in image 1 or -1.
+        gt0: (N,) ground-truth partner or -1.
+    Returns:
+        (precision, recall) as fractions; nan where the denominator is 0.
+    """
+    matches0, gt0 = np.asarray(matches0), np.asarray(gt0)
+    predicted = matches0 >= 0
+    correct = int((predicted & (matches0 == gt0)).sum())
+    false_neg = int((~predicted & (gt0 >= 0)).sum())
+    n_pred = int(predicted.sum())
+    precision = correct / n_pred if n_pred else float("nan")
+    recall = correct / (correct + false_neg) if correct + false_neg else float("nan")
+    return precision, recall

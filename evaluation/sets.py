@@ -1,0 +1,286 @@
+"""The evaluation sets, as lists of pairs with a true homography each.
+
+Data layout under the data root (``--data_root`` or ``$GIMS_DATA_ROOT``); the reference's asset
+names (second column) are accepted too:
+
+    <root>/coco_test/*.jpg               coco_test_images/      COCO 2017 test images
+    <root>/coco_test_homo.txt            coco_test_images_homo.txt      (optional pair list)
+    <root>/rgbd_indoor/*.png             indoor_test_images/    DIML RGB-D indoor test images
+    <root>/rgbd_indoor_homo.txt          indoor_test_images_homo.txt
+    <root>/rgbd_outdoor/*.png            outdoor_test_images/   DIML RGB-D outdoor test images
+    <root>/rgbd_outdoor_homo.txt         outdoor_test_images_homo.txt
+    <root>/oxford-affine/<scene>/img1.ppm … img6.ppm, H1to2p … H1to6p      (oxford_affine/)
+    <root>/graf/graf1.png graf3.png H1to3p.xml    (or <root> itself, or Debian's opencv-doc dir)
+
+A pair list has `name h00 … h22` lines (evaluation/pairlists.py). When a set has none (and no
+``--pairs``), one is drawn reproducibly from the sorted image folder with the seed and the TEST
+homography preset and written to the output folder, so the run can be repeated exactly.
+
+Synthetic-pair sets (samples, coco-test, rgbd-*): image 0 and its warp by H, both resized to
+800×600 with H rescaled (`load_eval_pair`). Oxford-Affine and graf pairs are two real photographs
+at their own resolution with the dataset's H.
+
+`samples` needs no data: scikit-image's shipped photographs, each warped by a seeded
+TEST-preset homography.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from datasets.errors import DatasetError
+from datasets.homographies import TEST_PRESET, sample_homography
+from datasets.images import list_images, read_image
+from datasets.pairs import ImagePair, warp_and_resize
+from evaluation.oxford import (OPENCV_SAMPLES_DIR, OXFORD_SCENES, OXFORD_URL, opencv_graf_pair,
+                               scene_pairs)
+from evaluation.pairlists import (EVAL_SIZE, PairEntry, generate_pair_list, load_eval_pair,
+                                  read_pair_list, write_pair_list)
+
+SET_NAMES = ("samples", "coco-test", "rgbd-indoor", "rgbd-outdoor", "oxford-affine", "graf")
+DATA_ROOT_ENV = "GIMS_DATA_ROOT"
+
+
+@dataclass(frozen=True)
+class ListLayout:
+    """Where a synthetic-pair set lives under the data root, and where it comes from."""
+
+    folders: tuple[str, ...]
+    lists: tuple[str, ...]
+    source: str
+    default_count: int      # pairs drawn when no list exists (the paper's count)
+
+
+LIST_SETS = {
+    "coco-test": ListLayout(("coco_test", "coco_test_images"),
+                            ("coco_test_homo.txt", "coco_test_images_homo.txt"),
+                            "the COCO 2017 test images (test2017.zip) from https://cocodataset.org",
+                            1000),
+    "rgbd-indoor": ListLayout(("rgbd_indoor", "indoor_test_images"),
+                              ("rgbd_indoor_homo.txt", "indoor_test_images_homo.txt"),
+                              "the DIML RGB-D indoor test images from https://dimlrgbd.github.io",
+                              503),
+    "rgbd-outdoor": ListLayout(("rgbd_outdoor", "outdoor_test_images"),
+                               ("rgbd_outdoor_homo.txt", "outdoor_test_images_homo.txt"),
+                               "the DIML RGB-D outdoor test images from https://dimlrgbd.github.io",
+                               500),
+}
+OXFORD_FOLDERS = ("oxford-affine", "oxford_affine")
+GRAF_FILES = ("graf1.png", "graf3.png")
+
+# scikit-image's shipped photographs of real scenes (no drawings, scans or microscopy).
+SAMPLE_IMAGES = ("astronaut", "brick", "camera", "chelsea", "coffee", "coins", "moon",
+                 "motorcycle", "rocket")
+
+
+@dataclass(frozen=True)
+class PairSpec:
+    """One evaluation pair, cheap to pickle; ``load()`` builds the images.
+
+    source: "list" (path0 warped by H, original px), "sample" (a scikit-image photograph warped
+    by H), or "real" (path0 -> path1, H in their pixels, no resize).
+    """
+
+    name: str
+    source: str
+    H: tuple[float, ...]                   # 9 values, row-major
+    path0: str = ""
+    path1: str = ""
+    sample: str = ""
+    eval_size: tuple[int, int] | None = EVAL_SIZE
+    scene: str = ""
+    k: int = 0
+
+    @property
+    def H_matrix(self) -> np.ndarray:
+        return np.asarray(self.H, dtype=np.float64).reshape(3, 3)
+
+    def load(self) -> ImagePair:
+        """(image0, image1, H) in the pixels the methods see (BGR uint8, H image0 -> image1)."""
+        if self.source == "list":
+            return load_eval_pair(self.path0, self.H_matrix, self.eval_size)
+        if self.source == "sample":
+            return warp_and_resize(sample_image(self.sample), self.H_matrix, self.eval_size,
+                                   interpolation=cv2.INTER_LINEAR)
+        if self.source == "real":
+            return ImagePair(read_image(self.path0), read_image(self.path1), self.H_matrix)
+        raise ValueError(f"unknown pair source {self.source!r}")
+
+    @property
+    def file_stem(self) -> str:
+        """The name made safe for file names."""
+        return re.sub(r"[^A-Za-z0-9._-]+", "_", self.name)
+
+
+@dataclass
+class EvalSet:
+    """A named list of pairs, with what the run should say about them."""
+
+    name: str
+    pairs: list[PairSpec]
+    description: str
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def is_oxford(self) -> bool:
+        return self.name in ("oxford-affine", "graf")
+
+
+def sample_image(name: str) -> np.ndarray:
+    """A scikit-image sample photograph as BGR uint8 (grey ones expanded to 3 channels)."""
+    from skimage import data
+    image = data.stereo_motorcycle()[0] if name == "motorcycle" else getattr(data, name)()
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    return cv2.cvtColor(image[..., :3], cv2.COLOR_RGB2BGR)
+
+
+def _h_tuple(H: np.ndarray) -> tuple[float, ...]:
+    return tuple(float(v) for v in np.asarray(H, dtype=np.float64).reshape(9))
+
+
+def samples_set(seed: int, eval_size=EVAL_SIZE, output_dir: Path | None = None) -> EvalSet:
+    """scikit-image photographs, each with a TEST-preset homography drawn from one seeded rng."""
+    rng = np.random.default_rng(seed)
+    pairs, entries = [], []
+    for name in SAMPLE_IMAGES:
+        h, w = sample_image(name).shape[:2]
+        H = sample_homography(w, h, TEST_PRESET, rng)
+        pairs.append(PairSpec(name, "sample", _h_tuple(H), sample=name, eval_size=eval_size))
+        entries.append(PairEntry(name, H))
+    notes = []
+    if output_dir is not None:
+        path = Path(output_dir) / f"pairs_samples_seed{seed}.txt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_pair_list(path, entries)
+        notes.append(f"pair list written to {path}")
+    return EvalSet("samples", pairs, f"{len(pairs)} scikit-image photographs warped by "
+                   f"TEST-preset homographies (seed {seed}), {_size(eval_size)}", notes)
+
+
+def _size(eval_size) -> str:
+    return "native resolution" if eval_size is None else f"{eval_size[0]}×{eval_size[1]}"
+
+
+def _layout_hint(name: str) -> str:
+    lay = LIST_SETS[name]
+    return (f"Get {lay.source} and lay them out as <root>/{lay.folders[0]}/*.jpg|png, optionally "
+            f"with a pair list <root>/{lay.lists[0]} ('name h00 ... h22' lines; drawn from --seed "
+            f"when missing); set <root> with --data_root or ${DATA_ROOT_ENV}.")
+
+
+def _require_root(name: str, data_root: Path | None, hint: str) -> Path:
+    if data_root is None:
+        raise DatasetError(f"{name}: no data root given (--data_root or ${DATA_ROOT_ENV}). {hint}")
+    if not data_root.is_dir():
+        raise DatasetError(f"{name}: data root {data_root} is not a folder. {hint}")
+    return data_root
+
+
+def list_set(name: str, data_root: Path | None, seed: int, pairs_file: Path | None = None,
+             count: int | None = None, eval_size=EVAL_SIZE,
+             output_dir: Path | None = None) -> EvalSet:
+    """coco-test / rgbd-indoor / rgbd-outdoor: a folder of photographs plus a pair list."""
+    lay = LIST_SETS[name]
+    root = _require_root(name, data_root, _layout_hint(name))
+    folder = next((root / f for f in lay.folders if (root / f).is_dir()), None)
+    if folder is None:
+        looked = ", ".join(f"{f}/" for f in lay.folders)
+        raise DatasetError(f"{name}: image folder not found in {root} (looked for {looked}). "
+                           f"{_layout_hint(name)}")
+    notes = []
+    list_path = pairs_file or next((root / f for f in lay.lists if (root / f).is_file()), None)
+    if list_path is not None:
+        entries = read_pair_list(list_path)
+        notes.append(f"pair list {list_path}")
+    else:
+        available = len(list_images(folder).paths)
+        n = min(count or lay.default_count, available)
+        entries = generate_pair_list(folder, n, seed)
+        notes.append(f"no pair list: drew {n} pairs from {folder} (seed {seed}, TEST preset)")
+        if output_dir is not None:
+            out = Path(output_dir) / f"pairs_{name}_seed{seed}.txt"
+            out.parent.mkdir(parents=True, exist_ok=True)
+            write_pair_list(out, entries)
+            notes.append(f"pair list written to {out}")
+    missing = [e.name for e in entries if not (folder / e.name).is_file()]
+    if missing:
+        raise DatasetError(f"{name}: {len(missing)} images of the pair list are not in {folder} "
+                           f"(first: {missing[0]}). {_layout_hint(name)}")
+    pairs = [PairSpec(e.name, "list", _h_tuple(e.H), path0=str(folder / e.name),
+                      eval_size=eval_size) for e in entries]
+    return EvalSet(name, pairs, f"{len(pairs)} images of {folder} and their warps, "
+                   f"{_size(eval_size)}", notes)
+
+
+def _real_spec(p) -> PairSpec:
+    return PairSpec(f"{p.scene}-1to{p.k}", "real", _h_tuple(p.H), path0=str(p.path0),
+                    path1=str(p.path1), eval_size=None, scene=p.scene, k=p.k)
+
+
+def oxford_set(data_root: Path | None) -> EvalSet:
+    """Oxford-Affine: image 1 of each scene against images 2..6, with the dataset's H files."""
+    hint = (f"Download the 8 sequences ({', '.join(OXFORD_SCENES)}) from {OXFORD_URL} and unpack "
+            f"them as <root>/oxford-affine/<scene>/img1.ppm ... img6.ppm with H1to2p ... H1to6p; "
+            f"set <root> with --data_root or ${DATA_ROOT_ENV}.")
+    root = _require_root("oxford-affine", data_root, hint)
+    folder = next((root / f for f in OXFORD_FOLDERS if (root / f).is_dir()), None)
+    if folder is None:
+        raise DatasetError(f"oxford-affine: folder {root / OXFORD_FOLDERS[0]} not found. {hint}")
+    scenes = [s for s in OXFORD_SCENES if (folder / s).is_dir()]
+    if not scenes:
+        raise DatasetError(f"oxford-affine: no scene folder in {folder}. {hint}")
+    pairs = [_real_spec(p) for scene in scenes for p in scene_pairs(folder, scene)]
+    notes = [f"scenes missing from {folder}: {', '.join(s for s in OXFORD_SCENES if s not in scenes)}"
+             ] if len(scenes) < len(OXFORD_SCENES) else []
+    return EvalSet("oxford-affine", pairs, f"Oxford-Affine, {len(scenes)} scenes × 5 pairs "
+                   f"(img1 vs img2..6), native resolution, dataset homographies", notes)
+
+
+def graf_set(data_root: Path | None) -> EvalSet:
+    """OpenCV's sample pair graf1 -> graf3 with H1to3p.xml."""
+    dirs = ([data_root, data_root / "graf"] if data_root else []) + [OPENCV_SAMPLES_DIR]
+    folder = next((d for d in dirs if all((d / f).is_file() for f in GRAF_FILES)), None)
+    if folder is None:
+        looked = ", ".join(str(d) for d in dirs)
+        raise DatasetError(f"graf: graf1.png / graf3.png / H1to3p.xml not found (looked in "
+                           f"{looked}). They are OpenCV's sample data (samples/data in the OpenCV "
+                           f"sources; Debian's opencv-doc package installs them under "
+                           f"{OPENCV_SAMPLES_DIR}); put them in <root>/graf/ or pass that folder "
+                           f"as --data_root.")
+    return EvalSet("graf", [_real_spec(opencv_graf_pair(folder))],
+                   f"OpenCV sample pair graf1 -> graf3 from {folder}, native resolution")
+
+
+def resolve_set(name: str, data_root: str | Path | None = None, seed: int = 0,
+                pairs_file: str | Path | None = None, count: int | None = None,
+                eval_size=EVAL_SIZE, output_dir: str | Path | None = None) -> EvalSet:
+    """Build the named set; raises DatasetError (one line: what is missing, where to get it)."""
+    data_root = Path(data_root) if data_root else None
+    pairs_file = Path(pairs_file) if pairs_file else None
+    output_dir = Path(output_dir) if output_dir else None
+    if pairs_file is not None and not pairs_file.is_file():
+        raise DatasetError(f"pair list {pairs_file} not found")
+    if name == "samples":
+        if pairs_file is not None:
+            entries = read_pair_list(pairs_file)
+            unknown = [e.name for e in entries if e.name not in SAMPLE_IMAGES]
+            if unknown:
+                raise DatasetError(f"samples: unknown sample {unknown[0]!r} in {pairs_file} "
+                                   f"(known: {', '.join(SAMPLE_IMAGES)})")
+            pairs = [PairSpec(e.name, "sample", _h_tuple(e.H), sample=e.name, eval_size=eval_size)
+                     for e in entries]
+            return EvalSet(name, pairs, f"{len(pairs)} scikit-image photographs from {pairs_file}",
+                           [f"pair list {pairs_file}"])
+        return samples_set(seed, eval_size, output_dir)
+    if name in LIST_SETS:
+        return list_set(name, data_root, seed, pairs_file, count, eval_size, output_dir)
+    if name == "oxford-affine":
+        return oxford_set(data_root)
+    if name == "graf":
+        return graf_set(data_root)
+    raise ValueError(f"unknown set {name!r}; choose one of {', '.join(SET_NAMES)}")

@@ -1,0 +1,206 @@
+"""GNN matcher of GIMS (paper Sec. "GNN Based Graph Matching"; reference ``GMatcher``).
+
+Per image: descriptors (duplicated 128 -> 256-D) -> 3-layer GraphSAGE over the AGC graph ->
++ MLP position encoding of the normalised (x, y) -> 9 x (self, cross) attention -> Conv1d
+projection. Then scores <f_i, f_j> / sqrt(256), log-space Sinkhorn with a learnable dustbin score,
+and mutual-argmax matches. The default configuration has 12,187,617 parameters, as the reference.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Dict, Mapping, Optional, Tuple, Union
+
+import torch
+from torch import nn
+
+from models.attention import AttentionalGNN, conv_mlp
+from models.sage import GraphSAGEEncoder
+from models.sinkhorn import dustbin_scores, empty_log_assignment, extract_matches, sinkhorn_log
+from models.weights import WeightsNotFoundError, load_checkpoint
+
+KEYPOINT_NORMALIZATIONS = ("center", "reference")
+CHECKPOINT_FORMAT = "gims-gnn-matcher"
+
+
+@dataclass
+class GNNMatcherConfig:
+    """Matcher hyper-parameters; defaults reproduce the reference architecture."""
+
+    descriptor_dim: int = 256            # width of every stage (the duplicated descriptor)
+    input_descriptor_dim: int = 128      # CAR-HyNet output, tiled up to descriptor_dim
+    sage_dims: Tuple[int, ...] = (256, 128, 128, 256)
+    aggregator: str = "mean"             # 'mean' (reference) | 'gcn' (paper's GraphSAGE eq.)
+    sage_backend: str = "auto"           # 'auto' | 'dgl' | 'torch'
+    keypoint_encoder: Tuple[int, ...] = (32, 64, 128, 256)
+    keypoint_normalization: str = "center"  # 'center' | 'reference' (the reference's bug)
+    attention_layers: Tuple[str, ...] = ("self", "cross") * 9
+    num_heads: int = 4
+    sinkhorn_iterations: int = 100       # used in train mode
+    sinkhorn_iterations_eval: int = 20   # used in eval mode
+    match_threshold: float = 0.2         # reference training config; its eval scripts use 0.02
+
+    @classmethod
+    def from_any(cls, config: Union[None, Mapping[str, Any], "GNNMatcherConfig"]
+                 ) -> "GNNMatcherConfig":
+        """Accept None, a dict (unknown keys raise) or a config; lists become tuples."""
+        if config is None:
+            return cls()
+        if isinstance(config, cls):
+            return cls(**asdict(config))
+        known = {f.name for f in fields(cls)}
+        unknown = set(config) - known
+        if unknown:
+            raise ValueError(f"unknown GNNMatcher config keys: {sorted(unknown)}")
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
+        return cls(**values)
+
+    def to_dict(self) -> Dict[str, Any]:
+        """Plain dict of lists / scalars (loadable with torch.load(weights_only=True))."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+def normalize_keypoints(keypoints: torch.Tensor, image_size, mode: str = "center"
+                        ) -> torch.Tensor:
+    """Pixel (x, y) (N, 2) -> normalised (N, 2) for the position encoder.
+
+    'center': (p - size / 2) / (0.7 * max(W, H)), image_size = (W, H).
+    'reference': what the reference computes through its shape bug (reference §3.3):
+    x' = (x - 1.5) / (0.7 W), y' = (y - W / 2) / (0.7 W). Only for checkpoint parity.
+    """
+    width, height = (float(s) for s in torch.as_tensor(image_size).reshape(2).tolist())
+    if mode == "center":
+        center = keypoints.new_tensor([width / 2, height / 2])
+        scale = 0.7 * max(width, height)
+    elif mode == "reference":
+        center = keypoints.new_tensor([1.5, width / 2])
+        scale = 0.7 * max(3.0, width)
+    else:
+        raise ValueError(f"keypoint_normalization must be one of {KEYPOINT_NORMALIZATIONS}")
+    return (keypoints - center) / scale
+
+
+class GNNMatcher(nn.Module):
+    """GraphSAGE + attention + Sinkhorn matcher for ONE image pair (no batch dimension).
+
+    forward(data) inputs, per image k in {0, 1} (N = #keypoints of image 0, M of image 1):
+        keypoints{k}    (N, 2) float, pixel (x, y) of the graph's kept vertices
+        descriptors{k}  (N, 128) float, L2-normalised CAR-HyNet descriptors
+        edges{k}        (E, 2) int64, undirected edges in local indices 0..N-1, each once
+                        (or graph{k}: a prebuilt DGL graph with both directions)
+        image_size{k}   (W, H), tuple or tensor
+    outputs:
+        log_assignment    (N+1, M+1) float, Z = log P + log(M+N) (see models/sinkhorn.py)
+        matches0          (N,) int64, partner in image 1 or -1
+        matches1          (M,) int64, partner in image 0 or -1
+        matching_scores0  (N,) float, confidence of the mutual best pair (0 if not mutual)
+        matching_scores1  (M,) float
+    Fewer than 2 keypoints on either side gives the all-unmatched result (BatchNorm cannot run
+    on a single vertex in training); its log_assignment is empty_log_assignment, carrying no
+    gradient to any parameter, so a training loop should skip such pairs.
+    Sinkhorn runs ``sinkhorn_iterations`` steps in train mode and ``sinkhorn_iterations_eval`` in
+    eval mode.
+    """
+
+    def __init__(self, config: Union[None, Mapping[str, Any], GNNMatcherConfig] = None):
+        super().__init__()
+        self.config = cfg = GNNMatcherConfig.from_any(config)
+        if cfg.descriptor_dim % cfg.input_descriptor_dim:
+            raise ValueError("descriptor_dim must be a multiple of input_descriptor_dim")
+        if cfg.sage_dims[0] != cfg.descriptor_dim or cfg.sage_dims[-1] != cfg.descriptor_dim:
+            raise ValueError("sage_dims must start and end at descriptor_dim")
+        if cfg.keypoint_normalization not in KEYPOINT_NORMALIZATIONS:
+            raise ValueError(f"keypoint_normalization must be one of {KEYPOINT_NORMALIZATIONS}")
+        d = cfg.descriptor_dim
+        self.sage = GraphSAGEEncoder(cfg.sage_dims, cfg.aggregator, cfg.sage_backend)
+        self.kenc = conv_mlp([2, *cfg.keypoint_encoder, d])
+        self.gnn = AttentionalGNN(d, cfg.attention_layers, cfg.num_heads)
+        self.final_proj = nn.Conv1d(d, d, kernel_size=1, bias=True)
+        self.bin_score = nn.Parameter(torch.tensor(1.0))
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def sinkhorn_steps(self) -> int:
+        return self.config.sinkhorn_iterations if self.training else \
+            self.config.sinkhorn_iterations_eval
+
+    def _check_image(self, data: Mapping[str, Any], k: int) -> int:
+        kpts, desc = data[f"keypoints{k}"], data[f"descriptors{k}"]
+        if kpts.ndim != 2 or kpts.shape[1] != 2:
+            raise ValueError(f"keypoints{k} must be (N, 2), got {tuple(kpts.shape)}")
+        expected = (kpts.shape[0], self.config.input_descriptor_dim)
+        if tuple(desc.shape) != expected:
+            raise ValueError(f"descriptors{k} must be {expected}, got {tuple(desc.shape)}")
+        if (f"edges{k}" in data) == (f"graph{k}" in data):
+            raise ValueError(f"pass exactly one of edges{k} / graph{k}")
+        return kpts.shape[0]
+
+    def encode(self, data: Mapping[str, Any], k: int) -> torch.Tensor:
+        """GraphSAGE(descriptors) + posenc(keypoints) for image k -> (1, d, N)."""
+        desc = data[f"descriptors{k}"]
+        tiled = desc.repeat(1, self.config.descriptor_dim // desc.shape[1])  # [d, d] for 128
+        local = self.sage(tiled, edges=data.get(f"edges{k}"), graph=data.get(f"graph{k}"))
+        xy = normalize_keypoints(data[f"keypoints{k}"], data[f"image_size{k}"],
+                                 self.config.keypoint_normalization)
+        return local.t().unsqueeze(0) + self.kenc(xy.t().unsqueeze(0))
+
+    def forward(self, data: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
+        n, m = self._check_image(data, 0), self._check_image(data, 1)
+        if n < 2 or m < 2:
+            return self._unmatched(n, m, data["keypoints0"])
+        desc0, desc1 = self.gnn(self.encode(data, 0), self.encode(data, 1))
+        mdesc0 = self.final_proj(desc0)[0].t()
+        mdesc1 = self.final_proj(desc1)[0].t()
+        del desc0, desc1  # keep only what the (N+1, M+1) stage needs alive
+        log_assignment = sinkhorn_log(dustbin_scores(mdesc0, mdesc1, self.bin_score),
+                                      self.sinkhorn_steps())
+        return self._result(log_assignment)
+
+    def _result(self, log_assignment: torch.Tensor) -> Dict[str, torch.Tensor]:
+        matches = extract_matches(log_assignment, self.config.match_threshold)
+        return {
+            "log_assignment": log_assignment,
+            "matches0": matches["matches0"],
+            "matches1": matches["matches1"],
+            "matching_scores0": matches["conf0"],
+            "matching_scores1": matches["conf1"],
+        }
+
+    def _unmatched(self, n: int, m: int, like: torch.Tensor) -> Dict[str, torch.Tensor]:
+        like = like.to(self.bin_score.dtype)
+        return self._result(empty_log_assignment(n, m, like))
+
+
+def save_gnn_matcher(model: GNNMatcher, path: Union[str, os.PathLike],
+                     extra: Optional[Mapping[str, Any]] = None) -> None:
+    """Write {'config', 'model' (state_dict), 'meta'} to ``path``.
+
+    ``extra`` is merged into 'meta'; keep it to plain types (str, numbers, lists, dicts) so the
+    file stays loadable with torch.load(weights_only=True).
+    """
+    meta = {"format": CHECKPOINT_FORMAT, "version": 1,
+            "num_parameters": model.num_parameters(), **dict(extra or {})}
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    torch.save({"config": model.config.to_dict(), "model": state, "meta": meta}, os.fspath(path))
+
+
+def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.device] = "cpu"
+                     ) -> GNNMatcher:
+    """Rebuild a matcher from ``save_gnn_matcher`` output, in eval mode on ``device``.
+
+    Uses the checkpoint's 'ema' weights when present and not None, else 'model'; loads strictly
+    with torch.load(weights_only=True). The checkpoint's 'meta' is attached as ``model.meta``.
+    Raises WeightsNotFoundError when the file does not exist, ValueError when it cannot be read.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise WeightsNotFoundError(
+            f"GNN matcher weights not found: {path!r}. Train them with train.py or place the "
+            "checkpoint there (a dict with 'config', 'model' and 'meta').")
+    ckpt = load_checkpoint(path, "cpu")
+    model = GNNMatcher(ckpt["config"])
+    model.load_state_dict(ckpt.get("ema") or ckpt["model"])
+    model.meta = dict(ckpt.get("meta", {}))
+    return model.to(device).eval()

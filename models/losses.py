@@ -1,0 +1,85 @@
+"""Training loss of the GNN matcher: negative log-likelihood of the Sinkhorn assignment.
+
+The paper does not state its loss; the reference trains SuperGlue's assignment NLL but sends every
+unmatched keypoint to the dustbin *corner*, which makes its negative term identically zero
+(reference-implementation.md §4.4). Here unmatched keypoints are supervised on their own dustbin
+entry, as in SuperGlue: i of image 0 on Z[i, M], j of image 1 on Z[N, j] (a listed deviation).
+
+Label convention for ``gt_matches0`` (N,) and ``gt_matches1`` (M,), int64:
+    >= 0  index of the true partner in the other image (must be mutual),
+    UNMATCHED (-1)  no partner: supervised towards the dustbin,
+    IGNORE (-2)     status unknown: takes no part in the loss.
+"""
+
+from __future__ import annotations
+
+from typing import Dict
+
+import torch
+
+UNMATCHED = -1
+IGNORE = -2
+
+# Reference weights (train_params.pos_loss_weight / neg_loss_weight); with the negative term
+# repaired they now both act. Kept as defaults for faithfulness; see docs/DEVIATIONS_matcher.md.
+POS_WEIGHT = 0.45
+NEG_WEIGHT = 1.0
+# Same lower clamp as the reference: bounds the loss where an entry is -inf (degenerate pairs).
+MIN_LOG_PROB = -100.0
+
+
+def check_labels(gt_matches0: torch.Tensor, gt_matches1: torch.Tensor) -> None:
+    """Raise ValueError unless the two label vectors are in range and their positives mutual."""
+    n, m = gt_matches0.shape[0], gt_matches1.shape[0]
+    for name, labels, size in (("gt_matches0", gt_matches0, m), ("gt_matches1", gt_matches1, n)):
+        if labels.ndim != 1 or labels.dtype != torch.long:
+            raise ValueError(f"{name} must be a 1-D int64 tensor")
+        if labels.numel() and (labels.min() < IGNORE or labels.max() >= size):
+            raise ValueError(f"{name} has labels outside [{IGNORE}, {size - 1}]")
+    pos0 = gt_matches0 >= 0
+    pos1 = gt_matches1 >= 0
+    back0 = gt_matches1[gt_matches0[pos0]]
+    back1 = gt_matches0[gt_matches1[pos1]]
+    if not (torch.equal(back0, pos0.nonzero().squeeze(1))
+            and torch.equal(back1, pos1.nonzero().squeeze(1))):
+        raise ValueError("gt_matches0 and gt_matches1 positives are not mutual")
+
+
+def _mean_or_zero(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """Mean of a 1-D tensor; an empty one gives 0 that is still attached to ``like``'s graph."""
+    if values.numel() == 0:
+        return like.sum() * 0.0
+    return values.mean()
+
+
+def assignment_nll(log_assignment: torch.Tensor, gt_matches0: torch.Tensor,
+                   gt_matches1: torch.Tensor, pos_weight: float = POS_WEIGHT,
+                   neg_weight: float = NEG_WEIGHT) -> Dict[str, torch.Tensor]:
+    """NLL of the assignment Z (N+1, M+1) from ``sinkhorn.log_optimal_transport``.
+
+    pos = mean over true pairs (i, j) of -Z[i, j];
+    neg = mean over unmatched i of -Z[i, M] and unmatched j of -Z[N, j], pooled (one mean over
+          both images, as the reference pools its negatives);
+    total = pos_weight * pos + neg_weight * neg.
+    Returns {'total', 'pos', 'neg'} (scalars; pos / neg unweighted) plus 'num_pos', 'num_neg'.
+    """
+    n, m = log_assignment.shape[0] - 1, log_assignment.shape[1] - 1
+    if gt_matches0.shape != (n,) or gt_matches1.shape != (m,):
+        raise ValueError(f"labels of shape {tuple(gt_matches0.shape)}, {tuple(gt_matches1.shape)}"
+                         f" do not fit an assignment of shape {tuple(log_assignment.shape)}")
+    check_labels(gt_matches0, gt_matches1)
+    z = log_assignment.clamp(min=MIN_LOG_PROB)
+    rows = (gt_matches0 >= 0).nonzero().squeeze(1)
+    pos_terms = -z[rows, gt_matches0[rows]]
+    unmatched0 = (gt_matches0 == UNMATCHED).nonzero().squeeze(1)
+    unmatched1 = (gt_matches1 == UNMATCHED).nonzero().squeeze(1)
+    neg_terms = torch.cat([-z[unmatched0, m], -z[n, unmatched1]])
+    pos = _mean_or_zero(pos_terms, log_assignment)
+    neg = _mean_or_zero(neg_terms, log_assignment)
+    return {
+        "total": pos_weight * pos + neg_weight * neg,
+        "pos": pos,
+        "neg": neg,
+        "num_pos": torch.tensor(pos_terms.numel()),
+        "num_neg": torch.tensor(neg_terms.numel()),
+    }

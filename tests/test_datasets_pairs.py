@@ -1,0 +1,137 @@
+"""Pair making, photometric augmentation, image listing and the training dataset."""
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from skimage import data
+
+from datasets.errors import DatasetError
+from datasets.homographies import TRAIN_PRESET, resize_scale, scale_homography
+from datasets.images import list_images
+from datasets.pairs import HomographyPairDataset, make_pair
+from datasets.photometric import (adjust_brightness, adjust_contrast, gaussian_noise,
+                                  motion_blur_kernel, photometric_augment)
+
+
+@pytest.fixture(scope="module")
+def photo():
+    return cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)   # (512, 512, 3) uint8
+
+
+def test_make_pair_with_given_h(photo):
+    H = np.array([[1.1, 0.05, -20], [-0.04, 1.05, 15], [0, 0, 1.0]])
+    pair = make_pair(photo, H, size=(640, 480))
+    assert pair.image0.shape == pair.image1.shape == (480, 640, 3)
+    assert pair.image0.dtype == np.uint8
+    np.testing.assert_array_equal(pair.image0, cv2.resize(photo, (640, 480), interpolation=cv2.INTER_AREA))
+    s = resize_scale((512, 512), (640, 480))
+    np.testing.assert_allclose(pair.H, scale_homography(H, s, s))
+    image0, image1, H_out = pair                                   # unpacks like a tuple
+    assert H_out is pair.H
+
+
+def test_pair_homography_maps_image0_onto_image1(photo):
+    pair = make_pair(photo, np.random.default_rng(5), TRAIN_PRESET, size=(320, 240))
+    predicted = cv2.warpPerspective(pair.image0, pair.H, (320, 240)).astype(np.float64)
+    valid = cv2.warpPerspective(np.ones((240, 320), np.uint8), pair.H, (320, 240),
+                                flags=cv2.INTER_NEAREST) > 0
+    valid = cv2.erode(valid.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert valid.mean() > 0.2
+    a, b = predicted[valid].ravel(), pair.image1.astype(np.float64)[valid].ravel()
+    assert np.corrcoef(a, b)[0, 1] > 0.9
+    wrong = cv2.warpPerspective(pair.image0, np.linalg.inv(pair.H), (320, 240)).astype(np.float64)
+    assert np.corrcoef(wrong[valid].ravel(), b)[0, 1] < 0.8        # direction matters
+
+
+def test_pairs_reproduce_with_seed(photo):
+    def make(seed):
+        return make_pair(photo, np.random.default_rng(seed), size=(160, 120), photometric=True)
+
+    a, b, c = make(11), make(11), make(12)
+    for x, y in [(a.image0, b.image0), (a.image1, b.image1), (a.H, b.H)]:
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.H, c.H)
+
+
+def test_photometric_building_blocks():
+    image = np.full((16, 16, 3), 100, np.uint8)
+    assert (adjust_brightness(image, 0.2) == 151).all()
+    assert (adjust_brightness(image, -0.5) == 0).all()             # clipped
+    assert (adjust_contrast(image, 1.3) == 130).all()
+    k = motion_blur_kernel(7, 0.0)
+    assert k.shape == (7, 7) and np.isclose(k.sum(), 1) and (k[3] > 0).all() and k[:3].sum() == 0
+    noisy = gaussian_noise(image, 5.0, np.random.default_rng(0)).astype(float)
+    assert 4.5 < noisy.std() < 5.5 and abs(noisy.mean() - 100) < 0.5
+
+
+def test_photometric_probabilities():
+    # P(unchanged) = 0.35 + 0.65 * 0.4 * 0.5 = 0.48 with the reference's probabilities.
+    image = np.random.default_rng(0).integers(20, 230, size=(8, 8, 3), dtype=np.uint8)
+    rng = np.random.default_rng(1)
+    unchanged = np.mean([np.array_equal(photometric_augment(image, rng), image) for _ in range(2000)])
+    assert abs(unchanged - 0.48) < 0.04
+
+
+def write_images(folder: Path, names, size=(64, 48)):
+    folder.mkdir(parents=True, exist_ok=True)
+    img = np.random.default_rng(0).integers(0, 255, size=(size[1], size[0], 3), dtype=np.uint8)
+    for name in names:
+        assert cv2.imwrite(str(folder / name), img)
+
+
+def test_list_images_flat_folder_skips_unreadable(tmp_path):
+    write_images(tmp_path, ["b.png", "a.jpg"])
+    (tmp_path / "broken.jpg").write_bytes(b"not an image")
+    (tmp_path / "empty.png").write_bytes(b"")
+    (tmp_path / "notes.txt").write_text("ignored")
+    listing = list_images(tmp_path)
+    assert [p.name for p in listing.paths] == ["a.jpg", "b.png"]
+    assert sorted(p.name for p in listing.skipped) == ["broken.jpg", "empty.png"]
+    assert listing.num_skipped == 2 and len(listing) == 2
+
+
+def test_list_images_coco_layout_and_list_file(tmp_path):
+    write_images(tmp_path / "train2017", ["000002.jpg", "000001.jpg"])
+    assert [p.name for p in list_images(tmp_path).paths] == ["000001.jpg", "000002.jpg"]
+    listfile = tmp_path / "list.txt"
+    listfile.write_text("# comment\ntrain2017/000002.jpg\n\ntrain2017/missing.jpg\n")
+    listing = list_images(listfile)
+    assert [p.name for p in listing.paths] == ["000002.jpg"] and listing.num_skipped == 1
+
+
+def test_list_images_errors_clearly(tmp_path):
+    with pytest.raises(DatasetError, match="not found"):
+        list_images(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="no readable images"):
+        list_images(tmp_path / "empty")
+    (tmp_path / "empty" / "x.jpg").write_bytes(b"junk")
+    with pytest.raises(DatasetError, match="1 unreadable"):
+        list_images(tmp_path / "empty")
+
+
+def test_dataset_is_deterministic_per_seed_and_index(tmp_path):
+    write_images(tmp_path, ["a.png", "b.png", "c.png"], size=(96, 72))
+    ds = HomographyPairDataset(tmp_path, size=(80, 60), seed=3)
+    item = ds[1]
+    assert item["image0"].shape == (60, 80, 3) and item["image0"].dtype == torch.uint8
+    assert item["H_0to1"].shape == (3, 3) and item["H_0to1"].dtype == torch.float64
+    again = HomographyPairDataset(tmp_path, size=(80, 60), seed=3)[1]
+    for key in ("image0", "image1", "H_0to1"):
+        assert torch.equal(item[key], again[key])
+    assert not torch.equal(item["H_0to1"], ds[2]["H_0to1"])
+    other_seed = HomographyPairDataset(tmp_path, size=(80, 60), seed=4)[1]
+    assert not torch.equal(item["H_0to1"], other_seed["H_0to1"])
+    ds.set_epoch(1)
+    assert not torch.equal(item["H_0to1"], ds[1]["H_0to1"])
+
+
+def test_dataset_falls_through_unreadable_file(tmp_path):
+    write_images(tmp_path, ["good.png"], size=(96, 72))
+    (tmp_path / "bad.png").write_bytes(b"junk")
+    ds = HomographyPairDataset([tmp_path / "bad.png", tmp_path / "good.png"], size=(80, 60))
+    with pytest.warns(RuntimeWarning, match="bad.png"):
+        item = ds[0]
+    assert item["path"].endswith("good.png")

@@ -1,0 +1,81 @@
+"""Pair-list format, reproducible generation, and evaluation pairs."""
+import cv2
+import numpy as np
+import pytest
+from skimage import data
+
+from datasets.errors import DatasetError
+from datasets.homographies import resize_scale, scale_homography
+from evaluation.pairlists import (PairEntry, generate_pair_list, load_eval_pair, read_pair_list,
+                                  write_pair_list)
+
+
+@pytest.fixture()
+def image_dir(tmp_path):
+    folder = tmp_path / "images"
+    folder.mkdir()
+    photo = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+    for k, name in enumerate(["d.png", "b.png", "c.jpg", "a.png", "e.png"]):   # not in sorted order
+        size = (160 + 16 * k, 120 + 8 * k)
+        assert cv2.imwrite(str(folder / name), cv2.resize(photo, size))
+    return folder
+
+
+def test_round_trip_is_exact(tmp_path):
+    rng = np.random.default_rng(0)
+    entries = [PairEntry("img_1.jpg", rng.normal(size=(3, 3))), PairEntry("x.png", np.eye(3) / 3)]
+    path = tmp_path / "pairs.txt"
+    write_pair_list(path, entries)
+    first = path.read_text().splitlines()[0].split()
+    assert first[0] == "img_1.jpg" and len(first) == 10
+    back = read_pair_list(path)
+    assert [e.name for e in back] == ["img_1.jpg", "x.png"]
+    for a, b in zip(entries, back):
+        np.testing.assert_array_equal(a.H, b.H)
+
+
+def test_bad_lists_fail_clearly(tmp_path):
+    with pytest.raises(DatasetError, match="not found"):
+        read_pair_list(tmp_path / "missing.txt")
+    path = tmp_path / "bad.txt"
+    path.write_text("# header\n\na.png 1 0 0 0 1 0 0 0\n")
+    with pytest.raises(DatasetError, match=r"bad.txt:3"):
+        read_pair_list(path)
+    path.write_text("a.png 1 0 0 0 1 0 0 0 x\n")
+    with pytest.raises(DatasetError, match="bad number"):
+        read_pair_list(path)
+    with pytest.raises(ValueError):
+        write_pair_list(path, [PairEntry("a b.png", np.eye(3))])
+
+
+def test_generation_is_reproducible(image_dir, tmp_path):
+    a = generate_pair_list(image_dir, 3, seed=5)
+    b = generate_pair_list(image_dir, 3, seed=5)
+    assert [e.name for e in a] == [e.name for e in b] == sorted(e.name for e in a)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.H, y.H)
+    write_pair_list(tmp_path / "a.txt", a)
+    write_pair_list(tmp_path / "b.txt", b)
+    assert (tmp_path / "a.txt").read_bytes() == (tmp_path / "b.txt").read_bytes()
+    c = generate_pair_list(image_dir, 3, seed=6)
+    assert [e.name for e in c] != [e.name for e in a] or not np.allclose(c[0].H, a[0].H)
+    everything = generate_pair_list(image_dir, None, seed=5)
+    assert [e.name for e in everything] == ["a.png", "b.png", "c.jpg", "d.png", "e.png"]
+    with pytest.raises(DatasetError, match="asked for 9"):
+        generate_pair_list(image_dir, 9, seed=5)
+
+
+def test_load_eval_pair_resizes_and_rescales(image_dir):
+    entry = generate_pair_list(image_dir, None, seed=1)[3]          # d.png, 160 x 120
+    pair = load_eval_pair(image_dir / entry.name, entry.H)
+    assert pair.image0.shape == pair.image1.shape == (600, 800, 3)
+    s = resize_scale((160, 120), (800, 600))
+    np.testing.assert_allclose(pair.H, scale_homography(entry.H, s, s))
+    original = cv2.imread(str(image_dir / entry.name))
+    expected = cv2.resize(original, (800, 600), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(pair.image0, expected)
+    native = load_eval_pair(image_dir / entry.name, entry.H, resize=None)
+    assert native.image0.shape == (120, 160, 3)
+    np.testing.assert_array_equal(native.H, entry.H)
+    with pytest.raises(DatasetError):
+        load_eval_pair(image_dir / "nope.png", entry.H)

@@ -1,0 +1,113 @@
+"""GraphSAGE encoder: pure-torch SAGEConv against DGL's, and backend switching."""
+
+import pytest
+import torch
+
+from models.sage import (GraphSAGEEncoder, TorchSAGEConv, directed_edges, sage_conv_torch,
+                         to_dgl_graph)
+
+
+def random_edges(num_nodes: int, num_edges: int, isolated: int, seed: int) -> torch.Tensor:
+    """Undirected (E, 2) edges with i < j, each once, avoiding the last ``isolated`` vertices."""
+    gen = torch.Generator().manual_seed(seed)
+    reach = num_nodes - isolated
+    pairs = torch.randint(0, reach, (num_edges, 2), generator=gen)
+    pairs = torch.sort(pairs, dim=1).values
+    pairs = pairs[pairs[:, 0] < pairs[:, 1]]
+    return torch.unique(pairs, dim=0)
+
+
+def test_torch_layer_matches_hand_computed_mean_and_gcn():
+    """Path graph 0-1-2 plus isolated vertex 3, checked against the formulas directly."""
+    layer = TorchSAGEConv(2, 2, "mean")
+    with torch.no_grad():
+        layer.fc_self.weight.copy_(torch.eye(2))
+        layer.fc_self.bias.fill_(0.5)
+        layer.fc_neigh.weight.copy_(2 * torch.eye(2))
+    feat = torch.tensor([[1.0, 0.0], [0.0, 1.0], [3.0, 3.0], [7.0, -7.0]])
+    graph = directed_edges(torch.tensor([[0, 1], [1, 2]]), 4)
+    neigh_mean = torch.tensor([[0.0, 1.0], [2.0, 1.5], [0.0, 1.0], [0.0, 0.0]])
+    expected = feat + 0.5 + 2 * neigh_mean
+    assert torch.allclose(layer(graph, feat), expected)
+
+    gcn = TorchSAGEConv(2, 2, "gcn")
+    with torch.no_grad():
+        gcn.fc_neigh.weight.copy_(torch.eye(2))
+        gcn.bias.fill_(1.0)
+    with_self = torch.tensor([[0.5, 0.5], [4 / 3, 4 / 3], [1.5, 2.0], [7.0, -7.0]])
+    assert torch.allclose(gcn(graph, feat), with_self + 1.0)
+
+
+@pytest.mark.parametrize("aggregator", ["mean", "gcn"])
+@pytest.mark.parametrize("dims", [(256, 128), (128, 128), (128, 256)])
+def test_torch_layer_equals_dgl_layer(aggregator, dims):
+    dgl_nn = pytest.importorskip("dgl.nn")
+    torch.manual_seed(0)
+    num_nodes = 60
+    edges = random_edges(num_nodes, 150, isolated=7, seed=1)
+    feat = torch.randn(num_nodes, dims[0])
+    reference = dgl_nn.SAGEConv(dims[0], dims[1], aggregator)
+    ours = TorchSAGEConv(dims[0], dims[1], aggregator)
+    assert list(ours.state_dict()) == list(reference.state_dict())
+    ours.load_state_dict(reference.state_dict())
+    expected = reference(to_dgl_graph(edges, num_nodes), feat)
+    got = ours(directed_edges(edges, num_nodes), feat)
+    assert torch.allclose(got, expected, atol=1e-5)
+    # and the other way round: our random init loaded into DGL
+    ours.reset_parameters()
+    reference.load_state_dict(ours.state_dict())
+    assert torch.allclose(ours(directed_edges(edges, num_nodes), feat),
+                          reference(to_dgl_graph(edges, num_nodes), feat), atol=1e-5)
+
+
+@pytest.mark.parametrize("aggregator", ["mean", "gcn"])
+def test_graph_without_edges_matches_dgl(aggregator):
+    dgl_nn = pytest.importorskip("dgl.nn")
+    reference = dgl_nn.SAGEConv(256, 128, aggregator)
+    feat = torch.randn(5, 256)
+    edges = torch.zeros(0, 2, dtype=torch.long)
+    expected = reference(to_dgl_graph(edges, 5), feat)
+    assert torch.allclose(sage_conv_torch(reference, feat, directed_edges(edges, 5), aggregator),
+                          expected, atol=1e-5)
+
+
+def test_encoder_backends_agree_and_share_state_dict_keys():
+    pytest.importorskip("dgl")
+    torch.manual_seed(0)
+    dgl_encoder = GraphSAGEEncoder(backend="auto")
+    torch_encoder = GraphSAGEEncoder(backend="torch")
+    assert not isinstance(dgl_encoder.layers[0], TorchSAGEConv)
+    assert list(dgl_encoder.state_dict()) == list(torch_encoder.state_dict())
+    torch_encoder.load_state_dict(dgl_encoder.state_dict())
+    edges = random_edges(80, 300, isolated=5, seed=2)
+    feat = torch.randn(80, 256)
+    expected = dgl_encoder(feat, edges=edges)
+    assert dgl_encoder.resolve_backend(feat.device) == "dgl"
+    assert torch.allclose(torch_encoder(feat, edges=edges), expected, atol=1e-5)
+    graph = to_dgl_graph(edges, 80)
+    assert torch.allclose(dgl_encoder(feat, graph=graph), expected, atol=1e-5)
+    assert torch.allclose(torch_encoder(feat, graph=graph), expected, atol=1e-5)
+    # relu between layers, none after the last: outputs take negative values
+    assert (expected < 0).any()
+
+
+def test_forcing_dgl_backend_on_torch_layers_fails_clearly():
+    encoder = GraphSAGEEncoder(backend="torch")
+    assert encoder.resolve_backend(torch.device("cpu")) == "torch"
+    encoder.backend = "dgl"
+    with pytest.raises(RuntimeError, match="dgl"):
+        encoder.resolve_backend(torch.device("cpu"))
+
+
+@pytest.mark.parametrize("bad", [torch.tensor([[0, 5]]), torch.tensor([[-1, 2]]),
+                                 torch.tensor([0, 1, 2]), torch.tensor([[0.0, 1.0]])])
+def test_malformed_edges_are_rejected(bad):
+    with pytest.raises(ValueError):
+        directed_edges(bad, 5)
+
+
+def test_rejects_unknown_aggregator_and_backend():
+    with pytest.raises(ValueError):
+        GraphSAGEEncoder(aggregator="max")
+    with pytest.raises(ValueError):
+        GraphSAGEEncoder(backend="cuda")

@@ -1,0 +1,154 @@
+"""Train CAR-HyNet or the GIMS matcher, on one process or one DDP process per device.
+
+    python train.py --model carhynet --data ../shared/data/train-photos --output runs/carhynet
+    python train.py --model gims --data DIR --carhynet_weights weights --gpus 0,1,2,3
+    python train.py --model gims --data DIR --procs 2          # CPU DDP with gloo
+
+Images: a COCO root (train2017/), a flat folder or a list file. A seeded split keeps
+``--heldout`` images out of training entirely (for evaluation) and ``--val`` images for the
+periodic validation. The frozen front end (SIFT, patches) runs once per image into ``--cache``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("DGLBACKEND", "pytorch")
+
+DEFAULTS = {  # per model: the reference's optimiser for the matcher, HyNet-like for CAR-HyNet
+    "carhynet": dict(lr=5e-3, weight_decay=1e-4, batch_size=512, schedule="cosine", warmup=100),
+    "gims": dict(lr=1e-4, weight_decay=5e-4, batch_size=1, schedule="constant", warmup=1000),
+}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", choices=sorted(DEFAULTS), required=True)
+    p.add_argument("--data", required=True, help="image folder, COCO root or list file")
+    p.add_argument("--output", help="run folder (default runs/<model>)")
+    p.add_argument("--cache", default="cache", help="folder for precomputed pairs")
+    p.add_argument("--use_cache", nargs=2, metavar=("TRAIN_DIR", "VAL_DIR"),
+                   help="train on these cache folders as they are (no building; files added "
+                        "while training are picked up at the next epoch)")
+    p.add_argument("--gpus", help="comma-separated GPU ids: one DDP process each (NCCL)")
+    p.add_argument("--procs", type=int, default=1, help="CPU processes (gloo) without --gpus")
+    p.add_argument("--epochs", type=int, default=2)
+    p.add_argument("--max_steps", type=int, default=0, help="stop after this many steps")
+    p.add_argument("--limit", type=int, default=0, help="use only the first N training images")
+    p.add_argument("--heldout", type=int, default=200)
+    p.add_argument("--val", type=int, default=50)
+    p.add_argument("--val_pairs", type=int, default=20, help="pairs per validation")
+    p.add_argument("--split_seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=10)
+    p.add_argument("--resume", action="store_true", help="continue from <output>/last.pt")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--weight_decay", type=float)
+    p.add_argument("--batch_size", type=int, help="carhynet: positive pairs per step")
+    p.add_argument("--pairs_per_batch", type=int, default=8, help="carhynet: images per step")
+    p.add_argument("--schedule", choices=["constant", "cosine"])
+    p.add_argument("--warmup", type=int, help="linear warm-up steps")
+    p.add_argument("--bf16", action="store_true",
+                   help="bfloat16 autocast (fast on CPUs with AMX/AVX512-BF16 and on GPUs)")
+    p.add_argument("--clip_grad", type=float, default=10.0)
+    p.add_argument("--margin", type=float, default=1.2, help="carhynet: HyNet margin")
+    p.add_argument("--max_keypoints", type=int, default=1024, help="keypoints per image")
+    p.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"),
+                   help="training image size (default 640 480, as the paper)")
+    p.add_argument("--graph", choices=["agc", "delaunay"], default="agc")
+    p.add_argument("--beta", type=float, default=25.0, help="AGC radius (reference training: 25)")
+    p.add_argument("--alpha", type=float, default=7.0, help="AGC percentile (reference training: 7)")
+    p.add_argument("--theta", type=int, default=8, help="AGC min size (reference training: 8)")
+    p.add_argument("--aggregator", choices=["mean", "gcn"], default="mean")
+    p.add_argument("--match_threshold", type=float, default=0.2)
+    p.add_argument("--carhynet_weights", default="weights", help="gims: folder with car_hynet.pt")
+    p.add_argument("--no_photometric", action="store_true")
+    p.add_argument("--cache_workers", type=int, default=2)
+    p.add_argument("--log_every", type=int, default=10)
+    p.add_argument("--val_every", type=int, default=200)
+    p.add_argument("--save_every", type=int, default=50)
+    p.add_argument("--export", help="at the end, write the best model's weights into this folder")
+    args = p.parse_args(argv)
+    for key, value in DEFAULTS[args.model].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    args.output = args.output or f"runs/{args.model}"
+    if args.epochs < 1 and not args.max_steps:
+        p.error("--epochs must be >= 1 (or give --max_steps)")
+    return args
+
+
+def prepare_data(args) -> tuple[Path, Path]:
+    """Split the images and fill the caches; returns (train_dir, val_dir)."""
+    from datasets.feature_cache import build_cache, split_images
+    from datasets.images import list_images
+    listing = list_images(args.data)
+    if listing.num_skipped:
+        print(f"skipped {listing.num_skipped} unreadable image(s) in {args.data}")
+    split = split_images(listing.paths, args.heldout, args.val, args.split_seed)
+    train = split["train"][: args.limit] if args.limit else split["train"]
+    photometric = not args.no_photometric
+    print(f"images: {len(train)} train, {len(split['val'])} val, {len(split['heldout'])} held out")
+    common = dict(size=tuple(args.size), max_keypoints=args.max_keypoints, photometric=photometric,
+                  workers=args.cache_workers)
+    val_dir = build_cache(split["val"], Path(args.cache) / "val", seed=args.split_seed + 1, **common)
+    train_dir = build_cache(train, Path(args.cache) / "train", seed=args.split_seed, **common)
+    return train_dir, val_dir
+
+
+def worker(rank: int, world: int, device: str, args) -> None:
+    from training.loop import train
+    from training.tasks import TASKS
+    task = TASKS[args.model](args, args.train_dir, args.val_dir)
+    _, metrics = train(rank, world, device, args, task)
+    if rank == 0 and args.export:
+        export_best(args, task, metrics)
+
+
+def export_best(args, task, metrics) -> None:
+    import torch
+    from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE
+    best = Path(args.output) / "best.pt"
+    ckpt = torch.load(best, map_location="cpu", weights_only=False)
+    model = task.build_model()
+    model.load_state_dict(ckpt["model"])
+    name = CARHYNET_FILE if args.model == "carhynet" else GNN_MATCHER_FILE
+    meta = {"command": " ".join(sys.argv), "step": ckpt["step"], "best_val_score": ckpt["best"]}
+    task.export(model, Path(args.export) / name, meta)
+    print(f"exported {Path(args.export) / name} (step {ckpt['step']}, val score {ckpt['best']:.4f})")
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from datasets.errors import DatasetError
+    from training.checkpoint import CheckpointError
+    from training.distributed import DeviceError, launch, parse_devices
+    from models.weights import WeightsNotFoundError
+    try:
+        devices = parse_devices(args.gpus, args.procs)
+        if args.resume and not (Path(args.output) / "last.pt").is_file():
+            raise CheckpointError(f"--resume: no checkpoint at {Path(args.output) / 'last.pt'}")
+        if args.use_cache:
+            args.train_dir, args.val_dir = (Path(d) for d in args.use_cache)
+        else:
+            args.train_dir, args.val_dir = prepare_data(args)
+        if args.model == "gims":
+            from training.tasks import MatcherTask
+            MatcherTask(args, args.train_dir, args.val_dir).prepare(devices[0])
+        Path(args.output).mkdir(parents=True, exist_ok=True)
+        (Path(args.output) / "args.json").write_text(json.dumps(
+            {k: str(v) for k, v in vars(args).items()}, indent=1))
+        launch(worker, devices, args)
+    except (DatasetError, CheckpointError, DeviceError, WeightsNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; continue with --resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,129 @@
+"""The training loop every task shares: DDP, schedule, checkpoints, logs, validation.
+
+Files in ``args.output``:
+    last.pt      full state (model, optimiser, schedule, step, epoch, RNG, best score), atomic
+    best.pt      the model with the best validation score so far (same format)
+    log.jsonl    one JSON line per logged step / validation
+    args.json    the arguments of the run
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
+from tqdm import tqdm
+
+from training import checkpoint
+from training.distributed import all_reduce_mean, is_main
+from training.optim import make_optimizer, make_scheduler
+
+
+def _state(model, opt, sched, step, epoch, best, args, task) -> dict:
+    return {"model_name": task.model_name, "model": model.state_dict(),
+            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
+            "epoch": epoch, "best": best, "rng": checkpoint.rng_state(), "args": vars(args)}
+
+
+class Logger:
+    def __init__(self, path: Path, enabled: bool):
+        self.path, self.enabled = path, enabled
+
+    def write(self, **record) -> None:
+        if self.enabled:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+
+def total_steps(args, task, world: int) -> int:
+    if args.max_steps:
+        return args.max_steps
+    return args.epochs * task.steps_per_epoch(world)
+
+
+def train(rank: int, world: int, device: str, args, task):
+    """Run (or resume) training; returns (model, last validation metrics on the main process)."""
+    out = Path(args.output)
+    main = is_main(rank)
+    torch.manual_seed(args.seed + rank)
+    model = task.build_model().to(device)
+    opt = make_optimizer(model, args.lr, args.weight_decay)
+    total = total_steps(args, task, world)
+    sched = make_scheduler(opt, min(args.warmup, total // 10 or 1), total, args.schedule)
+    step, epoch, best = 0, 0, -math.inf
+    if args.resume:
+        ckpt = checkpoint.load(out / "last.pt", task.model_name)
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        step, epoch, best = ckpt["step"], ckpt["epoch"], ckpt["best"]
+        checkpoint.set_rng_state(ckpt["rng"])
+    model.train()
+    ddp = DDP(model) if world > 1 else model
+    log = Logger(out / "log.jsonl", main)
+    bar = tqdm(total=total, initial=step, disable=not main, desc=task.model_name,
+               dynamic_ncols=True)
+    metrics: dict = {}
+    done_in_epoch = step - sum_steps_before(epoch, task, world)
+    t_last = time.perf_counter()
+    while step < total:
+        for i, batch in enumerate(task.batches(epoch, rank, world)):
+            if i < done_in_epoch:
+                continue                                  # resuming inside an epoch
+            with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=args.bf16):
+                loss, scalars = task.loss(ddp, batch, device)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
+            opt.step()
+            sched.step()
+            step += 1
+            loss_value = all_reduce_mean(float(loss.detach()), world, device)
+            if main:
+                now = time.perf_counter()
+                bar.set_postfix(loss=f"{loss_value:.3f}", s_per_step=f"{now - t_last:.2f}")
+                t_last = now
+                bar.update(1)
+                if step % args.log_every == 0 or step == total:
+                    log.write(step=step, epoch=epoch, loss=loss_value,
+                              lr=sched.get_last_lr()[0], **scalars)
+            if step % args.val_every == 0 or step == total:
+                metrics, best = _validate(model, task, device, main, step, best, log, out,
+                                          (opt, sched, epoch, args), world)
+            if main and (step % args.save_every == 0 or step == total):
+                checkpoint.atomic_save(_state(model, opt, sched, step, epoch, best, args, task),
+                                       out / "last.pt")
+            if step >= total:
+                break
+        else:
+            epoch += 1
+            done_in_epoch = 0
+            continue
+        break
+    bar.close()
+    return model, metrics
+
+
+def sum_steps_before(epoch: int, task, world: int) -> int:
+    return epoch * task.steps_per_epoch(world)
+
+
+def _validate(model, task, device, main, step, best, log, out, extra, world):
+    opt, sched, epoch, args = extra
+    metrics = {}
+    if main:
+        metrics = task.validate(model, device)
+        log.write(step=step, validation=metrics)
+        tqdm.write(f"step {step}: validation " +
+                   ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()))
+        if metrics["score"] > best:
+            best = metrics["score"]
+            checkpoint.atomic_save(_state(model, opt, sched, step, epoch, best, args, task),
+                                   out / "best.pt")
+    if world > 1:
+        dist.barrier()
+    return metrics, best
