@@ -19,6 +19,7 @@ import numpy as np
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
+from datasets.ground_truth import correct_matches  # noqa: E402
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.viz import draw_matches  # noqa: E402
@@ -80,23 +81,12 @@ def demo_method(weights_dir) -> str:
     return "ssn"
 
 
-def correct_matches(result: MatchResult, H: np.ndarray, thresh: float = 3.0) -> int:
-    """Matches whose image-1 point lies within ``thresh`` px of the true reprojection."""
-    idx = np.flatnonzero(result.matches >= 0)
-    if len(idx) == 0:
-        return 0
-    p = np.c_[result.keypoints0[idx], np.ones(len(idx))] @ H.T
-    proj = p[:, :2] / p[:, 2:]
-    err = np.linalg.norm(proj - result.keypoints1[result.matches[idx]], axis=1)
-    return int((err < thresh).sum())
-
-
 def summary(result: MatchResult, true_H=None) -> list[str]:
     lines = [f"method {result.method}: {len(result.keypoints0)} + {len(result.keypoints1)} keypoints, "
              f"{result.num_matches} matches, {result.num_inliers} RANSAC inliers"]
     if true_H is not None:
-        lines.append(f"correct matches under the true homography (<3 px): "
-                     f"{correct_matches(result, true_H)}")
+        correct = correct_matches(result.keypoints0, result.keypoints1, result.matches, true_H)
+        lines.append(f"correct matches under the true homography (<3 px): {int(correct.sum())}")
     if result.graph0 is not None:
         g0, g1 = result.graph0, result.graph1
         lines.append(f"graphs: {g0.num_kept}/{g0.num_points} and {g1.num_kept}/{g1.num_points} "

@@ -114,15 +114,21 @@ def cached_pairs(folder: str | Path) -> list[Path]:
     return files
 
 
-def add_descriptors(folder: str | Path, model, device: str = "cpu", tag: str = "desc") -> int:
-    """Append CAR-HyNet descriptors ``{tag}0/{tag}1`` (float16) to every cached pair."""
+def add_descriptors(folder: str | Path, model, device: str = "cpu", tag: str = "desc",
+                    max_keypoints: int = 0) -> int:
+    """Append CAR-HyNet descriptors ``{tag}0/{tag}1`` (float16) to every cached pair.
+
+    max_keypoints > 0 describes only the strongest K keypoints of each image (the cache stores
+    them strongest first), which is all a matcher trained with K keypoints reads.
+    """
     from models.carhynet import describe_patches
     count = 0
     for path in cached_pairs(folder):
         with np.load(path) as z:
             record = dict(z)
         for k in ("0", "1"):
-            patches = record[f"patches{k}"].astype(np.float32) / 255.0
+            patches = record[f"patches{k}"]
+            patches = (patches[:max_keypoints] if max_keypoints else patches).astype(np.float32) / 255
             record[f"{tag}{k}"] = describe_patches(model, patches, device).astype(np.float16)
         tmp = path.with_suffix(".tmp.npz")
         np.savez(tmp, **record)

@@ -83,7 +83,8 @@ def graph_stats(graph) -> dict:
                 largest_component=largest, mean_degree=float(degree.mean()) if k else 0.0)
 
 
-def compare_graphs(points, descriptors, sizes, responses, beta=15.0, alpha=2.0, theta=7) -> list[dict]:
+def compare_graphs(points, descriptors, sizes, responses, beta=15.0, alpha=2.0,
+                   theta=7) -> list[dict]:
     """Every construction of Fig. "cgm" on one keypoint set: letter, builder, graph, time, stats."""
     from graph.builders import CGM_PANELS, build_graph
     params = dict(beta=float(beta), alpha=float(alpha), theta=int(theta))
@@ -91,7 +92,8 @@ def compare_graphs(points, descriptors, sizes, responses, beta=15.0, alpha=2.0, 
     for letter, builder in CGM_PANELS.items():
         kwargs = {k: params[k] for k in BUILDER_PARAMS.get(builder, ())}
         t = time.perf_counter()
-        graph = build_graph(builder, points, descriptors, sizes=sizes, responses=responses, **kwargs)
+        graph = build_graph(builder, points, descriptors, sizes=sizes, responses=responses,
+                            **kwargs)
         panels.append(dict(letter=letter, builder=builder, title=CGM_TITLES[letter], graph=graph,
                            seconds=time.perf_counter() - t, **graph_stats(graph)))
     return panels
@@ -104,7 +106,8 @@ def draw_graph_comparison(image, points, panels: list[dict], path: Path) -> Path
     for p in panels:
         stats = (f"{p['vertices']} v, {p['edges']} e, {p['isolated']} isolated, "
                  f"{p['components']} comp.")
-        graphs[f"({p['letter']}) {p['title']}\n{stats}"] = None if p["letter"] == "a" else p["graph"]
+        title = f"({p['letter']}) {p['title']}\n{stats}"
+        graphs[title] = None if p["letter"] == "a" else p["graph"]   # (a): the keypoints alone
     return draw_graph_grid(image, points, graphs, path, ncols=4)
 
 

@@ -250,13 +250,16 @@ def run_method(spec: MethodSpec, pairs: list[PairSpec], options: MatchOptions, c
 def summarize(records: list[PairRecord], protocol: Protocol = Protocol()) -> dict:
     """Per-method numbers of the AUC table (means over all pairs; failures count)."""
     t = auc_table([r.corner_error for r in records], protocol.thresholds)
-    mean = lambda key: float(np.mean([getattr(r, key) for r in records])) if records else float("nan")  # noqa: E731
+    def mean(key: str) -> float:
+        return float(np.mean([getattr(r, key) for r in records])) if records else float("nan")
+
     times = [r.time_total for r in records if np.isfinite(r.time_total)]
     return dict(pairs=t.n_pairs, failed=t.n_failed, auc=t.failures_as_inf,
                 auc_dropped=t.failures_dropped,
                 amn=average_match_number([r.inliers for r in records]),
                 correct=mean("correct"), matches=mean("matches"), keypoints0=mean("keypoints0"),
-                keypoints1=mean("keypoints1"), time=float(np.mean(times)) if times else float("nan"),
+                keypoints1=mean("keypoints1"),
+                time=float(np.mean(times)) if times else float("nan"),
                 errors=sum(bool(r.error) for r in records),
                 cached=sum(r.cached for r in records))
 

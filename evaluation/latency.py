@@ -21,7 +21,7 @@ import resource
 import subprocess
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +76,8 @@ def measure(pair, spec, options, warmup: int = 0, correct_threshold: float = 3.0
     if cuda:
         torch.cuda.synchronize()
     total = time.perf_counter() - t0
-    row = {f"{short}{i + 1}": t_img[i].get(key) for i in (0, 1) for short, key in STAGE_KEYS.items()}
+    row = {f"{short}{i + 1}": t_img[i].get(key)
+           for i in (0, 1) for short, key in STAGE_KEYS.items()}
     ok = correct_matches(result.keypoints0, result.keypoints1, result.matches, H, correct_threshold)
     row.update(matching=t_pair.get("matching"), ransac=t_pair.get("ransac"), total=total,
                kp1=len(result.keypoints0), kp2=len(result.keypoints1),
@@ -128,7 +129,6 @@ def measure_in_subprocess(pair, spec, options, warmup: int = 0, correct_threshol
 def run_latency(pair, specs, options, warmup: int = 0, correct_threshold: float = 3.0,
                 inprocess: bool = False) -> list[dict]:
     """One row per method; a method that fails gets a row with its error."""
-    from dataclasses import replace
     rows = []
     for spec in specs:
         opts = replace(options, method=spec.name)
@@ -150,7 +150,8 @@ def main() -> int:
     req = json.loads(sys.stdin.read())
     pair, spec, options = _from_request(req)
     row = measure(pair, spec, options, req.get("warmup", 0), req.get("correct_threshold", 3.0))
-    print(TAG + json.dumps(row, default=lambda v: v.item() if isinstance(v, np.generic) else str(v)))
+    plain = lambda v: v.item() if isinstance(v, np.generic) else str(v)  # noqa: E731
+    print(TAG + json.dumps(row, default=plain))
     return 0
 
 

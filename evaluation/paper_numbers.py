@@ -130,7 +130,7 @@ _LATENCY_ROWS = {
 }
 LATENCY_TABLE: dict[str, dict[str, float | None]] = {
     label: dict(zip(LATENCY_COLUMNS, row)) for label, row in _LATENCY_ROWS.items()}
-LATENCY_NOTE = "paper: RTX 3090 (24 GB), one image pair, peak GPU memory"
+LATENCY_NOTE = "RTX 3090 (24 GB), one image pair, peak GPU memory"
 
 
 def paper_auc(set_name: str) -> dict[str, tuple[float, float, float, float]]:

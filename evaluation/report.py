@@ -195,6 +195,8 @@ def oxford_report(records: dict, skipped: dict, out_dir: Path) -> str:
 
 
 # --- Table "Latency" --------------------------------------------------------------------------
+SCOPE_TEXT = {"own process": "each method's own process",
+              "calling process": "the evaluating process (shared, not per method)"}
 LATENCY_HEAD = ["KD1", "PG1", "DG1", "GC1", "KD2", "PG2", "DG2", "GC2", "Matching", "RANSAC",
                 "Total", "KP1", "KP2"]
 
@@ -215,14 +217,15 @@ def latency_report(rows: list[dict], pair_name: str, device: str, skipped: dict,
     paper_rows = [[lab] + [fmt(v.get(k), 3) for k in STAGES] + [v["kp1"], v["kp2"], v["correct"],
                                                                  f"{v['peak_memory_gb']:.2f} GB"]
                   for lab, v in LATENCY_TABLE.items()]
-    scope = {r.get("memory_scope") for r in rows if not r.get("error")}
+    scopes = {r.get("memory_scope") for r in rows if not r.get("error")}
+    whose = " and ".join(SCOPE_TEXT[s] for s in sorted(scopes) if s in SCOPE_TEXT) or \
+        SCOPE_TEXT["own process"]
     md = [f"# Latency — pair {pair_name}, device {device}", "",
           "Seconds per stage (KD keypoint detection, PG patch generation, DG descriptor "
           "generation, GC graph construction; 1/2 = image 0/1), keypoints, matches, RANSAC "
-          "inliers, GT-correct matches (< 3 px). Memory: peak RSS of the method's "
-          f"{' / '.join(sorted(s for s in scope if s)) or 'own process'} (getrusage ru_maxrss, "
-          "includes Python, torch and the weights); ΔRSS = its rise during the match; "
-          "CUDA = torch.cuda.max_memory_allocated (GPU runs only).", "",
+          "inliers, GT-correct matches (< 3 px). Memory: peak resident set size (getrusage "
+          f"ru_maxrss, including Python, torch and the weights) of {whose}; ΔRSS = its rise "
+          "during the match; CUDA = torch.cuda.max_memory_allocated (GPU runs only).", "",
           md_table(head, table), ""]
     if skipped:
         md += _skipped_lines(skipped) + [""]

@@ -235,8 +235,8 @@ def oxford_set(data_root: Path | None) -> EvalSet:
     if not scenes:
         raise DatasetError(f"oxford-affine: no scene folder in {folder}. {hint}")
     pairs = [_real_spec(p) for scene in scenes for p in scene_pairs(folder, scene)]
-    notes = [f"scenes missing from {folder}: {', '.join(s for s in OXFORD_SCENES if s not in scenes)}"
-             ] if len(scenes) < len(OXFORD_SCENES) else []
+    absent = [s for s in OXFORD_SCENES if s not in scenes]
+    notes = [f"scenes missing from {folder}: {', '.join(absent)}"] if absent else []
     return EvalSet("oxford-affine", pairs, f"Oxford-Affine, {len(scenes)} scenes × 5 pairs "
                    f"(img1 vs img2..6), native resolution, dataset homographies", notes)
 

@@ -130,11 +130,18 @@ class Matcher:
 
     carhynet / gnn: pass modules explicitly (tests build random ones); otherwise they are loaded
     from ``weights_dir`` (default: the repository's weights/), and a missing file is an error.
+    feature_cache: optional object with ``load(image, settings) -> (Keypoints, descriptors) | None``
+    and ``save(image, settings, kpts, descriptors)``, asked before detection + description of
+    each (working) image; ``settings`` is ``descriptor_settings()``. The cache must also key on
+    the CAR-HyNet weights it was built for.
     """
 
     def __init__(self, options: MatchOptions | None = None, carhynet=None, gnn=None,
-                 weights_dir=None):
+                 weights_dir=None, feature_cache=None):
         self.opts = options or MatchOptions()
+        # Optional store of per-image keypoints + descriptors (see ``descriptor_settings``);
+        # evaluation/cache.py:FeatureCache is one. None computes everything every time.
+        self.feature_cache = feature_cache
         self.opts.validate()
         self.sift = create_sift()
         self.carhynet = carhynet
@@ -158,6 +165,32 @@ class Matcher:
         image = to_bgr_uint8(image)
         check_size(image, name)
         work, to_input = _working_image(image, self.opts, notices, name)
+        cached = None
+        if self.feature_cache is not None:
+            cached = self.feature_cache.load(work, self.descriptor_settings())
+        if cached is not None:  # no detection / patches / descriptors time is added
+            kpts, desc = cached
+        else:
+            kpts, desc = self._describe(work, timings)
+            if self.feature_cache is not None:
+                self.feature_cache.save(work, self.descriptor_settings(), kpts, desc)
+        feats = ImageFeatures(kpts, desc, (work.shape[1], work.shape[0]), to_input)
+        if self.opts.method in GRAPH_METHODS:
+            t = time.perf_counter()
+            feats.graph = self._graph(feats)
+            _add(timings, "graph", t)
+        return feats
+
+    def descriptor_settings(self) -> dict:
+        """What the keypoints + descriptors of a working image depend on (besides its pixels
+        and, for CAR-HyNet, the network weights)."""
+        kind = "sift" if self.opts.method == "ssn" else "carhynet"
+        out = dict(descriptor=kind, max_keypoints=self.opts.max_keypoints)
+        if kind == "carhynet":
+            out["initial_blur"] = self.opts.initial_blur
+        return out
+
+    def _describe(self, work: np.ndarray, timings: dict) -> tuple[Keypoints, np.ndarray]:
         t = time.perf_counter()
         kpts = detect_sift(work, self.opts.max_keypoints, self.sift)
         _add(timings, "detection", t)
@@ -167,12 +200,7 @@ class Matcher:
             _add(timings, "descriptors", t)
         else:
             desc = self._carhynet_descriptors(work, kpts, timings)
-        feats = ImageFeatures(kpts, desc, (work.shape[1], work.shape[0]), to_input)
-        if self.opts.method in GRAPH_METHODS:
-            t = time.perf_counter()
-            feats.graph = self._graph(feats)
-            _add(timings, "graph", t)
-        return feats
+        return kpts, desc
 
     def _carhynet_descriptors(self, work, kpts, timings) -> np.ndarray:
         from models.carhynet import describe_patches
@@ -197,6 +225,16 @@ class Matcher:
         t0 = time.perf_counter()
         f0 = self.features(image0, timings, notices, "image0")
         f1 = self.features(image1, timings, notices, "image1")
+        result = self.match_features(f0, f1, timings, notices)
+        timings["total"] = time.perf_counter() - t0
+        return result
+
+    def match_features(self, f0: ImageFeatures, f1: ImageFeatures, timings: dict | None = None,
+                       notices: list | None = None) -> MatchResult:
+        """Matching + RANSAC on features from ``features()`` (adds 'matching' and 'ransac' to
+        ``timings``; 'total' is left to the caller)."""
+        timings = {} if timings is None else timings
+        notices = [] if notices is None else notices
         t = time.perf_counter()
         if self.opts.method in GRAPH_METHODS:
             matches, conf = self._gnn_match(f0, f1)
@@ -212,7 +250,6 @@ class Matcher:
         inliers = np.zeros(len(k0), bool)
         inliers[valid] = ransac.inliers
         _add(timings, "ransac", t)
-        timings["total"] = time.perf_counter() - t0
         return MatchResult(self.opts.method, k0, k1, matches, conf, ransac.H, inliers, timings,
                            notices, f0.graph, f1.graph)
 

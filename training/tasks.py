@@ -112,11 +112,12 @@ class MatcherTask:
         fp = weights_fingerprint(Path(self.args.carhynet_weights) / "car_hynet.pt")
         for folder in (self.train_dir, self.val_dir):
             stamp = folder / "descriptors.json"
-            if stamp.exists() and json.loads(stamp.read_text()).get("carhynet") == fp:
+            want = {"carhynet": fp, "max_keypoints": self.args.max_keypoints}
+            if stamp.exists() and json.loads(stamp.read_text()) == want:
                 continue
             net = load_carhynet(self.args.carhynet_weights, device)
-            add_descriptors(folder, net, device)
-            stamp.write_text(json.dumps({"carhynet": fp}))
+            add_descriptors(folder, net, device, max_keypoints=self.args.max_keypoints)
+            stamp.write_text(json.dumps(want))
 
     def build_model(self):
         from models.gnn_matcher import GNNMatcher

@@ -1,0 +1,76 @@
+"""Front-end timings: SIFT detection, patch generation and CAR-HyNet descriptors at 2k and 10k
+keypoints of a real photograph, and the vectorised patch generator against a per-keypoint
+cv2.warpAffine loop implementing the same recipe (same run, same pyramid, same keypoints).
+
+    python benchmarks/bench_frontend.py [--image PHOTO] [--repeats 3] [--skip_descriptors]
+
+Default photograph: scikit-image's astronaut, resized to 1600x1200 so that SIFT (contrast 0.001,
+edge 80) finds more than 10k keypoints. Times are medians over --repeats runs (wall clock).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from features.patches import extract_patches_from_pyramid, extract_patches_loop  # noqa: E402
+from features.pyramid import build_pyramid  # noqa: E402
+from features.sift import detect_sift  # noqa: E402
+from models.carhynet import CARHyNet, describe_patches  # noqa: E402
+
+
+def median_time(fn, repeats: int):
+    times, out = [], None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), out
+
+
+def load_photo(path: str | None) -> np.ndarray:
+    if path:
+        img = cv2.imread(path, cv2.IMREAD_COLOR)
+        if img is None:
+            sys.exit(f"error: cannot read {path}")
+        return img
+    from skimage import data
+    img = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+    return cv2.resize(img, (1600, 1200), interpolation=cv2.INTER_CUBIC)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--image")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--skip_descriptors", action="store_true")
+    args = p.parse_args()
+    img = load_photo(args.image)
+    net = CARHyNet().eval()          # timing only: random weights cost the same as trained ones
+    print(f"image {img.shape[1]}x{img.shape[0]}, torch threads {torch.get_num_threads()}")
+    print("| keypoints | detection s | pyramid s | patches (vectorised) s | patches (loop) s "
+          "| loop / vectorised | max abs diff | mean abs diff | descriptors s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for k in (2000, 10000):
+        t_det, kpts = median_time(lambda: detect_sift(img, k), args.repeats)
+        t_pyr, pyr = median_time(lambda: build_pyramid(img), args.repeats)
+        t_vec, fast = median_time(lambda: extract_patches_from_pyramid(pyr, kpts), args.repeats)
+        t_loop, slow = median_time(lambda: extract_patches_loop(pyr, kpts), args.repeats)
+        diff = np.abs(fast - slow)
+        t_desc = float("nan")
+        if not args.skip_descriptors:
+            t_desc, _ = median_time(lambda: describe_patches(net, fast), 1)
+        print(f"| {len(kpts)} | {t_det:.3f} | {t_pyr:.3f} | {t_vec:.3f} | {t_loop:.3f} | "
+              f"{t_loop / t_vec:.2f}x | {diff.max():.4f} | {diff.mean():.2e} | {t_desc:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

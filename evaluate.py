@@ -1,0 +1,351 @@
+"""Rerun the paper's tables and figures with one evaluation protocol for every method.
+
+    python evaluate.py --set samples --methods ssn --max_keypoints 1024    # offline, anywhere
+    python evaluate.py --set coco-test --data_root /data --limit 100 --workers 2
+    python evaluate.py --set oxford-affine --data_root /data --tables oxford,mn,pictures
+    python evaluate.py --set samples --tables latency,cgm,params --limit 1
+
+Sets: samples (scikit-image photographs, no data needed), coco-test, rgbd-indoor, rgbd-outdoor,
+oxford-affine, graf. The data layout under --data_root ($GIMS_DATA_ROOT) is described in
+evaluation/sets.py; a missing set stops with a one-line message (exit code 2) that names what
+is missing, where to get it and where to put it.
+
+Outputs in --output (default outputs/eval/<set>):
+  auc.md/.csv/.json       Table "Pose Estimation with AUC" (+ AMN, GT-correct, paper side by side)
+  per_pair.csv            every method on every pair
+  match_number.png        Fig. "Match Number" (per-pair counts, sorted)
+  oxford.md/.csv/.json    Table "Valid Matching in Oxford-Affine" (oxford-affine, graf)
+  latency.md/.csv/.json   Table "Latency" on one pair (each method in its own process)
+  cgm.png, cgm.md/.csv    Fig. "Comparison of graph construction methods" (a)-(h)
+  params.csv/.md/.png     parameter analysis over β, α, θ (GIMS, one pair)
+  pictures/*.png          match pictures (RANSAC inliers as red lines)
+  summary.json            settings, methods run and skipped (with reasons), outputs
+Predictions and per-image features are cached (evaluation/cache.py) under --cache_dir: a rerun
+with the same settings only recomputes the metrics; any changed setting computes afresh.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+os.environ.setdefault("DGLBACKEND", "pytorch")
+
+from datasets.errors import DatasetError  # noqa: E402
+from evaluation import figures, report  # noqa: E402
+from evaluation.harness import (Protocol, find_pair, load_networks, parse_grid,  # noqa: E402
+                                read_prediction, resolve_methods, run_method, run_param_grid,
+                                summarize)
+from evaluation.latency import run_latency  # noqa: E402
+from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
+from matching.io import ImageError  # noqa: E402
+from matching.pipeline import METHODS, MatchOptions, Matcher  # noqa: E402
+from models.weights import WeightsNotFoundError  # noqa: E402
+
+TABLES = ("auc", "mn", "oxford", "latency", "cgm", "params", "pictures")
+OXFORD_SETS = ("oxford-affine", "graf")
+PREDICTION_TABLES = {"auc", "mn", "oxford", "pictures"}
+
+
+class UsageError(RuntimeError):
+    """The run cannot do what was asked (for example every requested method lacks weights)."""
+
+
+def _csv(kind):
+    def parse(text: str):
+        try:
+            return [kind(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {kind.__name__}s: {text!r}")
+    return parse
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--set", required=True, choices=SET_NAMES, help="evaluation set")
+    p.add_argument("--data_root", default=os.environ.get(DATA_ROOT_ENV),
+                   help=f"folder holding the data sets (default ${DATA_ROOT_ENV})")
+    p.add_argument("--methods", type=_csv(str), help=f"comma list of {','.join(METHODS)} "
+                   "(default: all; those without weights are reported as skipped)")
+    p.add_argument("--limit", type=int, help="evaluate the first N pairs only")
+    p.add_argument("--workers", type=int, default=1, help="processes over pairs (1: in process)")
+    p.add_argument("--output", help="output folder (default outputs/eval/<set>)")
+    p.add_argument("--cache_dir", help="prediction/feature cache (default outputs/eval/cache, "
+                   "or <output>/cache when --output is given)")
+    p.add_argument("--overwrite", action="store_true", help="recompute cached predictions")
+    p.add_argument("--max_keypoints", type=int, default=10_000, help="SIFT keypoints per image")
+    p.add_argument("--weights", help="folder with car_hynet.pt and gims_matcher.pt "
+                   "(default weights/)")
+    p.add_argument("--pairs", help="pair list file ('name h00 ... h22' lines) to use instead")
+    p.add_argument("--num_pairs", type=int,
+                   help="pairs to draw when a set has no pair list (default: the paper's count)")
+    p.add_argument("--seed", type=int, default=0, help="seed for drawn pair lists")
+    p.add_argument("--eval_size", type=int, nargs=2, default=(800, 600), metavar=("W", "H"),
+                   help="size of synthetic pairs (the paper: 800 600)")
+    p.add_argument("--tables", type=_csv(str), help=f"comma list of {','.join(TABLES)} or 'all' "
+                   "(default auc,mn,pictures; oxford sets add oxford)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="device")
+    g = p.add_argument_group("method settings")
+    g.add_argument("--beta", type=float, default=15.0, help="AGC radius β (px)")
+    g.add_argument("--alpha", type=float, default=2.0, help="AGC percentile α")
+    g.add_argument("--theta", type=int, default=7, help="AGC minimum subgraph size θ")
+    g.add_argument("--match_threshold", type=float, help="GNN confidence (default: the weights')")
+    g.add_argument("--ratio", type=float, default=0.8, help="NNDR ratio (ssn, scn)")
+    g.add_argument("--mutual", action="store_true", help="NNDR: mutual nearest neighbours only")
+    g = p.add_argument_group("protocol (changing these reuses the cached predictions)")
+    g.add_argument("--thresholds", type=_csv(float), default=[5.0, 10.0, 25.0],
+                   help="AUC thresholds in px")
+    g.add_argument("--min_matches", type=int, default=12,
+                   help="fewer matches is a failure (the reference's --min_matches)")
+    g.add_argument("--correct_threshold", type=float, default=3.0,
+                   help="GT-correct reprojection threshold (px)")
+    g = p.add_argument_group("single-pair tables")
+    g.add_argument("--pictures", type=int, default=3, help="match pictures for the first N pairs")
+    g.add_argument("--picture_pairs", type=_csv(str), help="draw these pairs instead")
+    g.add_argument("--latency_pair", help="pair for the latency table (default: the first)")
+    g.add_argument("--latency_warmup", type=int, default=0, help="untimed runs first")
+    g.add_argument("--latency_inprocess", action="store_true",
+                   help="time in this process (memory is then not per method)")
+    g.add_argument("--cgm_pair", help="pair whose image 0 the graph comparison uses")
+    g.add_argument("--cgm_keypoints", type=int, default=2000, help="keypoints drawn in the figure")
+    g.add_argument("--params_pair", help="pair for the parameter analysis (default: the first)")
+    g.add_argument("--grid", choices=("coarse", "full"), default="coarse",
+                   help="coarse: β{10,15,20,30} α{0,2,5,10} θ{0,3,7,10}; full: the paper's "
+                   "21×11×11 integer grid")
+    g.add_argument("--grid_beta", type=_csv(float), help="override the β values")
+    g.add_argument("--grid_alpha", type=_csv(float), help="override the α values")
+    g.add_argument("--grid_theta", type=_csv(int), help="override the θ values")
+    p.add_argument("--no_progress", action="store_true", help="no progress bars")
+    p.add_argument("--debug", action="store_true", help="show full tracebacks")
+    args = p.parse_args(argv)
+    _check(p, args)
+    return args
+
+
+def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    if args.methods is not None:
+        bad = [m for m in args.methods if m not in METHODS]
+        if bad or not args.methods:
+            p.error(f"--methods: unknown {', '.join(bad) or '(empty)'}; choose from "
+                    f"{', '.join(METHODS)}")
+    if args.tables is not None:
+        if args.tables == ["all"]:
+            args.tables = [t for t in TABLES if t != "oxford" or args.set in OXFORD_SETS]
+        bad = [t for t in args.tables if t not in TABLES]
+        if bad or not args.tables:
+            p.error(f"--tables: unknown {', '.join(bad) or '(empty)'}; choose from "
+                    f"{', '.join(TABLES)} or all")
+        if "oxford" in args.tables and args.set not in OXFORD_SETS:
+            p.error("--tables oxford needs --set oxford-affine or graf")
+    else:
+        args.tables = (["oxford"] if args.set in OXFORD_SETS else []) + ["auc", "mn", "pictures"]
+    for flag in ("limit", "workers", "num_pairs", "cgm_keypoints"):
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            p.error(f"--{flag} must be at least 1")
+    if args.max_keypoints < 0 or args.pictures < 0 or args.latency_warmup < 0:
+        p.error("--max_keypoints, --pictures and --latency_warmup cannot be negative")
+    if not args.thresholds or min(args.thresholds) <= 0:
+        p.error("--thresholds must be positive")
+
+
+def _device(name: str) -> str:
+    import torch
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+def _options(args, device: str) -> MatchOptions:
+    opts = MatchOptions(method="ssn", max_keypoints=args.max_keypoints, resize=None,
+                        device=device, ratio=args.ratio, mutual=args.mutual, beta=args.beta,
+                        alpha=args.alpha, theta=args.theta, match_threshold=args.match_threshold)
+    opts.validate()
+    return opts
+
+
+def main(argv=None, nets: dict | None = None) -> int:
+    """CLI entry; ``nets`` ({"carhynet": module, "gnn": module}) runs in-process networks."""
+    args = parse_args(argv)
+    try:
+        return run(args, nets)
+    except (DatasetError, UsageError, WeightsNotFoundError, ImageError, ValueError,
+            OSError) as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def run(args: argparse.Namespace, nets: dict | None = None) -> int:
+    device = _device(args.device)
+    out = Path(args.output or Path("outputs/eval") / args.set)
+    cache = Path(args.cache_dir or (out / "cache" if args.output else "outputs/eval/cache"))
+    options = _options(args, device)
+    eval_set = resolve_set(args.set, args.data_root, args.seed, args.pairs, args.num_pairs,
+                           tuple(args.eval_size), out)
+    pairs = eval_set.pairs[:args.limit] if args.limit else eval_set.pairs
+    explicit = args.methods is not None
+    specs, skipped = resolve_methods(args.methods or list(METHODS), args.weights, nets)
+    if not specs:
+        reasons = "; ".join(f"{m}: {r}" for m, r in skipped.items())
+        raise UsageError(f"none of the requested methods can run ({reasons})")
+    out.mkdir(parents=True, exist_ok=True)
+    protocol = Protocol(tuple(args.thresholds), args.min_matches, args.correct_threshold)
+    print(f"{args.set}: {eval_set.description}; {len(pairs)} pairs evaluated")
+    for note in eval_set.notes:
+        print(f"note: {note}")
+    for m, reason in skipped.items():
+        print(f"{m}: skipped ({reason})" + ("" if not explicit else " [requested]"))
+    ctx = dict(args=args, options=options, cache=cache, out=out, set=eval_set, pairs=pairs,
+               specs=specs, skipped=skipped, protocol=protocol, nets=nets, device=device,
+               outputs=[], tables={})
+    records = {}
+    if PREDICTION_TABLES & set(args.tables):
+        records = _predict(ctx)
+    for table in args.tables:
+        TABLE_WRITERS[table](ctx, records)
+    _write_summary(ctx, records)
+    print(f"wrote {len(ctx['outputs'])} outputs to {out}")
+    return 0
+
+
+def _predict(ctx) -> dict:
+    records = {}
+    args = ctx["args"]
+    for spec in ctx["specs"]:
+        recs = run_method(spec, ctx["pairs"], ctx["options"], ctx["cache"], ctx["protocol"],
+                          args.workers, args.overwrite, progress=not args.no_progress)
+        records[spec.name] = recs
+        errors = [r for r in recs if r.error]
+        print(f"{spec.name}: {len(recs)} pairs, {sum(r.cached for r in recs)} from the cache, "
+              f"{sum(r.failed for r in recs)} failed" +
+              (f", {len(errors)} errors (first: {errors[0].pair}: {errors[0].error})"
+               if errors else ""))
+    report.per_pair_csv(records, ctx["out"] / "per_pair.csv")
+    ctx["outputs"].append("per_pair.csv")
+    return records
+
+
+def _auc(ctx, records) -> None:
+    summaries = {m: summarize(recs, ctx["protocol"]) for m, recs in records.items()}
+    ctx["tables"]["auc"] = summaries
+    print(report.auc_report(ctx["set"].name, ctx["set"].description, summaries, ctx["skipped"],
+                            ctx["protocol"], ctx["out"]))
+    ctx["outputs"] += ["auc.md", "auc.csv", "auc.json"]
+
+
+def _mn(ctx, records) -> None:
+    figures.plot_match_numbers(records, ctx["out"] / "match_number.png",
+                               f"Match Number — {ctx['set'].name} ({len(ctx['pairs'])} pairs)")
+    ctx["outputs"].append("match_number.png")
+
+
+def _oxford(ctx, records) -> None:
+    print(report.oxford_report(records, ctx["skipped"], ctx["out"]))
+    ctx["outputs"] += ["oxford.md", "oxford.csv", "oxford.json"]
+
+
+def _pictures(ctx, records) -> None:
+    args = ctx["args"]
+    names = args.picture_pairs or [p.name for p in ctx["pairs"][:args.pictures]]
+    written = []
+    for name in names:
+        pair = find_pair(ctx["pairs"], name)
+        preds = {}
+        for m, recs in records.items():
+            rec = next(r for r in recs if r.pair == pair.name)
+            z = read_prediction(rec)
+            if z is not None:
+                preds[m] = (rec, z)
+        written += figures.draw_pair_pictures(pair, preds, ctx["out"] / "pictures")
+    ctx["outputs"] += [str(p.relative_to(ctx["out"])) for p in written]
+
+
+def _latency(ctx, records) -> None:
+    args = ctx["args"]
+    pair = find_pair(ctx["pairs"], args.latency_pair)
+    print(f"latency: {len(ctx['specs'])} methods on {pair.name} "
+          f"({'in process' if args.latency_inprocess else 'one process each'})")
+    rows = run_latency(pair, ctx["specs"], ctx["options"], args.latency_warmup,
+                       ctx["protocol"].correct_threshold, args.latency_inprocess)
+    ctx["tables"]["latency"] = rows
+    print(report.latency_report(rows, pair.name, ctx["device"], ctx["skipped"], ctx["out"]))
+    ctx["outputs"] += ["latency.md", "latency.csv", "latency.json"]
+
+
+def _cgm(ctx, records) -> None:
+    args = ctx["args"]
+    pair = find_pair(ctx["pairs"], args.cgm_pair)
+    image0 = pair.load().image0
+    learned = [s for s in ctx["specs"] if s.carhynet_fingerprint]
+    if not learned:
+        learned, _ = resolve_methods(["scn"], args.weights, ctx["nets"])
+    spec = learned[0] if learned else None
+    method = "scn" if spec else "ssn"
+    carhynet = load_networks(spec, ctx["device"])[0] if spec else None
+    opts = MatchOptions(method=method, max_keypoints=args.cgm_keypoints, device=ctx["device"])
+    feats = Matcher(opts, carhynet=carhynet).features(image0, {}, [], "image0")
+    note = ("AGC on CAR-HyNet descriptors." if spec else
+            "AGC on SIFT descriptors: CAR-HyNet weights are missing (the paper uses CAR-HyNet).")
+    note += f" {len(feats.kpts)} strongest SIFT keypoints; β={args.beta:g}, α={args.alpha:g}, " \
+            f"θ={args.theta}."
+    panels = figures.compare_graphs(feats.kpts.xy, feats.descriptors, feats.kpts.size,
+                                    feats.kpts.response, args.beta, args.alpha, args.theta)
+    figures.draw_graph_comparison(image0, feats.kpts.xy, panels, ctx["out"] / "cgm.png")
+    for p in panels:
+        p.pop("graph")
+    ctx["tables"]["cgm"] = dict(pair=pair.name, descriptors=method, panels=panels)
+    print(report.cgm_report(panels, pair.name, note, ctx["out"]))
+    ctx["outputs"] += ["cgm.png", "cgm.md", "cgm.csv"]
+
+
+def _params(ctx, records) -> None:
+    args = ctx["args"]
+    gims = [s for s in ctx["specs"] if s.name == "gims"]
+    if not gims:
+        gims, why = resolve_methods(["gims"], args.weights, ctx["nets"])
+        if not gims:
+            message = f"parameter analysis needs gims: {why['gims']}"
+            if args.tables == ["params"]:
+                raise UsageError(message)
+            print(f"params: skipped ({message})")
+            ctx["tables"]["params"] = dict(skipped=message)
+            return
+    pair = find_pair(ctx["pairs"], args.params_pair)
+    grid = parse_grid(args.grid, args.grid_beta, args.grid_alpha, args.grid_theta)
+    rows = run_param_grid(gims[0], pair, ctx["options"], grid, ctx["cache"], ctx["protocol"],
+                          args.workers, args.overwrite, progress=not args.no_progress)
+    ctx["tables"]["params"] = dict(pair=pair.name, grid=grid, settings=len(rows))
+    print(report.params_report(rows, pair.name, ctx["out"]))
+    figures.plot_param_grid(rows, ctx["out"] / "params.png",
+                            title=f"GIMS parameter analysis — {pair.name}")
+    ctx["outputs"] += ["params.csv", "params.md", "params.png"]
+
+
+TABLE_WRITERS = {"auc": _auc, "mn": _mn, "oxford": _oxford, "pictures": _pictures,
+                 "latency": _latency, "cgm": _cgm, "params": _params}
+
+
+def _write_summary(ctx, records) -> None:
+    args = ctx["args"]
+    summary = dict(set=ctx["set"].name, description=ctx["set"].description,
+                   notes=ctx["set"].notes, pairs=len(ctx["pairs"]), device=ctx["device"],
+                   options=asdict(ctx["options"]), protocol=asdict(ctx["protocol"]),
+                   methods={s.name: dict(weights=s.weights_fingerprint) for s in ctx["specs"]},
+                   skipped=ctx["skipped"], tables=ctx["tables"], workers=args.workers,
+                   cache=str(ctx["cache"]),
+                   cached={m: sum(r.cached for r in recs) for m, recs in records.items()},
+                   outputs=ctx["outputs"] + ["summary.json"])
+    report.write_json(ctx["out"] / "summary.json", summary)
+    ctx["outputs"].append("summary.json")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,200 @@
+"""evaluate.py end to end on small runs: tables, figures, caches, sets, skips (no data needed)."""
+import csv
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import evaluate
+from evaluation.cache import prediction_settings
+from evaluation.latency import STAGES
+from evaluation.sets import sample_image
+from matching.pipeline import MatchOptions
+from models.carhynet import CARHyNet
+from models.gnn_matcher import GNNMatcher, save_gnn_matcher
+from models.weights import save_carhynet
+
+FAST = ["--max_keypoints", "256", "--no_progress"]
+
+
+def run(*args) -> int:
+    return evaluate.main([str(a) for a in args])
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def samples_run(tmp_path_factory):
+    """One small samples run with ssn + gims, gims lacking weights."""
+    out = tmp_path_factory.mktemp("samples")
+    empty = tmp_path_factory.mktemp("no_weights")
+    rc = run("--set", "samples", "--methods", "ssn,gims", "--weights", empty, "--limit", 2,
+             "--pictures", 1, "--output", out, *FAST)
+    return rc, out
+
+
+@pytest.fixture(scope="module")
+def random_weights(tmp_path_factory):
+    """Explicitly random CAR-HyNet and a small random GNNMatcher, saved for --weights."""
+    folder = tmp_path_factory.mktemp("weights")
+    torch.manual_seed(0)
+    save_carhynet(CARHyNet(), folder / "car_hynet.pt")
+    save_gnn_matcher(GNNMatcher(dict(attention_layers=["self", "cross"])),
+                     folder / "gims_matcher.pt", {"note": "random, for tests"})
+    return folder
+
+
+def test_samples_run_writes_auc_table_figure_and_pictures(samples_run):
+    rc, out = samples_run
+    assert rc == 0
+    md = (out / "auc.md").read_text()
+    assert "| SSN | 2 |" in md and "Reference convention (failed pairs dropped)" in md
+    rows = {r["method"]: r for r in read_csv(out / "auc.csv")}
+    assert rows["ssn"]["status"] == "ok" and rows["ssn"]["pairs"] == "2"
+    assert 0 <= float(rows["ssn"]["auc@25"]) <= 100 and float(rows["ssn"]["amn"]) > 0
+    summary = json.loads((out / "auc.json").read_text())
+    assert len(summary["methods"]["ssn"]["auc"]) == 3
+    assert cv2.imread(str(out / "match_number.png")) is not None
+    assert cv2.imread(str(out / "pictures" / "astronaut__ssn.png")) is not None
+    per_pair = read_csv(out / "per_pair.csv")
+    assert [r["pair"] for r in per_pair] == ["astronaut", "brick"]
+    assert all(int(r["correct"]) <= int(r["matches"]) for r in per_pair)
+
+
+def test_method_without_weights_is_reported_as_skipped(samples_run):
+    rc, out = samples_run
+    assert rc == 0
+    rows = {r["method"]: r for r in read_csv(out / "auc.csv")}
+    assert rows["gims"]["status"] == "skipped" and "not found" in rows["gims"]["skip_reason"]
+    assert "GIMS skipped" in (out / "auc.md").read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary["methods"]) == ["ssn"] and "gims" in summary["skipped"]
+
+
+def test_asking_only_for_methods_without_weights_is_an_error(tmp_path, capsys):
+    assert run("--set", "samples", "--methods", "gims", "--weights", tmp_path,
+               "--output", tmp_path / "out", *FAST) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "gims" in err and "not found" in err
+
+
+@pytest.mark.parametrize("name, words", [
+    ("coco-test", ["coco_test/", "cocodataset.org"]),
+    ("rgbd-indoor", ["rgbd_indoor/", "dimlrgbd.github.io"]),
+    ("rgbd-outdoor", ["rgbd_outdoor/", "dimlrgbd.github.io"]),
+    ("oxford-affine", ["oxford-affine/<scene>/img1.ppm", "robots.ox.ac.uk/~vgg/research/affine"]),
+])
+def test_absent_set_is_one_line_and_exit_2(tmp_path, capsys, name, words):
+    assert run("--set", name, "--data_root", tmp_path, "--methods", "ssn",
+               "--output", tmp_path / "out") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: ")
+    assert all(w in err for w in words)
+    assert not (tmp_path / "out").exists()
+
+
+def test_absent_set_from_the_command_line_has_no_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "evaluate.py", "--set", "coco-test", "--data_root",
+                           str(tmp_path)], capture_output=True, text=True,
+                          cwd=evaluate.__file__.rsplit("/", 1)[0])
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_cache_reused_when_unchanged_and_invalidated_by_a_setting(tmp_path):
+    out = tmp_path / "out"
+    base = ["--set", "samples", "--methods", "ssn", "--limit", 1, "--output", out,
+            "--tables", "auc", "--no_progress"]
+    cached = lambda: json.loads((out / "summary.json").read_text())["cached"]["ssn"]  # noqa: E731
+    assert run(*base, "--max_keypoints", 256) == 0 and cached() == 0
+    files = list((out / "cache" / "predictions" / "ssn").rglob("*.npz"))
+    assert len(files) == 1
+    stamp = files[0].stat().st_mtime_ns
+    # a protocol change (AUC thresholds) reuses the prediction
+    assert run(*base, "--max_keypoints", 256, "--thresholds", "3,8") == 0 and cached() == 1
+    assert files[0].stat().st_mtime_ns == stamp
+    assert "AUC@8" in (out / "auc.md").read_text()
+    # a changed setting computes afresh, under another key
+    assert run(*base, "--max_keypoints", 128) == 0 and cached() == 0
+    assert len(list((out / "cache" / "predictions" / "ssn").rglob("*.npz"))) == 2
+
+
+def test_prediction_key_follows_the_settings_a_method_uses():
+    opts = MatchOptions(method="gims", max_keypoints=256)
+    key = lambda m, o: json.dumps(prediction_settings(m, o, "w"), sort_keys=True)  # noqa: E731
+    assert key("gims", opts) != key("gims", replace(opts, beta=20.0))
+    assert key("gims", opts) != key("gims", replace(opts, max_keypoints=128))
+    assert key("ssn", opts) == key("ssn", replace(opts, beta=20.0))   # ssn builds no graph
+    assert key("ssn", opts) != key("ssn", replace(opts, ratio=0.7))
+    assert prediction_settings("gims", opts, "a") != prediction_settings("gims", opts, "b")
+
+
+@pytest.fixture
+def fake_oxford(tmp_path):
+    """<root>/oxford-affine/graf: a textured 320x240 photograph and five known warps of it."""
+    img = cv2.resize(sample_image("astronaut"), (320, 240), interpolation=cv2.INTER_AREA)
+    scene = tmp_path / "oxford-affine" / "graf"
+    scene.mkdir(parents=True)
+    cv2.imwrite(str(scene / "img1.png"), img)
+    for k in range(2, 7):
+        a, s = np.deg2rad(3.0 * (k - 1)), 1.0 + 0.03 * (k - 1)
+        H = np.array([[s * np.cos(a), -s * np.sin(a), 8.0], [s * np.sin(a), s * np.cos(a), -4.0],
+                      [1e-5 * k, 0.0, 1.0]])
+        cv2.imwrite(str(scene / f"img{k}.png"), cv2.warpPerspective(img, H, (320, 240)))
+        np.savetxt(scene / f"H1to{k}p", H * 2.0)   # unnormalised, as some Oxford files are
+    return tmp_path
+
+
+def test_oxford_set_on_a_fake_layout(fake_oxford, tmp_path):
+    out = tmp_path / "out"
+    assert run("--set", "oxford-affine", "--data_root", fake_oxford, "--methods", "ssn",
+               "--output", out, "--pictures", 0, *FAST) == 0
+    md = (out / "oxford.md").read_text()
+    assert "## graf" in md and "1→6" in md and "SSN (paper) | 1069 | 464" in md
+    rows = read_csv(out / "oxford.csv")
+    assert [int(r["k"]) for r in rows] == [2, 3, 4, 5, 6]
+    assert int(rows[0]["correct"]) > 20 and int(rows[0]["inliers"]) > 20
+    assert rows[0]["paper"] == "1069"
+
+
+def test_latency_table_has_every_stage_column(tmp_path):
+    out = tmp_path / "out"
+    assert run("--set", "samples", "--methods", "ssn", "--limit", 1, "--tables", "latency",
+               "--output", out, *FAST) == 0
+    (row,) = read_csv(out / "latency.csv")
+    assert set(STAGES) | {"kp1", "kp2", "inliers", "correct", "peak_rss_mib"} <= set(row)
+    assert float(row["kd1"]) > 0 and float(row["total"]) > 0 and row["pg1"] == ""
+    assert int(row["kp1"]) == 256 and float(row["peak_rss_mib"]) > 0
+    md = (out / "latency.md").read_text()
+    assert "| KD1 | PG1 | DG1 | GC1 | KD2 |" in md and "| GIMS | 0.172 |" in md
+
+
+def test_parameter_grid_on_a_tiny_grid(tmp_path, random_weights):
+    out = tmp_path / "out"
+    assert run("--set", "samples", "--limit", 1, "--tables", "params", "--weights",
+               random_weights, "--grid_beta", "10,15", "--grid_alpha", 2, "--grid_theta", 7,
+               "--output", out, "--max_keypoints", 128, "--no_progress") == 0
+    rows = read_csv(out / "params.csv")
+    assert [(float(r["beta"]), float(r["alpha"]), int(r["theta"])) for r in rows] == \
+        [(10.0, 2.0, 7), (15.0, 2.0, 7)]
+    assert all(r["error"] == "" and float(r["time_s"]) > 0 for r in rows)
+    assert rows[1]["features_cached"] == "2"   # descriptors computed once, reused
+    assert cv2.imread(str(out / "params.png")) is not None
+
+
+def test_graph_comparison_figure(tmp_path):
+    out = tmp_path / "out"
+    assert run("--set", "samples", "--methods", "ssn", "--limit", 1, "--tables", "cgm",
+               "--cgm_keypoints", 300, "--output", out, *FAST) == 0
+    rows = read_csv(out / "cgm.csv")
+    assert [r["letter"] for r in rows] == list("abcdefgh")
+    assert rows[4]["components"] == "1" and rows[7]["isolated"] == "0"
+    assert cv2.imread(str(out / "cgm.png")) is not None
