@@ -35,6 +35,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "while training are picked up at the next epoch)")
     p.add_argument("--gpus", help="comma-separated GPU ids: one DDP process each (NCCL)")
     p.add_argument("--procs", type=int, default=1, help="CPU processes (gloo) without --gpus")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch threads per process (default: cores / processes); 1 avoids "
+                        "oversubscription on a busy machine")
     p.add_argument("--epochs", type=int, default=2)
     p.add_argument("--max_steps", type=int, default=0, help="stop after this many steps")
     p.add_argument("--limit", type=int, default=0, help="use only the first N training images")
@@ -99,7 +102,10 @@ def prepare_data(args) -> tuple[Path, Path]:
 
 
 def worker(rank: int, world: int, device: str, args) -> None:
+    import torch
     from training.loop import train
+    if args.threads:
+        torch.set_num_threads(args.threads)
     from training.tasks import TASKS
     task = TASKS[args.model](args, args.train_dir, args.val_dir)
     _, metrics = train(rank, world, device, args, task)

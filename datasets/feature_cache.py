@@ -114,24 +114,38 @@ def cached_pairs(folder: str | Path) -> list[Path]:
     return files
 
 
-def add_descriptors(folder: str | Path, model, device: str = "cpu", tag: str = "desc",
-                    max_keypoints: int = 0) -> int:
-    """Append CAR-HyNet descriptors ``{tag}0/{tag}1`` (float16) to every cached pair.
-
-    max_keypoints > 0 describes only the strongest K keypoints of each image (the cache stores
-    them strongest first), which is all a matcher trained with K keypoints reads.
-    """
+def _describe_files(job) -> int:
+    files, weights_dir, device, tag, max_keypoints, threads = job
+    import torch
     from models.carhynet import describe_patches
-    count = 0
-    for path in cached_pairs(folder):
+    from models.weights import load_carhynet
+    if threads:
+        torch.set_num_threads(threads)
+    model = load_carhynet(weights_dir, device)
+    for path in files:
         with np.load(path) as z:
             record = dict(z)
         for k in ("0", "1"):
             patches = record[f"patches{k}"]
             patches = (patches[:max_keypoints] if max_keypoints else patches).astype(np.float32) / 255
             record[f"{tag}{k}"] = describe_patches(model, patches, device).astype(np.float16)
-        tmp = path.with_suffix(".tmp.npz")
+        tmp = Path(path).with_suffix(".tmp.npz")
         np.savez(tmp, **record)
         os.replace(tmp, path)
-        count += 1
-    return count
+    return len(files)
+
+
+def add_descriptors(files: list[Path], weights_dir, device: str = "cpu", tag: str = "desc",
+                    max_keypoints: int = 0, workers: int = 1) -> int:
+    """Append CAR-HyNet descriptors ``{tag}0/{tag}1`` (float16) to the given cached pairs.
+
+    The CAR-HyNet of ``weights_dir`` is used. max_keypoints > 0 describes only the strongest K
+    keypoints of each image (the cache stores them strongest first), which is all a matcher
+    trained with K keypoints reads. workers > 1 splits the files over processes (1 thread each).
+    """
+    files = [Path(f) for f in files]
+    if workers <= 1 or device != "cpu":
+        return _describe_files((files, weights_dir, device, tag, max_keypoints, 0))
+    jobs = [(files[w::workers], weights_dir, device, tag, max_keypoints, 1) for w in range(workers)]
+    with mp.get_context("spawn").Pool(workers) as pool:
+        return sum(pool.map(_describe_files, jobs))

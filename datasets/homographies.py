@@ -80,7 +80,7 @@ def scaling_matrix(scale: tuple[float, float], half_pixel: bool = True) -> np.nd
 
     `cv2.resize` aligns pixel *edges*, so a pixel centre x goes to (x + 0.5)·s − 0.5. With
     `half_pixel=False` it is the plain diag(s_x, s_y, 1) the reference uses (off by up to
-    |s − 1|/2 px; listed in docs/DEVIATIONS_data.md).
+    |s − 1|/2 px; listed in docs/DEVIATIONS.md).
     """
     sx, sy = scale
     S = np.diag([sx, sy, 1.0])

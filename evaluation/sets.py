@@ -41,7 +41,8 @@ from evaluation.oxford import (OPENCV_SAMPLES_DIR, OXFORD_SCENES, OXFORD_URL, op
 from evaluation.pairlists import (EVAL_SIZE, PairEntry, generate_pair_list, load_eval_pair,
                                   read_pair_list, write_pair_list)
 
-SET_NAMES = ("samples", "coco-test", "rgbd-indoor", "rgbd-outdoor", "oxford-affine", "graf")
+SET_NAMES = ("samples", "coco-test", "rgbd-indoor", "rgbd-outdoor", "oxford-affine", "graf",
+             "heldout")
 DATA_ROOT_ENV = "GIMS_DATA_ROOT"
 
 
@@ -256,6 +257,34 @@ def graf_set(data_root: Path | None) -> EvalSet:
                    f"OpenCV sample pair graf1 -> graf3 from {folder}, native resolution")
 
 
+def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
+                eval_size=EVAL_SIZE, output_dir: Path | None = None) -> EvalSet:
+    """The images train.py's default split keeps out of training (200 of --data_root, split
+    seed 0), each warped by a seeded TEST-preset homography: pairs the networks never saw."""
+    from datasets.feature_cache import split_images
+    if data_root is None or not Path(data_root).is_dir():
+        raise DatasetError("heldout: give --data_root as the image folder the weights were "
+                           "trained from (e.g. ../shared/data/train-photos); the held-out part "
+                           "is train.py's default split (200 images, split seed 0)")
+    held = split_images(list_images(data_root).paths, heldout=200, val=50, seed=0)["heldout"]
+    held = sorted(held)[: count or len(held)]
+    rng = np.random.default_rng(seed)
+    pairs, entries = [], []
+    for path in held:
+        h, w = read_image(path).shape[:2]
+        H = sample_homography(w, h, TEST_PRESET, rng)
+        entries.append(PairEntry(path.name, H))
+        pairs.append(PairSpec(path.name, "list", _h_tuple(H), path0=str(path), eval_size=eval_size))
+    notes = [f"{len(pairs)} held-out images of {data_root} (train.py split seed 0), seed {seed}"]
+    if output_dir is not None:
+        out = Path(output_dir) / f"pairs_heldout_seed{seed}.txt"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_pair_list(out, entries)
+        notes.append(f"pair list written to {out}")
+    return EvalSet("heldout", pairs, f"{len(pairs)} held-out photographs and their warps, "
+                   f"{_size(eval_size)}", notes)
+
+
 def resolve_set(name: str, data_root: str | Path | None = None, seed: int = 0,
                 pairs_file: str | Path | None = None, count: int | None = None,
                 eval_size=EVAL_SIZE, output_dir: str | Path | None = None) -> EvalSet:
@@ -283,4 +312,6 @@ def resolve_set(name: str, data_root: str | Path | None = None, seed: int = 0,
         return oxford_set(data_root)
     if name == "graf":
         return graf_set(data_root)
+    if name == "heldout":
+        return heldout_set(data_root, seed, count, eval_size, output_dir)
     raise ValueError(f"unknown set {name!r}; choose one of {', '.join(SET_NAMES)}")

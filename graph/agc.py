@@ -6,7 +6,7 @@ fewer than θ vertices → fine graph (connect components until one remains).
 
 ``graph/agc_reference.py`` is the plain networkx oracle; both give identical graphs
 (tests/test_graph_agc.py). Deviations from the paper and the authors' code are in
-docs/DEVIATIONS_graph.md.
+docs/DEVIATIONS.md.
 """
 
 from __future__ import annotations
@@ -268,26 +268,46 @@ class _ComponentMerger:
         m = self.num_slots
         if m <= 1:
             return np.zeros((0, 2), dtype=np.int64)
-        for s in range(m):
-            self._push_best(s)
+        self._push_initial(m)
         edges = [self._merge(*self._pop_closest()) for _ in range(m - 1)]
         return np.asarray(edges, dtype=np.int64)
 
-    def _push_best(self, s: int) -> None:
-        """Find slot s's best partner by (d², lower id, higher id) and push it."""
-        others = self.alive
-        d2 = sq_dist(self.cent[others], self.cent[s])
-        d2[others == s] = np.inf
-        d2_best = d2.min()
-        ties = others[d2 == d2_best]
-        lo = np.minimum(self.cid[ties], self.cid[s])
-        hi = np.maximum(self.cid[ties], self.cid[s])
-        k = np.lexsort((hi, lo))[0] if ties.size > 1 else 0
-        t = int(ties[k])
+    def _push_initial(self, m: int) -> None:
+        """Best partners of all m initial slots with one batched KD-tree query.
+
+        For a fixed slot, ranking tied partners by (lower id, higher id) is the same
+        as ranking them by their own id, which nearest_other's tie key does.
+        """
+        slots = np.arange(m, dtype=np.int64)
+        best = nearest_other(self.cent[:m], slots, tie_key=self.cid[:m])
+        d2 = sq_dist(self.cent[best], self.cent[:m])
+        for s, t in zip(slots.tolist(), best.tolist()):
+            self._set_best(s, t, float(d2[s]))
+
+    def _set_best(self, s: int, t: int, d2: float) -> None:
         self._unlink(s)
         self.best[s] = t
         self.pointed_by.setdefault(t, set()).add(s)
-        heapq.heappush(self.heap, (float(d2_best), int(lo[k]), int(hi[k]), s, t))
+        lo, hi = sorted((int(self.cid[s]), int(self.cid[t])))
+        heapq.heappush(self.heap, (d2, lo, hi, s, t))
+
+    def _push_best(self, slots: np.ndarray) -> None:
+        """Find each slot's best partner by (d², lower id, higher id) and push it.
+
+        Among tied partners of one slot the lowest partner id wins (see
+        _push_initial).
+        """
+        others = self.alive
+        # sq_dist's arithmetic (dx·dx + dy·dy) on contiguous coordinate rows.
+        dx = self.cent[others, 0][None, :] - self.cent[slots, 0][:, None]
+        dy = self.cent[others, 1][None, :] - self.cent[slots, 1][:, None]
+        d2 = dx * dx + dy * dy
+        d2[others[None, :] == slots[:, None]] = np.inf
+        d2_best = d2.min(axis=1)
+        for row, s in enumerate(slots.tolist()):
+            ties = others[d2[row] == d2_best[row]]
+            t = ties[np.argmin(self.cid[ties])] if ties.size > 1 else ties[0]
+            self._set_best(s, int(t), float(d2_best[row]))
 
     def _unlink(self, s: int) -> None:
         if self.best[s] >= 0:
@@ -318,7 +338,5 @@ class _ComponentMerger:
         if self.alive.size > 1:
             # Slots whose best partner died need a new one; the new slot's own best
             # covers every pair that involves it.
-            for s in sorted(orphans - {a, b}):
-                self._push_best(s)
-            self._push_best(c)
+            self._push_best(np.array(sorted(orphans - {a, b}) + [c], dtype=np.int64))
         return edge

@@ -5,7 +5,7 @@ Every builder has the signature
 with points (N, 2) pixels, descriptors (N, D), SIFT sizes (N,) (cv2.KeyPoint.size,
 a diameter) and responses (N,). Only AGC removes keypoints; the others keep all.
 The paper gives (b), (d), (f), (g) in one phrase each; the readings taken here are
-listed in docs/DEVIATIONS_graph.md.
+listed in docs/DEVIATIONS.md.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ def sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def centroid(points: np.ndarray, members: np.ndarray) -> np.ndarray:
     """Mean position (2,) of ``points[members]``, ``members`` sorted ascending."""
-    return points[members].mean(axis=0)
+    return np.add.reduce(points[members], axis=0) / members.shape[0]
 
 
 def candidate_pairs(points: np.ndarray, radius: float) -> np.ndarray:
@@ -77,22 +77,22 @@ def _first_per_group(group: np.ndarray, *keys: np.ndarray) -> np.ndarray:
 
 
 def nearest_other(
-    points: np.ndarray, queries: np.ndarray, tree: cKDTree | None = None
+    points: np.ndarray, queries: np.ndarray, tie_key: np.ndarray | None = None
 ) -> np.ndarray:
-    """Nearest other keypoint of each query vertex (Eq. for isolated vertices).
+    """Nearest other point of each query point (Eq. for isolated vertices).
 
-    Ties in distance go to the lowest index, so the answer matches a brute-force
-    ``argmin`` over ``sq_dist``.
+    Ties in distance go to the lowest ``tie_key`` (default: the lowest index), so
+    the answer matches a brute-force ``argmin`` over ``sq_dist``.
 
     Args:
         points: (N, 2) float64 with N ≥ 2.
-        queries: (Q,) int64 vertex indices.
-        tree: optional prebuilt cKDTree over ``points``.
+        queries: (Q,) int64 point indices.
+        tie_key: optional (N,) int64 distinct keys ranking tied candidates.
 
     Returns:
         (Q,) int64 indices j ≠ query.
     """
-    tree = cKDTree(points) if tree is None else tree
+    tree = cKDTree(points)
     q_pts = points[queries]
     # k=2: the query itself is at distance 0, so column 1 is the nearest other
     # distance even when duplicates of the query come first.
@@ -102,7 +102,7 @@ def nearest_other(
     other = cand != queries[group]
     group, cand = group[other], cand[other]
     d2 = sq_dist(points[cand], q_pts[group])
-    pick = _first_per_group(group, d2, cand)
+    pick = _first_per_group(group, d2, cand if tie_key is None else tie_key[cand])
     return cand[pick]
 
 

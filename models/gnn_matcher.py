@@ -18,7 +18,7 @@ from torch import nn
 from models.attention import AttentionalGNN, conv_mlp
 from models.sage import GraphSAGEEncoder
 from models.sinkhorn import dustbin_scores, empty_log_assignment, extract_matches, sinkhorn_log
-from models.weights import WeightsNotFoundError, load_checkpoint
+from models.weights import WeightsNotFoundError, atomic_torch_save, half_state, load_checkpoint
 
 KEYPOINT_NORMALIZATIONS = ("center", "reference")
 CHECKPOINT_FORMAT = "gims-gnn-matcher"
@@ -174,16 +174,17 @@ class GNNMatcher(nn.Module):
 
 
 def save_gnn_matcher(model: GNNMatcher, path: Union[str, os.PathLike],
-                     extra: Optional[Mapping[str, Any]] = None) -> None:
-    """Write {'config', 'model' (state_dict), 'meta'} to ``path``.
+                     extra: Optional[Mapping[str, Any]] = None, half: bool = False) -> None:
+    """Write {'config', 'model' (state_dict; fp16 floats if half), 'meta'} to ``path`` atomically.
 
     ``extra`` is merged into 'meta'; keep it to plain types (str, numbers, lists, dicts) so the
     file stays loadable with torch.load(weights_only=True).
     """
     meta = {"format": CHECKPOINT_FORMAT, "version": 1,
             "num_parameters": model.num_parameters(), **dict(extra or {})}
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    torch.save({"config": model.config.to_dict(), "model": state, "meta": meta}, os.fspath(path))
+    state = half_state(model.state_dict()) if half else \
+        {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    atomic_torch_save({"config": model.config.to_dict(), "model": state, "meta": meta}, path)
 
 
 def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.device] = "cpu"

@@ -21,7 +21,7 @@ UNMATCHED = -1
 IGNORE = -2
 
 # Reference weights (train_params.pos_loss_weight / neg_loss_weight); with the negative term
-# repaired they now both act. Kept as defaults for faithfulness; see docs/DEVIATIONS_matcher.md.
+# repaired they now both act. Kept as defaults for faithfulness; see docs/DEVIATIONS.md.
 POS_WEIGHT = 0.45
 NEG_WEIGHT = 1.0
 # Same lower clamp as the reference: bounds the loss where an entry is -inf (degenerate pairs).

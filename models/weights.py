@@ -46,20 +46,31 @@ def load_carhynet(weights_dir: str | Path | None = None, device: str = "cpu"):
     return model.to(device).eval()
 
 
-def save_carhynet(model, path: str | Path, meta: dict | None = None, half: bool = True) -> None:
-    """Write {'model': state_dict (fp16 floats unless half=False), 'meta': meta} atomically."""
+def atomic_torch_save(obj, path: str | Path) -> None:
+    """torch.save to a temporary file beside ``path``, then rename: never a half-written file."""
     import os
     import tempfile
 
-    state = {k: (v.half() if half and v.is_floating_point() else v).cpu()
-             for k, v in model.state_dict().items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     os.close(fd)
     try:
-        torch.save({"model": state, "meta": dict(meta or {})}, tmp)
+        torch.save(obj, tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; weights are ordinary files
         os.replace(tmp, path)
     except BaseException:
-        os.unlink(tmp)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
         raise
+
+
+def half_state(state: dict) -> dict:
+    """fp16 copy of a state_dict's floating tensors (for shipped weight files)."""
+    return {k: (v.half() if v.is_floating_point() else v).detach().cpu() for k, v in state.items()}
+
+
+def save_carhynet(model, path: str | Path, meta: dict | None = None, half: bool = True) -> None:
+    """Write {'model': state_dict (fp16 floats unless half=False), 'meta': meta} atomically."""
+    state = half_state(model.state_dict()) if half else model.state_dict()
+    atomic_torch_save({"model": state, "meta": dict(meta or {})}, path)

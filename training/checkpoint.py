@@ -1,31 +1,17 @@
 """Training checkpoints: atomic writes, full state (model, optimiser, schedule, step, RNG)."""
 from __future__ import annotations
 
-import os
 import random
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from models.weights import atomic_torch_save as atomic_save  # noqa: F401 (re-exported)
+
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used (corrupt, truncated, another model)."""
-
-
-def atomic_save(obj, path: str | Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def rng_state() -> dict:

@@ -104,19 +104,24 @@ class MatcherTask:
 
     def __init__(self, args, train_dir: Path, val_dir: Path):
         self.args, self.train_dir, self.val_dir = args, Path(train_dir), Path(val_dir)
-        self.files = cached_pairs(self.train_dir)
+        self.files = cached_pairs(self.train_dir)[: args.limit or None]
+        self.val_files = cached_pairs(self.val_dir)[: args.val_pairs]
 
     def prepare(self, device: str) -> None:
-        """Describe every cached patch once with the frozen CAR-HyNet (main process only)."""
-        from models.weights import load_carhynet
+        """Describe the cached patches once with the frozen CAR-HyNet (main process only).
+
+        A stamp file records which CAR-HyNet and how many keypoints; a change redoes it.
+        """
         fp = weights_fingerprint(Path(self.args.carhynet_weights) / "car_hynet.pt")
-        for folder in (self.train_dir, self.val_dir):
+        for folder, files in ((self.train_dir, self.files), (self.val_dir, self.val_files)):
             stamp = folder / "descriptors.json"
-            want = {"carhynet": fp, "max_keypoints": self.args.max_keypoints}
+            want = {"carhynet": fp, "max_keypoints": self.args.max_keypoints,
+                    "files": len(files)}
             if stamp.exists() and json.loads(stamp.read_text()) == want:
                 continue
-            net = load_carhynet(self.args.carhynet_weights, device)
-            add_descriptors(folder, net, device, max_keypoints=self.args.max_keypoints)
+            add_descriptors(files, self.args.carhynet_weights, device,
+                            max_keypoints=self.args.max_keypoints,
+                            workers=self.args.cache_workers)
             stamp.write_text(json.dumps(want))
 
     def build_model(self):
@@ -189,7 +194,7 @@ class MatcherTask:
         was_training = model.training
         model.eval()
         errors, precisions, recalls = [], [], []
-        for path in cached_pairs(self.val_dir)[: self.args.val_pairs]:
+        for path in self.val_files:
             pair = self.pair_inputs(_load(path))
             out = model(self.model_inputs(pair, device))
             m = out["matches0"].cpu().numpy()
@@ -208,7 +213,7 @@ class MatcherTask:
 
     def export(self, model, path: Path, meta: dict) -> None:
         from models.gnn_matcher import save_gnn_matcher
-        save_gnn_matcher(model, path, meta)
+        save_gnn_matcher(model, path, meta, half=True)
 
 
 TASKS = {"carhynet": CARHyNetTask, "gims": MatcherTask}
