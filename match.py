@@ -25,6 +25,7 @@ from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noq
 from matching.viz import draw_matches  # noqa: E402
 
 DEMO_DIR = Path("outputs")
+DEMO_KEYPOINTS = 2048
 # A known homography for the demo: rotation, zoom, shear and a little perspective.
 DEMO_H = np.array([[1.05, -0.38, 140.0], [0.33, 1.02, -90.0], [2.0e-4, -1.5e-4, 1.0]])
 
@@ -37,7 +38,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="matcher (default gims; the demo picks the best one with weights)")
     p.add_argument("--output", help="write matches to this .npz")
     p.add_argument("--viz", help="write a picture of the matches (.png/.jpg)")
-    p.add_argument("--max_keypoints", type=int, default=10_000, help="0 keeps all (default 10000)")
+    p.add_argument("--max_keypoints", type=int, default=None,
+                   help="strongest SIFT keypoints kept; 0 keeps all (default 10000; demo 2048)")
     p.add_argument("--resize", type=int, nargs=2, metavar=("W", "H"),
                    help="match at this size (coordinates still reported in input pixels)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -101,12 +103,17 @@ def run(args: argparse.Namespace) -> int:
     if args.image0 is None:
         image0, image1, true_H = demo_pair()
         method = args.method or demo_method(args.weights)
-        print(f"demo: scikit-image 'astronaut' and its warp by a known homography, method {method}")
         args.viz = args.viz or str(DEMO_DIR / "demo_matches.png")
         args.output = args.output or str(DEMO_DIR / "demo_matches.npz")
+        # CAR-HyNet costs ~10 ms per keypoint on a CPU core: keep the demo to a minute or less.
+        args.max_keypoints = DEMO_KEYPOINTS if args.max_keypoints is None else args.max_keypoints
+        print(f"demo: scikit-image 'astronaut' and its warp by a known homography, method {method}, "
+              f"up to {args.max_keypoints} keypoints")
     else:
         image0, image1 = load_image(args.image0), load_image(args.image1)
         method = args.method or "gims"
+    if args.max_keypoints is None:
+        args.max_keypoints = 10_000
     opts = MatchOptions(method=method, max_keypoints=args.max_keypoints,
                         resize=tuple(args.resize) if args.resize else None, device=args.device,
                         mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,

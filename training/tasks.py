@@ -93,6 +93,11 @@ class CARHyNetTask:
         save_carhynet(model, path, meta)
 
 
+def _has_descriptors(path: Path) -> bool:
+    with np.load(path) as z:
+        return "desc0" in z.files and "desc1" in z.files
+
+
 def weights_fingerprint(path: Path) -> str:
     return hashlib.sha1(Path(path).read_bytes()).hexdigest()[:12]
 
@@ -110,18 +115,20 @@ class MatcherTask:
     def prepare(self, device: str) -> None:
         """Describe the cached patches once with the frozen CAR-HyNet (main process only).
 
-        A stamp file records which CAR-HyNet and how many keypoints; a change redoes it.
+        A stamp file per cache folder records which CAR-HyNet and how many keypoints; with the
+        same stamp only pairs that have no descriptors yet are described, otherwise all are.
         """
         fp = weights_fingerprint(Path(self.args.carhynet_weights) / "car_hynet.pt")
+        want = {"carhynet": fp, "max_keypoints": self.args.max_keypoints}
         for folder, files in ((self.train_dir, self.files), (self.val_dir, self.val_files)):
             stamp = folder / "descriptors.json"
-            want = {"carhynet": fp, "max_keypoints": self.args.max_keypoints,
-                    "files": len(files)}
-            if stamp.exists() and json.loads(stamp.read_text()) == want:
-                continue
-            add_descriptors(files, self.args.carhynet_weights, device,
-                            max_keypoints=self.args.max_keypoints,
-                            workers=self.args.cache_workers)
+            same = stamp.exists() and {k: json.loads(stamp.read_text()).get(k) for k in want} == want
+            todo = [f for f in files if not same or not _has_descriptors(f)]
+            if todo:
+                stamp.unlink(missing_ok=True)  # mixed descriptors must never look complete
+                add_descriptors(todo, self.args.carhynet_weights, device,
+                                max_keypoints=self.args.max_keypoints,
+                                workers=self.args.cache_workers)
             stamp.write_text(json.dumps(want))
 
     def build_model(self):
