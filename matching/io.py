@@ -62,7 +62,9 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     return image
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: str | os.PathLike, write) -> None:
+    """Call write(tmp_path) for a temporary file beside ``path``, then rename it into place."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
     os.close(fd)
@@ -80,7 +82,7 @@ def save_npz(path: str | os.PathLike, **arrays) -> None:
     def write(tmp):
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
-    _atomic_write(Path(path), write)
+    atomic_write(Path(path), write)
 
 
 def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
@@ -92,4 +94,4 @@ def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
         if not ok:
             raise ImageError(f"cannot encode an image as {ext}")
         buf.tofile(tmp)
-    _atomic_write(path, write)
+    atomic_write(path, write)

@@ -47,22 +47,9 @@ def load_carhynet(weights_dir: str | Path | None = None, device: str = "cpu"):
 
 
 def atomic_torch_save(obj, path: str | Path) -> None:
-    """torch.save to a temporary file beside ``path``, then rename: never a half-written file."""
-    import os
-    import tempfile
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; weights are ordinary files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """torch.save without ever leaving a half-written file (temporary file, then rename)."""
+    from matching.io import atomic_write
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
 def half_state(state: dict) -> dict:
