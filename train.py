@@ -47,6 +47,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--split_seed", type=int, default=0)
     p.add_argument("--seed", type=int, default=10)
     p.add_argument("--resume", action="store_true", help="continue from <output>/last.pt")
+    p.add_argument("--init", help="start from these weights (a run's best.pt/last.pt or a "
+                                  "weights/ file); optimiser and step start fresh")
     p.add_argument("--lr", type=float)
     p.add_argument("--weight_decay", type=float)
     p.add_argument("--batch_size", type=int, help="carhynet: positive pairs per step")

@@ -75,6 +75,16 @@ def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_
     assert (weights / "gims_matcher.pt").is_file()
     val = [json.loads(line)["validation"] for line in open(out_g / "log.jsonl") if "validation" in line]
     assert {"auc5", "auc10", "auc25", "precision", "recall"} <= set(val[-1])
+    # --init fine-tunes from a shipped weight file: step 0 starts from those weights
+    out_i = tmp_path / "run_init"
+    assert run(["--model", "gims", "--data", str(photo_folder), "--output", str(out_i),
+                "--max_steps", "1", "--val_every", "5", "--carhynet_weights", str(weights),
+                "--init", str(weights / "gims_matcher.pt"), "--lr", "0", *TINY], tmp_path) == 0
+    shipped = torch.load(weights / "gims_matcher.pt", weights_only=True)["model"]
+    tuned = checkpoint.load(out_i / "last.pt", "gims")["model"]
+    for k, v in shipped.items():
+        if k.endswith("weight") and v.is_floating_point():
+            torch.testing.assert_close(tuned[k], v.float())   # lr 0: nothing moved
 
 
 def _train_and_save(rank, world, device, args):

@@ -55,6 +55,11 @@ def train(rank: int, world: int, device: str, args, task):
     total = total_steps(args, task, world)
     sched = make_scheduler(opt, min(args.warmup, total // 10 or 1), total, args.schedule)
     step, epoch, best = 0, 0, -math.inf
+    if getattr(args, "init", None) and not args.resume:
+        # Start from trained weights (a training checkpoint or a shipped weight file).
+        state = torch.load(args.init, map_location="cpu", weights_only=False)["model"]
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v
+                               for k, v in state.items()})
     if args.resume:
         ckpt = checkpoint.load(out / "last.pt", task.model_name)
         model.load_state_dict(ckpt["model"])
