@@ -153,14 +153,19 @@ def samples_set(seed: int, eval_size=EVAL_SIZE, output_dir: Path | None = None) 
         H = sample_homography(w, h, TEST_PRESET, rng)
         pairs.append(PairSpec(name, "sample", _h_tuple(H), sample=name, eval_size=eval_size))
         entries.append(PairEntry(name, H))
-    notes = []
-    if output_dir is not None:
-        path = Path(output_dir) / f"pairs_samples_seed{seed}.txt"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_pair_list(path, entries)
-        notes.append(f"pair list written to {path}")
+    notes = _save_drawn_list(output_dir, f"pairs_samples_seed{seed}.txt", entries)
     return EvalSet("samples", pairs, f"{len(pairs)} scikit-image photographs warped by "
                    f"TEST-preset homographies (seed {seed}), {_size(eval_size)}", notes)
+
+
+def _save_drawn_list(output_dir: Path | None, name: str, entries: list) -> list[str]:
+    """Write a drawn pair list into the output folder (so the run can be repeated exactly)."""
+    if output_dir is None:
+        return []
+    path = Path(output_dir) / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_pair_list(path, entries)
+    return [f"pair list written to {path}"]
 
 
 def _size(eval_size) -> str:
@@ -276,11 +281,7 @@ def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
         entries.append(PairEntry(path.name, H))
         pairs.append(PairSpec(path.name, "list", _h_tuple(H), path0=str(path), eval_size=eval_size))
     notes = [f"{len(pairs)} held-out images of {data_root} (train.py split seed 0), seed {seed}"]
-    if output_dir is not None:
-        out = Path(output_dir) / f"pairs_heldout_seed{seed}.txt"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        write_pair_list(out, entries)
-        notes.append(f"pair list written to {out}")
+    notes += _save_drawn_list(output_dir, f"pairs_heldout_seed{seed}.txt", entries)
     return EvalSet("heldout", pairs, f"{len(pairs)} held-out photographs and their warps, "
                    f"{_size(eval_size)}", notes)
 

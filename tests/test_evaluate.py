@@ -198,3 +198,22 @@ def test_graph_comparison_figure(tmp_path):
     assert [r["letter"] for r in rows] == list("abcdefgh")
     assert rows[4]["components"] == "1" and rows[7]["isolated"] == "0"
     assert cv2.imread(str(out / "cgm.png")) is not None
+
+
+def test_heldout_set_is_exactly_the_training_split_heldout(tmp_path):
+    import cv2
+    import numpy as np
+    from datasets.errors import DatasetError
+    from datasets.feature_cache import split_images
+    from datasets.images import list_images
+    from evaluation.sets import resolve_set
+    rng = np.random.default_rng(0)
+    for i in range(260):
+        cv2.imwrite(str(tmp_path / f"im{i:03d}.png"), rng.integers(0, 255, (80, 96, 3), np.uint8))
+    held = split_images(list_images(tmp_path).paths, heldout=200, val=50, seed=0)["heldout"]
+    a = resolve_set("heldout", tmp_path, seed=3, count=20)
+    b = resolve_set("heldout", tmp_path, seed=3, count=20)
+    assert [p.name for p in a.pairs] == sorted(p.name for p in held)[:20]
+    assert [p.H for p in a.pairs] == [p.H for p in b.pairs]          # seeded: identical
+    with pytest.raises(DatasetError, match="data_root"):
+        resolve_set("heldout", tmp_path / "missing")
