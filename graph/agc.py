@@ -20,7 +20,12 @@ import torch
 from scipy.sparse.csgraph import connected_components
 
 from .percentile import PairPercentile, run_passes
-from .similarity import CandidateGather, similarity_blocks, unit_descriptors
+from .similarity import (
+    CandidateGather,
+    map_similarity_blocks,
+    similarity_blocks,
+    unit_descriptors,
+)
 from .spatial import candidate_pairs, centroid, closest_pair, nearest_other, sq_dist
 from .types import Graph, check_descriptors, check_points, make_graph
 
@@ -112,28 +117,41 @@ def check_agc_inputs(
 def _sample_similarities(
     unit: torch.Tensor, seed: int = 0
 ) -> Callable[[int], np.ndarray]:
-    """Callable m → approximate similarities of m uniformly drawn pairs i ≠ j."""
+    """Callable m → (r, N) similarities of r ≈ m/(N−1) random points to all points.
+
+    One small GEMM instead of m scattered dot products; each row is a cluster of
+    pairs (see PairPercentile), nan at the point itself. Approximate values are
+    enough: the sample only places the selection bracket.
+    """
 
     def sample(m: int) -> np.ndarray:
-        rng = np.random.default_rng(seed)
         n = unit.shape[0]
-        i = rng.integers(0, n, m)
-        j = rng.integers(0, n - 1, m)
-        j += j >= i
-        u = unit.numpy()
-        out = np.empty(m, dtype=np.float32)
-        for s in range(0, m, 1 << 16):  # chunks keep the gathered rows small
-            t = min(m, s + (1 << 16))
-            out[s:t] = np.einsum("md,md->m", u[i[s:t]], u[j[s:t]])
-        return out
+        r = min(n, max(2, -(-m // max(n - 1, 1))))
+        rows = np.sort(np.random.default_rng(seed).choice(n, size=r, replace=False))
+        with torch.no_grad():
+            values = (unit[rows] @ unit.T).numpy()
+        values[np.arange(r), rows] = np.nan
+        return values
 
     return sample
+
+
+PARALLEL_PAIRS = 1 << 18  # below this many pairs, threads cost more than they save
+
+
+def scan_workers(num_pairs: int) -> int:
+    """Threads for the similarity blocks: torch's intra-op setting (OMP_NUM_THREADS)."""
+    return max(1, torch.get_num_threads()) if num_pairs >= PARALLEL_PAIRS else 1
 
 
 def candidate_similarities(
     descriptors: np.ndarray, cand: np.ndarray, alpha: float, gamma_scope: str
 ) -> tuple[np.ndarray, float]:
     """Similarities of the candidate pairs and γ, streaming the blocks (no n² array).
+
+    The first pass over the blocks runs in parallel threads: each computes a block,
+    takes the candidate values from it and scans it for γ. Further passes, rarely
+    needed, run sequentially.
 
     Returns:
         (C,) float32 similarities of ``cand`` and γ (nan when there is no pair).
@@ -145,11 +163,14 @@ def candidate_similarities(
     tracker = None
     if gamma_scope == "all" and num_pairs > 0:
         tracker = PairPercentile(num_pairs, alpha, _sample_similarities(unit))
-    # First pass: gather candidate values and run the first selection pass together.
-    for a, b, block in similarity_blocks(unit):
-        gather.add(a, b, block)
+
+    def first_pass(a: int, b: int, block: np.ndarray):
+        gather.add(a, b, block)  # disjoint rows per block: safe across threads
+        return tracker.scan(block) if tracker is not None else None
+
+    for result in map_similarity_blocks(unit, first_pass, scan_workers(num_pairs)):
         if tracker is not None:
-            tracker.add(block)
+            tracker.merge(result)
     if tracker is None:
         values = gather.values
         gamma = float(np.percentile(values, alpha)) if values.size else float("nan")

@@ -4,7 +4,9 @@
 (numpy.percentile's "linear" method). Only the two order statistics at ⌊r⌋ and
 ⌊r⌋+1 are needed, so the values are streamed block by block:
 
-1. A random sample of pairs brackets the two ranks by a value interval [lo, hi).
+1. A random sample brackets the two ranks by a value interval [lo, hi). The sample
+   may come in clusters (rows: all pairs of a few random points, which one small
+   GEMM gives); the bracket's width then follows the spread between the rows.
 2. One pass over the blocks counts the values below lo and keeps those inside.
 3. If the inside set is too large to keep, the pass histograms it instead over its
    float32 bit patterns (an order-preserving integer key), and the next pass narrows
@@ -17,6 +19,7 @@ The answer is exact; the sample only decides how many passes it takes (usually o
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Iterable
 
 import numpy as np
@@ -24,7 +27,9 @@ import numpy as np
 _KEY_MIN = -(2**31)  # below every float32 key
 _KEY_MAX = 2**31  # exclusive, above every float32 key
 _NUM_BINS = 1 << 16
-_Z = 5.0  # sampling bracket half-width in standard deviations
+_Z = 5.0  # sampling bracket half-width in standard errors
+_SAMPLE_SIZE = 1 << 18  # sample values asked for (fewer when there are fewer pairs)
+_SAMPLE_ABOVE = 1 << 18  # sample only when there are more pairs than this (or cap)
 
 
 def percentile_ranks(num_values: int, alpha: float) -> tuple[int, int, float]:
@@ -68,6 +73,30 @@ def key_to_float(key: int) -> float:
     return float(bits.view(np.float32)[0])
 
 
+_buffers = threading.local()  # per-thread comparison masks, reused across blocks
+
+
+def _masks(shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    size = math.prod(shape)
+    store = getattr(_buffers, "masks", None)
+    if store is None or store.shape[1] < size:
+        store = _buffers.masks = np.empty((2, size), dtype=bool)
+    return store[0, :size].reshape(shape), store[1, :size].reshape(shape)
+
+
+def _scan(values: np.ndarray, lo: float, hi: float) -> tuple[int, np.ndarray]:
+    """Count of ``values`` below lo and the values in [lo, hi) (nan is neither).
+
+    Two comparisons and one sparse selection: the inside set is a thin slice, so
+    selecting it is much cheaper than selecting everything below hi first.
+    """
+    below_lo, inside = _masks(values.shape)
+    np.less(values, lo, out=below_lo)
+    np.less(values, hi, out=inside)
+    np.logical_xor(inside, below_lo, out=inside)  # lo ≤ hi: below lo ⊂ below hi
+    return int(np.count_nonzero(below_lo)), values[inside]
+
+
 class _Pass:
     """One streaming pass: count values below [lo, hi); keep or histogram the inside."""
 
@@ -81,19 +110,15 @@ class _Pass:
         self.inside = 0
         self.kept: list[np.ndarray] | None = []
         self.hist: np.ndarray | None = None
-        self._mask: np.ndarray | None = None  # reused comparison buffer
 
-    def add(self, block: np.ndarray) -> None:
-        """Account for one block (nan entries are ignored by every comparison)."""
-        if self._mask is None or self._mask.size < block.size:
-            self._mask = np.empty(block.size, dtype=bool)
-        below_hi = np.less(block.ravel(), self.hi, out=self._mask[: block.size])
-        small = block.ravel()[np.flatnonzero(below_hi)]
-        if math.isinf(self.lo):
-            inside = small
-        else:
-            self.below += int(np.count_nonzero(small < self.lo))
-            inside = small[small >= self.lo]
+    def scan(self, block: np.ndarray) -> tuple[int, np.ndarray]:
+        """What one block adds to the pass; safe to call from several threads."""
+        return _scan(block, self.lo, self.hi)
+
+    def merge(self, result: tuple[int, np.ndarray]) -> None:
+        """Account for one :meth:`scan` result (one thread at a time)."""
+        below, inside = result
+        self.below += below
         self.inside += inside.size
         if self.kept is not None:
             self.kept.append(inside)
@@ -119,9 +144,14 @@ class PairPercentile:
     Args:
         num_values: k, the number of pairs.
         alpha: percentile α in [0, 100].
-        sample: callable m → (m,) approximate values of m random pairs, or None to
-            start from the whole value range.
+        sample: callable m → about m approximate values of random pairs, or None
+            to start from the whole value range. A 1-D result is m independent
+            pairs; a 2-D result is clusters, one per row (e.g. all pairs of a few
+            random points), each row a uniform draw, nan where there is no pair.
         cap: most values kept in memory during a pass.
+
+    Blocks are fed with :meth:`add`, or scanned in parallel with :meth:`scan` and
+    then passed to :meth:`merge` in any order.
     """
 
     def __init__(
@@ -137,7 +167,7 @@ class PairPercentile:
         self.values: dict[int, np.float32] = {}
         self.passes = 0
         key_lo, key_hi = _KEY_MIN, _KEY_MAX
-        if sample is not None and num_values > cap:
+        if sample is not None and num_values > min(cap, _SAMPLE_ABOVE):
             key_lo, key_hi = self._sample_bracket(sample)
         self.current = _Pass(key_lo, key_hi, cap)
 
@@ -152,7 +182,15 @@ class PairPercentile:
 
     def add(self, block: np.ndarray) -> None:
         """Feed one block of values of the current pass (nan = not a pair)."""
-        self.current.add(block)
+        self.current.merge(self.current.scan(block))
+
+    def scan(self, block: np.ndarray) -> tuple[int, np.ndarray]:
+        """Thread-safe part of :meth:`add` for one block of the current pass."""
+        return self.current.scan(block)
+
+    def merge(self, result: tuple[int, np.ndarray]) -> None:
+        """Account for a :meth:`scan` result of the current pass."""
+        self.current.merge(result)
 
     def finish_pass(self) -> None:
         """Resolve what the pass found and set up the next pass if needed."""
@@ -192,21 +230,48 @@ class PairPercentile:
         self.current = _Pass(key_lo, key_hi, self.cap)
 
     def _sample_bracket(self, sample: Callable[[int], np.ndarray]) -> tuple[int, int]:
-        """Key interval that holds ranks r0..r1 with high probability."""
+        """Key interval that holds ranks r0..r1 with high probability.
+
+        The sample fraction below a value is a mean over the sample's rows, so its
+        standard error is the spread of the per-row fractions over √rows (for one
+        pair per row that is the binomial √(p(1−p)/m)). The bracket reaches _Z
+        standard errors past each rank's sample quantile.
+        """
+        rows = np.asarray(sample(min(self.k, _SAMPLE_SIZE)), dtype=np.float32)
+        rows = rows.reshape(rows.shape[0], -1)
+        values = rows[~np.isnan(rows)]
+        m = values.size
+        if m == 0:
+            return _KEY_MIN, _KEY_MAX
         p0, p1 = self.r0 / self.k, (self.r1 + 1) / self.k
-        spread = max(p0 * (1 - p0), p1 * (1 - p1), 1.0 / self.k)
-        # Enough samples that the bracket holds about cap/2 values.
-        wanted = (4 * _Z * self.k / self.cap) ** 2 * spread
-        m = int(min(self.k, 1 << 22, max(1 << 14, wanted)))
-        values = np.sort(np.asarray(sample(m), dtype=np.float32))
-        lo_idx = math.floor(m * p0 - _Z * math.sqrt(m * p0 * (1 - p0)) - 2)
-        hi_idx = math.ceil(m * p1 + _Z * math.sqrt(m * p1 * (1 - p1)) + 2)
+        i0, i1 = (min(m - 1, int(p * m)) for p in (p0, p1))
+        part = np.partition(values, [i0, i1])
+        q0, q1 = part[i0], part[i1]
+        lo_p = p0 - _Z * self._std_error(rows, q0, p0, m)
+        hi_p = p1 + _Z * self._std_error(rows, q1, p1, m)
+        lo_idx = math.floor(m * lo_p) - 2
+        hi_idx = math.ceil(m * hi_p) + 2
+        picks = [i for i in (lo_idx, hi_idx) if 0 <= i < m]
+        if picks:
+            part = np.partition(part, picks)
         key_lo, key_hi = _KEY_MIN, _KEY_MAX
-        if lo_idx >= 0:
-            key_lo = int(float_keys(values[lo_idx : lo_idx + 1])[0])
-        if hi_idx < m:
-            key_hi = int(float_keys(values[hi_idx : hi_idx + 1])[0]) + 1
+        if 0 <= lo_idx < m:
+            key_lo = int(float_keys(part[lo_idx : lo_idx + 1])[0])
+        if 0 <= hi_idx < m:
+            key_hi = int(float_keys(part[hi_idx : hi_idx + 1])[0]) + 1
         return key_lo, key_hi
+
+    @staticmethod
+    def _std_error(rows: np.ndarray, q: np.float32, p: float, m: int) -> float:
+        """Standard error of the sample fraction below q (at least the binomial)."""
+        valid = ~np.isnan(rows)
+        counts = valid.sum(axis=1)
+        used = counts > 0
+        frac = (rows < q).sum(axis=1)[used] / counts[used]
+        binomial = math.sqrt(max(p * (1 - p), 1.0 / m) / m)
+        if frac.size < 2:
+            return binomial
+        return max(binomial, float(np.std(frac, ddof=1)) / math.sqrt(frac.size))
 
 
 def run_passes(

@@ -6,17 +6,33 @@ with the same block boundaries makes the values bit-identical between the two, w
 a plain ``D @ D.T`` against a per-pair dot product would not guarantee (BLAS kernels
 round differently for different shapes). Values are float32, as in the reference
 (torch on CPU).
+
+Every block is computed by one single-threaded GEMM (:func:`one_torch_thread`), so
+its values cannot depend on the thread count either; the fast AGC gets its
+parallelism by computing different blocks in different threads
+(:func:`map_similarity_blocks`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from functools import lru_cache
+from typing import TypeVar
 
 import numpy as np
 import torch
 
+T = TypeVar("T")
+_thread_lock = threading.Lock()
+_depth = 0  # active one_torch_thread() contexts
+_saved_threads = 1
+
 # Elements per similarity block (float32): ~16 MB, whatever N is.
 BLOCK_ELEMENTS = 1 << 22
+MIN_BLOCKS = 8
 
 
 def unit_descriptors(descriptors: np.ndarray) -> torch.Tensor:
@@ -29,7 +45,7 @@ def unit_descriptors(descriptors: np.ndarray) -> torch.Tensor:
         (N, D) float32 contiguous CPU tensor.
     """
     desc = np.asarray(descriptors, dtype=np.float64)
-    norms = np.linalg.norm(desc, axis=1, keepdims=True)
+    norms = np.sqrt(np.einsum("ij,ij->i", desc, desc))[:, None]  # 2× np.linalg.norm
     unit = np.divide(desc, norms, out=np.zeros_like(desc), where=norms > 0)
     # clone() moves the data into torch's 64-byte-aligned allocator, so every caller
     # hands the BLAS identically aligned rows (MKL may round differently otherwise).
@@ -37,35 +53,111 @@ def unit_descriptors(descriptors: np.ndarray) -> torch.Tensor:
 
 
 def block_rows(num_points: int) -> int:
-    """Rows per similarity block for N points (a function of N only)."""
-    return max(1, min(num_points, BLOCK_ELEMENTS // max(num_points, 1)))
+    """Rows per similarity block for N points (a function of N only).
+
+    At most BLOCK_ELEMENTS values per block, and at least MIN_BLOCKS blocks so that
+    several threads have blocks to share even for a few thousand points.
+    """
+    n = max(num_points, 1)
+    return max(1, min(n, BLOCK_ELEMENTS // n, -(-n // MIN_BLOCKS)))
 
 
-def similarity_blocks(unit: torch.Tensor) -> Iterator[tuple[int, int, np.ndarray]]:
-    """Yield the upper triangle of the cosine-similarity matrix in row blocks.
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run torch single-threaded inside (nested and concurrent uses are counted).
+
+    torch's intra-op setting is process-wide: the first entry saves it, the last
+    exit restores it. Threads that first use torch inside start single-threaded.
+    """
+    global _depth, _saved_threads
+    with _thread_lock:
+        if _depth == 0:
+            _saved_threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+        _depth += 1
+    try:
+        yield
+    finally:
+        with _thread_lock:
+            _depth -= 1
+            if _depth == 0:
+                torch.set_num_threads(_saved_threads)
+
+
+@lru_cache(maxsize=8)
+def _lower_triangle(h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices on and below the diagonal of an h×h square (cached: h takes ~2 values)."""
+    return np.tril_indices(h)
+
+
+def block_ranges(num_points: int) -> list[tuple[int, int]]:
+    """Row ranges [a, b) of the similarity blocks (a function of N only)."""
+    rows = block_rows(num_points)
+    return [(a, min(num_points, a + rows)) for a in range(0, num_points, rows)]
+
+
+def similarity_block(unit: torch.Tensor, a: int, b: int, buffer: torch.Tensor) -> np.ndarray:
+    """Rows a..b−1 of the upper triangle; call with torch single-threaded.
 
     Args:
         unit: (N, D) float32 unit descriptors from :func:`unit_descriptors`.
+        buffer: float32 tensor of at least (b−a)·(N−a) elements, overwritten.
 
-    Yields:
-        (a, b, S): rows a..b−1, with S (b−a, N−a) float32 where S[r, c] = c_{a+r, a+c}
-        for c > r and nan on and below the diagonal (those are not pairs i < j).
+    Returns:
+        S (b−a, N−a) float32, a view of ``buffer``: S[r, c] = c_{a+r, a+c} for c > r
+        and nan on and below the diagonal (those are not pairs i < j).
     """
     n = unit.shape[0]
-    rows = block_rows(n)
-    lower = np.tril(np.ones((rows, rows), dtype=bool))
-    # One reused output buffer: fresh 16 MB arrays per block cost more in page
-    # faults than the masking itself. Each yielded block is valid until the next.
-    buffer = torch.empty(rows * n, dtype=torch.float32)
+    h, w = b - a, n - a
+    out = buffer[: h * w].view(h, w)
     with torch.no_grad():
-        for a in range(0, n, rows):
-            b = min(n, a + rows)
-            h, w = b - a, n - a
-            out = buffer[: h * w].view(h, w)
-            torch.mm(unit[a:b], unit[a:].T, out=out)
-            block = out.numpy()
-            block[:, :h][lower[:h, :h]] = np.nan
-            yield a, b, block
+        torch.mm(unit[a:b], unit[a:].T, out=out)
+    block = out.numpy()
+    block[_lower_triangle(h)] = np.nan
+    return block
+
+
+def similarity_blocks(unit: torch.Tensor) -> Iterator[tuple[int, int, np.ndarray]]:
+    """Yield (a, b, S) for every block in order (see :func:`similarity_block`).
+
+    One reused output buffer: fresh 16 MB arrays per block cost more in page faults
+    than the masking itself. Each yielded block is valid until the next. torch runs
+    single-threaded until the generator is exhausted or closed.
+    """
+    n = unit.shape[0]
+    buffer = torch.empty(block_rows(n) * n, dtype=torch.float32)
+    with one_torch_thread():
+        for a, b in block_ranges(n):
+            yield a, b, similarity_block(unit, a, b, buffer)
+
+
+def map_similarity_blocks(
+    unit: torch.Tensor,
+    fn: Callable[[int, int, np.ndarray], T],
+    workers: int,
+) -> Iterator[T]:
+    """fn(a, b, S) for every block, computed by ``workers`` threads, in block order.
+
+    Each thread owns one buffer and works through every ``workers``-th block, so the
+    GEMM and ``fn`` (numpy releases the GIL) of different blocks run in parallel.
+    ``fn`` must be safe to call concurrently on different blocks.
+    """
+    n = unit.shape[0]
+    ranges = block_ranges(n)
+    workers = max(1, min(workers, len(ranges)))
+
+    def work(k: int) -> list[T]:
+        buffer = torch.empty(block_rows(n) * n, dtype=torch.float32)
+        return [fn(a, b, similarity_block(unit, a, b, buffer)) for a, b in ranges[k::workers]]
+
+    with one_torch_thread():
+        if workers == 1:
+            results = [work(0)]
+        else:
+            with ThreadPoolExecutor(workers) as pool:
+                results = list(pool.map(work, range(workers)))
+    for i in range(len(ranges)):
+        yield results[i % workers][i // workers]
 
 
 class CandidateGather:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-import skimage.data
 import scipy.sparse as sp
+import skimage.data
+import torch
 from scipy.sparse.csgraph import connected_components
 
 from graph import Graph, adaptive_graph
@@ -18,7 +19,13 @@ from graph.agc import (
 )
 from graph.agc_reference import dense_similarity
 from graph.percentile import PairPercentile, run_passes
-from graph.similarity import unit_descriptors
+from graph.similarity import (
+    block_ranges,
+    map_similarity_blocks,
+    one_torch_thread,
+    similarity_blocks,
+    unit_descriptors,
+)
 from graph.spatial import candidate_pairs
 
 
@@ -141,6 +148,61 @@ def test_fast_equals_reference_sift(sift_scene, descriptor):
     assert fast.num_edges > len(pts)  # a real graph, not a tree of fallback links
 
 
+def test_fast_graph_does_not_depend_on_the_thread_count(sift_scene):
+    """1.1 M pairs: the parallel first pass; every thread count gives the oracle's graph."""
+    _, pts = sift_scene
+    desc = np.random.default_rng(8).standard_normal((len(pts), 128))
+    before = torch.get_num_threads()
+    graphs = []
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            graphs.append(adaptive_graph(pts, desc))
+            assert torch.get_num_threads() == threads  # restored after the call
+    finally:
+        torch.set_num_threads(before)
+    ref = adaptive_graph(pts, desc, impl="reference")
+    for graph in graphs:
+        assert_same(graph, ref)
+
+
+# --- similarity blocks ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 7, 300, 1100])
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_parallel_blocks_equal_sequential_blocks(n, workers):
+    unit = unit_descriptors(np.random.default_rng(n).standard_normal((n, 24)))
+    sequential = [(a, b, blk.copy()) for a, b, blk in similarity_blocks(unit)]
+    parallel = list(map_similarity_blocks(unit, lambda a, b, blk: (a, b, blk.copy()), workers))
+    assert [(a, b) for a, b, _ in parallel] == block_ranges(n)
+    for (a, b, x), (c, d, y) in zip(sequential, parallel):
+        assert (a, b) == (c, d)
+        np.testing.assert_array_equal(x, y)  # nan where they are not pairs, in both
+
+
+def test_blocks_cover_the_upper_triangle_once():
+    n = 1100
+    unit = unit_descriptors(np.random.default_rng(0).standard_normal((n, 8)))
+    count = sum(int(np.count_nonzero(~np.isnan(blk))) for _, _, blk in similarity_blocks(unit))
+    assert count == n * (n - 1) // 2
+    assert len(block_ranges(n)) >= 8  # enough blocks for the threads to share
+
+
+def test_one_torch_thread_nests_and_restores():
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with one_torch_thread():
+            assert torch.get_num_threads() == 1
+            with one_torch_thread():
+                assert torch.get_num_threads() == 1
+            assert torch.get_num_threads() == 1  # the inner exit does not restore
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 # --- γ (Eq. 2) --------------------------------------------------------------------
 
 
@@ -204,6 +266,27 @@ def test_blocked_selection_equals_numpy_percentile(dist, alpha):
         run_passes(tracker, _stream(values, 4096))
         assert tracker.gamma == expected
         assert sample is not None or tracker.passes >= 2
+
+
+@pytest.mark.parametrize("alpha", [0.0, 2.0, 7.0, 50.0, 100.0])
+def test_clustered_sample_brackets_and_stays_exact(alpha):
+    """A 2-D sample (rows = clusters of pairs) places the bracket; the answer is exact."""
+    rng = np.random.default_rng(int(alpha) + 3)
+    k = 200_000
+    # Strong row effects: each cluster has its own offset, as similar descriptors do.
+    values = (rng.normal(0, 0.1, k) + np.repeat(rng.normal(0, 0.05, 400), 500)).astype(np.float32)
+    expected = float(np.percentile(values, alpha))
+    rows = lambda m: values[: 500 * 40].reshape(40, 500)  # noqa: E731  40 whole clusters
+    misleading = lambda m: np.full((8, 16), 0.9, np.float32)  # noqa: E731
+    for sample in (rows, misleading):
+        tracker = PairPercentile(k, alpha, sample, cap=20_000)
+        run_passes(tracker, _stream(values, 4096))
+        assert tracker.gamma == expected
+    # With room to keep its inside, the honest sample's bracket needs one pass: the
+    # row spread widened it enough to hold both ranks.
+    tracker = PairPercentile(k, alpha, rows, cap=k // 2)
+    run_passes(tracker, _stream(values, 4096))
+    assert tracker.passes == 1 and tracker.gamma == expected
 
 
 # --- Algorithm 1 steps ---------------------------------------------------------------
