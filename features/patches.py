@@ -7,8 +7,10 @@ Recipe (reference-implementation.md §1.5), per keypoint:
   * bicubic (INTER_CUBIC), zero outside the image;
   * 2x2 area average to 32x32 (what INTER_AREA does for an exact 2x reduction), /255, clipped to [0,1].
 
-Vectorised: all keypoints of one pyramid level are sampled by ONE cv2.remap call over a tiled
-(n*64, 64) coordinate map, so there is no Python loop per keypoint.
+Vectorised: the keypoints of one pyramid level are sampled by cv2.remap calls over a tiled
+coordinate map (one call per 8,176 patches), so there is no Python loop per keypoint. They are
+sampled in Morton (Z-curve) order of their positions: neighbouring tiles then read overlapping
+source windows, which stay in cache (the octave -1 image alone is 3200x2400x3 floats).
 
 Output: (N, 3, 32, 32) float32, BGR channel order (as the reference feeds CAR-HyNet).
 """
@@ -47,7 +49,9 @@ def patch_affines(kpts: Keypoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return octave, layer, affine
 
 
-TILE_COLUMNS = 256  # cv2.remap needs maps under 32767 px a side: lay patches out in a grid
+TILE_COLUMNS = 16  # remap works in 128x128 px blocks: 2x2 tiles of patches close in the Z-order
+TILE_ROWS = 511  # cv2.remap needs maps under 32767 px a side
+MORTON_CELL = 16.0  # px of the level image per Z-curve cell
 
 
 def _sampling_maps(affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,15 +86,38 @@ def _untile(tiled: np.ndarray, n: int, size: int) -> np.ndarray:
 
 
 def _sample_level(image: np.ndarray, affine: np.ndarray) -> np.ndarray:
-    """All patches of one pyramid level: (n,C,32,32) float32 in [0,1]."""
+    """All patches of one pyramid level: (n,C,32,32) float32 in [0,1], in ``affine``'s order."""
+    chunk = TILE_COLUMNS * TILE_ROWS
+    parts = [_sample_tiles(image, affine[s:s + chunk]) for s in range(0, len(affine), chunk)]
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+def _sample_tiles(image: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """One remap over a grid of at most TILE_COLUMNS x TILE_ROWS patches."""
     map_x, map_y = _sampling_maps(affine)
     raw = cv2.remap(image, map_x, map_y, interpolation=cv2.INTER_CUBIC,
                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     # Patch cells start at multiples of 64, so a 2x area reduction of the whole grid is exactly
     # the per-patch 64 -> 32 INTER_AREA resize.
-    small = cv2.resize(raw, (raw.shape[1] // 2, raw.shape[0] // 2), interpolation=cv2.INTER_AREA)
-    small = np.clip(_as_colour(small) * (1.0 / 255.0), 0.0, 1.0)
+    small = _as_colour(cv2.resize(raw, (raw.shape[1] // 2, raw.shape[0] // 2),
+                                  interpolation=cv2.INTER_AREA))
+    np.multiply(small, np.float32(1.0 / 255.0), out=small)
+    np.clip(small, 0.0, 1.0, out=small)
     return _untile(small, len(affine), PATCH_SIZE)
+
+
+def morton_order(xy: np.ndarray, cell: float = MORTON_CELL) -> np.ndarray:
+    """Indices that sort (N,2) positions along a Z-curve over cells of ``cell`` px."""
+    q = np.clip(np.floor(np.asarray(xy, np.float64) / cell), 0, 0xFFFF).astype(np.uint64)
+
+    def spread(v: np.ndarray) -> np.ndarray:  # 16 bits -> every other bit of 32
+        v = (v | (v << np.uint64(8))) & np.uint64(0x00FF00FF)
+        v = (v | (v << np.uint64(4))) & np.uint64(0x0F0F0F0F)
+        v = (v | (v << np.uint64(2))) & np.uint64(0x33333333)
+        return (v | (v << np.uint64(1))) & np.uint64(0x55555555)
+
+    code = spread(q[:, 0]) | (spread(q[:, 1]) << np.uint64(1))
+    return np.argsort(code, kind="stable")
 
 
 def _level_index(pyr: GaussianPyramid, octave: np.ndarray, layer: np.ndarray):
@@ -115,9 +142,11 @@ def extract_patches_from_pyramid(pyr: GaussianPyramid, kpts: Keypoints) -> np.nd
         return out
     octave, layer, affine = patch_affines(kpts)
     o_idx, l_idx = _level_index(pyr, octave, layer)
+    level_xy = kpts.xy.astype(np.float64) * np.power(2.0, -octave.astype(np.float64))[:, None]
     group = o_idx * 64 + l_idx
     for g in np.unique(group):
         members = np.flatnonzero(group == g)
+        members = members[morton_order(level_xy[members])]     # cache-friendly sampling order
         out[members] = _sample_level(pyr.levels[g // 64][g % 64], affine[members])
     return out
 

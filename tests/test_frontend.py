@@ -3,7 +3,8 @@ import cv2
 import numpy as np
 import pytest
 
-from features.patches import extract_patches_from_pyramid, extract_patches_loop
+import features.patches as patches_module
+from features.patches import extract_patches_from_pyramid, extract_patches_loop, morton_order
 from features.pyramid import build_pyramid, level_sigmas, num_octaves
 from features.sift import Keypoints, detect_sift, unpack_octave
 
@@ -99,6 +100,27 @@ def test_vectorised_patches_equal_the_per_keypoint_loop(photo_bgr):
     assert 0.0 <= fast.min() and fast.max() <= 1.0
     assert np.abs(fast - slow).mean() < 1e-4
     assert np.abs(fast - slow).max() < 0.03   # OpenCV quantises coordinates to 1/32 px
+
+
+def test_patches_split_over_several_remap_calls_are_unchanged(photo_bgr, monkeypatch):
+    k = detect_sift(photo_bgr, 300)
+    pyr = build_pyramid(photo_bgr)
+    whole = extract_patches_from_pyramid(pyr, k)
+    monkeypatch.setattr(patches_module, "TILE_ROWS", 2)     # 32 patches per remap call
+    monkeypatch.setattr(patches_module, "TILE_COLUMNS", 16)
+    np.testing.assert_array_equal(extract_patches_from_pyramid(pyr, k), whole)
+
+
+def test_morton_order_is_a_local_permutation():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 1000, (5000, 2))
+    order = morton_order(xy)
+    assert np.array_equal(np.sort(order), np.arange(5000))
+    step = np.linalg.norm(np.diff(xy[order], axis=0), axis=1)
+    assert np.median(step) < 0.1 * np.median(np.linalg.norm(np.diff(xy, axis=0), axis=1))
+    # A 2x2 block of cells is visited before the next block: Z-curve order of the cells.
+    corners = np.array([[17.0, 17.0], [1.0, 17.0], [17.0, 1.0], [1.0, 1.0]])
+    assert morton_order(corners).tolist() == [3, 2, 1, 0]
 
 
 def test_keypoint_from_a_missing_level_is_an_error(photo_bgr):
