@@ -52,9 +52,14 @@ def main() -> None:
     p.add_argument("--image")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--skip_descriptors", action="store_true")
+    p.add_argument("--batch_sizes", type=int, nargs="+",
+                   help="instead: CAR-HyNet ms per patch at these batch sizes (2,048 patches)")
     args = p.parse_args()
     img = load_photo(args.image)
     net = CARHyNet().eval()          # timing only: random weights cost the same as trained ones
+    if args.batch_sizes:
+        batch_size_table(net, img, args.batch_sizes, args.repeats)
+        return
     print(f"image {img.shape[1]}x{img.shape[0]}, torch threads {torch.get_num_threads()}")
     print("| keypoints | detection s | pyramid s | patches (vectorised) s | patches (loop) s "
           "| loop / vectorised | max abs diff | mean abs diff | descriptors s |")
@@ -70,6 +75,18 @@ def main() -> None:
             t_desc, _ = median_time(lambda: describe_patches(net, fast), 1)
         print(f"| {len(kpts)} | {t_det:.3f} | {t_pyr:.3f} | {t_vec:.3f} | {t_loop:.3f} | "
               f"{t_loop / t_vec:.2f}x | {diff.max():.4f} | {diff.mean():.2e} | {t_desc:.2f} |")
+
+
+def batch_size_table(net: CARHyNet, img: np.ndarray, sizes: list[int], repeats: int) -> None:
+    """CAR-HyNet inference time per patch for each batch size, same patches, same run."""
+    patches = extract_patches_from_pyramid(build_pyramid(img), detect_sift(img, 2048))
+    print(f"{len(patches)} patches, torch threads {torch.get_num_threads()}")
+    print("| batch size | ms per patch |")
+    print("|---|---|")
+    describe_patches(net, patches[:256])                        # warm-up
+    for size in sizes:
+        t, _ = median_time(lambda: describe_patches(net, patches, batch_size=size), repeats)
+        print(f"| {size} | {1000 * t / len(patches):.3f} |")
 
 
 if __name__ == "__main__":

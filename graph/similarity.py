@@ -30,8 +30,9 @@ _thread_lock = threading.Lock()
 _depth = 0  # active one_torch_thread() contexts
 _saved_threads = 1
 
-# Elements per similarity block (float32): ~16 MB, whatever N is.
-BLOCK_ELEMENTS = 1 << 22
+# Elements per similarity block (float32): 4 MB, whatever N is. Blocks this small keep
+# the GEMM output in cache while it is scanned (measured fastest of 1-32 MB at N=10k).
+BLOCK_ELEMENTS = 1 << 20
 MIN_BLOCKS = 8
 
 

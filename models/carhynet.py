@@ -148,12 +148,21 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
+# Patches per inference batch on the CPU. A 128-patch batch's activations (32x32x32 floats
+# each, ~16 MB) stay in cache across CAR-HyNet's many elementwise ops; 512 measured 2.2-2.6x
+# slower per patch (benchmarks/bench_frontend.py --batch_sizes). GPUs want big batches.
+CPU_BATCH = 128
+GPU_BATCH = 1024
+
+
 @torch.no_grad()
 def describe_patches(model: CARHyNet, patches: np.ndarray, device: str = "cpu",
-                     batch_size: int = 512) -> np.ndarray:
+                     batch_size: int | None = None) -> np.ndarray:
     """Batched inference: (N,3,32,32) float32 -> (N,128) float32 unit descriptors."""
     if len(patches) == 0:
         return np.zeros((0, DESCRIPTOR_DIM), np.float32)
+    if batch_size is None:
+        batch_size = CPU_BATCH if torch.device(device).type == "cpu" else GPU_BATCH
     model.eval()
     out = []
     for start in range(0, len(patches), batch_size):
