@@ -121,7 +121,7 @@ def similarity_block(unit: torch.Tensor, a: int, b: int, buffer: torch.Tensor) -
 def similarity_blocks(unit: torch.Tensor) -> Iterator[tuple[int, int, np.ndarray]]:
     """Yield (a, b, S) for every block in order (see :func:`similarity_block`).
 
-    One reused output buffer: fresh 16 MB arrays per block cost more in page faults
+    One reused output buffer: a fresh array per block costs more in page faults
     than the masking itself. Each yielded block is valid until the next. torch runs
     single-threaded until the generator is exhausted or closed.
     """
