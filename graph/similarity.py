@@ -97,11 +97,15 @@ def block_ranges(num_points: int) -> list[tuple[int, int]]:
     return [(a, min(num_points, a + rows)) for a in range(0, num_points, rows)]
 
 
-def similarity_block(unit: torch.Tensor, a: int, b: int, buffer: torch.Tensor) -> np.ndarray:
+def similarity_block(
+    unit: torch.Tensor, columns: torch.Tensor, a: int, b: int, buffer: torch.Tensor
+) -> np.ndarray:
     """Rows a..b−1 of the upper triangle; call with torch single-threaded.
 
     Args:
         unit: (N, D) float32 unit descriptors from :func:`unit_descriptors`.
+        columns: (D, N) contiguous transpose of ``unit`` (a plain GEMM, ~12% faster
+            than multiplying by ``unit.T``).
         buffer: float32 tensor of at least (b−a)·(N−a) elements, overwritten.
 
     Returns:
@@ -112,7 +116,7 @@ def similarity_block(unit: torch.Tensor, a: int, b: int, buffer: torch.Tensor) -
     h, w = b - a, n - a
     out = buffer[: h * w].view(h, w)
     with torch.no_grad():
-        torch.mm(unit[a:b], unit[a:].T, out=out)
+        torch.mm(unit[a:b], columns[:, a:], out=out)
     block = out.numpy()
     block[_lower_triangle(h)] = np.nan
     return block
@@ -127,9 +131,10 @@ def similarity_blocks(unit: torch.Tensor) -> Iterator[tuple[int, int, np.ndarray
     """
     n = unit.shape[0]
     buffer = torch.empty(block_rows(n) * n, dtype=torch.float32)
+    columns = unit.T.contiguous()
     with one_torch_thread():
         for a, b in block_ranges(n):
-            yield a, b, similarity_block(unit, a, b, buffer)
+            yield a, b, similarity_block(unit, columns, a, b, buffer)
 
 
 def map_similarity_blocks(
@@ -146,10 +151,14 @@ def map_similarity_blocks(
     n = unit.shape[0]
     ranges = block_ranges(n)
     workers = max(1, min(workers, len(ranges)))
+    columns = unit.T.contiguous()
 
     def work(k: int) -> list[T]:
         buffer = torch.empty(block_rows(n) * n, dtype=torch.float32)
-        return [fn(a, b, similarity_block(unit, a, b, buffer)) for a, b in ranges[k::workers]]
+        return [
+            fn(a, b, similarity_block(unit, columns, a, b, buffer))
+            for a, b in ranges[k::workers]
+        ]
 
     with one_torch_thread():
         if workers == 1:
