@@ -3,6 +3,11 @@ keypoints of a real photograph, and the vectorised patch generator against a per
 cv2.warpAffine loop implementing the same recipe (same run, same pyramid, same keypoints).
 
     python benchmarks/bench_frontend.py [--image PHOTO] [--repeats 3] [--skip_descriptors]
+    python benchmarks/bench_frontend.py --skip_descriptors --device cuda   # + grid_sample on a GPU
+    python benchmarks/bench_frontend.py --batch_sizes 32 128 512            # CAR-HyNet batch size
+
+The GPU row needs only torch, OpenCV and scikit-image (no DGL), so it runs on the lent device
+machines as they come.
 
 Default photograph: scikit-image's astronaut, resized to 1600x1200 so that SIFT (contrast 0.001,
 edge 80) finds more than 10k keypoints. Times are medians over --repeats runs (wall clock).
@@ -52,6 +57,8 @@ def main() -> None:
     p.add_argument("--image")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--skip_descriptors", action="store_true")
+    p.add_argument("--device", help="also time the grid_sample sampler on this torch device "
+                   "(e.g. cuda), transfers included, against the same loop")
     p.add_argument("--batch_sizes", type=int, nargs="+",
                    help="instead: CAR-HyNet ms per patch at these batch sizes (2,048 patches)")
     args = p.parse_args()
@@ -75,6 +82,23 @@ def main() -> None:
             t_desc, _ = median_time(lambda: describe_patches(net, fast), 1)
         print(f"| {len(kpts)} | {t_det:.3f} | {t_pyr:.3f} | {t_vec:.3f} | {t_loop:.3f} | "
               f"{t_loop / t_vec:.2f}x | {diff.max():.4f} | {diff.mean():.2e} | {t_desc:.2f} |")
+        if args.device:
+            device_row(args.device, pyr, kpts, slow, t_loop, args.repeats)
+
+
+def device_row(device: str, pyr, kpts, slow: np.ndarray, t_loop: float, repeats: int) -> None:
+    """grid_sample patches on ``device`` (pyramid upload and download included) vs the loop."""
+    from features.patches_torch import extract_patches_torch
+
+    def run() -> np.ndarray:
+        out = extract_patches_torch(pyr, kpts, device)   # returns numpy: the device has finished
+        return out
+
+    run()                                                # warm-up (CUDA context, kernels)
+    t_dev, patches = median_time(run, repeats)
+    diff = np.abs(patches - slow)
+    print(f"|   grid_sample on {device}: {t_dev:.3f} s, loop / grid_sample {t_loop / t_dev:.2f}x, "
+          f"max abs diff {diff.max():.4f}, mean {diff.mean():.2e} |")
 
 
 def batch_size_table(net: CARHyNet, img: np.ndarray, sizes: list[int], repeats: int) -> None:

@@ -151,9 +151,18 @@ def extract_patches_from_pyramid(pyr: GaussianPyramid, kpts: Keypoints) -> np.nd
     return out
 
 
-def extract_patches(image_bgr: np.ndarray, kpts: Keypoints, initial_blur: bool = True) -> np.ndarray:
-    """Build the pyramid of ``image_bgr`` (H,W,3 uint8) and cut (N,3,32,32) patches."""
-    return extract_patches_from_pyramid(build_pyramid(image_bgr, initial_blur), kpts)
+def extract_patches(image_bgr: np.ndarray, kpts: Keypoints, initial_blur: bool = True,
+                    device: str = "cpu") -> np.ndarray:
+    """Build the pyramid of ``image_bgr`` (H,W,3 uint8) and cut (N,3,32,32) patches.
+
+    On "cpu" the OpenCV sampler above runs; on any other torch device (a GPU) the same recipe
+    runs through grid_sample (features/patches_torch.py).
+    """
+    pyr = build_pyramid(image_bgr, initial_blur)
+    if str(device).split(":")[0] == "cpu":
+        return extract_patches_from_pyramid(pyr, kpts)
+    from features.patches_torch import extract_patches_torch
+    return extract_patches_torch(pyr, kpts, device)
 
 
 def extract_patches_loop(pyr: GaussianPyramid, kpts: Keypoints) -> np.ndarray:

@@ -205,7 +205,7 @@ class Matcher:
     def _carhynet_descriptors(self, work, kpts, timings) -> np.ndarray:
         from models.carhynet import describe_patches
         t = time.perf_counter()
-        patches = extract_patches(work, kpts, self.opts.initial_blur)
+        patches = extract_patches(work, kpts, self.opts.initial_blur, self.opts.device)
         _add(timings, "patches", t)
         t = time.perf_counter()
         desc = describe_patches(self.carhynet, patches, self.opts.device)

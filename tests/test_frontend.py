@@ -2,9 +2,12 @@
 import cv2
 import numpy as np
 import pytest
+import torch
 
 import features.patches as patches_module
-from features.patches import extract_patches_from_pyramid, extract_patches_loop, morton_order
+from features.patches import (extract_patches, extract_patches_from_pyramid, extract_patches_loop,
+                              morton_order)
+from features.patches_torch import extract_patches_torch
 from features.pyramid import build_pyramid, level_sigmas, num_octaves
 from features.sift import Keypoints, detect_sift, unpack_octave
 
@@ -121,6 +124,38 @@ def test_morton_order_is_a_local_permutation():
     # A 2x2 block of cells is visited before the next block: Z-curve order of the cells.
     corners = np.array([[17.0, 17.0], [1.0, 17.0], [17.0, 1.0], [1.0, 1.0]])
     assert morton_order(corners).tolist() == [3, 2, 1, 0]
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="no CUDA device"))])
+def test_grid_sample_patches_equal_the_per_keypoint_loop(photo_bgr, device):
+    k = detect_sift(photo_bgr, 400)
+    pyr = build_pyramid(photo_bgr)
+    fast, slow = extract_patches_torch(pyr, k, device), extract_patches_loop(pyr, k)
+    assert fast.shape == (400, 3, 32, 32) and fast.dtype == np.float32
+    assert 0.0 <= fast.min() and fast.max() <= 1.0
+    assert np.abs(fast - slow).mean() < 1e-4
+    assert np.abs(fast - slow).max() < 0.03   # OpenCV quantises coordinates to 1/32 px
+
+
+def test_grid_sample_patches_of_a_keypoint_near_the_border_read_zeros():
+    img = np.full((80, 100, 3), 200, np.uint8)
+    pyr = build_pyramid(img)
+    kp = _keypoint(2.0, 2.0, 6.0, 30.0)                       # most of the patch lies outside
+    torch_patch = extract_patches_torch(pyr, kp, "cpu")
+    np.testing.assert_allclose(torch_patch, extract_patches_loop(pyr, kp), atol=0.03)
+    assert torch_patch[0, :, 0, 0].max() == 0.0 and torch_patch.max() > 0.5
+
+
+def test_extract_patches_picks_the_sampler_by_device(photo_bgr, monkeypatch):
+    k = detect_sift(photo_bgr, 50)
+    calls = []
+    monkeypatch.setattr("features.patches_torch.extract_patches_torch",
+                        lambda pyr, kpts, device: calls.append(device) or np.zeros(1))
+    extract_patches(photo_bgr, k, device="cpu")
+    assert calls == []
+    extract_patches(photo_bgr, k, device="meta")
+    assert calls == ["meta"]
 
 
 def test_keypoint_from_a_missing_level_is_an_error(photo_bgr):
