@@ -134,20 +134,28 @@ def _as_colour(level: np.ndarray) -> np.ndarray:
     return level if level.ndim == 3 else level[:, :, None]
 
 
-def extract_patches_from_pyramid(pyr: GaussianPyramid, kpts: Keypoints) -> np.ndarray:
-    """(N,C,32,32) patches; C is the pyramid's channel count (3 for colour input)."""
+def plan_by_level(pyr: GaussianPyramid, kpts: Keypoints):
+    """What every sampler needs: the zeroed (N,C,32,32) output, the (N,2,3) affines, each
+    keypoint's position in its level's pixels (N,2), and (level image, keypoint indices) for
+    every pyramid level that has keypoints."""
     channels = _as_colour(pyr.levels[0][0]).shape[2]
     out = np.zeros((len(kpts), channels, PATCH_SIZE, PATCH_SIZE), np.float32)
     if len(kpts) == 0:
-        return out
+        return out, np.zeros((0, 2, 3)), np.zeros((0, 2)), []
     octave, layer, affine = patch_affines(kpts)
     o_idx, l_idx = _level_index(pyr, octave, layer)
     level_xy = kpts.xy.astype(np.float64) * np.power(2.0, -octave.astype(np.float64))[:, None]
     group = o_idx * 64 + l_idx
-    for g in np.unique(group):
-        members = np.flatnonzero(group == g)
+    levels = [(pyr.levels[g // 64][g % 64], np.flatnonzero(group == g)) for g in np.unique(group)]
+    return out, affine, level_xy, levels
+
+
+def extract_patches_from_pyramid(pyr: GaussianPyramid, kpts: Keypoints) -> np.ndarray:
+    """(N,C,32,32) patches; C is the pyramid's channel count (3 for colour input)."""
+    out, affine, level_xy, levels = plan_by_level(pyr, kpts)
+    for image, members in levels:
         members = members[morton_order(level_xy[members])]     # cache-friendly sampling order
-        out[members] = _sample_level(pyr.levels[g // 64][g % 64], affine[members])
+        out[members] = _sample_level(image, affine[members])
     return out
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from features.patches import PATCH_SIZE, RAW_SIZE, _as_colour, _level_index, patch_affines
+from features.patches import RAW_SIZE, _as_colour, plan_by_level
 from features.pyramid import GaussianPyramid
 from features.sift import Keypoints
 
@@ -26,17 +26,10 @@ CHUNK = 4096  # patches per grid_sample call: the (CHUNK*64, 64, 2) grid is 134 
 
 def extract_patches_torch(pyr: GaussianPyramid, kpts: Keypoints, device: str = "cuda") -> np.ndarray:
     """(N,C,32,32) float32 patches sampled on ``device`` (see module docstring)."""
-    channels = _as_colour(pyr.levels[0][0]).shape[2]
-    out = np.zeros((len(kpts), channels, PATCH_SIZE, PATCH_SIZE), np.float32)
-    if len(kpts) == 0:
-        return out
-    octave, layer, affine = patch_affines(kpts)
-    o_idx, l_idx = _level_index(pyr, octave, layer)
-    group = o_idx * 64 + l_idx
+    out, affine, _, levels = plan_by_level(pyr, kpts)
     with torch.no_grad():
-        for g in np.unique(group):
-            members = np.flatnonzero(group == g)
-            level = _level_tensor(pyr.levels[g // 64][g % 64], device)
+        for image, members in levels:
+            level = _level_tensor(image, device)
             for s in range(0, len(members), CHUNK):
                 part = members[s:s + CHUNK]
                 out[part] = _sample(level, affine[part]).cpu().numpy()
