@@ -126,7 +126,8 @@ def _sample_similarities(
 
     def sample(m: int) -> np.ndarray:
         n = unit.shape[0]
-        r = min(n, max(2, -(-m // max(n - 1, 1))))
+        # At least 32 rows, so that the spread between rows is estimated with care.
+        r = min(n, max(32, -(-m // max(n - 1, 1))))
         rows = np.sort(np.random.default_rng(seed).choice(n, size=r, replace=False))
         with torch.no_grad():
             values = (unit[rows] @ unit.T).numpy()
