@@ -21,6 +21,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .percentile import PairPercentile, run_passes
 from .similarity import (
+    PARALLEL_PAIRS,
     CandidateGather,
     map_similarity_blocks,
     similarity_blocks,
@@ -135,9 +136,6 @@ def _sample_similarities(
         return values
 
     return sample
-
-
-PARALLEL_PAIRS = 1 << 18  # below this many pairs, threads cost more than they save
 
 
 def scan_workers(num_pairs: int) -> int:

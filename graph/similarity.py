@@ -34,6 +34,7 @@ _saved_threads = 1
 # the GEMM output in cache while it is scanned (measured fastest of 1-32 MB at N=10k).
 BLOCK_ELEMENTS = 1 << 20
 MIN_BLOCKS = 8
+PARALLEL_PAIRS = 1 << 18  # below this many pairs, threads cost more than they save
 
 
 def unit_descriptors(descriptors: np.ndarray) -> torch.Tensor:
@@ -56,11 +57,15 @@ def unit_descriptors(descriptors: np.ndarray) -> torch.Tensor:
 def block_rows(num_points: int) -> int:
     """Rows per similarity block for N points (a function of N only).
 
-    At most BLOCK_ELEMENTS values per block, and at least MIN_BLOCKS blocks so that
-    several threads have blocks to share even for a few thousand points.
+    At most BLOCK_ELEMENTS values per block. From PARALLEL_PAIRS pairs on, at least
+    MIN_BLOCKS blocks, so that several threads have blocks to share even for a few
+    thousand points; below that, as few blocks as possible (each costs a call).
     """
     n = max(num_points, 1)
-    return max(1, min(n, BLOCK_ELEMENTS // n, -(-n // MIN_BLOCKS)))
+    rows = min(n, BLOCK_ELEMENTS // n)
+    if n * (n - 1) // 2 >= PARALLEL_PAIRS:
+        rows = min(rows, -(-n // MIN_BLOCKS))
+    return max(1, rows)
 
 
 @contextmanager
