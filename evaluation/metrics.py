@@ -21,6 +21,9 @@ from datasets.homographies import image_corners, warp_points
 AUC_THRESHOLDS = (5, 10, 25)
 
 
+# numpy 2 renamed trapz to trapezoid (the GPU machines run numpy 2; this project pins numpy<2).
+_trapezoid = getattr(np, "trapezoid", None) or np.trapz
+
 def corner_error(H_est: np.ndarray | None, H_true: np.ndarray, width: float, height: float) -> float:
     """Mean distance (px) between the 4 image corners warped by H_est and by H_true.
 
@@ -59,7 +62,7 @@ def pose_auc(errors: Sequence[float], thresholds: Sequence[float] = AUC_THRESHOL
         last = int(np.searchsorted(errors, t))   # errors[:last] < t
         e = np.concatenate([errors[:last], [t]])
         r = np.concatenate([recall[:last], [recall[last - 1]]])
-        aucs.append(float(np.trapz(r, x=e) / t * 100.0))
+        aucs.append(float(_trapezoid(r, x=e) / t * 100.0))
     return aucs
 
 
