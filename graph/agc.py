@@ -18,6 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from .percentile import PairPercentile, run_passes
 from .similarity import (
@@ -69,10 +70,11 @@ def adaptive_graph(
         points, descriptors, beta, alpha, theta, gamma_scope
     )
     n = points.shape[0]
-    cand = candidate_pairs(points, beta)
+    tree = cKDTree(points) if n >= 2 else None  # shared by both neighbour searches
+    cand = candidate_pairs(points, beta, tree)
     sims, gamma = candidate_similarities(descriptors, cand, alpha, gamma_scope)
     coarse = cand[sims >= gamma]
-    links = link_isolated(points, coarse)
+    links = link_isolated(points, coarse, tree)
     edges = np.concatenate([coarse, links])
     labels = component_labels(n, edges)
     kept = kept_vertices(labels, theta)
@@ -179,7 +181,9 @@ def candidate_similarities(
     return gather.values, tracker.gamma
 
 
-def link_isolated(points: np.ndarray, edges: np.ndarray) -> np.ndarray:
+def link_isolated(
+    points: np.ndarray, edges: np.ndarray, tree: cKDTree | None = None
+) -> np.ndarray:
     """Edges that link each vertex still of degree 0 when visited to its nearest vertex.
 
     Vertices are visited in index order; one that received an edge from an earlier
@@ -189,6 +193,7 @@ def link_isolated(points: np.ndarray, edges: np.ndarray) -> np.ndarray:
     Args:
         points: (N, 2) float64.
         edges: (E, 2) int64 coarse edges.
+        tree: optional cKDTree of ``points``.
 
     Returns:
         (L, 2) int64 new edges (v, nearest(v)).
@@ -198,7 +203,7 @@ def link_isolated(points: np.ndarray, edges: np.ndarray) -> np.ndarray:
     isolated = np.flatnonzero(degree == 0)
     if n < 2 or isolated.size == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    nearest = nearest_other(points, isolated)
+    nearest = nearest_other(points, isolated, tree=tree)
     linked = np.zeros(n, dtype=bool)
     out = []
     for v, w in zip(isolated.tolist(), nearest.tolist()):

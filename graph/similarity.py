@@ -48,10 +48,11 @@ def unit_descriptors(descriptors: np.ndarray) -> torch.Tensor:
     """
     desc = np.asarray(descriptors, dtype=np.float64)
     norms = np.sqrt(np.einsum("ij,ij->i", desc, desc))[:, None]  # 2× np.linalg.norm
-    unit = np.divide(desc, norms, out=np.zeros_like(desc), where=norms > 0)
-    # clone() moves the data into torch's 64-byte-aligned allocator, so every caller
-    # hands the BLAS identically aligned rows (MKL may round differently otherwise).
-    return torch.from_numpy(np.ascontiguousarray(unit, dtype=np.float32)).clone()
+    # Zero rows divide by one and stay zero; float64 division, then one rounding.
+    unit = desc / np.where(norms > 0, norms, 1.0)
+    # torch's own allocator (64-byte aligned) receives the float32 copy, so every
+    # caller hands the BLAS identically aligned rows (MKL may round differently).
+    return torch.from_numpy(unit).to(torch.float32).contiguous()
 
 
 def block_rows(num_points: int) -> int:

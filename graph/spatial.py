@@ -38,19 +38,23 @@ def centroid(points: np.ndarray, members: np.ndarray) -> np.ndarray:
     return np.add.reduce(points[members], axis=0) / members.shape[0]
 
 
-def candidate_pairs(points: np.ndarray, radius: float) -> np.ndarray:
+def candidate_pairs(
+    points: np.ndarray, radius: float, tree: cKDTree | None = None
+) -> np.ndarray:
     """All pairs i < j with ‖p_i − p_j‖ ≤ radius (Algorithm 1, PairsWithinRadius).
 
     Args:
         points: (N, 2) float64.
         radius: β in pixels, ≥ 0.
+        tree: optional cKDTree of ``points`` (built here if None).
 
     Returns:
         (C, 2) int64 sorted lexicographically.
     """
     if points.shape[0] < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    pairs = cKDTree(points).query_pairs(r=float(radius), output_type="ndarray")
+    tree = cKDTree(points) if tree is None else tree
+    pairs = tree.query_pairs(r=float(radius), output_type="ndarray")
     pairs = pairs.astype(np.int64).reshape(-1, 2)  # rows (i, j) with i < j
     # One int64 key per pair sorts faster than a two-key lexsort.
     n = points.shape[0]
@@ -77,7 +81,10 @@ def _first_per_group(group: np.ndarray, *keys: np.ndarray) -> np.ndarray:
 
 
 def nearest_other(
-    points: np.ndarray, queries: np.ndarray, tie_key: np.ndarray | None = None
+    points: np.ndarray,
+    queries: np.ndarray,
+    tie_key: np.ndarray | None = None,
+    tree: cKDTree | None = None,
 ) -> np.ndarray:
     """Nearest other point of each query point (Eq. for isolated vertices).
 
@@ -88,11 +95,12 @@ def nearest_other(
         points: (N, 2) float64 with N ≥ 2.
         queries: (Q,) int64 point indices.
         tie_key: optional (N,) int64 distinct keys ranking tied candidates.
+        tree: optional cKDTree of ``points`` (built here if None).
 
     Returns:
         (Q,) int64 indices j ≠ query.
     """
-    tree = cKDTree(points)
+    tree = cKDTree(points) if tree is None else tree
     q_pts = points[queries]
     # k=2: the query itself is at distance 0, so column 1 is the nearest other
     # distance even when duplicates of the query come first.
@@ -147,9 +155,13 @@ def closest_pair(
     """
     pa, pb = points[set_a], points[set_b]
     if pa.shape[0] * pb.shape[0] > dense_limit:
-        # Any one cross distance bounds the minimum; points farther than that from
-        # the other set's bounding box cannot be part of the closest pair.
-        bound = np.sqrt(sq_dist(pb, pa[0]).min()) * (1.0 + _TIE_SLACK) + _TIE_SLACK
+        # Any cross distance bounds the minimum; points farther than that from the
+        # other set's bounding box cannot be part of the closest pair. The distance
+        # from one point of the smaller set to the larger set is a tight bound at
+        # the cost of one pass over the larger set (merges are often 10⁴ against 10).
+        small, large = (pa, pb) if pa.shape[0] <= pb.shape[0] else (pb, pa)
+        bound = np.sqrt(sq_dist(large, small[0]).min()) * (1.0 + _TIE_SLACK)
+        bound += _TIE_SLACK
         keep_b = _bbox_filter(pb, pa, bound)
         keep_a = _bbox_filter(pa, pb[keep_b], bound)
         set_a, pa = set_a[keep_a], pa[keep_a]
