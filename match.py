@@ -26,6 +26,8 @@ from matching.viz import draw_matches  # noqa: E402
 
 DEMO_DIR = Path("outputs")
 DEMO_KEYPOINTS = 2048
+VIZ_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")  # OpenCV
+GRAPH_VIZ_SUFFIXES = (".png", ".jpg", ".jpeg", ".pdf", ".svg")  # matplotlib
 # A known homography for the demo: rotation, zoom, shear and a little perspective.
 DEMO_H = np.array([[1.05, -0.38, 140.0], [0.33, 1.02, -90.0], [2.0e-4, -1.5e-4, 1.0]])
 
@@ -58,11 +60,27 @@ def parse_args(argv=None) -> argparse.Namespace:
         path = getattr(args, flag)
         if path and Path(path).is_dir():
             p.error(f"--{flag} {path} is a folder; give a file name")
+        if path and not _nearest_existing(Path(path).parent).is_dir():
+            p.error(f"--{flag} {path}: a parent of it is a file")
     if args.output and not args.output.endswith(".npz"):
         p.error("--output must end in .npz")
+    # Checked before any work, so that a bad picture name cannot leave the .npz
+    # written and the picture missing.
+    for flag, allowed in (("viz", VIZ_SUFFIXES), ("graph_viz", GRAPH_VIZ_SUFFIXES)):
+        path = getattr(args, flag)
+        if path and Path(path).suffix.lower() not in allowed:
+            p.error(f"--{flag} must end in one of {', '.join(allowed)}")
     if args.graph_viz and args.method not in ("gims", "dgims", None):
         p.error("--graph_viz needs --method gims or dgims")
     return args
+
+
+def _nearest_existing(folder: Path) -> Path:
+    """``folder`` or its closest ancestor that exists (outputs create the rest)."""
+    folder = folder.absolute()
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return folder
 
 
 def demo_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:

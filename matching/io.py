@@ -65,8 +65,15 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
 def atomic_write(path: str | os.PathLike, write) -> None:
     """Call write(tmp_path) for a temporary file beside ``path``, then rename it into place."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix
+        )
+    except (FileExistsError, NotADirectoryError) as exc:
+        raise OSError(f"cannot write {path}: a parent of it is a file") from exc
+    except OSError as exc:
+        raise OSError(f"cannot write {path}: {exc.strerror or exc}") from exc
     os.close(fd)
     try:
         write(tmp)

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import match
+from matching.io import save_npz
 from models.carhynet import CARHyNet
 from models.weights import save_carhynet
 
@@ -161,6 +162,8 @@ def test_very_large_image_is_downscaled_with_a_notice(tmp_path, photo_bgr, capsy
     ["--method", "nope"],
     ["--max_keypoints", "lots"],
     ["--output", "out.txt"],
+    ["--viz", "matches.xyz"],                               # no encoder for it
+    ["--graph_viz", "graph"],
 ])
 def test_bad_flags_exit_with_usage_error(args):
     with pytest.raises(SystemExit) as exc:
@@ -176,6 +179,21 @@ def test_bad_flag_values_are_one_line_errors(tmp_path, pair_files, capsys):
     assert err.count("error:") == 2 and "Traceback" not in err
     with pytest.raises(SystemExit):                   # an output path that is a folder
         match.parse_args(["--image0", str(p0), "--image1", str(p1), "--output", str(tmp_path)])
+
+
+def test_unwritable_output_is_one_line_error_before_any_file(tmp_path, pair_files, capsys):
+    p0, p1, _ = pair_files
+    blocker = tmp_path / "afile"
+    blocker.write_text("not a folder")
+    out = tmp_path / "out.npz"
+    with pytest.raises(SystemExit) as exc:  # found before any work is done
+        run_cli("--image0", p0, "--image1", p1, "--method", "ssn",
+                "--output", out, "--viz", blocker / "sub" / "m.png")
+    assert exc.value.code == 2 and not out.exists()
+    assert "a parent of it is a file" in capsys.readouterr().err
+    with pytest.raises(OSError, match="cannot write .*a parent of it is a file"):
+        save_npz(blocker / "x.npz", a=np.zeros(1))  # the writer says the same
+    assert blocker.read_text() == "not a folder"
 
 
 def test_demo_runs_without_arguments(tmp_path):
