@@ -52,7 +52,7 @@ def unit_descriptors(descriptors: np.ndarray) -> torch.Tensor:
     unit = desc / np.where(norms > 0, norms, 1.0)
     # torch's own allocator (64-byte aligned) receives the float32 copy, so every
     # caller hands the BLAS identically aligned rows (MKL may round differently).
-    return torch.from_numpy(unit).to(torch.float32).contiguous()
+    return torch.from_numpy(unit).to(torch.float32)
 
 
 def block_rows(num_points: int) -> int:
