@@ -27,7 +27,7 @@ DEFAULTS = {  # per model: the reference's optimiser for the matcher, HyNet-like
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", choices=sorted(DEFAULTS), required=True)
-    p.add_argument("--data", required=True, help="image folder, COCO root or list file")
+    p.add_argument("--data", help="image folder, COCO root or list file (required to train)")
     p.add_argument("--output", help="run folder (default runs/<model>)")
     p.add_argument("--cache", default="cache", help="folder for precomputed pairs")
     p.add_argument("--use_cache", nargs=2, metavar=("TRAIN_DIR", "VAL_DIR"),
@@ -67,7 +67,21 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--alpha", type=float, default=7.0, help="AGC percentile (reference training: 7)")
     p.add_argument("--theta", type=int, default=8, help="AGC min size (reference training: 8)")
     p.add_argument("--aggregator", choices=["mean", "gcn"], default="mean")
-    p.add_argument("--match_threshold", type=float, default=0.2)
+    p.add_argument("--match_threshold", type=float, default=0.2,
+                   help="gims: the config's threshold until validation picks one (exported)")
+    p.add_argument("--pairs", choices=["online", "cache"], default="online",
+                   help="gims: 'online' makes a fresh pair (new homography and photometric "
+                        "change) at every visit of a training image, in a worker process; "
+                        "'cache' trains on one fixed cached pair per image")
+    p.add_argument("--pair_workers", type=int, default=1,
+                   help="gims online: 1 worker process makes the pairs, 0 makes them inline")
+    p.add_argument("--matcher_init", choices=["descriptor", "random"], default="descriptor",
+                   help="gims from scratch: 'descriptor' starts as log-Sinkhorn over the "
+                        "descriptors' cosine (docs/DEVIATIONS.md), 'random' as the reference")
+    p.add_argument("--init_scale", type=float, default=None,
+                   help="gims descriptor init: final projection scale s (scores (s^2/8) cos)")
+    p.add_argument("--val_keypoints", type=int, default=0,
+                   help="gims: keypoints per validation image (default --max_keypoints)")
     p.add_argument("--carhynet_weights", default="weights", help="gims: folder with car_hynet.pt")
     p.add_argument("--no_photometric", action="store_true")
     p.add_argument("--cache_workers", type=int, default=2)
@@ -75,11 +89,23 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--val_every", type=int, default=200)
     p.add_argument("--save_every", type=int, default=50)
     p.add_argument("--export", help="at the end, write the best model's weights into this folder")
+    p.add_argument("--export_only", action="store_true",
+                   help="write the best model of --output into --export now and stop (also "
+                        "while that run is still training)")
     args = p.parse_args(argv)
     for key, value in DEFAULTS[args.model].items():
         if getattr(args, key) is None:
             setattr(args, key, value)
     args.output = args.output or f"runs/{args.model}"
+    if args.init_scale is None:
+        from models.matcher_init import DEFAULT_SCALE
+        args.init_scale = DEFAULT_SCALE
+    if args.warmup < 0:
+        p.error("--warmup must be >= 0")
+    if args.export_only and not args.export:
+        p.error("--export_only needs --export DIR")
+    if not args.data and not args.export_only:
+        p.error("--data is required (an image folder, COCO root or list file)")
     if args.epochs < 1 and not args.max_steps:
         p.error("--epochs must be >= 1 (or give --max_steps)")
     return args
@@ -96,9 +122,15 @@ def prepare_data(args) -> tuple[Path, Path]:
     train = split["train"][: args.limit] if args.limit else split["train"]
     photometric = not args.no_photometric
     print(f"images: {len(train)} train, {len(split['val'])} val, {len(split['heldout'])} held out")
+    if args.model == "gims" and args.pairs == "online":
+        args.train_paths = [str(p) for p in train]    # pairs are made while training
+        return None, None
     common = dict(size=tuple(args.size), max_keypoints=args.max_keypoints, photometric=photometric,
                   workers=args.cache_workers)
-    val_dir = build_cache(split["val"], Path(args.cache) / "val", seed=args.split_seed + 1, **common)
+    val_dir = None
+    if args.model == "carhynet":   # the matcher validates on evaluation-style pairs instead
+        val_dir = build_cache(split["val"], Path(args.cache) / "val", seed=args.split_seed + 1,
+                              **common)
     train_dir = build_cache(train, Path(args.cache) / "train", seed=args.split_seed, **common)
     return train_dir, val_dir
 
@@ -115,15 +147,24 @@ def worker(rank: int, world: int, device: str, args) -> None:
         export_best(args, task, metrics)
 
 
-def export_best(args, task, metrics) -> None:
+def export_best(args, task, metrics=None) -> None:
+    """Write the run's best.pt as a weight file into --export (fp16 for the matcher)."""
     import torch
     from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE
-    best = Path(args.output) / "best.pt"
-    ckpt = torch.load(best, map_location="cpu", weights_only=False)
+    from training.checkpoint import load as load_checkpoint
+    ckpt = load_checkpoint(Path(args.output) / "best.pt", args.model)
     model = task.build_model()
     model.load_state_dict(ckpt["model"])
     name = CARHYNET_FILE if args.model == "carhynet" else GNN_MATCHER_FILE
-    meta = {"command": " ".join(sys.argv), "step": ckpt["step"], "best_val_score": ckpt["best"]}
+    run_args = {k: v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
+                for k, v in ckpt.get("args", {}).items() if k != "train_paths"}
+    meta = {"command": " ".join(sys.argv), "run_args": run_args, "step": ckpt["step"],
+            "best_val_score": ckpt["best"]}
+    validation = ckpt.get("validation") or {}
+    if args.model == "gims" and "match_threshold" in validation:
+        # The threshold validation picked travels with the weights (match.py's default).
+        model.config.match_threshold = float(validation["match_threshold"])
+        meta["validation"] = {k: v for k, v in validation.items() if k != "by_threshold"}
     task.export(model, Path(args.export) / name, meta)
     print(f"exported {Path(args.export) / name} (step {ckpt['step']}, val score {ckpt['best']:.4f})")
 
@@ -135,11 +176,16 @@ def main(argv=None) -> int:
     from training.distributed import DeviceError, launch, parse_devices
     from models.weights import WeightsNotFoundError
     try:
+        if args.export_only:
+            from training.tasks import TASKS
+            export_best(args, TASKS[args.model](args))
+            return 0
         devices = parse_devices(args.gpus, args.procs)
         if args.resume and not (Path(args.output) / "last.pt").is_file():
             raise CheckpointError(f"--resume: no checkpoint at {Path(args.output) / 'last.pt'}")
         if args.use_cache:
             args.train_dir, args.val_dir = (Path(d) for d in args.use_cache)
+            args.pairs = "cache"
         else:
             args.train_dir, args.val_dir = prepare_data(args)
         if args.model == "gims":

@@ -263,15 +263,21 @@ def graf_set(data_root: Path | None) -> EvalSet:
 
 
 def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
-                eval_size=EVAL_SIZE, output_dir: Path | None = None) -> EvalSet:
+                eval_size=EVAL_SIZE, output_dir: Path | None = None, part: str = "heldout",
+                heldout: int = 200, val: int = 50, split_seed: int = 0) -> EvalSet:
     """The images train.py's default split keeps out of training (200 of --data_root, split
-    seed 0), each warped by a seeded TEST-preset homography: pairs the networks never saw."""
+    seed 0), each warped by a seeded TEST-preset homography: pairs the networks never saw.
+
+    part='val' gives the split's validation images instead (what training validates on)."""
     from datasets.feature_cache import split_images
     if data_root is None or not Path(data_root).is_dir():
         raise DatasetError("heldout: give --data_root as the image folder the weights were "
                            "trained from (e.g. ../shared/data/train-photos); the held-out part "
                            "is train.py's default split (200 images, split seed 0)")
-    held = split_images(list_images(data_root).paths, heldout=200, val=50, seed=0)["heldout"]
+    if part not in ("heldout", "val"):
+        raise ValueError(f"part must be 'heldout' or 'val', got {part!r}")
+    held = split_images(list_images(data_root).paths, heldout=heldout, val=val,
+                        seed=split_seed)[part]
     held = sorted(held)[: count or len(held)]
     rng = np.random.default_rng(seed)
     pairs, entries = [], []

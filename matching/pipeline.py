@@ -13,7 +13,7 @@ coordinate and the homography are in the pixels of the images as they were passe
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -157,8 +157,13 @@ class Matcher:
         for net in (self.carhynet, self.gnn):
             if net is not None:
                 net.to(self.opts.device).eval()
-        if self.gnn is not None and self.opts.match_threshold is not None:
-            self.gnn.config.match_threshold = float(self.opts.match_threshold)
+        # This matcher's own threshold; the network's config (shared by other Matchers that
+        # hold the same network) is never written.
+        self.match_threshold = None
+        if self.gnn is not None:
+            self.match_threshold = float(self.gnn.config.match_threshold
+                                         if self.opts.match_threshold is None
+                                         else self.opts.match_threshold)
 
     # --- per image -------------------------------------------------------------------------
     def features(self, image: np.ndarray, timings: dict, notices: list, name: str) -> ImageFeatures:
@@ -234,14 +239,23 @@ class Matcher:
         """Matching + RANSAC on features from ``features()`` (adds 'matching' and 'ransac' to
         ``timings``; 'total' is left to the caller)."""
         timings = {} if timings is None else timings
-        notices = [] if notices is None else notices
         t = time.perf_counter()
-        if self.opts.method in GRAPH_METHODS:
-            matches, conf = self._gnn_match(f0, f1)
-        else:
-            matches, conf = nndr_match(f0.descriptors, f1.descriptors, self.opts.ratio,
-                                       self.opts.mutual)
+        matches, conf = self.raw_matches(f0, f1)
         _add(timings, "matching", t)
+        return self.verify(f0, f1, matches, conf, timings, notices)
+
+    def raw_matches(self, f0: ImageFeatures, f1: ImageFeatures) -> tuple[np.ndarray, np.ndarray]:
+        """matches (N,) index into f1's keypoints or -1, confidence (N,), before RANSAC."""
+        if self.opts.method in GRAPH_METHODS:
+            return self._gnn_match(f0, f1)
+        return nndr_match(f0.descriptors, f1.descriptors, self.opts.ratio, self.opts.mutual)
+
+    def verify(self, f0: ImageFeatures, f1: ImageFeatures, matches: np.ndarray,
+               conf: np.ndarray, timings: dict | None = None,
+               notices: list | None = None) -> MatchResult:
+        """RANSAC homography on given matches; coordinates go back to input pixels."""
+        timings = {} if timings is None else timings
+        notices = [] if notices is None else notices
         k0 = f0.kpts.xy * np.array(f0.to_input, np.float32)
         k1 = f1.kpts.xy * np.array(f1.to_input, np.float32)
         t = time.perf_counter()
@@ -252,6 +266,10 @@ class Matcher:
         _add(timings, "ransac", t)
         return MatchResult(self.opts.method, k0, k1, matches, conf, ransac.H, inliers, timings,
                            notices, f0.graph, f1.graph)
+
+    def with_graph(self, feats: ImageFeatures) -> ImageFeatures:
+        """The same features with this matcher's graph built on them (graph methods only)."""
+        return replace(feats, graph=self._graph(feats))
 
     @torch.no_grad()
     def _gnn_match(self, f0: ImageFeatures, f1: ImageFeatures) -> tuple[np.ndarray, np.ndarray]:
@@ -264,15 +282,27 @@ class Matcher:
             data[f"descriptors{k}"] = torch.from_numpy(f.descriptors[g.kept]).float().to(dev)
             data[f"edges{k}"] = torch.from_numpy(g.local_edges()).to(dev)
             data[f"image_size{k}"] = f.size
-        out = self.gnn(data)
+        out = self.gnn(data, match_threshold=self.match_threshold)
         m_local = out["matches0"].cpu().numpy()
         c_local = out["matching_scores0"].float().cpu().numpy()
-        matches = np.full(len(f0.kpts), -1, np.int64)
-        conf = np.zeros(len(f0.kpts), np.float32)
-        ok = m_local >= 0
-        matches[g0.kept[ok]] = g1.kept[m_local[ok]]
-        conf[g0.kept[ok]] = c_local[ok]
-        return matches, conf
+        return kept_to_keypoint_matches(m_local, c_local, g0.kept, g1.kept, len(f0.kpts))
+
+
+def kept_to_keypoint_matches(m_local: np.ndarray, c_local: np.ndarray, kept0: np.ndarray,
+                             kept1: np.ndarray, num_keypoints0: int
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """Matches between kept vertices -> matches between keypoints.
+
+    m_local (K0,): partner among image 1's kept vertices or -1; c_local (K0,) confidence;
+    kept0 (K0,) / kept1 (K1,): keypoint index of each kept vertex. Returns matches (N,) into
+    image 1's keypoints or -1 and confidence (N,); removed keypoints stay unmatched.
+    """
+    matches = np.full(num_keypoints0, -1, np.int64)
+    conf = np.zeros(num_keypoints0, np.float32)
+    ok = m_local >= 0
+    matches[kept0[ok]] = kept1[m_local[ok]]
+    conf[kept0[ok]] = c_local[ok]
+    return matches, conf
 
 
 def _add(timings: dict, key: str, start: float) -> None:

@@ -146,20 +146,23 @@ class GNNMatcher(nn.Module):
                                  self.config.keypoint_normalization)
         return local.t().unsqueeze(0) + self.kenc(xy.t().unsqueeze(0))
 
-    def forward(self, data: Mapping[str, Any]) -> Dict[str, torch.Tensor]:
+    def forward(self, data: Mapping[str, Any], match_threshold: Optional[float] = None
+                ) -> Dict[str, torch.Tensor]:
+        """See the class doc; ``match_threshold`` overrides the config's for this call."""
+        threshold = self.config.match_threshold if match_threshold is None else match_threshold
         n, m = self._check_image(data, 0), self._check_image(data, 1)
         if n < 2 or m < 2:
-            return self._unmatched(n, m, data["keypoints0"])
+            return self._unmatched(n, m, data["keypoints0"], threshold)
         desc0, desc1 = self.gnn(self.encode(data, 0), self.encode(data, 1))
         mdesc0 = self.final_proj(desc0)[0].t()
         mdesc1 = self.final_proj(desc1)[0].t()
         del desc0, desc1  # keep only what the (N+1, M+1) stage needs alive
         log_assignment = sinkhorn_log(dustbin_scores(mdesc0, mdesc1, self.bin_score),
                                       self.sinkhorn_steps())
-        return self._result(log_assignment)
+        return self._result(log_assignment, threshold)
 
-    def _result(self, log_assignment: torch.Tensor) -> Dict[str, torch.Tensor]:
-        matches = extract_matches(log_assignment, self.config.match_threshold)
+    def _result(self, log_assignment: torch.Tensor, threshold: float) -> Dict[str, torch.Tensor]:
+        matches = extract_matches(log_assignment, threshold)
         return {
             "log_assignment": log_assignment,
             "matches0": matches["matches0"],
@@ -168,9 +171,10 @@ class GNNMatcher(nn.Module):
             "matching_scores1": matches["conf1"],
         }
 
-    def _unmatched(self, n: int, m: int, like: torch.Tensor) -> Dict[str, torch.Tensor]:
+    def _unmatched(self, n: int, m: int, like: torch.Tensor, threshold: float
+                   ) -> Dict[str, torch.Tensor]:
         like = like.to(self.bin_score.dtype)
-        return self._result(empty_log_assignment(n, m, like))
+        return self._result(empty_log_assignment(n, m, like), threshold)
 
 
 def save_gnn_matcher(model: GNNMatcher, path: Union[str, os.PathLike],

@@ -67,18 +67,25 @@ def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_
                 "--val_every", "10", "--resume", *TINY], tmp_path) == 0
     ckpt = checkpoint.load(out / "last.pt", "carhynet")
     assert ckpt["step"] == 3
-    # the matcher trains on the same cache with the exported CAR-HyNet
+    # the matcher trains on fixed cached pairs (--use_cache) with the exported CAR-HyNet
     out_g = tmp_path / "run_g"
+    train_cache = next((tmp_path / "cache" / "train").iterdir())
+    val_cache = next((tmp_path / "cache" / "val").iterdir())
     assert run(["--model", "gims", "--data", str(photo_folder), "--output", str(out_g),
                 "--max_steps", "2", "--val_every", "2", "--carhynet_weights", str(weights),
+                "--use_cache", str(train_cache), str(val_cache),
                 "--export", str(weights), *TINY], tmp_path) == 0
     assert (weights / "gims_matcher.pt").is_file()
-    val = [json.loads(line)["validation"] for line in open(out_g / "log.jsonl") if "validation" in line]
-    assert {"auc5", "auc10", "auc25", "precision", "recall"} <= set(val[-1])
+    val = [json.loads(line) for line in open(out_g / "log.jsonl") if "validation" in line]
+    assert [v["step"] for v in val] == [0, 2]          # the start is validated too
+    assert {"auc5", "auc10", "correct", "match_threshold", "by_threshold"} <= set(val[-1]["validation"])
+    exported = torch.load(weights / "gims_matcher.pt", weights_only=True)
+    assert exported["meta"]["carhynet_sha1"] and "run_args" in exported["meta"]
     # --init fine-tunes from a shipped weight file: step 0 starts from those weights
     out_i = tmp_path / "run_init"
     assert run(["--model", "gims", "--data", str(photo_folder), "--output", str(out_i),
                 "--max_steps", "1", "--val_every", "5", "--carhynet_weights", str(weights),
+                "--pair_workers", "0",
                 "--init", str(weights / "gims_matcher.pt"), "--lr", "0", *TINY], tmp_path) == 0
     shipped = torch.load(weights / "gims_matcher.pt", weights_only=True)["model"]
     tuned = checkpoint.load(out_i / "last.pt", "gims")["model"]
@@ -141,3 +148,117 @@ def test_unreadable_images_are_skipped_with_a_count(photo_folder, tmp_path, caps
     args = train.parse_args([*CARHYNET, "--data", str(folder), "--cache", str(tmp_path / "c"), *TINY])
     train.prepare_data(args)
     assert "skipped 1 unreadable" in capsys.readouterr().out
+
+
+# --- the matcher's fresh pairs, resume and best-checkpoint guarantees ---------------------------
+GIMS = ["--model", "gims", "--pair_workers", "0", "--warmup", "2"]
+
+
+@pytest.fixture(scope="module")
+def carhynet_dir(tmp_path_factory):
+    """A random CAR-HyNet weight file (the matcher's frozen front end in these tests)."""
+    from models.weights import save_carhynet
+    folder = tmp_path_factory.mktemp("carhynet")
+    torch.manual_seed(0)
+    save_carhynet(CARHyNet(), folder / "car_hynet.pt")
+    return folder
+
+
+def _online(photo_folder, carhynet_dir, **kw):
+    from datasets.online_pairs import OnlineMatcherPairs
+    paths = sorted(photo_folder.glob("*.jpg"))
+    return OnlineMatcherPairs(paths, carhynet_dir, size=(160, 120), max_keypoints=64,
+                              graph_params=dict(beta=25.0, alpha=7.0, theta=8), **kw)
+
+
+def test_online_pairs_are_fresh_every_epoch_and_the_same_through_a_worker(photo_folder,
+                                                                          carhynet_dir):
+    from datasets.online_pairs import online_loader
+    inline = list(_online(photo_folder, carhynet_dir, epoch=0))
+    count = len(list(photo_folder.glob("*.jpg")))
+    assert len(inline) == count and sorted(p["index"] for p in inline) == list(range(count))
+    worker = list(online_loader(_online(photo_folder, carhynet_dir, epoch=0, start=5), 1))
+    assert [p["index"] for p in worker] == [p["index"] for p in inline[5:]]
+    for a, b in zip(worker, inline[5:]):
+        for key in ("kpts0", "desc1", "gt0", "H"):
+            np.testing.assert_array_equal(a[key], b[key])
+        np.testing.assert_array_equal(a["graph1"].edges, b["graph1"].edges)
+    again = {p["index"]: p for p in _online(photo_folder, carhynet_dir, epoch=1)}
+    for p in inline:
+        assert not np.allclose(again[p["index"]]["H"], p["H"])    # a new homography per visit
+    pair = inline[0]
+    assert pair["desc0"].shape == (len(pair["kpts0"]), 128)
+    assert pair["gt0"].shape == (pair["graph0"].num_kept,)
+
+
+def test_cached_carhynet_batches_resume_at_the_same_batch(photo_folder, tmp_path):
+    from training.tasks import CARHyNetTask
+    args = train.parse_args([*CARHYNET, "--data", str(photo_folder), "--cache",
+                             str(tmp_path / "cache"), *TINY])
+    args.train_dir, args.val_dir = train.prepare_data(args)
+    task = CARHyNetTask(args, args.train_dir, args.val_dir)
+    full = list(task.batches(0, 0, 1))
+    later = list(task.batches(0, 0, 1, start=1))
+    assert len(full) >= 2 and len(later) == len(full) - 1
+    for (a, p), (a2, p2) in zip(full[1:], later):
+        assert torch.equal(a, a2) and torch.equal(p, p2)
+
+
+def test_resumed_matcher_run_equals_an_uninterrupted_one(photo_folder, carhynet_dir, tmp_path):
+    """Model, optimiser, schedule, data position and RNG all come back from last.pt."""
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(carhynet_dir),
+              "--val_every", "100", *TINY]
+    assert run([*common, "--output", str(tmp_path / "whole"), "--max_steps", "3"], tmp_path) == 0
+    assert run([*common, "--output", str(tmp_path / "cut"), "--max_steps", "2"], tmp_path) == 0
+    assert run([*common, "--output", str(tmp_path / "cut"), "--max_steps", "3", "--resume"],
+               tmp_path) == 0
+    whole = checkpoint.load(tmp_path / "whole" / "last.pt", "gims")
+    cut = checkpoint.load(tmp_path / "cut" / "last.pt", "gims")
+    assert whole["step"] == cut["step"] == 3
+    for k, v in whole["model"].items():
+        assert torch.equal(v, cut["model"][k]), k
+    for a, b in zip(whole["optimizer"]["state"].values(), cut["optimizer"]["state"].values()):
+        assert torch.equal(a["exp_avg_sq"], b["exp_avg_sq"])
+    assert whole["scheduler"]["last_epoch"] == cut["scheduler"]["last_epoch"]
+    losses = [[json.loads(line)["loss"] for line in open(tmp_path / name / "log.jsonl")
+               if "loss" in line] for name in ("whole", "cut")]
+    assert losses[0] == losses[1]
+
+
+@pytest.fixture(scope="module")
+def full_size_folder(tmp_path_factory):
+    """Four scikit-image photographs at their own size (a validation pair with real matches)."""
+    from skimage import data
+    folder = tmp_path_factory.mktemp("full")
+    for name in ("astronaut", "coffee", "chelsea", "rocket"):
+        cv2.imwrite(str(folder / f"{name}.png"),
+                    cv2.cvtColor(getattr(data, name)(), cv2.COLOR_RGB2BGR))
+    return folder
+
+
+def test_a_run_that_wrecks_the_matcher_still_exports_its_start(full_size_folder, tmp_path):
+    """Step 0 (the descriptor-preserving init) is validated and kept unless beaten."""
+    from models.gnn_matcher import load_gnn_matcher
+    from models.weights import WEIGHTS_DIR
+    out, weights = tmp_path / "run", tmp_path / "w"
+    # The shipped CAR-HyNet, so that the init finds correct matches worth keeping.
+    assert run([*GIMS, "--data", str(full_size_folder), "--carhynet_weights", str(WEIGHTS_DIR),
+                "--output", str(out), "--max_steps", "2", "--val_every", "1", "--lr", "10",
+                "--val_keypoints", "1024", "--export", str(weights), *TINY], tmp_path) == 0
+    val = {json.loads(line)["step"]: json.loads(line)["validation"]
+           for line in open(out / "log.jsonl") if "validation" in line}
+    assert sorted(val) == [0, 1, 2]
+    assert val[0]["correct"] > max(val[1]["correct"], val[2]["correct"])
+    exported = load_gnn_matcher(weights / "gims_matcher.pt")
+    assert exported.meta["step"] == 0
+    assert exported.meta["best_val_score"] >= val[0]["score"]
+    # What was shipped is still the descriptor matcher: log-Sinkhorn over 12.5 cos.
+    from models.sinkhorn import log_optimal_transport
+    from test_gnn_matcher import image, pair_data
+    gen = torch.Generator().manual_seed(0)
+    data = pair_data(image(50, gen), image(40, gen))
+    with torch.no_grad():
+        got = exported(data)["log_assignment"]
+    cos = data["descriptors0"] @ data["descriptors1"].t()
+    want = log_optimal_transport(12.5 * cos, torch.tensor(1.0), exported.sinkhorn_steps())
+    torch.testing.assert_close(got, want, atol=0.05, rtol=0)

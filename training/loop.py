@@ -53,7 +53,7 @@ def train(rank: int, world: int, device: str, args, task):
     model = task.build_model().to(device)
     opt = make_optimizer(model, args.lr, args.weight_decay)
     total = total_steps(args, task, world)
-    sched = make_scheduler(opt, min(args.warmup, total // 10 or 1), total, args.schedule)
+    sched = make_scheduler(opt, args.warmup, total, args.schedule)
     step, epoch, best = 0, 0, -math.inf
     if getattr(args, "init", None) and not args.resume:
         # Start from trained weights (a training checkpoint or a shipped weight file).
@@ -75,10 +75,12 @@ def train(rank: int, world: int, device: str, args, task):
     metrics: dict = {}
     done_in_epoch = step - sum_steps_before(epoch, task, world)
     t_last = time.perf_counter()
+    if step == 0 and args.val_every:
+        # The starting point is a candidate too: training never ships worse than its start.
+        metrics, best = _validate(model, task, device, main, step, best, log, out,
+                                  (opt, sched, epoch, args), world)
     while step < total:
-        for i, batch in enumerate(task.batches(epoch, rank, world)):
-            if i < done_in_epoch:
-                continue                                  # resuming inside an epoch
+        for batch in task.batches(epoch, rank, world, start=done_in_epoch):
             with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=args.bf16):
                 loss, scalars = task.loss(ddp, batch, device)
             opt.zero_grad(set_to_none=True)
@@ -96,7 +98,7 @@ def train(rank: int, world: int, device: str, args, task):
                 if step % args.log_every == 0 or step == total:
                     log.write(step=step, epoch=epoch, loss=loss_value,
                               lr=sched.get_last_lr()[0], **scalars)
-            if step % args.val_every == 0 or step == total:
+            if args.val_every and (step % args.val_every == 0 or step == total):
                 metrics, best = _validate(model, task, device, main, step, best, log, out,
                                           (opt, sched, epoch, args), world)
             if main and (step % args.save_every == 0 or step == total):
@@ -124,11 +126,13 @@ def _validate(model, task, device, main, step, best, log, out, extra, world):
         metrics = task.validate(model, device)
         log.write(step=step, validation=metrics)
         tqdm.write(f"step {step}: validation " +
-                   ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()))
+                   ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()
+                             if isinstance(v, (int, float))))
         if metrics["score"] > best:
             best = metrics["score"]
-            checkpoint.atomic_save(_state(model, opt, sched, step, epoch, best, args, task),
-                                   out / "best.pt")
+            state = _state(model, opt, sched, step, epoch, best, args, task)
+            state["validation"] = metrics
+            checkpoint.atomic_save(state, out / "best.pt")
     if world > 1:
         dist.barrier()
     return metrics, best

@@ -15,7 +15,6 @@ import numpy as np
 import torch
 
 from datasets.feature_cache import add_descriptors, cached_pairs
-from datasets.ground_truth import gt_matches
 
 
 def _shard(items: list, epoch: int, seed: int, rank: int, world: int) -> list:
@@ -30,14 +29,20 @@ def _load(path: Path) -> dict:
         return dict(z)
 
 
+def _load_gt0(path: Path) -> np.ndarray:
+    with np.load(path) as z:
+        return z["gt0"]
+
+
 class CARHyNetTask:
     """Positive patch pairs (a keypoint and its true correspondence) with HyNet's loss."""
 
     model_name = "carhynet"
 
-    def __init__(self, args, train_dir: Path, val_dir: Path):
-        self.args, self.train_dir, self.val_dir = args, Path(train_dir), Path(val_dir)
-        self.files = cached_pairs(self.train_dir)
+    def __init__(self, args, train_dir: Path | None = None, val_dir: Path | None = None):
+        self.args, self.train_dir, self.val_dir = args, train_dir, val_dir
+        # No folders: a task that only builds and exports models (train.py --export_only).
+        self.files = cached_pairs(self.train_dir) if train_dir is not None else []
         self.pairs_per_batch = args.pairs_per_batch
 
     def build_model(self):
@@ -47,14 +52,23 @@ class CARHyNetTask:
     def steps_per_epoch(self, world: int) -> int:
         return max(1, len(self.files) // (self.pairs_per_batch * world))
 
-    def batches(self, epoch: int, rank: int, world: int):
+    def batches(self, epoch: int, rank: int, world: int, start: int = 0):
+        """This rank's batches of ``epoch``; the first ``start`` are drawn but not loaded, so
+        a resumed run continues with the very batches (and random draws) it would have had."""
         self.files = cached_pairs(self.train_dir)        # a cache still being filled grows
         files = _shard(self.files, epoch, self.args.seed, rank, world)
         rng = np.random.default_rng([self.args.seed, epoch, rank, 7])
         per = self.args.batch_size // self.pairs_per_batch
-        for start in range(0, len(files) - self.pairs_per_batch + 1, self.pairs_per_batch):
+        for number, first in enumerate(range(0, len(files) - self.pairs_per_batch + 1,
+                                              self.pairs_per_batch)):
+            if number < start:
+                for path in files[first:first + self.pairs_per_batch]:
+                    count = int((_load_gt0(path) >= 0).sum())
+                    if count:
+                        rng.choice(count, min(per, count), replace=False)
+                continue
             a, p = [], []
-            for path in files[start:start + self.pairs_per_batch]:
+            for path in files[first:first + self.pairs_per_batch]:
                 z = _load(path)
                 idx = np.flatnonzero(z["gt0"] >= 0)
                 idx = rng.choice(idx, min(per, len(idx)), replace=False) if len(idx) else idx
@@ -103,62 +117,82 @@ def weights_fingerprint(path: Path) -> str:
 
 
 class MatcherTask:
-    """One image pair per step: AGC graphs on both sides, GNN matcher, assignment NLL."""
+    """One image pair per step: training graphs on both sides, GNN matcher, assignment NLL.
+
+    Pairs: ``args.pairs == 'online'`` (default) makes a fresh pair from every visit of a
+    training image in a worker process (``datasets.online_pairs``); 'cache' reads the pairs of
+    ``train_dir`` (one per image, built by ``build_cache``). Validation always follows the
+    evaluation protocol on the split's validation images (``training.matcher_validation``).
+    """
 
     model_name = "gims"
 
-    def __init__(self, args, train_dir: Path, val_dir: Path):
-        self.args, self.train_dir, self.val_dir = args, Path(train_dir), Path(val_dir)
-        self.files = cached_pairs(self.train_dir)[: args.limit or None]
-        self.val_files = cached_pairs(self.val_dir)[: args.val_pairs]
+    def __init__(self, args, train_dir: Path | None = None, val_dir: Path | None = None):
+        self.args = args
+        self.online = getattr(args, "pairs", "cache") == "online"
+        if self.online or train_dir is None:   # None: only builds and exports models
+            self.train_paths = list(getattr(args, "train_paths", []))
+            self.files = []
+        else:
+            self.train_dir = Path(train_dir)
+            self.files = cached_pairs(self.train_dir)[: args.limit or None]
+        self._validation = None
 
     def prepare(self, device: str) -> None:
         """Describe the cached patches once with the frozen CAR-HyNet (main process only).
 
-        A stamp file per cache folder records which CAR-HyNet and how many keypoints; with the
+        Online pairs are described as they are made, so there is nothing to do for them. A
+        stamp file per cache folder records which CAR-HyNet and how many keypoints; with the
         same stamp only pairs that have no descriptors yet are described, otherwise all are.
         """
+        if self.online:
+            return
         fp = weights_fingerprint(Path(self.args.carhynet_weights) / "car_hynet.pt")
         want = {"carhynet": fp, "max_keypoints": self.args.max_keypoints}
-        for folder, files in ((self.train_dir, self.files), (self.val_dir, self.val_files)):
-            stamp = folder / "descriptors.json"
-            same = stamp.exists() and {k: json.loads(stamp.read_text()).get(k) for k in want} == want
-            todo = [f for f in files if not same or not _has_descriptors(f)]
-            if todo:
-                stamp.unlink(missing_ok=True)  # mixed descriptors must never look complete
-                add_descriptors(todo, self.args.carhynet_weights, device,
-                                max_keypoints=self.args.max_keypoints,
-                                workers=self.args.cache_workers)
-            stamp.write_text(json.dumps(want))
+        stamp = self.train_dir / "descriptors.json"
+        same = stamp.exists() and {k: json.loads(stamp.read_text()).get(k) for k in want} == want
+        todo = [f for f in self.files if not same or not _has_descriptors(f)]
+        if todo:
+            stamp.unlink(missing_ok=True)  # mixed descriptors must never look complete
+            add_descriptors(todo, self.args.carhynet_weights, device,
+                            max_keypoints=self.args.max_keypoints,
+                            workers=self.args.cache_workers)
+        stamp.write_text(json.dumps(want))
 
     def build_model(self):
+        """The matcher, in the descriptor-preserving initialisation unless --matcher_init random
+        (a checkpoint given with --init / --resume then overwrites every value)."""
         from models.gnn_matcher import GNNMatcher
-        return GNNMatcher({"aggregator": self.args.aggregator,
-                           "match_threshold": self.args.match_threshold})
+        from models.matcher_init import descriptor_preserving_init_
+        model = GNNMatcher({"aggregator": self.args.aggregator,
+                            "match_threshold": self.args.match_threshold})
+        if getattr(self.args, "matcher_init", "descriptor") == "descriptor":
+            descriptor_preserving_init_(model, self.args.init_scale)
+        return model
 
     def steps_per_epoch(self, world: int) -> int:
-        return max(1, len(self.files) // world)
+        count = len(self.train_paths) if self.online else len(self.files)
+        return max(1, count // world)
 
-    def batches(self, epoch: int, rank: int, world: int):
-        for path in _shard(self.files, epoch, self.args.seed, rank, world):
+    def batches(self, epoch: int, rank: int, world: int, start: int = 0):
+        """This rank's pairs of ``epoch``, from its ``start``-th on (resume inside an epoch)."""
+        if self.online:
+            from datasets.online_pairs import OnlineMatcherPairs, online_loader
+            dataset = OnlineMatcherPairs(
+                self.train_paths, self.args.carhynet_weights, size=tuple(self.args.size),
+                max_keypoints=self.args.max_keypoints, photometric=not self.args.no_photometric,
+                graph=self.args.graph, graph_params=self._graph_params(), seed=self.args.seed,
+                epoch=epoch, rank=rank, world=world, start=start)
+            yield from online_loader(dataset, self.args.pair_workers)
+            return
+        for path in _shard(self.files, epoch, self.args.seed, rank, world)[start:]:
             yield self.pair_inputs(_load(path))
 
     def pair_inputs(self, z: dict) -> dict:
-        """Strongest K keypoints per side, AGC graphs, GT on the kept vertices."""
-        from graph.builders import build_graph
-        k = self.args.max_keypoints
-        size = tuple(int(s) for s in z["size"])
-        out = {"H": z["H"], "size": size}
-        for s in ("0", "1"):
-            kp = z[f"kpts{s}"][:k].astype(np.float32)
-            desc = z[f"desc{s}"][:k].astype(np.float32)
-            desc /= np.linalg.norm(desc, axis=1, keepdims=True).clip(1e-8)
-            g = build_graph(self.args.graph, kp, desc, **self._graph_params())
-            out[f"kpts{s}"], out[f"desc{s}"], out[f"graph{s}"] = kp, desc, g
-        k0 = out["kpts0"][out["graph0"].kept]
-        k1 = out["kpts1"][out["graph1"].kept]
-        out["gt0"], out["gt1"] = gt_matches(k0, k1, z["H"], size, size)
-        return out
+        """Strongest K keypoints per side, training graphs, GT on the kept vertices."""
+        from datasets.online_pairs import build_training_pair
+        return build_training_pair(z, self.args.max_keypoints, self.args.graph,
+                                   self._graph_params())
 
     def _graph_params(self) -> dict:
         if self.args.graph == "agc":
@@ -188,38 +222,38 @@ class MatcherTask:
         gt0 = torch.from_numpy(pair["gt0"]).to(device)
         gt1 = torch.from_numpy(pair["gt1"]).to(device)
         result = assignment_nll(la, gt0, gt1)
-        total = result["total"] if isinstance(result, dict) else result[0]
-        scalars = {k: float(v) for k, v in result.items() if k != "total"} \
-            if isinstance(result, dict) else {}
+        scalars = {k: float(v) for k, v in result.items() if k != "total"}
         scalars["gt_matches"] = float((gt0 >= 0).sum())
-        return total, scalars
+        return result["total"], scalars
+
+    def validation(self):
+        """The validation pairs with their frozen features (built on first use)."""
+        if self._validation is None:
+            from models.weights import load_carhynet
+            from training.matcher_validation import MatcherValidation
+            a = self.args
+            fp = weights_fingerprint(Path(a.carhynet_weights) / "car_hynet.pt")
+            graph_method = "gims" if a.graph == "agc" else "dgims"
+            self._validation = MatcherValidation(
+                a.data, load_carhynet(a.carhynet_weights), fp, count=a.val_pairs,
+                max_keypoints=a.val_keypoints or a.max_keypoints, graph_method=graph_method,
+                cache_root=a.cache, heldout=a.heldout, val=a.val, split_seed=a.split_seed)
+        return self._validation
 
     @torch.no_grad()
     def validate(self, model, device) -> dict:
-        from evaluation.metrics import corner_error, pose_auc
-        from matching.ransac import ransac_homography
+        """AUC@5 (score), AUC@10, GT-correct matches at the best of the candidate thresholds."""
         was_training = model.training
-        model.eval()
-        errors, precisions, recalls = [], [], []
-        for path in self.val_files:
-            pair = self.pair_inputs(_load(path))
-            out = model(self.model_inputs(pair, device))
-            m = out["matches0"].cpu().numpy()
-            ok = m >= 0
-            k0 = pair["kpts0"][pair["graph0"].kept]
-            k1 = pair["kpts1"][pair["graph1"].kept]
-            r = ransac_homography(k0[ok], k1[m[ok]])
-            errors.append(corner_error(r.H, pair["H"], *pair["size"]))
-            correct = ok & (m == pair["gt0"])
-            precisions.append(correct.sum() / max(1, ok.sum()))
-            recalls.append(correct.sum() / max(1, (pair["gt0"] >= 0).sum()))
-        model.train(was_training)
-        auc = pose_auc(np.array(errors), (5, 10, 25))
-        return {"score": auc[1], "auc5": auc[0], "auc10": auc[1], "auc25": auc[2],
-                "precision": float(np.mean(precisions)), "recall": float(np.mean(recalls))}
+        try:
+            return self.validation()(model)
+        finally:
+            model.train(was_training)
 
     def export(self, model, path: Path, meta: dict) -> None:
+        from evaluation.cache import file_sha1
         from models.gnn_matcher import save_gnn_matcher
+        meta = dict(meta, carhynet_sha1=file_sha1(Path(self.args.carhynet_weights) /
+                                                  "car_hynet.pt"))
         save_gnn_matcher(model, path, meta, half=True)
 
 

@@ -1,0 +1,130 @@
+"""Fresh matcher training pairs, made while training runs (one worker process).
+
+Every visit of a training image draws a new homography and photometric change (the pair of
+image i in epoch e depends only on (seed, e, i), see ``HomographyPairDataset``), so the matcher
+never sees a fixed pair set. The worker runs the whole frozen front end: SIFT (strongest K),
+32x32 patches, CAR-HyNet descriptors, then the training graphs and the ground truth on the kept
+vertices, and hands the trainer a ready pair:
+
+    kpts0 (N,2) float32, desc0 (N,128) float32 unit rows, graph0 (graph.types.Graph),
+    kpts1 / desc1 / graph1 likewise, gt0 (K0,) int64 / gt1 (K1,) on the kept vertices,
+    H (3,3) float64 image 0 -> image 1, size (W, H), index (int, the image's position)
+
+Order: each (rank, epoch) walks its own seeded shard of the image list (``shard_indices``);
+``start`` skips the first pairs of that walk without computing them, which is how a resumed
+run continues inside an epoch.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+import torch
+
+
+def shard_indices(count: int, epoch: int, seed: int, rank: int, world: int) -> np.ndarray:
+    """Seeded per-epoch shuffle of range(count), cut so that every rank gets as many items."""
+    order = np.random.default_rng([seed, epoch]).permutation(count)
+    per_rank = count // world
+    return order[rank * per_rank:(rank + 1) * per_rank]
+
+
+def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_params: dict) -> dict:
+    """Strongest K keypoints per side of a described pair, their graphs, GT on kept vertices.
+
+    record: kpts{k} (N,2), desc{k} (N,128) (any float dtype), H (3,3), size (W, H).
+    """
+    from datasets.ground_truth import gt_matches
+    from graph.builders import build_graph
+    size = tuple(int(s) for s in record["size"])
+    out = {"H": np.asarray(record["H"], np.float64), "size": size}
+    for s in ("0", "1"):
+        kp = np.asarray(record[f"kpts{s}"][:max_keypoints], np.float32)
+        desc = np.asarray(record[f"desc{s}"][:max_keypoints], np.float32)
+        desc = desc / np.linalg.norm(desc, axis=1, keepdims=True).clip(1e-8)
+        out[f"kpts{s}"], out[f"desc{s}"] = kp, desc
+        out[f"graph{s}"] = build_graph(graph, kp, desc, **graph_params)
+    k0 = out["kpts0"][out["graph0"].kept]
+    k1 = out["kpts1"][out["graph1"].kept]
+    out["gt0"], out["gt1"] = gt_matches(k0, k1, out["H"], size, size)
+    return out
+
+
+class OnlineMatcherPairs(torch.utils.data.IterableDataset):
+    """Iterate one rank's training pairs for one epoch, computing each from its image.
+
+    paths: training images; carhynet_dir: folder with car_hynet.pt (loaded in the worker);
+    graph / graph_params: the training graph (``graph.builders.build_graph`` name and kwargs).
+    """
+
+    def __init__(self, paths: Sequence[Path], carhynet_dir, *, size=(640, 480),
+                 max_keypoints: int = 1024, photometric: bool = True, graph: str = "agc",
+                 graph_params: dict | None = None, seed: int = 0, epoch: int = 0,
+                 rank: int = 0, world: int = 1, start: int = 0):
+        super().__init__()
+        self.paths = [Path(p) for p in paths]
+        self.carhynet_dir = carhynet_dir
+        self.size, self.max_keypoints, self.photometric = tuple(size), max_keypoints, photometric
+        self.graph, self.graph_params = graph, dict(graph_params or {})
+        self.seed, self.epoch, self.rank, self.world, self.start = seed, epoch, rank, world, start
+        self._front_end = None
+
+    def __len__(self) -> int:
+        return max(0, len(self.paths) // self.world - self.start)
+
+    def _setup(self):
+        """Heavy state, made in the process that iterates (the DataLoader worker)."""
+        import cv2
+        from datasets.homographies import TRAIN_PRESET
+        from datasets.pairs import HomographyPairDataset
+        from features.sift import create_sift
+        from models.weights import load_carhynet
+        cv2.setNumThreads(1)
+        pairs = HomographyPairDataset(self.paths, TRAIN_PRESET, self.size,
+                                      photometric=self.photometric, seed=self.seed)
+        pairs.set_epoch(self.epoch)
+        self._front_end = (pairs, create_sift(), load_carhynet(self.carhynet_dir, "cpu"))
+
+    def describe(self, index: int) -> dict:
+        """The described pair of image ``index`` in this epoch (before graphs and GT)."""
+        from features.patches import extract_patches
+        from features.sift import detect_sift
+        from models.carhynet import describe_patches
+        if self._front_end is None:
+            self._setup()
+        pairs, sift, carhynet = self._front_end
+        item = pairs[index]
+        record = {"H": item["H_0to1"].numpy(), "size": self.size}
+        for k in ("0", "1"):
+            image = item[f"image{k}"].numpy()
+            kp = detect_sift(image, self.max_keypoints, sift)
+            patches = extract_patches(image, kp)
+            record[f"kpts{k}"] = kp.xy.astype(np.float32)
+            record[f"desc{k}"] = describe_patches(carhynet, patches, "cpu")
+        return record
+
+    def __iter__(self) -> Iterator[dict]:
+        order = shard_indices(len(self.paths), self.epoch, self.seed, self.rank, self.world)
+        for index in order[self.start:]:
+            pair = build_training_pair(self.describe(int(index)), self.max_keypoints,
+                                       self.graph, self.graph_params)
+            pair["index"] = int(index)
+            yield pair
+
+
+def online_loader(dataset: OnlineMatcherPairs, workers: int = 1, prefetch: int = 4):
+    """DataLoader over ``dataset``: pairs are made in ``workers`` spawned processes (1 thread
+    each, so the trainer keeps the cores), one pair per item, in the dataset's order."""
+    if workers <= 0:
+        return iter(dataset)
+    if workers > 1:
+        raise ValueError("online pairs use one worker per training process (order is exact)")
+    return torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=workers,
+                                       prefetch_factor=prefetch, multiprocessing_context="spawn",
+                                       collate_fn=_as_is)
+
+
+def _as_is(item):
+    """Keep the pair as the worker made it (the default collate would turn arrays to tensors)."""
+    return item

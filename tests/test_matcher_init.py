@@ -1,0 +1,96 @@
+"""The descriptor-preserving initialisation: an untrained matcher is log-Sinkhorn over scaled
+cosine similarities of its input descriptors, with either SAGE backend, and it can still learn."""
+
+import pytest
+import torch
+
+from models.gnn_matcher import GNNMatcher
+from models.losses import assignment_nll
+from models.matcher_init import descriptor_preserving_init_, init_score_factor
+from models.sage import dgl_available
+from models.sinkhorn import log_optimal_transport
+from test_gnn_matcher import image, pair_data, synthetic_pair
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+BACKENDS = ["torch", pytest.param("dgl", marks=pytest.mark.skipif(
+    not dgl_available(), reason="dgl not installed"))]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("train", [True, False])
+@pytest.mark.parametrize("scale,bin_score", [(10.0, 1.0), (7.0, 4.0)])
+def test_untrained_matcher_is_log_sinkhorn_over_scaled_cosine(backend, train, scale, bin_score):
+    torch.manual_seed(0)
+    model = descriptor_preserving_init_(GNNMatcher({"sage_backend": backend}), scale, bin_score)
+    if backend == "dgl":
+        assert model.sage.resolve_backend(torch.device("cpu")) == "dgl"
+    model.train(train)
+    gen = torch.Generator().manual_seed(3)
+    data = pair_data(image(120, gen), image(90, gen))
+    with torch.no_grad():
+        out = model(data)
+    cos = data["descriptors0"] @ data["descriptors1"].t()
+    factor = init_score_factor(model.config, scale)
+    assert factor == pytest.approx(scale * scale / 8)
+    expected = log_optimal_transport(factor * cos, torch.tensor(bin_score), model.sinkhorn_steps())
+    torch.testing.assert_close(out["log_assignment"], expected, rtol=0, atol=1e-4)
+
+
+def test_init_changes_values_only():
+    reference = GNNMatcher()
+    model = descriptor_preserving_init_(GNNMatcher())
+    assert model.num_parameters() == reference.num_parameters() == 12_187_617
+    a, b = reference.state_dict(), model.state_dict()
+    assert list(a) == list(b)
+    assert all(a[k].shape == b[k].shape for k in a)
+
+
+def test_random_network_is_not_the_descriptor_matcher():
+    """Guards the test above against passing for any network."""
+    torch.manual_seed(0)
+    model = GNNMatcher({"sage_backend": "torch"}).eval()
+    gen = torch.Generator().manual_seed(3)
+    data = pair_data(image(60, gen), image(50, gen))
+    with torch.no_grad():
+        out = model(data)
+    cos = data["descriptors0"] @ data["descriptors1"].t()
+    expected = log_optimal_transport(12.5 * cos, torch.tensor(1.0), model.sinkhorn_steps())
+    assert (out["log_assignment"] - expected).abs().max() > 1.0
+
+
+def test_every_parameter_learns_from_the_init():
+    """The zeroed gates open after one step; after two, every parameter has had a gradient."""
+    torch.manual_seed(0)
+    model = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"}))
+    model.config.sinkhorn_iterations = 10
+    model.train()
+    data, gt0, gt1 = synthetic_pair(40, 25, seed=1)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-5)   # small: Adam moves every weight by ~lr at first
+    touched = {name: False for name, _ in model.named_parameters()}
+    for _ in range(2):
+        loss = assignment_nll(model(data)["log_assignment"], gt0, gt1)["total"]
+        opt.zero_grad()
+        loss.backward()
+        for name, p in model.named_parameters():
+            touched[name] |= p.grad is not None and bool(p.grad.abs().sum() > 0)
+        opt.step()
+    assert all(touched.values()), [k for k, v in touched.items() if not v]
+
+
+def test_init_matches_true_partners_of_a_noisy_copy():
+    """With real-looking input (a noisy copy), the init alone finds most true pairs."""
+    model = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"})).eval()
+    data, gt0, _ = synthetic_pair(80, 60, seed=2)
+    with torch.no_grad():
+        out = model(data, match_threshold=0.0)
+    m = out["matches0"]
+    correct = ((m == gt0) & (gt0 >= 0)).sum()
+    assert correct >= 55
