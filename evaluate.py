@@ -120,6 +120,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--grid_theta", type=_csv(int), help="override the θ values")
     p.add_argument("--no_progress", action="store_true", help="no progress bars")
     p.add_argument("--debug", action="store_true", help="show full tracebacks")
+    p.add_argument("--keep_going", action="store_true",
+                   help="tabulate even when some pairs raised an exception (they are listed as "
+                        "errors and left out of the numbers); without it such a run exits 1")
     args = p.parse_args(argv)
     _check(p, args)
     return args
@@ -193,6 +196,9 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
     pairs = eval_set.pairs[:args.limit] if args.limit else eval_set.pairs
     explicit = args.methods is not None
     specs, skipped = resolve_methods(args.methods or list(METHODS), args.weights, nets)
+    if explicit and skipped:
+        reasons = "; ".join(f"{m}: {r}" for m, r in skipped.items())
+        raise UsageError(f"requested method(s) cannot run ({reasons})")
     if not specs:
         reasons = "; ".join(f"{m}: {r}" for m, r in skipped.items())
         raise UsageError(f"none of the requested methods can run ({reasons})")
@@ -209,6 +215,14 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
     records = {}
     if PREDICTION_TABLES & set(args.tables):
         records = _predict(ctx)
+    errored = [r for recs in records.values() for r in recs if r.error]
+    if errored and not args.keep_going:
+        for r in errored:
+            print(f"error: {r.method} on {r.pair}: {r.error}", file=sys.stderr)
+        print(f"error: {len(errored)} pair(s) raised an exception (listed above and in "
+              f"{out / 'per_pair.csv'}); no table written. Fix the cause, or pass --keep_going "
+              f"to tabulate the other pairs", file=sys.stderr)
+        return 1
     for table in args.tables:
         TABLE_WRITERS[table](ctx, records)
     _write_summary(ctx, records)

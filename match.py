@@ -92,13 +92,17 @@ def demo_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return image0, image1, DEMO_H
 
 
-def demo_method(weights_dir) -> str:
-    """The best method whose weights exist: gims, else scn, else ssn."""
+def demo_method(weights_dir) -> tuple[str, str]:
+    """(method, why) for the demo: gims, the project's method, when its two weight files are in
+    the weights folder; else scn when CAR-HyNet's is; else ssn. ``why`` is printed, so a demo
+    that could not run gims says so instead of quietly showing another method."""
     from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE, WEIGHTS_DIR
     folder = Path(weights_dir or WEIGHTS_DIR)
-    if (folder / CARHYNET_FILE).is_file():
-        return "gims" if (folder / GNN_MATCHER_FILE).is_file() else "scn"
-    return "ssn"
+    if not (folder / CARHYNET_FILE).is_file():
+        return "ssn", f"no {CARHYNET_FILE} in {folder}, so SIFT + ratio test"
+    if not (folder / GNN_MATCHER_FILE).is_file():
+        return "scn", f"no {GNN_MATCHER_FILE} in {folder}, so CAR-HyNet + ratio test"
+    return "gims", f"weights from {folder}"
 
 
 def summary(result: MatchResult, true_H=None) -> list[str]:
@@ -120,13 +124,16 @@ def run(args: argparse.Namespace) -> int:
     true_H = None
     if args.image0 is None:
         image0, image1, true_H = demo_pair()
-        method = args.method or demo_method(args.weights)
+        method, why = (args.method, "as asked") if args.method else demo_method(args.weights)
+        if args.graph_viz and method not in ("gims", "dgims"):
+            raise ValueError(f"--graph_viz needs a graph method, but the demo runs {method} "
+                             f"({why}); pass --method gims or dgims")
         args.viz = args.viz or str(DEMO_DIR / "demo_matches.png")
         args.output = args.output or str(DEMO_DIR / "demo_matches.npz")
         # CAR-HyNet costs ~10 ms per keypoint on a CPU core: keep the demo to a minute or less.
         args.max_keypoints = DEMO_KEYPOINTS if args.max_keypoints is None else args.max_keypoints
-        print(f"demo: scikit-image 'astronaut' and its warp by a known homography, method {method}, "
-              f"up to {args.max_keypoints} keypoints")
+        print(f"demo: scikit-image 'astronaut' and its warp by a known homography, method {method} "
+              f"({why}), up to {args.max_keypoints} keypoints")
     else:
         image0, image1 = load_image(args.image0), load_image(args.image1)
         method = args.method or "gims"

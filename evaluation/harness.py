@@ -218,7 +218,9 @@ def _predict(task: tuple[PairSpec, MatchOptions]) -> PairRecord:
         record = evaluate_prediction(z, pair, spec.name, protocol)
         return replace(record, cached=cached, feature_hits=_WORKER["features"].hits - hits,
                        path=str(path))
-    except (DatasetError, ImageError, RuntimeError, ValueError, OSError) as exc:
+    except Exception as exc:  # noqa: BLE001 - recorded as an *error*, never as a failed pair
+        # A pair whose method raised is not a RANSAC failure: it is kept apart (``error``),
+        # left out of every AUC, and evaluate.py stops non-zero on it unless --keep_going.
         return PairRecord(pair.name, spec.name, pair.scene, pair.k,
                           error=f"{type(exc).__name__}: {exc}")
 
@@ -248,7 +250,10 @@ def run_method(spec: MethodSpec, pairs: list[PairSpec], options: MatchOptions, c
 
 
 def summarize(records: list[PairRecord], protocol: Protocol = Protocol()) -> dict:
-    """Per-method numbers of the AUC table (means over all pairs; failures count)."""
+    """Per-method numbers of the AUC table: means over the pairs that ran (failures count as
+    infinite error); pairs whose method raised are counted in ``errors`` and left out."""
+    errors = sum(bool(r.error) for r in records)
+    records = [r for r in records if not r.error]
     t = auc_table([r.corner_error for r in records], protocol.thresholds)
     def mean(key: str) -> float:
         return float(np.mean([getattr(r, key) for r in records])) if records else float("nan")
@@ -260,7 +265,7 @@ def summarize(records: list[PairRecord], protocol: Protocol = Protocol()) -> dic
                 correct=mean("correct"), matches=mean("matches"), keypoints0=mean("keypoints0"),
                 keypoints1=mean("keypoints1"),
                 time=float(np.mean(times)) if times else float("nan"),
-                errors=sum(bool(r.error) for r in records),
+                errors=errors,
                 cached=sum(r.cached for r in records))
 
 

@@ -76,16 +76,17 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
     """summaries: method -> harness.summarize(...) output."""
     th = [f"{t:g}" for t in protocol.thresholds]
     paper = paper_auc(set_name)
-    head = ["method", "pairs", "failed"] + [f"AUC@{t}" for t in th] + \
+    head = ["method", "pairs", "failed", "errors"] + [f"AUC@{t}" for t in th] + \
         ["AMN (inliers)", "GT-correct", "matches", "keypoints 0/1", "s/pair"]
     rows, csv_rows = [], []
     for m, s in summaries.items():
-        rows.append([_label(m), s["pairs"], s["failed"]] + [fmt(v) for v in s["auc"]] +
+        rows.append([_label(m), s["pairs"], s["failed"], s["errors"]] +
+                    [fmt(v) for v in s["auc"]] +
                     [fmt(s["amn"], 1), fmt(s["correct"], 1), fmt(s["matches"], 1),
                      f"{fmt(s['keypoints0'], 0)}/{fmt(s['keypoints1'], 0)}", fmt(s["time"], 2)])
         p = paper.get(_label(m))
         csv_rows.append(dict(method=m, label=_label(m), status="ok", pairs=s["pairs"],
-                             failed=s["failed"], amn=s["amn"], correct=s["correct"],
+                             failed=s["failed"], errors=s["errors"], amn=s["amn"], correct=s["correct"],
                              matches=s["matches"], keypoints0=s["keypoints0"],
                              keypoints1=s["keypoints1"], time_s=s["time"], cached=s["cached"],
                              **{f"auc@{t}": v for t, v in zip(th, s["auc"])},
@@ -100,7 +101,9 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
           f"Homography by RANSAC (3 px); error = mean distance of the 4 corners under the "
           f"estimated vs the true H; a pair with no H or fewer than {protocol.min_matches} matches "
           f"fails. AMN = mean RANSAC inliers per pair; GT-correct = matches with reprojection "
-          f"< {protocol.correct_threshold:g} px under the true H.", "",
+          f"< {protocol.correct_threshold:g} px under the true H. errors = pairs whose method "
+          f"raised an exception (listed in per_pair.csv): they are left out of every column, "
+          f"never counted as failures.", "",
           "Failures counted as infinite error:", "", md_table(head, rows), "",
           "Reference convention (failed pairs dropped):", "",
           md_table(["method", "pairs used"] + [f"AUC@{t}" for t in th], dropped)]
@@ -110,7 +113,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
         md += ["", _paper_auc_block(set_name, summaries, paper, th)]
     text = "\n".join(md) + "\n"
     (out_dir / "auc.md").write_text(text)
-    headers = ["method", "label", "status", "pairs", "failed"] + [f"auc@{t}" for t in th] + \
+    headers = ["method", "label", "status", "pairs", "failed", "errors"] + \
+        [f"auc@{t}" for t in th] + \
         [f"auc_dropped@{t}" for t in th] + ["amn", "correct", "matches", "keypoints0",
                                             "keypoints1", "time_s", "cached", "paper_auc@5",
                                             "paper_auc@10", "paper_auc@25", "paper_amn",

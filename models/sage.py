@@ -17,7 +17,7 @@ each edge once (i < j expected, not required). Messages flow both ways; no self-
 
 from __future__ import annotations
 
-import importlib.util
+import warnings
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -28,9 +28,33 @@ AGGREGATORS = ("mean", "gcn")
 BACKENDS = ("auto", "dgl", "torch")
 
 
+_DGL_IMPORT: dict = {}
+
+
 def dgl_available() -> bool:
-    """True when the ``dgl`` package can be imported (checked without importing it)."""
-    return importlib.util.find_spec("dgl") is not None
+    """True when ``dgl`` imports (tried once per process).
+
+    A broken install (present but failing to import, e.g. a wheel built for another torch)
+    counts as absent: 'auto' then runs the pure-torch SAGE, with one warning saying why.
+    """
+    if "ok" not in _DGL_IMPORT:
+        try:
+            import dgl  # noqa: F401
+            from dgl.nn import SAGEConv  # noqa: F401
+            _DGL_IMPORT["ok"] = True
+        except ModuleNotFoundError as exc:
+            if exc.name != "dgl":          # dgl is there, one of its own imports is not
+                _warn_broken(exc)
+            _DGL_IMPORT["ok"] = False
+        except Exception as exc:  # noqa: BLE001 - any import failure means "no DGL"
+            _warn_broken(exc)
+            _DGL_IMPORT["ok"] = False
+    return _DGL_IMPORT["ok"]
+
+
+def _warn_broken(exc: Exception) -> None:
+    warnings.warn(f"dgl is installed but does not import ({type(exc).__name__}: {exc}); "
+                  "using the pure-torch GraphSAGE", RuntimeWarning, stacklevel=3)
 
 
 @dataclass(frozen=True)
@@ -185,7 +209,7 @@ class GraphSAGEEncoder(nn.Module):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if backend == "dgl" and not dgl_available():
-            raise ImportError("sage backend 'dgl' requested but dgl is not installed")
+            raise ImportError("sage backend 'dgl' requested but dgl is not installed or does not import")
         self.aggregator = aggregator
         self.backend = backend
         use_dgl = backend != "torch" and dgl_available()

@@ -33,10 +33,10 @@ def read_csv(path):
 
 @pytest.fixture(scope="module")
 def samples_run(tmp_path_factory):
-    """One small samples run with ssn + gims, gims lacking weights."""
+    """One small samples run of every method (the default), only ssn having what it needs."""
     out = tmp_path_factory.mktemp("samples")
     empty = tmp_path_factory.mktemp("no_weights")
-    rc = run("--set", "samples", "--methods", "ssn,gims", "--weights", empty, "--limit", 2,
+    rc = run("--set", "samples", "--weights", empty, "--limit", 2,
              "--pictures", 1, "--output", out, *FAST)
     return rc, out
 
@@ -77,6 +77,45 @@ def test_method_without_weights_is_reported_as_skipped(samples_run):
     assert "GIMS skipped" in (out / "auc.md").read_text()
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["methods"]) == ["ssn"] and "gims" in summary["skipped"]
+
+
+def test_an_explicitly_requested_method_without_weights_is_an_error(tmp_path, capsys):
+    assert run("--set", "samples", "--methods", "ssn,gims", "--weights", tmp_path,
+               "--output", tmp_path / "out", *FAST) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "gims" in err and "not found" in err
+    assert not (tmp_path / "out" / "auc.md").exists()
+
+
+class ExplodingMatcher(torch.nn.Module):
+    """A GNN matcher with a code bug: every call raises."""
+
+    def __init__(self):
+        super().__init__()
+        self.config = GNNMatcher(dict(attention_layers=[])).config
+        self.weight = torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, data, match_threshold=None):
+        raise IndexError("index 7 is out of bounds for dimension 0 with size 3")
+
+
+def test_a_crash_is_an_error_not_a_failed_pair(tmp_path, capsys, random_weights):
+    nets = {"carhynet": None, "gnn": ExplodingMatcher()}
+    args = ["--set", "samples", "--methods", "ssn,dgims", "--weights", random_weights,
+            "--limit", 2, "--tables", "auc", *FAST]
+    assert evaluate.main([str(a) for a in [*args, "--output", tmp_path / "a"]], nets) == 1
+    err = capsys.readouterr().err
+    assert "dgims on astronaut: IndexError: index 7" in err and "--keep_going" in err
+    assert not (tmp_path / "a" / "auc.md").exists()
+    per_pair = read_csv(tmp_path / "a" / "per_pair.csv")
+    assert {r["error"] for r in per_pair if r["method"] == "dgims"} == {
+        "IndexError: index 7 is out of bounds for dimension 0 with size 3"}
+    # --keep_going tabulates: the errored pairs are errors, not failures, and not in the AUC
+    assert evaluate.main([str(a) for a in [*args, "--output", tmp_path / "b", "--keep_going"]],
+                         nets) == 0
+    rows = {r["method"]: r for r in read_csv(tmp_path / "b" / "auc.csv")}
+    assert rows["dgims"]["errors"] == "2" and rows["dgims"]["failed"] == "0"
+    assert rows["dgims"]["pairs"] == "0" and rows["ssn"]["errors"] == "0"
 
 
 def test_asking_only_for_methods_without_weights_is_an_error(tmp_path, capsys):

@@ -1,4 +1,5 @@
 """match.py end to end, and every kind of bad input it must survive."""
+import re
 import subprocess
 import sys
 
@@ -196,7 +197,34 @@ def test_unwritable_output_is_one_line_error_before_any_file(tmp_path, pair_file
     assert blocker.read_text() == "not a folder"
 
 
-def test_demo_runs_without_arguments(tmp_path):
+def test_the_no_argument_demo_runs_gims_and_writes_its_default_outputs(tmp_path):
+    """Exactly what the README's first command runs: no arguments, outputs under outputs/."""
+    proc = subprocess.run([sys.executable, str(match.__file__)], capture_output=True, text=True,
+                          timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "method gims (weights from" in proc.stdout and "method gims:" in proc.stdout
+    assert int(re.search(r"correct matches under the true homography \(<3 px\): (\d+)",
+                         proc.stdout).group(1)) > 0
+    assert (tmp_path / "outputs" / "demo_matches.png").is_file()
+    with np.load(tmp_path / "outputs" / "demo_matches.npz") as z:
+        assert str(z["method"]) == "gims" and "kept0" in z.files
+
+
+def test_demo_method_says_why_it_is_not_gims(tmp_path):
+    assert match.demo_method(tmp_path) == ("ssn", f"no car_hynet.pt in {tmp_path}, so SIFT + "
+                                                  "ratio test")
+    (tmp_path / "car_hynet.pt").write_bytes(b"x")
+    assert match.demo_method(tmp_path)[0] == "scn"
+
+
+def test_graph_viz_on_a_demo_that_resolves_to_a_non_graph_method_is_an_error(tmp_path, capsys):
+    assert match.main(["--weights", str(tmp_path), "--graph_viz", str(tmp_path / "g.png")]) == 2
+    err = capsys.readouterr().err
+    assert "--graph_viz needs a graph method, but the demo runs ssn" in err
+    assert not (tmp_path / "g.png").exists()
+
+
+def test_demo_runs_with_explicit_method_and_outputs(tmp_path):
     proc = subprocess.run([sys.executable, str(match.__file__), "--method", "ssn",
                            "--viz", str(tmp_path / "d.png"), "--output", str(tmp_path / "d.npz")],
                           capture_output=True, text=True, timeout=300, cwd=tmp_path)

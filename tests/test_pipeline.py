@@ -1,0 +1,119 @@
+"""The learned pipeline's integration with known answers: kept-vertex numbering, thresholds that
+belong to a Matcher, batch-size invariance of CAR-HyNet inference, the DGL fallback."""
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from torch.nn import functional as F
+
+from features.sift import Keypoints
+from graph.types import Graph
+from matching.pipeline import ImageFeatures, Matcher, MatchOptions, kept_to_keypoint_matches
+from models.carhynet import CARHyNet, describe_patches
+from models.gnn_matcher import GNNMatcher
+from models.matcher_init import descriptor_preserving_init_
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _features(xy: np.ndarray, desc: np.ndarray, kept: np.ndarray) -> ImageFeatures:
+    n = len(xy)
+    kpts = Keypoints(xy.astype(np.float32), np.ones(n, np.float32), np.zeros(n, np.float32),
+                     np.ones(n, np.float32), np.zeros(n, np.int32))
+    edges = np.stack([kept[:-1], kept[1:]], axis=1).astype(np.int64)    # a path on kept vertices
+    graph = Graph(num_points=n, kept=kept.astype(np.int64), edges=edges, builder="test")
+    return ImageFeatures(kpts, desc.astype(np.float32), (640, 480), (1.0, 1.0), graph)
+
+
+def test_matches_come_back_in_keypoint_numbering_when_vertices_are_removed():
+    """Image 1 is a permutation of image 0; AGC-like removal keeps every other vertex of image 0
+    and all but two of image 1. The descriptor matcher then finds exactly the true partners of
+    the kept keypoints, reported as keypoint indices (not kept-vertex indices)."""
+    rng = np.random.default_rng(0)
+    n = 40
+    xy0 = rng.uniform(0, 640, (n, 2))
+    desc0 = F.normalize(torch.randn(n, 128, generator=torch.Generator().manual_seed(1)),
+                        dim=1).numpy()
+    perm = rng.permutation(n)                      # keypoint j of image 1 is keypoint perm[j] of 0
+    xy1, desc1 = xy0[perm], desc0[perm]
+    partner = np.argsort(perm)                     # partner[i]: where keypoint i went in image 1
+    kept0 = np.arange(0, n, 2)
+    removed1 = partner[[0, 2]]                     # the partners of keypoints 0 and 2 are gone
+    kept1 = np.setdiff1d(np.arange(n), removed1)
+    f0, f1 = _features(xy0, desc0, kept0), _features(xy1, desc1, kept1)
+    gnn = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"}))
+    matcher = Matcher(MatchOptions(method="gims", match_threshold=0.0), carhynet=CARHyNet(),
+                      gnn=gnn)
+    matches, conf = matcher.raw_matches(f0, f1)
+    both = kept0[~np.isin(partner[kept0], removed1)]         # partner kept on both sides
+    np.testing.assert_array_equal(matches[both], partner[both])
+    assert (conf[both] > 0.5).all()
+    removed0 = np.setdiff1d(np.arange(n), kept0)
+    assert (matches[removed0] == -1).all() and (conf[removed0] == 0).all()
+    orphans = matches[[0, 2]]                  # their partners were removed: anything kept or -1
+    assert np.isin(orphans[orphans >= 0], kept1).all()
+
+
+def test_kept_to_keypoint_matches_by_hand():
+    matches, conf = kept_to_keypoint_matches(np.array([1, -1, 0]), np.array([0.9, 0.0, 0.5]),
+                                             np.array([0, 3, 4]), np.array([2, 5]), 6)
+    np.testing.assert_array_equal(matches, [5, -1, -1, -1, 2, -1])
+    np.testing.assert_allclose(conf, [0.9, 0, 0, 0, 0.5, 0])
+
+
+def test_a_matcher_threshold_does_not_leak_into_another_matcher():
+    gnn = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"}))
+    gnn.config.match_threshold = 0.2
+    strict = Matcher(MatchOptions(method="gims", match_threshold=0.9), carhynet=CARHyNet(), gnn=gnn)
+    default = Matcher(MatchOptions(method="gims"), carhynet=CARHyNet(), gnn=gnn)
+    assert gnn.config.match_threshold == 0.2
+    assert strict.match_threshold == 0.9 and default.match_threshold == 0.2
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 640, (30, 2))
+    desc = F.normalize(torch.randn(30, 128, generator=torch.Generator().manual_seed(4)),
+                       dim=1).numpy()
+    noisy = F.normalize(torch.from_numpy(desc) + 0.3 * torch.randn(30, 128), dim=1).numpy()
+    f0, f1 = _features(xy, desc, np.arange(30)), _features(xy, noisy, np.arange(30))
+    loose = (default.raw_matches(f0, f1)[0] >= 0).sum()
+    tight = (strict.raw_matches(f0, f1)[0] >= 0).sum()
+    assert tight < loose                  # each Matcher applies its own threshold
+    assert (default.raw_matches(f0, f1)[0] >= 0).sum() == loose
+
+
+@pytest.mark.parametrize("batch_size", [1, 7, 128])
+def test_descriptor_inference_does_not_depend_on_the_batch_size(batch_size):
+    torch.manual_seed(0)
+    net = CARHyNet().eval()
+    patches = np.random.default_rng(0).random((300, 3, 32, 32), dtype=np.float32)
+    whole = describe_patches(net, patches, batch_size=300)
+    parts = describe_patches(net, patches, batch_size=batch_size)
+    assert parts.shape == (300, 128)
+    np.testing.assert_allclose(parts, whole, atol=1e-5)
+
+
+def test_a_broken_dgl_install_falls_back_to_the_torch_sage(monkeypatch):
+    import builtins
+    from models import sage
+    real_import = builtins.__import__
+
+    def broken_import(name, *args, **kwargs):       # like a DGL wheel built for another torch
+        if name == "dgl" or name.startswith("dgl."):
+            raise OSError("libdgl.so: undefined symbol: _ZN3c104impl")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(sage, "_DGL_IMPORT", {})
+    monkeypatch.setattr(builtins, "__import__", broken_import)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        encoder = sage.GraphSAGEEncoder(backend="auto")
+    assert isinstance(encoder.layers[0], sage.TorchSAGEConv)
+    assert any("does not import" in str(w.message) for w in caught)
+    with pytest.raises(ImportError, match="does not import"):
+        sage.GraphSAGEEncoder(backend="dgl")
