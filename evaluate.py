@@ -35,13 +35,15 @@ os.environ.setdefault("DGLBACKEND", "pytorch")
 
 from datasets.errors import DatasetError  # noqa: E402
 from evaluation import figures, report  # noqa: E402
-from evaluation.harness import (Protocol, find_pair, load_networks, parse_grid,  # noqa: E402
-                                read_prediction, resolve_methods, run_method, run_param_grid,
+from evaluation.harness import (Protocol, check_weights, find_pair,  # noqa: E402
+                                load_networks, parse_grid, read_prediction, resolve_methods,
+                                run_method, run_param_grid,
                                 summarize)
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher  # noqa: E402
+from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
 
 TABLES = ("auc", "mn", "oxford", "latency", "cgm", "params", "pictures")
@@ -77,8 +79,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "or <output>/cache when --output is given)")
     p.add_argument("--overwrite", action="store_true", help="recompute cached predictions")
     p.add_argument("--max_keypoints", type=int, default=10_000, help="SIFT keypoints per image")
-    p.add_argument("--weights", help="folder with car_hynet.pt and gims_matcher.pt "
-                   "(default weights/)")
+    p.add_argument("--weights", help="folder with car_hynet.pt and gims_matcher.pt, or the "
+                   "authors' car_hynet.pth and gims_minloss_L.pt (default weights/)")
+    p.add_argument("--trust_checkpoint", action="store_true",
+                   help="allow a full unpickle of a weight file the safe loader refuses (it "
+                        "can run code from the file: only for files you trust)")
     p.add_argument("--pairs", help="pair list file ('name h00 ... h22' lines) to use instead")
     p.add_argument("--num_pairs", type=int,
                    help="pairs to draw when a set has no pair list (default: the paper's count)")
@@ -195,13 +200,17 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
                            tuple(args.eval_size), out)
     pairs = eval_set.pairs[:args.limit] if args.limit else eval_set.pairs
     explicit = args.methods is not None
-    specs, skipped = resolve_methods(args.methods or list(METHODS), args.weights, nets)
+    specs, skipped = resolve_methods(args.methods or list(METHODS), args.weights, nets,
+                                     args.trust_checkpoint)
     if explicit and skipped:
         reasons = "; ".join(f"{m}: {r}" for m, r in skipped.items())
         raise UsageError(f"requested method(s) cannot run ({reasons})")
     if not specs:
         reasons = "; ".join(f"{m}: {r}" for m, r in skipped.items())
         raise UsageError(f"none of the requested methods can run ({reasons})")
+    # Each weight file is read once here: a bad one (or one that needs --trust_checkpoint)
+    # stops the run with its one-line error before any pair, not as an error on every pair.
+    loaded = check_weights(specs)
     out.mkdir(parents=True, exist_ok=True)
     protocol = Protocol(tuple(args.thresholds), args.min_matches, args.correct_threshold)
     print(f"{args.set}: {eval_set.description}; {len(pairs)} pairs evaluated")
@@ -209,6 +218,8 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
         print(f"note: {note}")
     for m, reason in skipped.items():
         print(f"{m}: skipped ({reason})" + ("" if not explicit else " [requested]"))
+    for line in weights_lines(*loaded, args.match_threshold, args.beta, args.alpha, args.theta):
+        print(line)
     ctx = dict(args=args, options=options, cache=cache, out=out, set=eval_set, pairs=pairs,
                specs=specs, skipped=skipped, protocol=protocol, nets=nets, device=device,
                outputs=[], tables={})
@@ -300,7 +311,7 @@ def _cgm(ctx, records) -> None:
     image0 = pair.load().image0
     learned = [s for s in ctx["specs"] if s.carhynet_fingerprint]
     if not learned:
-        learned, _ = resolve_methods(["scn"], args.weights, ctx["nets"])
+        learned, _ = resolve_methods(["scn"], args.weights, ctx["nets"], args.trust_checkpoint)
     spec = learned[0] if learned else None
     method = "scn" if spec else "ssn"
     carhynet = load_networks(spec, ctx["device"])[0] if spec else None
@@ -324,7 +335,8 @@ def _params(ctx, records) -> None:
     args = ctx["args"]
     gims = [s for s in ctx["specs"] if s.name == "gims"]
     if not gims:
-        gims, why = resolve_methods(["gims"], args.weights, ctx["nets"])
+        gims, why = resolve_methods(["gims"], args.weights, ctx["nets"],
+                                    args.trust_checkpoint)
         if not gims:
             message = f"parameter analysis needs gims: {why['gims']}"
             if args.tables == ["params"]:

@@ -23,6 +23,7 @@ from datasets.ground_truth import correct_matches  # noqa: E402
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.viz import draw_matches  # noqa: E402
+from models.reference_checkpoints import weights_lines  # noqa: E402
 
 DEMO_DIR = Path("outputs")
 DEMO_KEYPOINTS = 2048
@@ -45,7 +46,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resize", type=int, nargs=2, metavar=("W", "H"),
                    help="match at this size (coordinates still reported in input pixels)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--weights", help="folder with the weight files (default: weights/)")
+    p.add_argument("--weights", help="folder with the weight files: this project's car_hynet.pt "
+                   "and gims_matcher.pt, or the authors' car_hynet.pth and gims_minloss_L.pt "
+                   "(default: weights/)")
+    p.add_argument("--trust_checkpoint", action="store_true",
+                   help="allow a full unpickle of a weight file the safe loader refuses (it can "
+                        "run code from the file: only for files you trust)")
     p.add_argument("--mutual", action="store_true", help="ssn/scn: mutual nearest neighbours only")
     p.add_argument("--beta", type=float, default=15.0, help="AGC radius in px (default 15)")
     p.add_argument("--alpha", type=float, default=2.0, help="AGC percentile (default 2)")
@@ -93,15 +99,15 @@ def demo_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def demo_method(weights_dir) -> tuple[str, str]:
-    """(method, why) for the demo: gims, the project's method, when its two weight files are in
-    the weights folder; else scn when CAR-HyNet's is; else ssn. ``why`` is printed, so a demo
-    that could not run gims says so instead of quietly showing another method."""
-    from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE, WEIGHTS_DIR
+    """(method, why) for the demo: gims, the project's method, when its two weight files (this
+    project's or the authors') are in the weights folder; else scn when CAR-HyNet's is; else
+    ssn. ``why`` is printed, so a demo that could not run gims says so instead of quietly
+    showing another method."""
+    from models.weights import WEIGHT_FILES, WEIGHTS_DIR
     folder = Path(weights_dir or WEIGHTS_DIR)
-    if not (folder / CARHYNET_FILE).is_file():
-        return "ssn", f"no {CARHYNET_FILE} in {folder}, so SIFT + ratio test"
-    if not (folder / GNN_MATCHER_FILE).is_file():
-        return "scn", f"no {GNN_MATCHER_FILE} in {folder}, so CAR-HyNet + ratio test"
+    for kind, method, what in (("carhynet", "ssn", "SIFT"), ("gnn", "scn", "CAR-HyNet")):
+        if not any((folder / name).is_file() for name in WEIGHT_FILES[kind]):
+            return method, f"no {WEIGHT_FILES[kind][0]} in {folder}, so {what} + ratio test"
     return "gims", f"weights from {folder}"
 
 
@@ -143,7 +149,11 @@ def run(args: argparse.Namespace) -> int:
                         resize=tuple(args.resize) if args.resize else None, device=args.device,
                         mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
                         match_threshold=args.match_threshold)
-    result = Matcher(opts, weights_dir=args.weights).match(image0, image1)
+    matcher = Matcher(opts, weights_dir=args.weights, trust_checkpoint=args.trust_checkpoint)
+    for line in weights_lines(matcher.carhynet, matcher.gnn, args.match_threshold,
+                              args.beta, args.alpha, args.theta):
+        print(line)
+    result = matcher.match(image0, image1)
     for note in result.notices:
         print(f"notice: {note}")
     lines = summary(result, true_H)

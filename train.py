@@ -47,8 +47,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--split_seed", type=int, default=0)
     p.add_argument("--seed", type=int, default=10)
     p.add_argument("--resume", action="store_true", help="continue from <output>/last.pt")
-    p.add_argument("--init", help="start from these weights (a run's best.pt/last.pt or a "
-                                  "weights/ file); optimiser and step start fresh")
+    p.add_argument("--init", help="start from these weights (a run's best.pt/last.pt, a "
+                                  "weights/ file, or the authors' gims_minloss_L.pt / "
+                                  "car_hynet.pth); optimiser and step start fresh")
+    p.add_argument("--trust_checkpoint", action="store_true",
+                   help="allow a full unpickle of an --init file the safe loader refuses (a "
+                        "run's best.pt/last.pt, or the authors' checkpoint when it holds NumPy "
+                        "values; it can run code from the file: only for files you trust)")
+    p.add_argument("--keypoint_normalization", choices=["center", "reference"],
+                   help="gims: the position encoder's keypoint normalisation (default: "
+                        "'reference' when --init is the authors' checkpoint, what the resumed "
+                        "run used with --resume, else 'center')")
     p.add_argument("--lr", type=float)
     p.add_argument("--weight_decay", type=float)
     p.add_argument("--batch_size", type=int, help="carhynet: positive pairs per step")
@@ -150,11 +159,13 @@ def worker(rank: int, world: int, device: str, args) -> None:
 def export_best(args, task, metrics=None) -> None:
     """Write the run's best.pt as a weight file into --export (fp16 for the matcher)."""
     import torch
+    from models.reference_checkpoints import apply_keypoint_normalization
     from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE
     from training.checkpoint import load as load_checkpoint
     ckpt = load_checkpoint(Path(args.output) / "best.pt", args.model)
     model = task.build_model()
     model.load_state_dict(ckpt["model"])
+    apply_keypoint_normalization(model, args, ckpt.get("args"))   # e.g. the authors' convention
     name = CARHYNET_FILE if args.model == "carhynet" else GNN_MATCHER_FILE
     run_args = {k: v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
                 for k, v in ckpt.get("args", {}).items() if k != "train_paths"}
@@ -183,6 +194,13 @@ def main(argv=None) -> int:
         devices = parse_devices(args.gpus, args.procs)
         if args.resume and not (Path(args.output) / "last.pt").is_file():
             raise CheckpointError(f"--resume: no checkpoint at {Path(args.output) / 'last.pt'}")
+        if args.init and not args.resume:
+            # Read and convert --init once before any data work: a bad or untrusted file
+            # stops here with one line; this also settles --keypoint_normalization.
+            from models.reference_checkpoints import load_init_weights
+            from training.tasks import TASKS
+            print(load_init_weights(TASKS[args.model](args).build_model(), args.init,
+                                    args.model, args))
         if args.use_cache:
             args.train_dir, args.val_dir = (Path(d) for d in args.use_cache)
             args.pairs = "cache"

@@ -36,15 +36,14 @@ from evaluation.metrics import AUC_THRESHOLDS, auc_table, average_match_number, 
 from evaluation.sets import PairSpec
 from matching.io import ImageError, save_npz
 from matching.pipeline import GRAPH_METHODS, METHODS, MatchOptions, Matcher
-from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE, WeightsNotFoundError, weight_path
+from models.weights import WeightsNotFoundError, resolve_weight_file
 
 MIN_MATCHES = 12          # the reference's --min_matches
 CORRECT_THRESHOLD = 3.0   # px, GT-correct matches
 
-# weight files and in-process network names each method needs
-NEEDS = {"ssn": (), "scn": (("carhynet", CARHYNET_FILE),),
-         "dgims": (("carhynet", CARHYNET_FILE), ("gnn", GNN_MATCHER_FILE)),
-         "gims": (("carhynet", CARHYNET_FILE), ("gnn", GNN_MATCHER_FILE))}
+# networks each method needs (in-process names = models/weights.py WEIGHT_FILES kinds)
+NEEDS = {"ssn": (), "scn": ("carhynet",), "dgims": ("carhynet", "gnn"),
+         "gims": ("carhynet", "gnn")}
 
 COARSE_GRID = dict(beta=(10, 15, 20, 30), alpha=(0, 2, 5, 10), theta=(0, 3, 7, 10))
 FULL_GRID = dict(beta=tuple(range(10, 31)), alpha=tuple(range(0, 11)), theta=tuple(range(0, 11)))
@@ -66,14 +65,17 @@ class MethodSpec:
     carhynet_fingerprint: str | None = None
     weights_dir: str | None = None
     nets: dict | None = None          # {"carhynet": module, "gnn": module}; else from files
+    trust_checkpoint: bool = False    # full unpickle of weight files the safe loader refuses
 
 
-def resolve_methods(names, weights_dir=None, nets: dict | None = None
+def resolve_methods(names, weights_dir=None, nets: dict | None = None,
+                    trust_checkpoint: bool = False
                     ) -> tuple[list[MethodSpec], dict[str, str]]:
     """Split methods into runnable specs and skipped ones ({method: reason}).
 
     A network in ``nets`` is used as given (fingerprint: its state dict); otherwise its weight
-    file must exist (fingerprint: the file's sha1).
+    file must exist (fingerprint: the file's sha1): this project's, else the authors' released
+    one (models/weights.py:resolve_weight_file).
     """
     specs, skipped = [], {}
     nets = nets or {}
@@ -82,18 +84,20 @@ def resolve_methods(names, weights_dir=None, nets: dict | None = None
             raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
         prints, given = {}, {}
         try:
-            for net, filename in NEEDS[name]:
+            for net in NEEDS[name]:
                 if nets.get(net) is not None:
                     given[net] = nets[net]
                     prints[net] = "state:" + state_fingerprint(nets[net])
                 else:
-                    prints[net] = "file:" + file_sha1(weight_path(filename, weights_dir))
+                    path = resolve_weight_file(net, weights_dir).path
+                    prints[net] = "file:" + file_sha1(path)
         except WeightsNotFoundError as exc:
             skipped[name] = str(exc)
             continue
         specs.append(MethodSpec(name, "+".join(f"{k}={v}" for k, v in sorted(prints.items())),
                                 prints.get("carhynet"),
-                                str(weights_dir) if weights_dir else None, given or None))
+                                str(weights_dir) if weights_dir else None, given or None,
+                                trust_checkpoint))
     return specs, skipped
 
 
@@ -170,15 +174,33 @@ def _init_worker(spec: MethodSpec, cache_root: str, protocol: Protocol, overwrit
 
 def load_networks(spec: MethodSpec, device: str = "cpu"):
     """(carhynet, gnn) a method needs (None where it needs none): given, or from its files."""
-    from models.gnn_matcher import load_gnn_matcher
+    from models.gnn_matcher import load_gnn_matcher_dir
     from models.weights import load_carhynet
     given = spec.nets or {}
     carhynet = gnn = None
     if spec.name != "ssn":
-        carhynet = given.get("carhynet") or load_carhynet(spec.weights_dir, device)
+        carhynet = given.get("carhynet") or load_carhynet(spec.weights_dir, device,
+                                                          spec.trust_checkpoint)
     if spec.name in GRAPH_METHODS:
-        gnn = given.get("gnn") or load_gnn_matcher(
-            weight_path(GNN_MATCHER_FILE, spec.weights_dir), device)
+        gnn = given.get("gnn") or load_gnn_matcher_dir(spec.weights_dir, device,
+                                                       spec.trust_checkpoint)
+    return carhynet, gnn
+
+
+def check_weights(specs: list[MethodSpec]) -> tuple[object, object]:
+    """Load, once and on the CPU, every weight file the specs read (networks given in-process
+    are skipped): a bad file then stops the run before any pair with its one-line error.
+    Returns (carhynet, gnn) as loaded (None where no spec reads that file), whose ``meta``
+    says what they are."""
+    from models.gnn_matcher import load_gnn_matcher_dir
+    from models.weights import load_carhynet
+    carhynet = gnn = None
+    for spec in specs:
+        given = spec.nets or {}
+        if carhynet is None and spec.name != "ssn" and given.get("carhynet") is None:
+            carhynet = load_carhynet(spec.weights_dir, "cpu", spec.trust_checkpoint)
+        if gnn is None and spec.name in GRAPH_METHODS and given.get("gnn") is None:
+            gnn = load_gnn_matcher_dir(spec.weights_dir, "cpu", spec.trust_checkpoint)
     return carhynet, gnn
 
 

@@ -137,7 +137,7 @@ class Matcher:
     """
 
     def __init__(self, options: MatchOptions | None = None, carhynet=None, gnn=None,
-                 weights_dir=None, feature_cache=None):
+                 weights_dir=None, feature_cache=None, trust_checkpoint: bool = False):
         self.opts = options or MatchOptions()
         # Optional store of per-image keypoints + descriptors (see ``descriptor_settings``);
         # evaluation/cache.py:FeatureCache is one. None computes everything every time.
@@ -147,13 +147,14 @@ class Matcher:
         self.carhynet = carhynet
         self.gnn = gnn
         method = self.opts.method
+        # This project's files or the authors' released ones (models/weights.py says which
+        # comes first); trust_checkpoint allows a full unpickle of a file the user trusts.
         if method != "ssn" and self.carhynet is None:
             from models.weights import load_carhynet
-            self.carhynet = load_carhynet(weights_dir, self.opts.device)
+            self.carhynet = load_carhynet(weights_dir, self.opts.device, trust_checkpoint)
         if method in GRAPH_METHODS and self.gnn is None:
-            from models.gnn_matcher import load_gnn_matcher
-            from models.weights import GNN_MATCHER_FILE, weight_path
-            self.gnn = load_gnn_matcher(weight_path(GNN_MATCHER_FILE, weights_dir), self.opts.device)
+            from models.gnn_matcher import load_gnn_matcher_dir
+            self.gnn = load_gnn_matcher_dir(weights_dir, self.opts.device, trust_checkpoint)
         for net in (self.carhynet, self.gnn):
             if net is not None:
                 net.to(self.opts.device).eval()

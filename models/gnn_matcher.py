@@ -191,12 +191,15 @@ def save_gnn_matcher(model: GNNMatcher, path: Union[str, os.PathLike],
     atomic_torch_save({"config": model.config.to_dict(), "model": state, "meta": meta}, path)
 
 
-def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.device] = "cpu"
-                     ) -> GNNMatcher:
+def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.device] = "cpu",
+                     trust_checkpoint: bool = False) -> GNNMatcher:
     """Rebuild a matcher from ``save_gnn_matcher`` output, in eval mode on ``device``.
 
     Uses the checkpoint's 'ema' weights when present and not None, else 'model'; loads strictly
     with torch.load(weights_only=True). The checkpoint's 'meta' is attached as ``model.meta``.
+    A file without 'config' is taken for the authors' GMatcher checkpoint and converted
+    (models/reference_checkpoints.py: meta['format'] == 'reference'); ``trust_checkpoint``
+    allows a full unpickle of a file the safe loader refuses.
     Raises WeightsNotFoundError when the file does not exist, ValueError when it cannot be read.
     """
     path = os.fspath(path)
@@ -204,8 +207,25 @@ def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.dev
         raise WeightsNotFoundError(
             f"GNN matcher weights not found: {path!r}. Train them with train.py or place the "
             "checkpoint there (a dict with 'config', 'model' and 'meta').")
-    ckpt = load_checkpoint(path, "cpu")
+    ckpt = load_checkpoint(path, "cpu", trust_checkpoint)
+    if not (isinstance(ckpt, dict) and "config" in ckpt):
+        from models.reference_checkpoints import load_reference_matcher
+        return load_reference_matcher(ckpt, path).to(device).eval()
     model = GNNMatcher(ckpt["config"])
     model.load_state_dict(ckpt.get("ema") or ckpt["model"])
     model.meta = dict(ckpt.get("meta", {}))
+    model.meta.update(source=path, weights=f"GNN matcher {path} (this project's format)")
     return model.to(device).eval()
+
+
+def load_gnn_matcher_dir(weights_dir: Union[None, str, os.PathLike] = None,
+                         device: Union[str, torch.device] = "cpu",
+                         trust_checkpoint: bool = False) -> GNNMatcher:
+    """The matcher of a weights folder: this project's gims_matcher.pt, else the authors'
+    gims_minloss_L.pt (models/weights.py:resolve_weight_file)."""
+    from models.weights import resolve_weight_file
+    found = resolve_weight_file("gnn", weights_dir)
+    model = load_gnn_matcher(found.path, device, trust_checkpoint)
+    if found.ignored:
+        model.meta["ignored"] = str(found.ignored)
+    return model

@@ -2,9 +2,18 @@
 
 A method that needs a weight file that is not there is an error that says so; it never falls
 back to a randomly initialised network.
+
+A weights folder may hold this project's files (``car_hynet.pt``, ``gims_matcher.pt``) or the
+authors' released ones (``car_hynet.pth``, ``gims_minloss_L.pt``; converted on load by
+models/reference_checkpoints.py). Rule, per network: this project's file comes first; the
+authors' is used when it is the only one (``resolve_weight_file``; runs print what they loaded
+and a notice for a file that was ignored).
 """
 from __future__ import annotations
 
+import pickle
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -12,10 +21,47 @@ import torch
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 CARHYNET_FILE = "car_hynet.pt"
 GNN_MATCHER_FILE = "gims_matcher.pt"
+AUTHORS_CARHYNET_FILE = "car_hynet.pth"       # the authors' CAR_HyNet state_dict
+AUTHORS_MATCHER_FILE = "gims_minloss_L.pt"    # the authors' GMatcher training checkpoint
+# network -> (this project's file, the authors' file), in the order they are looked for
+WEIGHT_FILES = {"carhynet": (CARHYNET_FILE, AUTHORS_CARHYNET_FILE),
+                "gnn": (GNN_MATCHER_FILE, AUTHORS_MATCHER_FILE)}
+TRUST_FLAG = "--trust_checkpoint"
 
 
 class WeightsNotFoundError(FileNotFoundError):
     """A method needs a weight file that is missing (training is `train.py`'s job)."""
+
+
+class CheckpointFormatError(ValueError):
+    """A weight file that cannot be used as it is (one line, naming the key or the reason)."""
+
+
+class UntrustedCheckpointError(CheckpointFormatError):
+    """A file that holds Python objects beyond tensors, loaded without --trust_checkpoint."""
+
+
+@dataclass(frozen=True)
+class WeightFile:
+    """The file a network is loaded from; ``ignored``: the other format's file beside it."""
+
+    kind: str                     # 'carhynet' | 'gnn'
+    path: Path
+    authors: bool                 # found under the authors' file name
+    ignored: Path | None = None
+
+
+def resolve_weight_file(kind: str, weights_dir: str | Path | None = None) -> WeightFile:
+    """This project's file for ``kind`` if the folder has it, else the authors' one."""
+    folder = Path(weights_dir or WEIGHTS_DIR)
+    ours, theirs = (folder / name for name in WEIGHT_FILES[kind])
+    if ours.is_file():
+        return WeightFile(kind, ours, False, theirs if theirs.is_file() else None)
+    if theirs.is_file():
+        return WeightFile(kind, theirs, True)
+    raise WeightsNotFoundError(
+        f"weight file {ours} not found (nor the authors' {theirs.name}): train it with "
+        f"train.py (see weights/README.md) or pass --weights DIR")
 
 
 def weight_path(name: str, weights_dir: str | Path | None = None) -> Path:
@@ -27,22 +73,60 @@ def weight_path(name: str, weights_dir: str | Path | None = None) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dict:
-    """Load a checkpoint dict saved by this project (tensors and plain data only)."""
+# How the safe unpickler names an object it will not build (torch 2.2 ... 2.6 wordings), as
+# opposed to bytes that are no pickle at all.
+_REFUSED_OBJECT = re.compile(r"unsupported (class|global)|unrecognized function|allowed global|"
+                             r"can only build", re.IGNORECASE)
+
+
+def _one_line(exc: Exception) -> str:
+    text = " ".join(str(exc).split())
+    return f"{exc.__class__.__name__}: {text[:200]}"
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu",
+                    trust_checkpoint: bool = False):
+    """Read a weight file: tensors and plain data only, unless ``trust_checkpoint``.
+
+    torch.load(weights_only=True) first. A file it refuses because it holds other Python
+    objects (the authors' checkpoint may: NumPy scalars in its optimiser state) is an
+    UntrustedCheckpointError naming --trust_checkpoint; with ``trust_checkpoint`` such a file is
+    unpickled fully, which can run code from it: only for files the user trusts. A corrupt or
+    truncated file is a ValueError 'cannot read weight file ...'.
+    """
     try:
         return torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if not _REFUSED_OBJECT.search(str(exc)):   # e.g. "Unsupported operand": not a pickle
+            raise ValueError(f"cannot read weight file {path}: {_one_line(exc)}") from None
+        if not trust_checkpoint:
+            reason = str(exc).rsplit("error:", 1)[-1].strip() or "objects beyond tensors"
+            reason = " ".join(reason.split())[:120]
+            raise UntrustedCheckpointError(
+                f"{path} holds Python objects beyond tensors ({reason}), which the safe loader "
+                f"refuses; if you trust this file, pass {TRUST_FLAG} (Python: "
+                f"trust_checkpoint=True) to unpickle it fully") from None
     except Exception as exc:  # corrupt, truncated, or not a torch file
-        raise ValueError(f"cannot read weight file {path}: {exc.__class__.__name__}: {exc}") from exc
+        raise ValueError(f"cannot read weight file {path}: {_one_line(exc)}") from None
+    try:  # reached only for a refused file the user trusts
+        return torch.load(path, map_location=device, weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"cannot read weight file {path}: {_one_line(exc)}") from None
 
 
-def load_carhynet(weights_dir: str | Path | None = None, device: str = "cpu"):
-    """The shipped CAR-HyNet (fp32 on ``device``, eval mode)."""
-    from models.carhynet import CARHyNet
+def load_carhynet(weights_dir: str | Path | None = None, device: str = "cpu",
+                  trust_checkpoint: bool = False):
+    """CAR-HyNet from a weights folder (fp32 on ``device``, eval mode).
 
-    ckpt = load_checkpoint(weight_path(CARHYNET_FILE, weights_dir), device)
-    state = ckpt.get("model", ckpt)
-    model = CARHyNet()
-    model.load_state_dict({k: v.float() for k, v in state.items()})
+    This project's car_hynet.pt, else the authors' car_hynet.pth (same keys; loaded strictly,
+    see models/reference_checkpoints.py). ``model.meta`` says which ('format', 'weights').
+    """
+    from models.reference_checkpoints import load_carhynet_file
+
+    found = resolve_weight_file("carhynet", weights_dir)
+    model = load_carhynet_file(found.path, load_checkpoint(found.path, "cpu", trust_checkpoint))
+    if found.ignored:
+        model.meta["ignored"] = str(found.ignored)
     return model.to(device).eval()
 
 

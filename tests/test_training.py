@@ -223,6 +223,13 @@ def test_resumed_matcher_run_equals_an_uninterrupted_one(photo_folder, carhynet_
     losses = [[json.loads(line)["loss"] for line in open(tmp_path / name / "log.jsonl")
                if "loss" in line] for name in ("whole", "cut")]
     assert losses[0] == losses[1]
+    # a run's own checkpoint is plain data: --init takes it without --trust_checkpoint
+    assert run([*common, "--output", str(tmp_path / "again"), "--max_steps", "1", "--lr", "0",
+                "--init", str(tmp_path / "whole" / "last.pt")], tmp_path) == 0
+    again = checkpoint.load(tmp_path / "again" / "last.pt", "gims")
+    for k, v in whole["model"].items():
+        if k.endswith("weight"):
+            assert torch.equal(v, again["model"][k]), k
 
 
 @pytest.fixture(scope="module")

@@ -26,7 +26,10 @@ from training.optim import make_optimizer, make_scheduler
 def _state(model, opt, sched, step, epoch, best, args, task) -> dict:
     return {"model_name": task.model_name, "model": model.state_dict(),
             "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
-            "epoch": epoch, "best": best, "rng": checkpoint.rng_state(), "args": vars(args)}
+            "epoch": epoch, "best": best, "rng": checkpoint.rng_state(),
+            "args": {k: v if isinstance(v, (bool, int, float, str, type(None))) else
+                     ([str(x) for x in v] if isinstance(v, (list, tuple)) else str(v))
+                     for k, v in vars(args).items()}}
 
 
 class Logger:
@@ -55,18 +58,25 @@ def train(rank: int, world: int, device: str, args, task):
     total = total_steps(args, task, world)
     sched = make_scheduler(opt, args.warmup, total, args.schedule)
     step, epoch, best = 0, 0, -math.inf
+    recorded = None
     if getattr(args, "init", None) and not args.resume:
-        # Start from trained weights (a training checkpoint or a shipped weight file).
-        state = torch.load(args.init, map_location="cpu", weights_only=False)["model"]
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v
-                               for k, v in state.items()})
+        # Start from trained weights: a training checkpoint, a shipped weight file or the
+        # authors' released checkpoint, converted and loaded strictly (weights_only=True
+        # unless --trust_checkpoint; models/reference_checkpoints.py).
+        from models.reference_checkpoints import load_init_weights
+        load_init_weights(model, args.init, task.model_name, args)
     if args.resume:
         ckpt = checkpoint.load(out / "last.pt", task.model_name)
         model.load_state_dict(ckpt["model"])
+        recorded = ckpt.get("args")
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         step, epoch, best = ckpt["step"], ckpt["epoch"], ckpt["best"]
         checkpoint.set_rng_state(ckpt["rng"])
+    # The matcher's keypoint normalisation: --keypoint_normalization, else what --init's source
+    # (the authors': 'reference') or the resumed run used; it is recorded with the run's args.
+    from models.reference_checkpoints import apply_keypoint_normalization
+    apply_keypoint_normalization(model, args, recorded)
     model.train()
     ddp = DDP(model) if world > 1 else model
     log = Logger(out / "log.jsonl", main)
