@@ -22,6 +22,11 @@ DEFAULTS = {  # per model: the reference's optimiser for the matcher, HyNet-like
     "carhynet": dict(lr=5e-3, weight_decay=1e-4, batch_size=512, schedule="cosine", warmup=100),
     "gims": dict(lr=1e-4, weight_decay=5e-4, batch_size=1, schedule="constant", warmup=1000),
 }
+# From the descriptor-preserving start (docs/DEVIATIONS.md M15): one Adam step at the reference's
+# 1e-4 moves every zeroed residual gate by ~1e-4 in one sign, which shifts every descriptor the
+# same way (the gates' inputs are post-ReLU) and took a pair's loss from 2.6 to 57; at 1e-5
+# the loss goes down. No weight decay: it would pull the identity paths towards zero.
+DESCRIPTOR_INIT_DEFAULTS = dict(lr=1e-5, weight_decay=0.0, warmup=100)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -102,6 +107,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="write the best model of --output into --export now and stop (also "
                         "while that run is still training)")
     args = p.parse_args(argv)
+    if args.model == "gims" and args.matcher_init == "descriptor" and not args.init:
+        for key, value in DESCRIPTOR_INIT_DEFAULTS.items():
+            if getattr(args, key) is None:
+                setattr(args, key, value)
     for key, value in DEFAULTS[args.model].items():
         if getattr(args, key) is None:
             setattr(args, key, value)

@@ -1,0 +1,104 @@
+"""Does a training step from the descriptor-preserving start lower the loss? A learning-rate probe.
+
+    python benchmarks/matcher_lr_probe.py --lrs 1e-4 1e-5 --steps 12
+    python benchmarks/matcher_lr_probe.py --checkpoints runs/X/last.pt    # loss of checkpoints
+
+Fresh training-distribution pairs (TRAIN preset, 640x480, 1,024 keypoints, AGC 25/7/8, the
+shipped CAR-HyNet) from training images, drawn with a seed no training run uses. For each
+learning rate: Adam (the training optimiser, no weight decay) from the init, cycling over the
+pairs; it prints each step's loss, so a rate that wrecks the start shows at once (at 1e-4 the
+second step's loss is ~20x the first's). With --checkpoints: the mean loss of each checkpoint
+and of the init on the same pairs, train mode and eval mode (is training lowering the loss on
+pairs it has not seen?).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("DGLBACKEND", "pytorch")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+GRAPH = dict(beta=25.0, alpha=7.0, theta=8)
+
+
+def probe_pairs(data: str, count: int, keypoints: int) -> list[dict]:
+    from datasets.feature_cache import split_images
+    from datasets.images import list_images
+    from datasets.online_pairs import OnlineMatcherPairs, build_training_pair
+    train = split_images(list_images(data).paths, 200, 50, 0)["train"]
+    source = OnlineMatcherPairs(train, "weights", max_keypoints=keypoints, seed=999, epoch=5)
+    step = max(1, len(train) // count)
+    return [build_training_pair(source.describe(i * step), keypoints, "agc", GRAPH)
+            for i in range(count)]
+
+
+def pair_loss(model, pair) -> torch.Tensor:
+    from models.losses import assignment_nll
+    from training.tasks import MatcherTask
+    out = model(MatcherTask.model_inputs(pair, "cpu"))
+    gt0, gt1 = (torch.from_numpy(pair[k]) for k in ("gt0", "gt1"))
+    return assignment_nll(out["log_assignment"], gt0, gt1)["total"]
+
+
+def init_model():
+    from models.gnn_matcher import GNNMatcher
+    from models.matcher_init import descriptor_preserving_init_
+    torch.manual_seed(0)
+    return descriptor_preserving_init_(GNNMatcher())
+
+
+def run_lr(lr: float, pairs: list[dict], steps: int) -> None:
+    from training.optim import make_optimizer
+    model = init_model().train()
+    opt = make_optimizer(model, lr, 0.0)
+    losses = []
+    for step in range(steps):
+        loss = pair_loss(model, pairs[step % len(pairs)])
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        losses.append(float(loss))
+    print(f"lr {lr:g}: " + " ".join(f"{v:.3f}" for v in losses))
+
+
+@torch.no_grad()
+def mean_losses(model, pairs) -> dict:
+    out = {}
+    for mode in ("train", "eval"):
+        model.train(mode == "train")
+        out[mode] = float(np.mean([float(pair_loss(model, p)) for p in pairs]))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data", default="../shared/data/train-photos")
+    p.add_argument("--pairs", type=int, default=3)
+    p.add_argument("--keypoints", type=int, default=1024)
+    p.add_argument("--lrs", type=float, nargs="*", default=[1e-4, 1e-5])
+    p.add_argument("--steps", type=int, default=12)
+    p.add_argument("--checkpoints", nargs="*", default=[])
+    args = p.parse_args(argv)
+    pairs = probe_pairs(args.data, args.pairs, args.keypoints)
+    if args.checkpoints:
+        from models.gnn_matcher import GNNMatcher
+        print(f"init: {mean_losses(init_model(), pairs)}")
+        for path in args.checkpoints:
+            model = GNNMatcher()
+            model.load_state_dict(torch.load(path, map_location="cpu", weights_only=False)["model"])
+            print(f"{path}: {mean_losses(model, pairs)}")
+        return 0
+    for lr in args.lrs:
+        run_lr(lr, pairs, args.steps)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
