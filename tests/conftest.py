@@ -25,3 +25,13 @@ def warped_pair(photo_bgr):
     H = np.array([[0.95, -0.20, 60.0], [0.18, 0.93, -20.0], [1e-4, -5e-5, 1.0]])
     h, w = photo_bgr.shape[:2]
     return photo_bgr, cv2.warpPerspective(photo_bgr, H, (w, h)), H
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Small tensors on a shared 2-core box: one intra-op thread avoids OpenMP oversubscription."""
+    import torch
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

@@ -12,12 +12,7 @@ from models.sinkhorn import log_optimal_transport
 from test_gnn_matcher import image, pair_data, synthetic_pair
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 BACKENDS = ["torch", pytest.param("dgl", marks=pytest.mark.skipif(

@@ -15,12 +15,7 @@ from models.gnn_matcher import GNNMatcher
 from models.matcher_init import descriptor_preserving_init_
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _features(xy: np.ndarray, desc: np.ndarray, kept: np.ndarray) -> ImageFeatures:
