@@ -170,14 +170,13 @@ def export_best(args, task, metrics=None) -> None:
     import torch
     from models.reference_checkpoints import apply_keypoint_normalization
     from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE
-    from training.checkpoint import load as load_checkpoint
+    from training.checkpoint import load as load_checkpoint, plain_args
     ckpt = load_checkpoint(Path(args.output) / "best.pt", args.model)
     model = task.build_model()
     model.load_state_dict(ckpt["model"])
     apply_keypoint_normalization(model, args, ckpt.get("args"))   # e.g. the authors' convention
     name = CARHYNET_FILE if args.model == "carhynet" else GNN_MATCHER_FILE
-    run_args = {k: v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
-                for k, v in ckpt.get("args", {}).items() if k != "train_paths"}
+    run_args = plain_args({k: v for k, v in ckpt.get("args", {}).items() if k != "train_paths"})
     meta = {"command": " ".join(sys.argv), "run_args": run_args, "step": ckpt["step"],
             "best_val_score": ckpt["best"]}
     validation = ckpt.get("validation") or {}

@@ -14,6 +14,16 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used (corrupt, truncated, another model)."""
 
 
+def plain_args(args: dict) -> dict:
+    """Run arguments as plain values (paths and other objects as strings, sequences as lists of
+    strings), so checkpoints and weight files holding them load with weights_only=True."""
+    def plain(v):
+        if isinstance(v, (bool, int, float, str, type(None))):
+            return v
+        return [str(x) for x in v] if isinstance(v, (list, tuple)) else str(v)
+    return {k: plain(v) for k, v in args.items()}
+
+
 def rng_state() -> dict:
     """The three generators' states as tensors, lists and numbers only, so a checkpoint that
     holds them still loads with torch.load(weights_only=True) (e.g. for --init)."""

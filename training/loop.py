@@ -27,9 +27,7 @@ def _state(model, opt, sched, step, epoch, best, args, task) -> dict:
     return {"model_name": task.model_name, "model": model.state_dict(),
             "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
             "epoch": epoch, "best": best, "rng": checkpoint.rng_state(),
-            "args": {k: v if isinstance(v, (bool, int, float, str, type(None))) else
-                     ([str(x) for x in v] if isinstance(v, (list, tuple)) else str(v))
-                     for k, v in vars(args).items()}}
+            "args": checkpoint.plain_args(vars(args))}
 
 
 class Logger:

@@ -15,13 +15,13 @@ import numpy as np
 import torch
 
 from datasets.feature_cache import add_descriptors, cached_pairs
+from datasets.online_pairs import shard_indices
 
 
 def _shard(items: list, epoch: int, seed: int, rank: int, world: int) -> list:
-    """Seeded per-epoch shuffle, cut so that every process gets the same number of items."""
-    order = np.random.default_rng([seed, epoch]).permutation(len(items))
-    per_rank = len(items) // world
-    return [items[i] for i in order[rank * per_rank:(rank + 1) * per_rank]]
+    """Seeded per-epoch shuffle, cut so that every process gets the same number of items
+    (the same order as the online pairs: ``datasets.online_pairs.shard_indices``)."""
+    return [items[i] for i in shard_indices(len(items), epoch, seed, rank, world)]
 
 
 def _load(path: Path) -> dict:
