@@ -167,7 +167,6 @@ def worker(rank: int, world: int, device: str, args) -> None:
 
 def export_best(args, task, metrics=None) -> None:
     """Write the run's best.pt as a weight file into --export (fp16 for the matcher)."""
-    import torch
     from models.reference_checkpoints import apply_keypoint_normalization
     from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE
     from training.checkpoint import load as load_checkpoint, plain_args
