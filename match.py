@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import cv2
@@ -24,6 +25,7 @@ from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E4
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.viz import draw_matches  # noqa: E402
 from models.reference_checkpoints import weights_lines  # noqa: E402
+from models.weights import PairingWarning  # noqa: E402
 
 DEMO_DIR = Path("outputs")
 DEMO_KEYPOINTS = 2048
@@ -149,7 +151,9 @@ def run(args: argparse.Namespace) -> int:
                         resize=tuple(args.resize) if args.resize else None, device=args.device,
                         mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
                         match_threshold=args.match_threshold)
-    matcher = Matcher(opts, weights_dir=args.weights, trust_checkpoint=args.trust_checkpoint)
+    with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
+        warnings.simplefilter("ignore", PairingWarning)
+        matcher = Matcher(opts, weights_dir=args.weights, trust_checkpoint=args.trust_checkpoint)
     for line in weights_lines(matcher.carhynet, matcher.gnn, args.match_threshold,
                               args.beta, args.alpha, args.theta):
         print(line)

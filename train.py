@@ -84,11 +84,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--match_threshold", type=float, default=0.2,
                    help="gims: the config's threshold until validation picks one (exported)")
     p.add_argument("--pairs", choices=["online", "cache"], default="online",
-                   help="gims: 'online' makes a fresh pair (new homography and photometric "
-                        "change) at every visit of a training image, in a worker process; "
-                        "'cache' trains on one fixed cached pair per image")
+                   help="'online' makes a fresh pair (new homography and photometric change) "
+                        "at every visit of a training image, in a worker process; 'cache' "
+                        "trains on one fixed cached pair per image")
     p.add_argument("--pair_workers", type=int, default=1,
-                   help="gims online: 1 worker process makes the pairs, 0 makes them inline")
+                   help="online pairs: 1 worker process makes them, 0 makes them inline")
     p.add_argument("--matcher_init", choices=["descriptor", "random"], default="descriptor",
                    help="gims from scratch: 'descriptor' starts as log-Sinkhorn over the "
                         "descriptors' cosine (docs/DEVIATIONS.md), 'random' as the reference")
@@ -140,16 +140,16 @@ def prepare_data(args) -> tuple[Path, Path]:
     train = split["train"][: args.limit] if args.limit else split["train"]
     photometric = not args.no_photometric
     print(f"images: {len(train)} train, {len(split['val'])} val, {len(split['heldout'])} held out")
-    if args.model == "gims" and args.pairs == "online":
-        args.train_paths = [str(p) for p in train]    # pairs are made while training
-        return None, None
     common = dict(size=tuple(args.size), max_keypoints=args.max_keypoints, photometric=photometric,
                   workers=args.cache_workers)
-    val_dir = None
+    val_dir = train_dir = None
     if args.model == "carhynet":   # the matcher validates on evaluation-style pairs instead
         val_dir = build_cache(split["val"], Path(args.cache) / "val", seed=args.split_seed + 1,
                               **common)
-    train_dir = build_cache(train, Path(args.cache) / "train", seed=args.split_seed, **common)
+    if args.pairs == "online":
+        args.train_paths = [str(p) for p in train]    # pairs are made while training
+    else:
+        train_dir = build_cache(train, Path(args.cache) / "train", seed=args.split_seed, **common)
     return train_dir, val_dir
 
 

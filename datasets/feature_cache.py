@@ -7,7 +7,9 @@ views, cuts every keypoint's 32x32 colour patch and computes the ground truth, a
 in one ``.npz`` per pair:
 
     kpts0 (N,2) float32, kpts1 (M,2), patches0 (N,3,32,32) uint8, patches1 (M,3,32,32) uint8,
-    gt0 (N,) int64, gt1 (M,), H (3,3) float64, size (2,) = (W, H)
+    gt0 (N,) int64, gt1 (M,), H (3,3) float64, size (2,) = (W, H),
+    sift0 (N,128) float16, sift1 (M,128): OpenCV's SIFT descriptors of the same keypoints (the
+    baseline CAR-HyNet's validation reports beside its own figure)
 
 ``add_descriptors`` later appends CAR-HyNet descriptors desc0 (N,128) / desc1 (M,128) float16
 computed by a given network, for the matcher's training.
@@ -24,7 +26,7 @@ import numpy as np
 
 from datasets.errors import DatasetError
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2     # 2: SIFT descriptors stored
 
 
 def split_images(paths: list[Path], heldout: int, val: int, seed: int = 0) -> dict[str, list[Path]]:
@@ -41,7 +43,7 @@ def split_images(paths: list[Path], heldout: int, val: int, seed: int = 0) -> di
 def _pair_record(dataset, index: int, max_keypoints: int) -> dict:
     from datasets.ground_truth import gt_matches
     from features.patches import extract_patches
-    from features.sift import detect_sift
+    from features.sift import detect_sift, sift_descriptors
 
     item = dataset[index]
     out = {"H": item["H_0to1"].numpy()}
@@ -53,6 +55,7 @@ def _pair_record(dataset, index: int, max_keypoints: int) -> dict:
         patches = extract_patches(image, kp)
         out[f"kpts{k}"] = kp.xy.astype(np.float32)
         out[f"patches{k}"] = np.round(patches * 255).astype(np.uint8)
+        out[f"sift{k}"] = sift_descriptors(image, kp).astype(np.float16)
         kpts.append(kp.xy)
     out["gt0"], out["gt1"] = gt_matches(kpts[0], kpts[1], out["H"], size, size)
     out["size"] = np.array(size, np.int32)

@@ -13,6 +13,7 @@ coordinate and the homography are in the pixels of the images as they were passe
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -155,6 +156,12 @@ class Matcher:
         if method in GRAPH_METHODS and self.gnn is None:
             from models.gnn_matcher import load_gnn_matcher_dir
             self.gnn = load_gnn_matcher_dir(weights_dir, self.opts.device, trust_checkpoint)
+        if (carhynet is None or gnn is None) and self.gnn is not None:
+            # Files loaded here: a matcher fitted to another car_hynet.pt is worth a warning.
+            from models.weights import PairingWarning, pairing_warning
+            mismatch = pairing_warning(self.carhynet, self.gnn)
+            if mismatch:
+                warnings.warn(mismatch, PairingWarning, stacklevel=2)
         for net in (self.carhynet, self.gnn):
             if net is not None:
                 net.to(self.opts.device).eval()

@@ -34,7 +34,10 @@ class FRN(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         nu2 = x.pow(2).mean(dim=(2, 3), keepdim=True)
-        return self.weight * (x * torch.rsqrt(nu2 + self.eps.abs())) + self.bias
+        # weight * x / nu + bias as one fused multiply-add over x with an (N,C,1,1) factor:
+        # one full-size pass instead of three, forward and backward (CPU training is
+        # memory-bound on these elementwise ops; benchmarks/bench_carhynet_step.py).
+        return torch.addcmul(self.bias, x, self.weight * torch.rsqrt(nu2 + self.eps.abs()))
 
 
 class TLU(nn.Module):

@@ -293,7 +293,8 @@ def weights_lines(carhynet=None, gnn=None, match_threshold: float | None = None,
 
     One 'weights:' line per network loaded from a file; for the authors' matcher one line of
     the settings that switched with it; a notice when the folder also held the other format's
-    file, and one when the two networks come from different formats.
+    file, one when the two networks come from different formats, and a warning when this
+    project's matcher was trained on another car_hynet.pt (``models.weights.pairing_warning``).
     """
     lines, authors = [], {}
     for label, net in (("carhynet", carhynet), ("gnn", gnn)):
@@ -311,6 +312,10 @@ def weights_lines(carhynet=None, gnn=None, match_threshold: float | None = None,
     if len(authors) == 2 and len(set(authors.values())) == 2:
         lines.append("notice: the matcher and CAR-HyNet come from different sources; the "
                      "authors' matcher was trained on the authors' CAR-HyNet descriptors")
+    from models.weights import pairing_warning
+    mismatch = pairing_warning(carhynet, gnn)
+    if mismatch:
+        lines.append(f"warning: {mismatch}")
     return lines
 
 

@@ -37,6 +37,10 @@ class CheckpointFormatError(ValueError):
     """A weight file that cannot be used as it is (one line, naming the key or the reason)."""
 
 
+class PairingWarning(UserWarning):
+    """A matcher loaded with a CAR-HyNet other than the one it was trained on."""
+
+
 class UntrustedCheckpointError(CheckpointFormatError):
     """A file that holds Python objects beyond tensors, loaded without --trust_checkpoint."""
 
@@ -128,6 +132,26 @@ def load_carhynet(weights_dir: str | Path | None = None, device: str = "cpu",
     if found.ignored:
         model.meta["ignored"] = str(found.ignored)
     return model.to(device).eval()
+
+
+def pairing_warning(carhynet, gnn) -> str | None:
+    """A one-line warning when a matcher is used with a CAR-HyNet it was not trained on.
+
+    This project's matcher files record the sha1 of the car_hynet.pt they were trained and
+    validated with (``meta['carhynet_sha1']``); its scores are fitted to that descriptor
+    space. None when they agree, or when either side does not say (a network built in code, or
+    the authors' files, which record nothing).
+    """
+    want = (getattr(gnn, "meta", None) or {}).get("carhynet_sha1")
+    source = (getattr(carhynet, "meta", None) or {}).get("source")
+    if not want or not source or not Path(source).is_file():
+        return None
+    from evaluation.cache import file_sha1
+    have = file_sha1(source)
+    if have == want:
+        return None
+    return (f"the matcher was trained on CAR-HyNet {want[:12]}, but {source} is {have[:12]}: "
+            f"its scores are fitted to other descriptors (ship and load the two files together)")
 
 
 def atomic_torch_save(obj, path: str | Path) -> None:

@@ -59,3 +59,46 @@ def test_ransac_recovers_a_known_homography_and_repeats():
     np.testing.assert_array_equal(r.H, r2.H)
     empty = ransac_homography(p[:3], q[:3])
     assert empty.H is None and empty.inliers.shape == (3,)
+
+
+def test_fused_frn_computes_filter_response_normalisation():
+    from models.carhynet import FRN
+    torch.manual_seed(2)
+    frn = FRN(8)
+    with torch.no_grad():
+        frn.weight.uniform_(0.5, 2)
+        frn.bias.uniform_(-1, 1)
+    x = torch.randn(3, 8, 5, 5, requires_grad=True)
+    nu = x.pow(2).mean(dim=(2, 3), keepdim=True).add(1e-6).sqrt()
+    expected = frn.weight * x / nu + frn.bias
+    torch.testing.assert_close(frn(x), expected)
+    g_fused = torch.autograd.grad(frn(x).sin().sum(), x)[0]
+    g_plain = torch.autograd.grad(expected.sin().sum(), x)[0]
+    torch.testing.assert_close(g_fused, g_plain)
+
+
+def test_a_matcher_loaded_with_another_carhynet_warns(tmp_path):
+    import warnings
+
+    import pytest
+
+    from evaluation.cache import file_sha1
+    from matching.pipeline import MatchOptions, Matcher
+    from models.gnn_matcher import GNNMatcher, save_gnn_matcher
+    from models.reference_checkpoints import weights_lines
+    from models.weights import PairingWarning, load_carhynet
+    from models.gnn_matcher import load_gnn_matcher_dir
+    torch.manual_seed(3)
+    save_carhynet(CARHyNet(), tmp_path / "car_hynet.pt")
+    own = file_sha1(tmp_path / "car_hynet.pt")
+    save_gnn_matcher(GNNMatcher(), tmp_path / "gims_matcher.pt", {"carhynet_sha1": own})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PairingWarning)       # the matching pair: silent
+        Matcher(MatchOptions(method="gims"), weights_dir=tmp_path)
+    assert not any(line.startswith("warning:") for line in
+                   weights_lines(load_carhynet(tmp_path), load_gnn_matcher_dir(tmp_path)))
+    save_gnn_matcher(GNNMatcher(), tmp_path / "gims_matcher.pt", {"carhynet_sha1": "0" * 40})
+    with pytest.warns(PairingWarning, match="trained on CAR-HyNet 000000000000"):
+        Matcher(MatchOptions(method="dgims"), weights_dir=tmp_path)
+    lines = weights_lines(load_carhynet(tmp_path), load_gnn_matcher_dir(tmp_path))
+    assert sum(line.startswith("warning: the matcher was trained on") for line in lines) == 1

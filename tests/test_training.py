@@ -57,14 +57,15 @@ def test_hynet_loss_decreases_when_overfitting_one_batch():
 
 def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_path):
     out, weights = tmp_path / "run_c", tmp_path / "weights"
-    assert run([*CARHYNET, "--data", str(photo_folder), "--output", str(out), "--max_steps", "2",
-                "--val_every", "2", "--export", str(weights), *TINY], tmp_path) == 0
+    assert run([*CARHYNET, "--pairs", "cache", "--data", str(photo_folder), "--output", str(out),
+                "--max_steps", "2", "--val_every", "2", "--export", str(weights), *TINY],
+               tmp_path) == 0
     assert (weights / "car_hynet.pt").is_file()
     steps = [json.loads(line).get("step") for line in open(out / "log.jsonl")]
     assert 2 in steps
     # --resume continues the step count from last.pt
-    assert run([*CARHYNET, "--data", str(photo_folder), "--output", str(out), "--max_steps", "3",
-                "--val_every", "10", "--resume", *TINY], tmp_path) == 0
+    assert run([*CARHYNET, "--pairs", "cache", "--data", str(photo_folder), "--output", str(out),
+                "--max_steps", "3", "--val_every", "10", "--resume", *TINY], tmp_path) == 0
     ckpt = checkpoint.load(out / "last.pt", "carhynet")
     assert ckpt["step"] == 3
     # the matcher trains on fixed cached pairs (--use_cache) with the exported CAR-HyNet
@@ -103,8 +104,9 @@ def _train_and_save(rank, world, device, args):
 
 
 def test_two_process_cpu_ddp_keeps_replicas_identical(photo_folder, tmp_path):
-    args = train.parse_args([*CARHYNET, "--data", str(photo_folder), "--output", str(tmp_path),
-                             "--max_steps", "2", "--val_every", "10", "--procs", "2",
+    args = train.parse_args([*CARHYNET, "--pairs", "cache", "--data", str(photo_folder),
+                             "--output", str(tmp_path), "--max_steps", "2", "--val_every", "10",
+                             "--procs", "2",
                              "--cache", str(tmp_path / "cache"), *TINY])
     args.train_dir, args.val_dir = train.prepare_data(args)
     launch(_train_and_save, parse_devices(None, 2), args)
@@ -150,6 +152,63 @@ def test_unreadable_images_are_skipped_with_a_count(photo_folder, tmp_path, caps
     assert "skipped 1 unreadable" in capsys.readouterr().out
 
 
+# --- CAR-HyNet's fresh patch pairs --------------------------------------------------------------
+def _patch_pairs(photo_folder, **kw):
+    from datasets.online_patches import OnlinePatchPairs
+    paths = sorted(photo_folder.glob("*.jpg"))
+    return OnlinePatchPairs(paths, size=(160, 120), max_keypoints=96, images_per_batch=2,
+                            pairs_per_image=8, **kw)
+
+
+def test_positive_patches_are_true_correspondences(photo_bgr):
+    from datasets.online_patches import positive_patches
+    rng = np.random.default_rng(0)
+    # The same view twice: every keypoint is its own partner, so the patches are equal.
+    a, p = positive_patches(photo_bgr, photo_bgr.copy(), np.eye(3), 200, 30, rng)
+    assert a.dtype == np.uint8 and a.shape == (30, 3, 32, 32)
+    np.testing.assert_array_equal(a, p)
+    # A shift by (7, 5) px: partners differ from a random other patch far more than they differ
+    # from each other (same scene content, re-detected and re-cut in the shifted view).
+    shifted = np.roll(photo_bgr, (5, 7), axis=(0, 1))
+    H = np.array([[1, 0, 7], [0, 1, 5], [0, 0, 1]], float)
+    a, p = positive_patches(photo_bgr, shifted, H, 300, 40, rng)
+    assert len(a) >= 20
+    partner = np.abs(a.astype(int) - p).mean()
+    other = np.abs(a.astype(int) - np.roll(p, 1, axis=0)).mean()
+    assert partner < 0.5 * other
+    blank = np.zeros_like(photo_bgr)
+    a, p = positive_patches(blank, blank, np.eye(3), 200, 30, rng)   # no keypoints at all
+    assert a.shape == p.shape == (0, 3, 32, 32)
+
+
+def test_online_patch_batches_are_fresh_every_epoch_and_resume_exactly(photo_folder):
+    from datasets.online_patches import online_patch_loader
+    full = list(_patch_pairs(photo_folder, epoch=0))
+    count = len(list(photo_folder.glob("*.jpg")))
+    assert len(full) == count // 2 and len(full) >= 3
+    for a, p in full:
+        assert a.shape == p.shape and a.dtype == torch.uint8 and 0 < len(a) <= 16
+    later = list(online_patch_loader(_patch_pairs(photo_folder, epoch=0, start=1), 1))
+    assert len(later) == len(full) - 1
+    for (a, p), (a2, p2) in zip(full[1:], later):     # through a worker, from batch 1 on
+        assert torch.equal(a, a2) and torch.equal(p, p2)
+    again = list(_patch_pairs(photo_folder, epoch=1))
+    assert not any(len(a) == len(b) and torch.equal(a, b) for (a, _), (b, _) in zip(full, again))
+
+
+def test_carhynet_trains_on_online_pairs_and_validates_beside_sift(photo_folder, tmp_path):
+    out = tmp_path / "run_online"
+    assert run([*CARHYNET, "--data", str(photo_folder), "--output", str(out), "--max_steps", "2",
+                "--val_every", "2", *TINY], tmp_path) == 0
+    assert not (tmp_path / "cache" / "train").exists()     # online: no training cache
+    val = [json.loads(line)["validation"] for line in open(out / "log.jsonl")
+           if "validation" in line]
+    assert len(val) == 2                                    # step 0 and step 2
+    for v in val:
+        assert 0 <= v["top1_accuracy"] <= 1 and 0 < v["sift_top1"] <= 1 and v["val_positives"] > 0
+    assert checkpoint.load(out / "last.pt", "carhynet")["step"] == 2
+
+
 # --- the matcher's fresh pairs, resume and best-checkpoint guarantees ---------------------------
 GIMS = ["--model", "gims", "--pair_workers", "0", "--warmup", "2"]
 
@@ -193,8 +252,8 @@ def test_online_pairs_are_fresh_every_epoch_and_the_same_through_a_worker(photo_
 
 def test_cached_carhynet_batches_resume_at_the_same_batch(photo_folder, tmp_path):
     from training.tasks import CARHyNetTask
-    args = train.parse_args([*CARHYNET, "--data", str(photo_folder), "--cache",
-                             str(tmp_path / "cache"), *TINY])
+    args = train.parse_args([*CARHYNET, "--pairs", "cache", "--data", str(photo_folder),
+                             "--cache", str(tmp_path / "cache"), *TINY])
     args.train_dir, args.val_dir = train.prepare_data(args)
     task = CARHyNetTask(args, args.train_dir, args.val_dir)
     full = list(task.batches(0, 0, 1))

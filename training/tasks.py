@@ -35,26 +35,39 @@ def _load_gt0(path: Path) -> np.ndarray:
 
 
 class CARHyNetTask:
-    """Positive patch pairs (a keypoint and its true correspondence) with HyNet's loss."""
+    """Positive patch pairs (a keypoint and its true correspondence) with HyNet's loss.
+
+    Pairs: ``args.pairs == 'online'`` (default) cuts every batch from fresh homography pairs of
+    ``pairs_per_batch`` training images in a worker process (``datasets.online_patches``);
+    'cache' reads the one fixed pair per image of ``train_dir``. Validation reads the cached
+    pairs of ``val_dir`` and reports SIFT's top-1 on the same keypoints beside CAR-HyNet's.
+    """
 
     model_name = "carhynet"
 
     def __init__(self, args, train_dir: Path | None = None, val_dir: Path | None = None):
         self.args, self.train_dir, self.val_dir = args, train_dir, val_dir
+        self.online = getattr(args, "pairs", "cache") == "online"
+        self.train_paths = list(getattr(args, "train_paths", []))
         # No folders: a task that only builds and exports models (train.py --export_only).
         self.files = cached_pairs(self.train_dir) if train_dir is not None else []
         self.pairs_per_batch = args.pairs_per_batch
+        self._sift_top1 = None
 
     def build_model(self):
         from models.carhynet import CARHyNet
         return CARHyNet()
 
     def steps_per_epoch(self, world: int) -> int:
-        return max(1, len(self.files) // (self.pairs_per_batch * world))
+        count = len(self.train_paths) if self.online else len(self.files)
+        return max(1, count // (self.pairs_per_batch * world))
 
     def batches(self, epoch: int, rank: int, world: int, start: int = 0):
         """This rank's batches of ``epoch``; the first ``start`` are drawn but not loaded, so
         a resumed run continues with the very batches (and random draws) it would have had."""
+        if self.online:
+            yield from self._online_batches(epoch, rank, world, start)
+            return
         self.files = cached_pairs(self.train_dir)        # a cache still being filled grows
         files = _shard(self.files, epoch, self.args.seed, rank, world)
         rng = np.random.default_rng([self.args.seed, epoch, rank, 7])
@@ -76,31 +89,61 @@ class CARHyNetTask:
                 p.append(z["patches1"][z["gt0"][idx]])
             yield torch.from_numpy(np.concatenate(a)), torch.from_numpy(np.concatenate(p))
 
+    def _online_batches(self, epoch: int, rank: int, world: int, start: int):
+        from datasets.online_patches import OnlinePatchPairs, online_patch_loader
+        a = self.args
+        dataset = OnlinePatchPairs(
+            self.train_paths, size=tuple(a.size), max_keypoints=a.max_keypoints,
+            photometric=not a.no_photometric, images_per_batch=self.pairs_per_batch,
+            pairs_per_image=a.batch_size // self.pairs_per_batch, seed=a.seed, epoch=epoch,
+            rank=rank, world=world, start=start)
+        yield from online_patch_loader(dataset, a.pair_workers)
+
     def loss(self, model, batch, device):
         from models.hynet_loss import hynet_loss
         a, p = (b.to(device).float() / 255.0 for b in batch)
         raw = model(torch.cat([a, p]), raw=True)     # through DDP, so gradients are shared
         return hynet_loss(raw[:len(a)], raw[len(a):], self.args.margin)
 
+    def _val_queries(self):
+        """(cached pair, indices of its image-0 keypoints that have a true partner) per
+        validation pair with at least one."""
+        for path in cached_pairs(self.val_dir)[: self.args.val_pairs]:
+            z = _load(path)
+            idx = np.flatnonzero(z["gt0"] >= 0)
+            if len(idx):
+                yield z, idx
+
     @torch.no_grad()
     def validate(self, model, device) -> dict:
-        """Top-1 accuracy: share of GT-matched keypoints whose nearest descriptor is the partner."""
+        """Top-1 accuracy: share of GT-matched keypoints whose nearest descriptor is the partner,
+        with SIFT's top-1 on the very same keypoints (``sift_top1``) for comparison."""
         from models.carhynet import describe_patches
         was_training = model.training
         hits = total = 0
-        for path in cached_pairs(self.val_dir)[: self.args.val_pairs]:
-            z = _load(path)
-            d0 = describe_patches(model, z["patches0"].astype(np.float32) / 255, device)
+        for z, idx in self._val_queries():
+            # Only the matched keypoints of image 0 are queries: describe just those.
+            d0 = describe_patches(model, z["patches0"][idx].astype(np.float32) / 255, device)
             d1 = describe_patches(model, z["patches1"].astype(np.float32) / 255, device)
-            idx = np.flatnonzero(z["gt0"] >= 0)
-            if len(idx) == 0:
-                continue
-            nn = np.argmax(d0[idx] @ d1.T, axis=1)
-            hits += int((nn == z["gt0"][idx]).sum())
+            hits += int((np.argmax(d0 @ d1.T, axis=1) == z["gt0"][idx]).sum())
             total += len(idx)
         model.train(was_training)
         acc = hits / max(1, total)
-        return {"score": acc, "top1_accuracy": acc, "val_positives": total}
+        return {"score": acc, "top1_accuracy": acc, "sift_top1": self.sift_top1(),
+                "val_positives": total}
+
+    def sift_top1(self) -> float:
+        """SIFT's top-1 (L2 nearest neighbour) on the validation keypoints; computed once."""
+        if self._sift_top1 is None:
+            hits = total = 0
+            for z, idx in self._val_queries():
+                s0, s1 = z["sift0"][idx].astype(np.float32), z["sift1"].astype(np.float32)
+                # argmin |s0 - s1|^2 = argmax (2 s0.s1 - |s1|^2)
+                nn = np.argmax(2 * s0 @ s1.T - (s1 ** 2).sum(1)[None], axis=1)
+                hits += int((nn == z["gt0"][idx]).sum())
+                total += len(idx)
+            self._sift_top1 = hits / max(1, total)
+        return self._sift_top1
 
     def export(self, model, path: Path, meta: dict) -> None:
         from models.weights import save_carhynet

@@ -1,0 +1,115 @@
+"""Fresh CAR-HyNet training batches, cut while training runs (one worker process).
+
+Like the matcher's online pairs (``datasets.online_pairs``), every visit of a training image
+draws a new homography and photometric change (``HomographyPairDataset``: the pair of image i in
+epoch e depends only on (seed, e, i)). Per image the worker detects SIFT on both views, finds
+the ground-truth correspondences, draws up to ``pairs_per_image`` of them and cuts only those
+keypoints' 32x32 colour patches. ``images_per_batch`` images make one batch:
+
+    (anchors (B,3,32,32) uint8, positives (B,3,32,32) uint8), row i of both is one true match
+
+B <= images_per_batch * pairs_per_image (an image with fewer correspondences gives fewer).
+HyNet's loss takes its negatives from the rest of the batch, so keeping many pairs from one
+image gives the hard, same-scene negatives the validation's nearest-neighbour search meets.
+
+Order: each (rank, epoch) walks its seeded shard of the image list (``shard_indices``) in
+groups of ``images_per_batch``; ``start`` skips that many batches without computing them.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+import torch
+
+from datasets.online_pairs import shard_indices
+
+
+def positive_patches(image0: np.ndarray, image1: np.ndarray, H: np.ndarray,
+                     max_keypoints: int, count: int, rng: np.random.Generator,
+                     sift=None) -> tuple[np.ndarray, np.ndarray]:
+    """Patches of up to ``count`` random true correspondences of one pair (image 0 -> 1).
+
+    image0/1: (H,W,3) uint8 BGR of the same size; H: (3,3) image 0 -> image 1.
+    Returns (P,3,32,32) uint8 twice, row i of the second the partner of row i of the first.
+    """
+    from datasets.ground_truth import gt_matches
+    from datasets.patch_pairs import positive_pair_indices
+    from features.patches import extract_patches
+    from features.sift import detect_sift
+    size = (image0.shape[1], image0.shape[0])
+    kp0 = detect_sift(image0, max_keypoints, sift)
+    kp1 = detect_sift(image1, max_keypoints, sift)
+    empty = np.zeros((0, 3, 32, 32), np.uint8)
+    if len(kp0) == 0 or len(kp1) == 0:
+        return empty, empty.copy()
+    gt0, _ = gt_matches(kp0.xy, kp1.xy, H, size, size)
+    idx = positive_pair_indices(gt0, count, rng)
+    if len(idx) == 0:
+        return empty, empty.copy()
+    out = [extract_patches(image, kp.subset(rows))
+           for image, kp, rows in ((image0, kp0, idx[:, 0]), (image1, kp1, idx[:, 1]))]
+    return tuple(np.round(p * 255).astype(np.uint8) for p in out)
+
+
+class OnlinePatchPairs(torch.utils.data.IterableDataset):
+    """Iterate one rank's CAR-HyNet batches for one epoch, each made from fresh pairs."""
+
+    def __init__(self, paths: Sequence[Path], *, size=(640, 480), max_keypoints: int = 1024,
+                 photometric: bool = True, images_per_batch: int = 4, pairs_per_image: int = 64,
+                 seed: int = 0, epoch: int = 0, rank: int = 0, world: int = 1, start: int = 0):
+        super().__init__()
+        self.paths = [Path(p) for p in paths]
+        self.size, self.max_keypoints, self.photometric = tuple(size), max_keypoints, photometric
+        self.images_per_batch, self.pairs_per_image = images_per_batch, pairs_per_image
+        self.seed, self.epoch, self.rank, self.world, self.start = seed, epoch, rank, world, start
+        self._front_end = None
+
+    def batches_per_epoch(self) -> int:
+        return len(self.paths) // self.world // self.images_per_batch
+
+    def __len__(self) -> int:
+        return max(0, self.batches_per_epoch() - self.start)
+
+    def _setup(self):
+        """Heavy state, made in the process that iterates (the DataLoader worker)."""
+        import cv2
+        from datasets.homographies import TRAIN_PRESET
+        from datasets.pairs import HomographyPairDataset
+        from features.sift import create_sift
+        cv2.setNumThreads(1)
+        pairs = HomographyPairDataset(self.paths, TRAIN_PRESET, self.size,
+                                      photometric=self.photometric, seed=self.seed)
+        pairs.set_epoch(self.epoch)
+        self._front_end = (pairs, create_sift())
+
+    def image_positives(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """The positive patch pairs drawn from image ``index`` in this epoch."""
+        if self._front_end is None:
+            self._setup()
+        pairs, sift = self._front_end
+        item = pairs[index]
+        rng = np.random.default_rng([self.seed, self.epoch, index, 7])
+        return positive_patches(item["image0"].numpy(), item["image1"].numpy(),
+                                item["H_0to1"].numpy(), self.max_keypoints,
+                                self.pairs_per_image, rng, sift)
+
+    def __iter__(self) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+        order = shard_indices(len(self.paths), self.epoch, self.seed, self.rank, self.world)
+        per = self.images_per_batch
+        for number in range(self.start, self.batches_per_epoch()):
+            drawn = [self.image_positives(int(i)) for i in order[number * per:(number + 1) * per]]
+            yield (torch.from_numpy(np.concatenate([a for a, _ in drawn])),
+                   torch.from_numpy(np.concatenate([p for _, p in drawn])))
+
+
+def online_patch_loader(dataset: OnlinePatchPairs, workers: int = 1, prefetch: int = 4):
+    """Batches made in one spawned worker process (1 thread), in the dataset's order; 0 workers
+    makes them inline."""
+    if workers <= 0:
+        return iter(dataset)
+    if workers > 1:
+        raise ValueError("online patch pairs use one worker per training process (order is exact)")
+    return torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=workers,
+                                       prefetch_factor=prefetch, multiprocessing_context="spawn")
