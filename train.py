@@ -63,6 +63,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="gims: the position encoder's keypoint normalisation (default: "
                         "'reference' when --init is the authors' checkpoint, what the resumed "
                         "run used with --resume, else 'center')")
+    p.add_argument("--optimizer", choices=["adam", "adam_fanin", "sgd"], default="adam",
+                   help="adam (the reference); adam_fanin: lr / fan_in per conv/linear weight; "
+                        "sgd: Nesterov momentum 0.9 (training/optim.py)")
     p.add_argument("--lr", type=float)
     p.add_argument("--weight_decay", type=float)
     p.add_argument("--batch_size", type=int, help="carhynet: positive pairs per step")
@@ -179,10 +182,11 @@ def export_best(args, task, metrics=None) -> None:
     meta = {"command": " ".join(sys.argv), "run_args": run_args, "step": ckpt["step"],
             "best_val_score": ckpt["best"]}
     validation = ckpt.get("validation") or {}
+    if validation:
+        meta["validation"] = {k: v for k, v in validation.items() if k != "by_threshold"}
     if args.model == "gims" and "match_threshold" in validation:
         # The threshold validation picked travels with the weights (match.py's default).
         model.config.match_threshold = float(validation["match_threshold"])
-        meta["validation"] = {k: v for k, v in validation.items() if k != "by_threshold"}
     task.export(model, Path(args.export) / name, meta)
     print(f"exported {Path(args.export) / name} (step {ckpt['step']}, val score {ckpt['best']:.4f})")
 

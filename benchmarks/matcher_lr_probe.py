@@ -2,6 +2,8 @@
 
     python benchmarks/matcher_lr_probe.py --lrs 1e-4 1e-5 --steps 12
     python benchmarks/matcher_lr_probe.py --checkpoints runs/X/last.pt    # loss of checkpoints
+    python benchmarks/matcher_lr_probe.py --optimizers adam:1e-5 sgd:1e-2 --steps 60 \
+        --train_pairs 30 --pairs 6 --pair_cache /tmp/probe_pairs.pt       # loss on unseen pairs
 
 Fresh training-distribution pairs (TRAIN preset, 640x480, 1,024 keypoints, AGC 25/7/8, the
 shipped CAR-HyNet) from training images, drawn with a seed no training run uses. For each
@@ -38,6 +40,16 @@ def probe_pairs(data: str, count: int, keypoints: int) -> list[dict]:
             for i in range(count)]
 
 
+def cached_pairs(path: str | None, make) -> list[dict]:
+    """make() once; with a path, keep the pairs there for the next probe (they take minutes)."""
+    if path and Path(path).is_file():
+        return torch.load(path, weights_only=False)
+    pairs = make()
+    if path:
+        torch.save(pairs, path)
+    return pairs
+
+
 def pair_loss(model, pair) -> torch.Tensor:
     from models.losses import assignment_nll
     from training.tasks import MatcherTask
@@ -68,6 +80,28 @@ def run_lr(lr: float, pairs: list[dict], steps: int) -> None:
     print(f"lr {lr:g}: " + " ".join(f"{v:.3f}" for v in losses))
 
 
+def run_optimizer(spec: str, train_pairs: list[dict], test_pairs: list[dict], steps: int,
+                  eval_every: int) -> None:
+    """Train the init with optimiser ``kind:lr``; print the mean loss on unseen pairs."""
+    from training.optim import make_optimizer, make_scheduler
+    kind, lr = spec.split(":")
+    model = init_model().train()
+    opt = make_optimizer(model, float(lr), 0.0, kind)
+    sched = make_scheduler(opt, 10, steps, "constant")
+    curve = [f"0: {mean_losses(model, test_pairs)['train']:.3f}"]
+    for step in range(1, steps + 1):
+        model.train()
+        loss = pair_loss(model, train_pairs[(step - 1) % len(train_pairs)])
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        sched.step()
+        if step % eval_every == 0 or step == steps:
+            curve.append(f"{step}: {mean_losses(model, test_pairs)['train']:.3f}")
+    print(f"{spec}: unseen-pair loss by step  " + "  ".join(curve), flush=True)
+
+
 @torch.no_grad()
 def mean_losses(model, pairs) -> dict:
     out = {}
@@ -85,7 +119,18 @@ def main(argv=None) -> int:
     p.add_argument("--lrs", type=float, nargs="*", default=[1e-4, 1e-5])
     p.add_argument("--steps", type=int, default=12)
     p.add_argument("--checkpoints", nargs="*", default=[])
+    p.add_argument("--optimizers", nargs="*", default=[], metavar="KIND:LR")
+    p.add_argument("--train_pairs", type=int, default=24, help="--optimizers: pairs trained on")
+    p.add_argument("--eval_every", type=int, default=20)
+    p.add_argument("--pair_cache", help="keep the drawn pairs in this file for later probes")
     args = p.parse_args(argv)
+    if args.optimizers:
+        drawn = cached_pairs(args.pair_cache, lambda: probe_pairs(
+            args.data, args.pairs + args.train_pairs, args.keypoints))
+        test, train = drawn[:args.pairs], drawn[args.pairs:]
+        for spec in args.optimizers:
+            run_optimizer(spec, train, test, args.steps, args.eval_every)
+        return 0
     pairs = probe_pairs(args.data, args.pairs, args.keypoints)
     if args.checkpoints:
         from models.gnn_matcher import GNNMatcher

@@ -199,8 +199,10 @@ def test_online_patch_batches_are_fresh_every_epoch_and_resume_exactly(photo_fol
 def test_carhynet_trains_on_online_pairs_and_validates_beside_sift(photo_folder, tmp_path):
     out = tmp_path / "run_online"
     assert run([*CARHYNET, "--data", str(photo_folder), "--output", str(out), "--max_steps", "2",
-                "--val_every", "2", *TINY], tmp_path) == 0
+                "--val_every", "2", "--export", str(tmp_path / "w"), *TINY], tmp_path) == 0
     assert not (tmp_path / "cache" / "train").exists()     # online: no training cache
+    meta = torch.load(tmp_path / "w" / "car_hynet.pt", weights_only=True)["meta"]
+    assert {"top1_accuracy", "sift_top1"} <= set(meta["validation"])    # travels with the file
     val = [json.loads(line)["validation"] for line in open(out / "log.jsonl")
            if "validation" in line]
     assert len(val) == 2                                    # step 0 and step 2
@@ -328,3 +330,22 @@ def test_a_run_that_wrecks_the_matcher_still_exports_its_start(full_size_folder,
     cos = data["descriptors0"] @ data["descriptors1"].t()
     want = log_optimal_transport(12.5 * cos, torch.tensor(1.0), exported.sinkhorn_steps())
     torch.testing.assert_close(got, want, atol=0.05, rtol=0)
+
+
+def test_optimisers_and_the_fan_in_rule():
+    from torch import nn
+
+    from training.optim import make_optimizer, make_scheduler
+    net = nn.Sequential(nn.Conv1d(8, 16, 1), nn.ReLU(), nn.Linear(3, 4))
+    opt = make_optimizer(net, 1e-3, 0.0, "adam_fanin")
+    lrs = {tuple(p.shape): g["lr"] for g in opt.param_groups for p in g["params"]}
+    assert lrs[(16, 8, 1)] == pytest.approx(1e-3 / 8) and lrs[(4, 3)] == pytest.approx(1e-3 / 3)
+    assert lrs[(16,)] == lrs[(4,)] == 1e-3                       # biases keep lr
+    sched = make_scheduler(opt, 4, 10, "constant")               # warm-up scales every group
+    assert opt.param_groups[0]["lr"] == pytest.approx(1e-3 / 8 / 4)
+    opt.step()                                                  # no gradients: moves nothing
+    sched.step()
+    assert opt.param_groups[-1]["lr"] == pytest.approx(1e-3 / 2)
+    assert isinstance(make_optimizer(net, 1e-2, 0.0, "sgd"), torch.optim.SGD)
+    with pytest.raises(ValueError, match="unknown optimiser"):
+        make_optimizer(net, 1e-3, 0.0, "lion")

@@ -52,7 +52,7 @@ def train(rank: int, world: int, device: str, args, task):
     main = is_main(rank)
     torch.manual_seed(args.seed + rank)
     model = task.build_model().to(device)
-    opt = make_optimizer(model, args.lr, args.weight_decay)
+    opt = make_optimizer(model, args.lr, args.weight_decay, getattr(args, "optimizer", "adam"))
     total = total_steps(args, task, world)
     sched = make_scheduler(opt, args.warmup, total, args.schedule)
     step, epoch, best = 0, 0, -math.inf

@@ -20,8 +20,43 @@ def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
             {"params": no_decay, "weight_decay": 0.0}]
 
 
-def make_optimizer(model: nn.Module, lr: float, weight_decay: float) -> torch.optim.Optimizer:
-    return torch.optim.Adam(param_groups(model, weight_decay), lr=lr, betas=(0.9, 0.999))
+OPTIMIZERS = ("adam", "adam_fanin", "sgd")
+
+
+def fan_in_groups(model: nn.Module, lr: float, weight_decay: float) -> list[dict]:
+    """One group per conv/linear weight with lr / fan_in (muP's rule for Adam on hidden
+    layers); every other parameter (biases, norms, bin score) at lr.
+
+    Why: Adam moves each weight by about lr whatever its gradient's size, so a layer whose
+    inputs are all non-negative (post-ReLU) shifts each output channel by ~lr * fan_in * mean
+    input per step, the same for every keypoint. Dividing by fan_in keeps that shift ~lr.
+    """
+    groups, rest = [], []
+    for module in model.modules():
+        for name, p in module.named_parameters(recurse=False):
+            if not p.requires_grad:
+                continue
+            if name == "weight" and isinstance(module, (nn.Conv1d, nn.Conv2d, nn.Linear)):
+                fan_in = p[0].numel()
+                groups.append({"params": [p], "lr": lr / fan_in, "weight_decay": weight_decay})
+            else:
+                rest.append(p)
+    return groups + [{"params": rest, "lr": lr, "weight_decay": 0.0}]
+
+
+def make_optimizer(model: nn.Module, lr: float, weight_decay: float,
+                   kind: str = "adam") -> torch.optim.Optimizer:
+    """'adam': the reference's Adam (decay on conv/linear weights only); 'adam_fanin': Adam
+    with lr / fan_in per weight (``fan_in_groups``); 'sgd': SGD with Nesterov momentum 0.9,
+    whose steps follow the gradient's size instead of its sign."""
+    if kind == "adam":
+        return torch.optim.Adam(param_groups(model, weight_decay), lr=lr, betas=(0.9, 0.999))
+    if kind == "adam_fanin":
+        return torch.optim.Adam(fan_in_groups(model, lr, weight_decay), lr=lr, betas=(0.9, 0.999))
+    if kind == "sgd":
+        return torch.optim.SGD(param_groups(model, weight_decay), lr=lr, momentum=0.9,
+                               nesterov=True)
+    raise ValueError(f"unknown optimiser {kind!r} (one of {', '.join(OPTIMIZERS)})")
 
 
 def lr_factor(step: int, warmup: int, total: int, schedule: str) -> float:
