@@ -113,9 +113,11 @@ class OnlineMatcherPairs(torch.utils.data.IterableDataset):
             yield pair
 
 
-def online_loader(dataset: OnlineMatcherPairs, workers: int = 1, prefetch: int = 4):
-    """DataLoader over ``dataset``: pairs are made in ``workers`` spawned processes (1 thread
-    each, so the trainer keeps the cores), one pair per item, in the dataset's order."""
+def online_loader(dataset: torch.utils.data.IterableDataset, workers: int = 1,
+                  prefetch: int = 4):
+    """DataLoader over ``dataset`` (matcher pairs, or CAR-HyNet batches of
+    ``datasets.online_patches``): items are made in ``workers`` spawned processes (1 thread
+    each, so the trainer keeps the cores), one item each, in the dataset's order."""
     if workers <= 0:
         return iter(dataset)
     if workers > 1:

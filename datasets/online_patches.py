@@ -25,6 +25,8 @@ import torch
 
 from datasets.online_pairs import shard_indices
 
+# Batches come through ``datasets.online_pairs.online_loader`` (one spawned worker, exact order).
+
 
 def positive_patches(image0: np.ndarray, image1: np.ndarray, H: np.ndarray,
                      max_keypoints: int, count: int, rng: np.random.Generator,
@@ -102,14 +104,3 @@ class OnlinePatchPairs(torch.utils.data.IterableDataset):
             drawn = [self.image_positives(int(i)) for i in order[number * per:(number + 1) * per]]
             yield (torch.from_numpy(np.concatenate([a for a, _ in drawn])),
                    torch.from_numpy(np.concatenate([p for _, p in drawn])))
-
-
-def online_patch_loader(dataset: OnlinePatchPairs, workers: int = 1, prefetch: int = 4):
-    """Batches made in one spawned worker process (1 thread), in the dataset's order; 0 workers
-    makes them inline."""
-    if workers <= 0:
-        return iter(dataset)
-    if workers > 1:
-        raise ValueError("online patch pairs use one worker per training process (order is exact)")
-    return torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=workers,
-                                       prefetch_factor=prefetch, multiprocessing_context="spawn")

@@ -182,13 +182,13 @@ def test_positive_patches_are_true_correspondences(photo_bgr):
 
 
 def test_online_patch_batches_are_fresh_every_epoch_and_resume_exactly(photo_folder):
-    from datasets.online_patches import online_patch_loader
+    from datasets.online_pairs import online_loader
     full = list(_patch_pairs(photo_folder, epoch=0))
     count = len(list(photo_folder.glob("*.jpg")))
     assert len(full) == count // 2 and len(full) >= 3
     for a, p in full:
         assert a.shape == p.shape and a.dtype == torch.uint8 and 0 < len(a) <= 16
-    later = list(online_patch_loader(_patch_pairs(photo_folder, epoch=0, start=1), 1))
+    later = list(online_loader(_patch_pairs(photo_folder, epoch=0, start=1), 1))
     assert len(later) == len(full) - 1
     for (a, p), (a2, p2) in zip(full[1:], later):     # through a worker, from batch 1 on
         assert torch.equal(a, a2) and torch.equal(p, p2)

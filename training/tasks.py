@@ -90,14 +90,15 @@ class CARHyNetTask:
             yield torch.from_numpy(np.concatenate(a)), torch.from_numpy(np.concatenate(p))
 
     def _online_batches(self, epoch: int, rank: int, world: int, start: int):
-        from datasets.online_patches import OnlinePatchPairs, online_patch_loader
+        from datasets.online_pairs import online_loader
+        from datasets.online_patches import OnlinePatchPairs
         a = self.args
         dataset = OnlinePatchPairs(
             self.train_paths, size=tuple(a.size), max_keypoints=a.max_keypoints,
             photometric=not a.no_photometric, images_per_batch=self.pairs_per_batch,
             pairs_per_image=a.batch_size // self.pairs_per_batch, seed=a.seed, epoch=epoch,
             rank=rank, world=world, start=start)
-        yield from online_patch_loader(dataset, a.pair_workers)
+        yield from online_loader(dataset, a.pair_workers)
 
     def loss(self, model, batch, device):
         from models.hynet_loss import hynet_loss
