@@ -36,8 +36,8 @@ os.environ.setdefault("DGLBACKEND", "pytorch")
 from datasets.errors import DatasetError  # noqa: E402
 from evaluation import figures, report  # noqa: E402
 from evaluation.harness import (Protocol, check_weights, find_pair,  # noqa: E402
-                                load_networks, parse_grid, read_prediction, resolve_methods,
-                                run_method, run_param_grid,
+                                load_networks, paired_differences, parse_grid,
+                                read_prediction, resolve_methods, run_method, run_param_grid,
                                 summarize)
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
@@ -261,8 +261,9 @@ def _predict(ctx) -> dict:
 def _auc(ctx, records) -> None:
     summaries = {m: summarize(recs, ctx["protocol"]) for m, recs in records.items()}
     ctx["tables"]["auc"] = summaries
+    differences = paired_differences(records, "ssn", ctx["protocol"].thresholds[0])
     print(report.auc_report(ctx["set"].name, ctx["set"].description, summaries, ctx["skipped"],
-                            ctx["protocol"], ctx["out"]))
+                            ctx["protocol"], ctx["out"], differences))
     ctx["outputs"] += ["auc.md", "auc.csv", "auc.json"]
 
 

@@ -32,7 +32,8 @@ from datasets.errors import DatasetError
 from datasets.ground_truth import correct_matches
 from evaluation.cache import (FeatureCache, PredictionCache, array_digest, file_sha1, load_npz,
                               prediction_settings, state_fingerprint)
-from evaluation.metrics import AUC_THRESHOLDS, auc_table, average_match_number, corner_error
+from evaluation.metrics import (AUC_THRESHOLDS, auc_table, average_match_number, corner_error,
+                                paired_auc_difference)
 from evaluation.sets import PairSpec
 from matching.io import ImageError, save_npz
 from matching.pipeline import GRAPH_METHODS, METHODS, MatchOptions, Matcher
@@ -289,6 +290,24 @@ def summarize(records: list[PairRecord], protocol: Protocol = Protocol()) -> dic
                 time=float(np.mean(times)) if times else float("nan"),
                 errors=errors,
                 cached=sum(r.cached for r in records))
+
+
+def paired_differences(records: dict[str, list[PairRecord]], baseline: str,
+                       threshold: float) -> dict:
+    """method -> metrics.AUCDifference of its AUC@threshold minus ``baseline``'s, on the pairs
+    where both ran without an exception (failures count as infinite error)."""
+    if baseline not in records:
+        return {}
+    base = {r.pair: r.corner_error for r in records[baseline] if not r.error}
+    out = {}
+    for method, recs in records.items():
+        if method == baseline:
+            continue
+        mine = {r.pair: r.corner_error for r in recs if not r.error}
+        shared = [p for p in base if p in mine]
+        out[method] = paired_auc_difference([base[p] for p in shared],
+                                            [mine[p] for p in shared], threshold)
+    return out
 
 
 # --- parameter analysis -----------------------------------------------------------------------

@@ -7,7 +7,10 @@
   with the point (t, last recall) appended, trapezoidal rule);
 * two conventions for failures: counted as infinite error (ours, the default) or dropped from
   the list before the AUC (the reference's eval_homography, labelled as such);
-* match counts: AMN (mean over pairs) and the reference's per-pair precision / recall.
+* match counts: AMN (mean over pairs) and the reference's per-pair precision / recall;
+* how sure a difference is: the AUC difference of two methods on the same pairs with a paired
+  bootstrap interval (resampling the pairs), since a set of 50-100 pairs leaves AUC@5
+  differences of several points within chance.
 """
 from __future__ import annotations
 
@@ -101,6 +104,44 @@ def auc_table(errors: Sequence[float], thresholds: Sequence[float] = AUC_THRESHO
                     failures_as_inf=homography_auc(errors, False, thresholds),
                     failures_dropped=homography_auc(errors, True, thresholds),
                     n_pairs=int(errors.size), n_failed=int((~np.isfinite(errors)).sum()))
+
+
+@dataclass(frozen=True)
+class AUCDifference:
+    """AUC@threshold of method b minus method a on the same pairs, and its bootstrap interval."""
+
+    threshold: float
+    difference: float
+    low: float          # 2.5th percentile of the resampled differences
+    high: float         # 97.5th percentile
+    n_pairs: int
+
+
+def paired_auc_difference(errors_a: Sequence[float], errors_b: Sequence[float], threshold: float,
+                          samples: int = 2000, seed: int = 0) -> AUCDifference:
+    """AUC(b) - AUC(a) with a 95 % paired-bootstrap interval.
+
+    Args:
+        errors_a, errors_b: (n,) per-pair errors of two methods on the same n pairs, in the
+            same order (inf/nan = failure, counted as infinite error).
+        samples: bootstrap resamples; each draws n pair indices with replacement and scores
+            both methods on the same draw, so what the pairs share (their difficulty) cancels.
+    """
+    a = np.asarray(errors_a, dtype=np.float64).reshape(-1)
+    b = np.asarray(errors_b, dtype=np.float64).reshape(-1)
+    if a.shape != b.shape:
+        raise ValueError(f"paired errors need the same pairs: {a.size} vs {b.size}")
+    if a.size == 0:
+        nan = float("nan")
+        return AUCDifference(threshold, nan, nan, nan, 0)
+    diff = pose_auc(b, (threshold,))[0] - pose_auc(a, (threshold,))[0]
+    rng = np.random.default_rng(seed)
+    draws = np.empty(samples)
+    for k in range(samples):
+        i = rng.integers(0, a.size, a.size)
+        draws[k] = pose_auc(b[i], (threshold,))[0] - pose_auc(a[i], (threshold,))[0]
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return AUCDifference(threshold, float(diff), float(low), float(high), int(a.size))
 
 
 def average_match_number(counts: Sequence[int]) -> float:

@@ -72,8 +72,9 @@ def _skipped_lines(skipped: dict) -> list[str]:
 
 # --- Table "Pose Estimation with AUC" ---------------------------------------------------------
 def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, protocol,
-               out_dir: Path) -> str:
-    """summaries: method -> harness.summarize(...) output."""
+               out_dir: Path, differences: dict | None = None, baseline: str = "ssn") -> str:
+    """summaries: method -> harness.summarize(...) output; differences: method ->
+    metrics.AUCDifference against ``baseline`` (harness.paired_differences)."""
     th = [f"{t:g}" for t in protocol.thresholds]
     paper = paper_auc(set_name)
     head = ["method", "pairs", "failed", "errors"] + [f"AUC@{t}" for t in th] + \
@@ -107,6 +108,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
           "Failures counted as infinite error:", "", md_table(head, rows), "",
           "Reference convention (failed pairs dropped):", "",
           md_table(["method", "pairs used"] + [f"AUC@{t}" for t in th], dropped)]
+    if differences:
+        md += ["", _differences_block(differences, baseline)]
     if skipped:
         md += [""] + _skipped_lines(skipped)
     if paper:
@@ -122,8 +125,27 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
     write_csv(out_dir / "auc.csv", headers, csv_rows)
     write_json(out_dir / "auc.json", dict(set=set_name, description=description,
                                           protocol=asdict(protocol), methods=summaries,
-                                          skipped=skipped, paper=paper))
+                                          skipped=skipped, paper=paper,
+                                          differences={m: asdict(d) for m, d in
+                                                       (differences or {}).items()},
+                                          baseline=baseline))
     return text
+
+
+def _signed(value: float) -> str:
+    return "--" if math.isnan(value) else f"{value:+.2f}"
+
+
+def _differences_block(differences: dict, baseline: str) -> str:
+    """How sure each AUC difference against the baseline is, as a markdown paragraph + table."""
+    t = f"{next(iter(differences.values())).threshold:g}"
+    rows = [[_label(m), _signed(d.difference), f"[{_signed(d.low)}, {_signed(d.high)}]",
+             d.n_pairs] for m, d in differences.items()]
+    return "\n".join([
+        f"AUC@{t} of each method minus {_label(baseline)}'s on the same pairs, with a 95 % "
+        f"paired-bootstrap interval (2,000 resamples of the pairs): an interval that holds 0 "
+        f"means the difference is within chance on this many pairs.", "",
+        md_table(["method", f"AUC@{t} − {_label(baseline)}", "95 % interval", "pairs"], rows)])
 
 
 def _paper_cols(p) -> dict:

@@ -42,7 +42,7 @@ from evaluation.pairlists import (EVAL_SIZE, PairEntry, generate_pair_list, load
                                   read_pair_list, write_pair_list)
 
 SET_NAMES = ("samples", "coco-test", "rgbd-indoor", "rgbd-outdoor", "oxford-affine", "graf",
-             "heldout")
+             "heldout", "val")
 DATA_ROOT_ENV = "GIMS_DATA_ROOT"
 
 
@@ -268,10 +268,11 @@ def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
     """The images train.py's default split keeps out of training (200 of --data_root, split
     seed 0), each warped by a seeded TEST-preset homography: pairs the networks never saw.
 
-    part='val' gives the split's validation images instead (what training validates on)."""
+    part='val' gives the split's 50 validation images instead (what training validates on and
+    what evaluation settings are chosen on, so that the held-out pairs stay unseen)."""
     from datasets.feature_cache import split_images
     if data_root is None or not Path(data_root).is_dir():
-        raise DatasetError("heldout: give --data_root as the image folder the weights were "
+        raise DatasetError(f"{part}: give --data_root as the image folder the weights were "
                            "trained from (e.g. ../shared/data/train-photos); the held-out part "
                            "is train.py's default split (200 images, split seed 0)")
     if part not in ("heldout", "val"):
@@ -286,9 +287,10 @@ def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
         H = sample_homography(w, h, TEST_PRESET, rng)
         entries.append(PairEntry(path.name, H))
         pairs.append(PairSpec(path.name, "list", _h_tuple(H), path0=str(path), eval_size=eval_size))
-    notes = [f"{len(pairs)} held-out images of {data_root} (train.py split seed 0), seed {seed}"]
-    notes += _save_drawn_list(output_dir, f"pairs_heldout_seed{seed}.txt", entries)
-    return EvalSet("heldout", pairs, f"{len(pairs)} held-out photographs and their warps, "
+    kind = "held-out" if part == "heldout" else "validation"
+    notes = [f"{len(pairs)} {kind} images of {data_root} (train.py split seed 0), seed {seed}"]
+    notes += _save_drawn_list(output_dir, f"pairs_{part}_seed{seed}.txt", entries)
+    return EvalSet(part, pairs, f"{len(pairs)} {kind} photographs and their warps, "
                    f"{_size(eval_size)}", notes)
 
 
@@ -319,6 +321,6 @@ def resolve_set(name: str, data_root: str | Path | None = None, seed: int = 0,
         return oxford_set(data_root)
     if name == "graf":
         return graf_set(data_root)
-    if name == "heldout":
-        return heldout_set(data_root, seed, count, eval_size, output_dir)
+    if name in ("heldout", "val"):
+        return heldout_set(data_root, seed, count, eval_size, output_dir, part=name)
     raise ValueError(f"unknown set {name!r}; choose one of {', '.join(SET_NAMES)}")

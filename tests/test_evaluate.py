@@ -256,3 +256,21 @@ def test_heldout_set_is_exactly_the_training_split_heldout(tmp_path):
     assert [p.H for p in a.pairs] == [p.H for p in b.pairs]          # seeded: identical
     with pytest.raises(DatasetError, match="data_root"):
         resolve_set("heldout", tmp_path / "missing")
+    val = resolve_set("val", tmp_path, seed=0)                        # what settings are tuned on
+    expected = split_images(list_images(tmp_path).paths, heldout=200, val=50, seed=0)["val"]
+    assert [p.name for p in val.pairs] == sorted(p.name for p in expected)
+    assert not {p.name for p in val.pairs} & {p.name for p in held}
+    assert val.name == "val" and "validation" in val.description
+
+
+def test_auc_table_says_how_sure_each_difference_against_ssn_is(tmp_path, random_weights):
+    out = tmp_path / "out"
+    assert run("--set", "samples", "--methods", "ssn,scn", "--weights", random_weights,
+               "--limit", 2, "--tables", "auc", "--output", out, *FAST) == 0
+    md = (out / "auc.md").read_text()
+    assert "paired-bootstrap interval" in md and "| SCN |" in md.split("paired-bootstrap")[1]
+    diff = json.loads((out / "auc.json").read_text())["differences"]["scn"]
+    summary = json.loads((out / "auc.json").read_text())["methods"]
+    expected = summary["scn"]["auc"][0] - summary["ssn"]["auc"][0]
+    assert diff["n_pairs"] == 2 and diff["difference"] == pytest.approx(expected)
+    assert diff["low"] <= diff["high"]

@@ -59,3 +59,38 @@ def test_amn_and_precision_recall():
     assert p == pytest.approx(1 / 3) and r == pytest.approx(0.5)
     p, r = match_precision_recall(np.array([-1, -1]), np.array([-1, -1]))
     assert math.isnan(p) and math.isnan(r)
+
+
+def test_gt_ceiling_finds_the_largest_one_to_one_set_of_true_correspondences():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "gt_ceiling.py"
+    spec = importlib.util.spec_from_file_location("gt_ceiling", path)
+    ceiling = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ceiling)
+    H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])          # shift right by 10 px
+    xy0 = np.array([[0.0, 0], [1.5, 0], [50, 50], [90, 90]])
+    # 0 and 1 both lie within 2 px of image-1 point A; point B is near 1 only: a greedy
+    # nearest-neighbour pass could pair 1-A and leave 0 out, the maximum matching takes both.
+    xy1 = np.array([[10.2, 0], [12.6, 0], [60, 52.5], [200, 200]])
+    pairs = ceiling.true_correspondences(xy0, xy1, H, radius=2.0)
+    assert sorted(map(tuple, pairs.tolist())) == [(0, 0), (1, 1)]   # (2, 2) is 2.5 px off
+    assert len(ceiling.true_correspondences(xy0, xy1, H, radius=3.0)) == 3
+    assert ceiling.true_correspondences(xy0[:0], xy1, H, 3.0).shape == (0, 2)
+
+
+def test_paired_auc_difference_and_its_bootstrap_interval():
+    from evaluation.metrics import paired_auc_difference, pose_auc
+    rng = np.random.default_rng(1)
+    a = rng.uniform(0, 8, 200)
+    same = paired_auc_difference(a, a, 5.0)
+    assert same.difference == 0 and same.low == 0 and same.high == 0 and same.n_pairs == 200
+    better = paired_auc_difference(a, a * 0.5, 5.0)                  # every pair twice as precise
+    assert better.difference == pytest.approx(pose_auc(a * 0.5, (5,))[0] - pose_auc(a, (5,))[0])
+    assert 0 < better.low <= better.difference <= better.high
+    b = a.copy()
+    b[:3] = np.inf                                                   # failures count as inf
+    assert paired_auc_difference(a, b, 5.0).difference < 0
+    assert np.isnan(paired_auc_difference([], [], 5.0).difference)
+    with pytest.raises(ValueError, match="same pairs"):
+        paired_auc_difference(a, a[:10], 5.0)
