@@ -4,6 +4,8 @@
     python benchmarks/matcher_lr_probe.py --checkpoints runs/X/last.pt    # loss of checkpoints
     python benchmarks/matcher_lr_probe.py --optimizers adam:1e-5 sgd:1e-2 --steps 60 \
         --train_pairs 30 --pairs 6 --pair_cache /tmp/probe_pairs.pt       # loss on unseen pairs
+    python benchmarks/matcher_lr_probe.py --line_search all sage gnn --train_pairs 24 --pairs 6 \
+        --pair_cache /tmp/probe_pairs.pt        # step along the mean gradient of 24 pairs
 
 Fresh training-distribution pairs (TRAIN preset, 640x480, 1,024 keypoints, AGC 25/7/8, the
 shipped CAR-HyNet) from training images, drawn with a seed no training run uses. For each
@@ -11,7 +13,11 @@ learning rate: Adam (the training optimiser, no weight decay) from the init, cyc
 pairs; it prints each step's loss, so a rate that wrecks the start shows at once (at 1e-4 the
 second step's loss is ~20x the first's). With --checkpoints: the mean loss of each checkpoint
 and of the init on the same pairs, train mode and eval mode (is training lowering the loss on
-pairs it has not seen?).
+pairs it has not seen?). With --line_search: the mean gradient over the training pairs (full
+batch, no optimiser noise), then the loss on 6 of those pairs and on the unseen pairs after
+one step of length eta (the L2 norm of the whole parameter change) along it, restricted to
+each named parameter group (all, sage, gnn, kenc, final_proj, bin_score): does any descent
+direction the training pairs agree on carry over to other pairs?
 """
 from __future__ import annotations
 
@@ -88,7 +94,7 @@ def run_optimizer(spec: str, train_pairs: list[dict], test_pairs: list[dict], st
     model = init_model().train()
     opt = make_optimizer(model, float(lr), 0.0, kind)
     sched = make_scheduler(opt, 10, steps, "constant")
-    curve = [f"0: {mean_losses(model, test_pairs)['train']:.3f}"]
+    curve = [f"0: {mean_losses(model, test_pairs, ('train',))['train']:.3f}"]
     for step in range(1, steps + 1):
         model.train()
         loss = pair_loss(model, train_pairs[(step - 1) % len(train_pairs)])
@@ -98,14 +104,55 @@ def run_optimizer(spec: str, train_pairs: list[dict], test_pairs: list[dict], st
         opt.step()
         sched.step()
         if step % eval_every == 0 or step == steps:
-            curve.append(f"{step}: {mean_losses(model, test_pairs)['train']:.3f}")
+            curve.append(f"{step}: {mean_losses(model, test_pairs, ('train',))['train']:.3f}")
     print(f"{spec}: unseen-pair loss by step  " + "  ".join(curve), flush=True)
 
 
+def parameter_group(name: str) -> str:
+    """'sage', 'gnn' (attention), 'kenc' (position encoder), 'final_proj' or 'bin_score'."""
+    return name.split(".")[0]
+
+
+def mean_gradient(model, pairs: list[dict]) -> dict[str, torch.Tensor]:
+    """The full-batch gradient of the mean pair loss over ``pairs``, by parameter name."""
+    grads = {n: torch.zeros_like(p) for n, p in model.named_parameters()}
+    for pair in pairs:
+        model.zero_grad()
+        pair_loss(model, pair).backward()
+        for n, p in model.named_parameters():
+            if p.grad is not None:
+                grads[n] += p.grad / len(pairs)
+    return grads
+
+
+def run_line_search(groups: list[str], etas: list[float], train_pairs: list[dict],
+                    test_pairs: list[dict]) -> None:
+    """Print the loss on 6 training pairs and on the unseen pairs after a step of length eta
+    along the (normalised) mean training gradient of each parameter group."""
+    model = init_model().train()
+    grads = mean_gradient(model, train_pairs)
+    start = {n: p.detach().clone() for n, p in model.named_parameters()}
+    seen = train_pairs[:6]
+    print(f"init: trained-on {mean_losses(model, seen, ('train',))['train']:.4f}  "
+          f"unseen {mean_losses(model, test_pairs, ('train',))['train']:.4f}")
+    for group in groups:
+        chosen = {n for n in grads if group == "all" or parameter_group(n) == group}
+        norm = torch.sqrt(sum((grads[n] ** 2).sum() for n in chosen))
+        for eta in etas:
+            with torch.no_grad():
+                for n, p in model.named_parameters():
+                    p.copy_(start[n])
+                    if n in chosen:
+                        p -= eta * grads[n] / norm
+            print(f"{group} (gradient norm {float(norm):.3g}) eta {eta:g}: trained-on "
+                  f"{mean_losses(model, seen, ('train',))['train']:.4f}  unseen "
+                  f"{mean_losses(model, test_pairs, ('train',))['train']:.4f}", flush=True)
+
+
 @torch.no_grad()
-def mean_losses(model, pairs) -> dict:
+def mean_losses(model, pairs, modes=("train", "eval")) -> dict:
     out = {}
-    for mode in ("train", "eval"):
+    for mode in modes:
         model.train(mode == "train")
         out[mode] = float(np.mean([float(pair_loss(model, p)) for p in pairs]))
     return out
@@ -123,7 +170,15 @@ def main(argv=None) -> int:
     p.add_argument("--train_pairs", type=int, default=24, help="--optimizers: pairs trained on")
     p.add_argument("--eval_every", type=int, default=20)
     p.add_argument("--pair_cache", help="keep the drawn pairs in this file for later probes")
+    p.add_argument("--line_search", nargs="*", default=[], metavar="GROUP",
+                   help="all, sage, gnn, kenc, final_proj, bin_score")
+    p.add_argument("--etas", type=float, nargs="*", default=[1e-3, 1e-2, 1e-1])
     args = p.parse_args(argv)
+    if args.line_search:
+        drawn = cached_pairs(args.pair_cache, lambda: probe_pairs(
+            args.data, args.pairs + args.train_pairs, args.keypoints))
+        run_line_search(args.line_search, args.etas, drawn[args.pairs:], drawn[:args.pairs])
+        return 0
     if args.optimizers:
         drawn = cached_pairs(args.pair_cache, lambda: probe_pairs(
             args.data, args.pairs + args.train_pairs, args.keypoints))
