@@ -273,8 +273,8 @@ def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
     from datasets.feature_cache import split_images
     if data_root is None or not Path(data_root).is_dir():
         raise DatasetError(f"{part}: give --data_root as the image folder the weights were "
-                           "trained from (e.g. ../shared/data/train-photos); the held-out part "
-                           "is train.py's default split (200 images, split seed 0)")
+                           "trained from (e.g. ../shared/data/train-photos); its images are "
+                           "train.py's default split (200 held out, 50 validation, split seed 0)")
     if part not in ("heldout", "val"):
         raise ValueError(f"part must be 'heldout' or 'val', got {part!r}")
     held = split_images(list_images(data_root).paths, heldout=heldout, val=val,
