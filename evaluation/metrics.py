@@ -115,6 +115,7 @@ class AUCDifference:
     low: float          # 2.5th percentile of the resampled differences
     high: float         # 97.5th percentile
     n_pairs: int
+    samples: int = 0    # bootstrap resamples behind low / high
 
 
 def paired_auc_difference(errors_a: Sequence[float], errors_b: Sequence[float], threshold: float,
@@ -133,7 +134,7 @@ def paired_auc_difference(errors_a: Sequence[float], errors_b: Sequence[float], 
         raise ValueError(f"paired errors need the same pairs: {a.size} vs {b.size}")
     if a.size == 0:
         nan = float("nan")
-        return AUCDifference(threshold, nan, nan, nan, 0)
+        return AUCDifference(threshold, nan, nan, nan, 0, 0)
     diff = pose_auc(b, (threshold,))[0] - pose_auc(a, (threshold,))[0]
     rng = np.random.default_rng(seed)
     draws = np.empty(samples)
@@ -141,7 +142,7 @@ def paired_auc_difference(errors_a: Sequence[float], errors_b: Sequence[float], 
         i = rng.integers(0, a.size, a.size)
         draws[k] = pose_auc(b[i], (threshold,))[0] - pose_auc(a[i], (threshold,))[0]
     low, high = np.percentile(draws, [2.5, 97.5])
-    return AUCDifference(threshold, float(diff), float(low), float(high), int(a.size))
+    return AUCDifference(threshold, float(diff), float(low), float(high), int(a.size), samples)
 
 
 def average_match_number(counts: Sequence[int]) -> float:

@@ -138,13 +138,14 @@ def _signed(value: float) -> str:
 
 def _differences_block(differences: dict, baseline: str) -> str:
     """How sure each AUC difference against the baseline is, as a markdown paragraph + table."""
-    t = f"{next(iter(differences.values())).threshold:g}"
+    first = next(iter(differences.values()))
+    t = f"{first.threshold:g}"
     rows = [[_label(m), _signed(d.difference), f"[{_signed(d.low)}, {_signed(d.high)}]",
              d.n_pairs] for m, d in differences.items()]
     return "\n".join([
         f"AUC@{t} of each method minus {_label(baseline)}'s on the same pairs, with a 95 % "
-        f"paired-bootstrap interval (2,000 resamples of the pairs): an interval that holds 0 "
-        f"means the difference is within chance on this many pairs.", "",
+        f"paired-bootstrap interval ({first.samples:,} resamples of the pairs): an interval "
+        f"that holds 0 means the difference is within chance on this many pairs.", "",
         md_table(["method", f"AUC@{t} − {_label(baseline)}", "95 % interval", "pairs"], rows)])
 
 
