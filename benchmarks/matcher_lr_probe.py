@@ -94,7 +94,7 @@ def run_optimizer(spec: str, train_pairs: list[dict], test_pairs: list[dict], st
     model = init_model().train()
     opt = make_optimizer(model, float(lr), 0.0, kind)
     sched = make_scheduler(opt, 10, steps, "constant")
-    curve = [f"0: {mean_losses(model, test_pairs, ('train',))['train']:.3f}"]
+    curve = [f"0: {train_mode_loss(model, test_pairs):.3f}"]
     for step in range(1, steps + 1):
         model.train()
         loss = pair_loss(model, train_pairs[(step - 1) % len(train_pairs)])
@@ -104,7 +104,7 @@ def run_optimizer(spec: str, train_pairs: list[dict], test_pairs: list[dict], st
         opt.step()
         sched.step()
         if step % eval_every == 0 or step == steps:
-            curve.append(f"{step}: {mean_losses(model, test_pairs, ('train',))['train']:.3f}")
+            curve.append(f"{step}: {train_mode_loss(model, test_pairs):.3f}")
     print(f"{spec}: unseen-pair loss by step  " + "  ".join(curve), flush=True)
 
 
@@ -133,8 +133,8 @@ def run_line_search(groups: list[str], etas: list[float], train_pairs: list[dict
     grads = mean_gradient(model, train_pairs)
     start = {n: p.detach().clone() for n, p in model.named_parameters()}
     seen = train_pairs[:6]
-    print(f"init: trained-on {mean_losses(model, seen, ('train',))['train']:.4f}  "
-          f"unseen {mean_losses(model, test_pairs, ('train',))['train']:.4f}")
+    print(f"init: trained-on {train_mode_loss(model, seen):.4f}  "
+          f"unseen {train_mode_loss(model, test_pairs):.4f}")
     for group in groups:
         chosen = {n for n in grads if group == "all" or parameter_group(n) == group}
         norm = torch.sqrt(sum((grads[n] ** 2).sum() for n in chosen))
@@ -145,8 +145,13 @@ def run_line_search(groups: list[str], etas: list[float], train_pairs: list[dict
                     if n in chosen:
                         p -= eta * grads[n] / norm
             print(f"{group} (gradient norm {float(norm):.3g}) eta {eta:g}: trained-on "
-                  f"{mean_losses(model, seen, ('train',))['train']:.4f}  unseen "
-                  f"{mean_losses(model, test_pairs, ('train',))['train']:.4f}", flush=True)
+                  f"{train_mode_loss(model, seen):.4f}  unseen "
+                  f"{train_mode_loss(model, test_pairs):.4f}", flush=True)
+
+
+def train_mode_loss(model, pairs) -> float:
+    """Mean loss over ``pairs`` in train mode (as training sees it)."""
+    return mean_losses(model, pairs, ("train",))["train"]
 
 
 @torch.no_grad()
@@ -174,15 +179,12 @@ def main(argv=None) -> int:
                    help="all, sage, gnn, kenc, final_proj, bin_score")
     p.add_argument("--etas", type=float, nargs="*", default=[1e-3, 1e-2, 1e-1])
     args = p.parse_args(argv)
-    if args.line_search:
-        drawn = cached_pairs(args.pair_cache, lambda: probe_pairs(
-            args.data, args.pairs + args.train_pairs, args.keypoints))
-        run_line_search(args.line_search, args.etas, drawn[args.pairs:], drawn[:args.pairs])
-        return 0
-    if args.optimizers:
+    if args.line_search or args.optimizers:
         drawn = cached_pairs(args.pair_cache, lambda: probe_pairs(
             args.data, args.pairs + args.train_pairs, args.keypoints))
         test, train = drawn[:args.pairs], drawn[args.pairs:]
+        if args.line_search:
+            run_line_search(args.line_search, args.etas, train, test)
         for spec in args.optimizers:
             run_optimizer(spec, train, test, args.steps, args.eval_every)
         return 0
