@@ -67,6 +67,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="adam (the reference); adam_fanin: lr / fan_in per conv/linear weight; "
                         "sgd: Nesterov momentum 0.9 (training/optim.py)")
     p.add_argument("--lr", type=float)
+    p.add_argument("--group_lr", nargs="+", metavar="NAME=LR",
+                   help="learning rate of one top-level module (gims: sage, kenc, gnn, "
+                        "final_proj, bin_score); 0 freezes it. E.g. --group_lr bin_score=2e-2 "
+                        "sage=0 kenc=0 gnn=0 final_proj=0 trains the dustbin score alone")
     p.add_argument("--weight_decay", type=float)
     p.add_argument("--batch_size", type=int, help="carhynet: positive pairs per step")
     p.add_argument("--pairs_per_batch", type=int, default=8, help="carhynet: images per step")
@@ -123,6 +127,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.init_scale = DEFAULT_SCALE
     if args.warmup < 0:
         p.error("--warmup must be >= 0")
+    from training.optim import parse_group_lrs
+    try:
+        parse_group_lrs(args.group_lr)
+    except ValueError as exc:
+        p.error(str(exc))
     if args.export_only and not args.export:
         p.error("--export_only needs --export DIR")
     if not args.data and not args.export_only:

@@ -349,3 +349,46 @@ def test_optimisers_and_the_fan_in_rule():
     assert isinstance(make_optimizer(net, 1e-2, 0.0, "sgd"), torch.optim.SGD)
     with pytest.raises(ValueError, match="unknown optimiser"):
         make_optimizer(net, 1e-3, 0.0, "lion")
+
+
+def test_group_learning_rates_and_freezing():
+    from training.optim import make_optimizer, parse_group_lrs
+    from models.gnn_matcher import GNNMatcher
+    from torch import nn
+    assert parse_group_lrs(["bin_score=1e-2", "sage=0"]) == {"bin_score": 1e-2, "sage": 0.0}
+    for bad in (["bin_score"], ["bin_score=-1"], ["=1"], ["sage=fast"]):
+        with pytest.raises(ValueError, match="NAME=LR"):
+            parse_group_lrs(bad)
+    net = GNNMatcher()
+    frozen = {"sage": 0, "kenc": 0, "gnn": 0, "final_proj": 0}
+    opt = make_optimizer(net, 1e-5, 0.0, "adam", {"bin_score": 2e-2, **frozen})
+    assert [g["lr"] for g in opt.param_groups] == [2e-2]
+    assert opt.param_groups[0]["params"] == [net.bin_score]
+    assert not any(p.requires_grad for n, p in net.named_parameters() if n != "bin_score")
+    net = nn.Sequential(nn.Linear(3, 4), nn.Linear(4, 2))    # children are named '0', '1'
+    opt = make_optimizer(net, 1e-3, 1e-4, "adam", {"1": 5e-2})
+    lrs = {tuple(p.shape): (g["lr"], g["weight_decay"]) for g in opt.param_groups
+           for p in g["params"]}
+    assert lrs[(4, 3)] == (1e-3, 1e-4) and lrs[(2, 4)] == (5e-2, 1e-4)   # decay kept
+    assert lrs[(4,)] == (1e-3, 0.0) and lrs[(2,)] == (5e-2, 0.0)
+    with pytest.raises(ValueError, match="no parameter group bin_scor"):
+        make_optimizer(net, 1e-3, 0.0, "adam", {"bin_scor": 1.0})
+    with pytest.raises(ValueError, match="froze every parameter"):
+        make_optimizer(nn.Linear(2, 2), 1e-3, 0.0, "adam", {"weight": 0, "bias": 0})
+
+
+def test_a_run_that_trains_only_the_bin_score(photo_folder, carhynet_dir, tmp_path, capsys):
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(carhynet_dir),
+              "--val_every", "100", *TINY, "--max_steps", "2", "--warmup", "0"]
+    only_bin = ["--group_lr", "bin_score=0.1", "sage=0", "kenc=0", "gnn=0", "final_proj=0"]
+    assert run([*common, "--output", str(tmp_path / "bin"), *only_bin], tmp_path) == 0
+    assert run([*common, "--output", str(tmp_path / "still"), "--lr", "0"], tmp_path) == 0
+    start = checkpoint.load(tmp_path / "still" / "last.pt", "gims")["model"]  # same seed, lr 0
+    last = checkpoint.load(tmp_path / "bin" / "last.pt", "gims")["model"]
+    assert float(last["bin_score"]) != float(start["bin_score"])
+    assert all(torch.equal(v, start[k]) for k, v in last.items() if k != "bin_score"
+               and not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
+    assert run([*common, "--output", str(tmp_path / "typo"), "--group_lr", "bin=1"],
+               tmp_path) == 2
+    err = capsys.readouterr().err
+    assert "no parameter group bin" in err and "Traceback" not in err

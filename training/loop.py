@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from training import checkpoint
 from training.distributed import all_reduce_mean, is_main
-from training.optim import make_optimizer, make_scheduler
+from training.optim import make_optimizer, make_scheduler, parse_group_lrs
 
 
 def _state(model, opt, sched, step, epoch, best, args, task) -> dict:
@@ -52,7 +52,8 @@ def train(rank: int, world: int, device: str, args, task):
     main = is_main(rank)
     torch.manual_seed(args.seed + rank)
     model = task.build_model().to(device)
-    opt = make_optimizer(model, args.lr, args.weight_decay, getattr(args, "optimizer", "adam"))
+    opt = make_optimizer(model, args.lr, args.weight_decay, getattr(args, "optimizer", "adam"),
+                         parse_group_lrs(getattr(args, "group_lr", None)))
     total = total_steps(args, task, world)
     sched = make_scheduler(opt, args.warmup, total, args.schedule)
     step, epoch, best = 0, 0, -math.inf

@@ -44,19 +44,80 @@ def fan_in_groups(model: nn.Module, lr: float, weight_decay: float) -> list[dict
     return groups + [{"params": rest, "lr": lr, "weight_decay": 0.0}]
 
 
+def parse_group_lrs(specs) -> dict[str, float]:
+    """['bin_score=1e-2', 'sage=0'] -> {'bin_score': 0.01, 'sage': 0.0} (--group_lr)."""
+    out = {}
+    for spec in specs or ():
+        name, sep, value = spec.partition("=")
+        try:
+            lr = float(value)
+        except ValueError:
+            lr = -1.0
+        if not sep or not name or lr < 0:
+            raise ValueError(f"--group_lr wants NAME=LR with LR >= 0, got {spec!r}")
+        out[name] = lr
+    return out
+
+
+def top_level_name(param_name: str) -> str:
+    """'gnn.layers.3.mlp.2.weight' -> 'gnn': the model's child module (or own parameter)."""
+    return param_name.split(".")[0]
+
+
+def freeze_zero_lr_groups(model: nn.Module, group_lrs: dict[str, float]) -> None:
+    """Parameters of a group with learning rate 0 stop requiring gradients, so backward skips
+    them. Unknown group names raise (a typo must not train everything silently)."""
+    names = {top_level_name(n) for n, _ in model.named_parameters()}
+    unknown = sorted(set(group_lrs) - names)
+    if unknown:
+        raise ValueError(f"--group_lr: no parameter group {', '.join(unknown)} "
+                         f"(the model has {', '.join(sorted(names))})")
+    for name, p in model.named_parameters():
+        if group_lrs.get(top_level_name(name)) == 0:
+            p.requires_grad_(False)
+
+
+def split_by_group_lr(model: nn.Module, groups: list[dict], lr: float,
+                      group_lrs: dict[str, float]) -> list[dict]:
+    """Split each optimiser group by the top-level module its parameters belong to, giving
+    the parameters of a named group that group's learning rate (the rest keep theirs)."""
+    owner = {id(p): top_level_name(n) for n, p in model.named_parameters()}
+    out = []
+    for group in groups:
+        by_lr: dict[float, list] = {}
+        for p in group["params"]:
+            override = group_lrs.get(owner[id(p)])
+            by_lr.setdefault(group.get("lr", lr) if override is None else override, []).append(p)
+        out += [{**group, "params": params, "lr": group_lr} for group_lr, params in by_lr.items()]
+    return [g for g in out if g["params"]]
+
+
 def make_optimizer(model: nn.Module, lr: float, weight_decay: float,
-                   kind: str = "adam") -> torch.optim.Optimizer:
+                   kind: str = "adam", group_lrs: dict[str, float] | None = None
+                   ) -> torch.optim.Optimizer:
     """'adam': the reference's Adam (decay on conv/linear weights only); 'adam_fanin': Adam
     with lr / fan_in per weight (``fan_in_groups``); 'sgd': SGD with Nesterov momentum 0.9,
-    whose steps follow the gradient's size instead of its sign."""
-    if kind == "adam":
-        return torch.optim.Adam(param_groups(model, weight_decay), lr=lr, betas=(0.9, 0.999))
-    if kind == "adam_fanin":
-        return torch.optim.Adam(fan_in_groups(model, lr, weight_decay), lr=lr, betas=(0.9, 0.999))
+    whose steps follow the gradient's size instead of its sign.
+
+    ``group_lrs`` ({top-level module name: lr}) overrides the learning rate of those modules'
+    parameters; 0 freezes them (``freeze_zero_lr_groups``). Why: one Adam step moves every
+    parameter by about lr, so a single scalar such as the matcher's dustbin score would need
+    ~1e5 steps at the network's 1e-5 to move by 1.
+    """
+    group_lrs = dict(group_lrs or {})
+    freeze_zero_lr_groups(model, group_lrs)
+    if kind in ("adam", "sgd"):
+        groups = param_groups(model, weight_decay)
+    elif kind == "adam_fanin":
+        groups = fan_in_groups(model, lr, weight_decay)
+    else:
+        raise ValueError(f"unknown optimiser {kind!r} (one of {', '.join(OPTIMIZERS)})")
+    groups = split_by_group_lr(model, groups, lr, group_lrs)
+    if not groups:
+        raise ValueError("--group_lr froze every parameter: nothing left to train")
     if kind == "sgd":
-        return torch.optim.SGD(param_groups(model, weight_decay), lr=lr, momentum=0.9,
-                               nesterov=True)
-    raise ValueError(f"unknown optimiser {kind!r} (one of {', '.join(OPTIMIZERS)})")
+        return torch.optim.SGD(groups, lr=lr, momentum=0.9, nesterov=True)
+    return torch.optim.Adam(groups, lr=lr, betas=(0.9, 0.999))
 
 
 def lr_factor(step: int, warmup: int, total: int, schedule: str) -> float:
