@@ -94,3 +94,32 @@ def test_paired_auc_difference_and_its_bootstrap_interval():
     assert np.isnan(paired_auc_difference([], [], 5.0).difference)
     with pytest.raises(ValueError, match="same pairs"):
         paired_auc_difference(a, a[:10], 5.0)
+
+
+def test_compare_evaluations_pairs_two_runs_by_pair_name(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "compare_evaluations.py"
+    spec = importlib.util.spec_from_file_location("compare_evaluations", path)
+    cmp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cmp)
+    header = "method,pair,corner_error,failed,correct,error\n"
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    # A: pair p fails; B improves p and q by 1 correct match each; r only in A; s errored in B
+    (tmp_path / "a" / "per_pair.csv").write_text(
+        header + "gims,p,nan,True,10,\ngims,q,1.0,False,20,\ngims,r,1.0,False,5,\n"
+        "gims,s,1.0,False,5,\nssn,p,1.0,False,3,\n")
+    (tmp_path / "b" / "per_pair.csv").write_text(
+        header + "gims,q,1.0,False,21,\ngims,p,0.5,False,11,\ngims,s,,False,0,boom\n")
+    a, b = cmp.read_pairs(tmp_path / "a", "gims"), cmp.read_pairs(tmp_path / "b", "gims")
+    assert a["p"] == (float("inf"), 10.0) and "s" not in b
+    out = cmp.compare(a, b, samples=200)
+    assert out["pairs"] == 2                                     # p and q
+    assert out["correct"] == (1.0, 1.0, 1.0)
+    assert out["auc"][0].difference == pytest.approx(45.0)       # p: failure -> 0.5 px of 5
+    assert cmp.main([str(tmp_path / "a"), str(tmp_path / "b"), "--methods", "gims",
+                     "dgims"]) == 0
+    text = capsys.readouterr().out
+    assert "gims (2 pairs): AUC@5 +45.00" in text and "dgims: not in both runs" in text
+    assert cmp.main([str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
