@@ -6,6 +6,7 @@
         --train_pairs 30 --pairs 6 --pair_cache /tmp/probe_pairs.pt       # loss on unseen pairs
     python benchmarks/matcher_lr_probe.py --line_search all sage gnn --train_pairs 24 --pairs 6 \
         --pair_cache /tmp/probe_pairs.pt        # step along the mean gradient of 24 pairs
+    python benchmarks/matcher_lr_probe.py --line_search all --start runs/X/best.pt ...  # from X
 
 Fresh training-distribution pairs (TRAIN preset, 640x480, 1,024 keypoints, AGC 25/7/8, the
 shipped CAR-HyNet) from training images, drawn with a seed no training run uses. For each
@@ -64,11 +65,23 @@ def pair_loss(model, pair) -> torch.Tensor:
     return assignment_nll(out["log_assignment"], gt0, gt1)["total"]
 
 
+START: str | None = None   # --start: probe from this matcher instead of the init
+
+
 def init_model():
-    from models.gnn_matcher import GNNMatcher
+    """The descriptor-preserving init, or the matcher of --start (a weights/ file or a run's
+    best.pt / last.pt)."""
+    from models.gnn_matcher import GNNMatcher, load_gnn_matcher
     from models.matcher_init import descriptor_preserving_init_
     torch.manual_seed(0)
-    return descriptor_preserving_init_(GNNMatcher())
+    if START is None:
+        return descriptor_preserving_init_(GNNMatcher())
+    ckpt = torch.load(START, map_location="cpu", weights_only=False)
+    if "config" in ckpt:
+        return load_gnn_matcher(START).float()
+    model = GNNMatcher()
+    model.load_state_dict(ckpt["model"])
+    return model
 
 
 def run_lr(lr: float, pairs: list[dict], steps: int) -> None:
@@ -178,7 +191,11 @@ def main(argv=None) -> int:
     p.add_argument("--line_search", nargs="*", default=[], metavar="GROUP",
                    help="all, sage, gnn, kenc, final_proj, bin_score")
     p.add_argument("--etas", type=float, nargs="*", default=[1e-3, 1e-2, 1e-1])
+    p.add_argument("--start", help="probe from this matcher (weights/ file or a run's "
+                                   "checkpoint) instead of the descriptor-preserving init")
     args = p.parse_args(argv)
+    global START
+    START = args.start
     if args.line_search or args.optimizers:
         drawn = cached_pairs(args.pair_cache, lambda: probe_pairs(
             args.data, args.pairs + args.train_pairs, args.keypoints))
