@@ -69,18 +69,16 @@ START: str | None = None   # --start: probe from this matcher instead of the ini
 
 
 def init_model():
-    """The descriptor-preserving init, or the matcher of --start (a weights/ file or a run's
-    best.pt / last.pt)."""
-    from models.gnn_matcher import GNNMatcher, load_gnn_matcher
+    """The descriptor-preserving init, or the matcher of --start loaded as ``train.py --init``
+    loads it (a weights/ file or a run's best.pt / last.pt)."""
+    from argparse import Namespace
+    from models.gnn_matcher import GNNMatcher
     from models.matcher_init import descriptor_preserving_init_
+    from models.reference_checkpoints import load_init_weights
     torch.manual_seed(0)
-    if START is None:
-        return descriptor_preserving_init_(GNNMatcher())
-    ckpt = torch.load(START, map_location="cpu", weights_only=False)
-    if "config" in ckpt:
-        return load_gnn_matcher(START).float()
-    model = GNNMatcher()
-    model.load_state_dict(ckpt["model"])
+    model = descriptor_preserving_init_(GNNMatcher())
+    if START is not None:
+        load_init_weights(model, START, "gims", Namespace(trust_checkpoint=True))
     return model
 
 
@@ -123,7 +121,8 @@ def run_optimizer(spec: str, train_pairs: list[dict], test_pairs: list[dict], st
 
 def parameter_group(name: str) -> str:
     """'sage', 'gnn' (attention), 'kenc' (position encoder), 'final_proj' or 'bin_score'."""
-    return name.split(".")[0]
+    from training.optim import top_level_name
+    return top_level_name(name)
 
 
 def mean_gradient(model, pairs: list[dict]) -> dict[str, torch.Tensor]:
