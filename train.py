@@ -48,7 +48,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--limit", type=int, default=0, help="use only the first N training images")
     p.add_argument("--heldout", type=int, default=200)
     p.add_argument("--val", type=int, default=50)
-    p.add_argument("--val_pairs", type=int, default=20, help="pairs per validation")
+    p.add_argument("--val_pairs", type=int, default=20,
+                   help="pairs per validation (gims: per warp seed of --val_seeds)")
+    p.add_argument("--val_seeds", type=int, nargs="+", default=[0], metavar="SEED",
+                   help="gims: validate on the validation images under these warp seeds "
+                        "(those of evaluate.py --set val --seed S)")
     p.add_argument("--split_seed", type=int, default=0)
     p.add_argument("--seed", type=int, default=10)
     p.add_argument("--resume", action="store_true", help="continue from <output>/last.pt")
@@ -132,6 +136,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         parse_group_lrs(args.group_lr)
     except ValueError as exc:
         p.error(str(exc))
+    if len(set(args.val_seeds)) != len(args.val_seeds):
+        p.error("--val_seeds must not repeat a seed (a repeated warp is the same pairs again)")
     if args.export_only and not args.export:
         p.error("--export_only needs --export DIR")
     if not args.data and not args.export_only:

@@ -284,6 +284,10 @@ def test_resumed_matcher_run_equals_an_uninterrupted_one(photo_folder, carhynet_
     losses = [[json.loads(line)["loss"] for line in open(tmp_path / name / "log.jsonl")
                if "loss" in line] for name in ("whole", "cut")]
     assert losses[0] == losses[1]
+    # the best score is only comparable under the same validation pairs
+    assert run([*common, "--output", str(tmp_path / "cut"), "--max_steps", "4", "--resume",
+                "--val_seeds", "0", "1"], tmp_path) == 2
+    assert checkpoint.load(tmp_path / "cut" / "last.pt", "gims")["step"] == 3
     # a run's own checkpoint is plain data: --init takes it without --trust_checkpoint
     assert run([*common, "--output", str(tmp_path / "again"), "--max_steps", "1", "--lr", "0",
                 "--init", str(tmp_path / "whole" / "last.pt")], tmp_path) == 0
@@ -392,3 +396,19 @@ def test_a_run_that_trains_only_the_bin_score(photo_folder, carhynet_dir, tmp_pa
                tmp_path) == 2
     err = capsys.readouterr().err
     assert "no parameter group bin" in err and "Traceback" not in err
+
+
+def test_matcher_validation_over_several_warp_seeds(photo_folder, carhynet_dir, tmp_path):
+    """--val_seeds 0 1: the validation images under both seeds' warps, seed 0's pairs first."""
+    from models.weights import load_carhynet
+    from training.matcher_validation import MatcherValidation
+    common = dict(count=1, max_keypoints=64, cache_root=tmp_path / "cache", heldout=1, val=1)
+    carhynet = load_carhynet(carhynet_dir)
+    one = MatcherValidation(photo_folder, carhynet, "fp", seeds=(0,), **common)
+    two = MatcherValidation(photo_folder, carhynet, "fp", seeds=(0, 1), **common)
+    assert len(one.pairs) == 1 and len(two.pairs) == 2
+    assert two.pairs[0] == one.pairs[0] and two.pairs[0].name == two.pairs[1].name
+    assert not np.allclose(two.items[0][3], two.items[1][3])      # another homography
+    with pytest.raises(SystemExit) as exit_:
+        train.parse_args([*GIMS, "--data", str(photo_folder), "--val_seeds", "1", "1"])
+    assert exit_.value.code == 2

@@ -72,6 +72,7 @@ def train(rank: int, world: int, device: str, args, task):
         sched.load_state_dict(ckpt["scheduler"])
         step, epoch, best = ckpt["step"], ckpt["epoch"], ckpt["best"]
         checkpoint.set_rng_state(ckpt["rng"])
+        check_same_validation(args, recorded)
     # The matcher's keypoint normalisation: --keypoint_normalization, else what --init's source
     # (the authors': 'reference') or the resumed run used; it is recorded with the run's args.
     from models.reference_checkpoints import apply_keypoint_normalization
@@ -126,6 +127,23 @@ def train(rank: int, world: int, device: str, args, task):
 
 def sum_steps_before(epoch: int, task, world: int) -> int:
     return epoch * task.steps_per_epoch(world)
+
+
+VALIDATION_ARGS = ("val_pairs", "val_seeds", "val_keypoints", "max_keypoints", "graph", "val",
+                   "heldout", "split_seed")
+
+
+def check_same_validation(args, recorded: dict | None) -> None:
+    """Refuse to resume under another validation: the run's best score (which decides best.pt)
+    would then compare figures measured on different pairs."""
+    recorded = dict(recorded or {})
+    recorded.setdefault("val_seeds", ["0"])    # runs from before --val_seeds validated seed 0
+    now = checkpoint.plain_args({k: getattr(args, k, None) for k in VALIDATION_ARGS})
+    changed = [k for k in VALIDATION_ARGS if k in recorded and recorded[k] != now[k]]
+    if changed:
+        raise ValueError("--resume with other validation settings than the run's ("
+                         + ", ".join(f"--{k} {recorded[k]} -> {now[k]}" for k in changed)
+                         + "): start a new --output, e.g. with --init <run>/best.pt")
 
 
 def _validate(model, task, device, main, step, best, log, out, extra, world):

@@ -24,21 +24,24 @@ THRESHOLDS = (0.02, 0.05, 0.1, 0.2)
 class MatcherValidation:
     """Scores a GNN matcher on fixed validation pairs.
 
-    data_root: the training image folder (the split of train.py, seed 0); count: pairs;
-    max_keypoints: per image; graph_method: 'gims' (AGC) or 'dgims' (Delaunay);
+    data_root: the training image folder (the split of train.py, seed 0); count: pairs per
+    warp seed; seeds: the warp seeds (``evaluate.py --set val --seed S``), so 50 images under
+    three seeds give 150 pairs: one warp of 50 images is too noisy to pick a checkpoint by (its
+    AUC@5 swings by ±4 between checkpoints that differ by chance); max_keypoints: per image; graph_method: 'gims' (AGC) or 'dgims' (Delaunay);
     cache_root: folder for the per-image feature cache (``evaluation.cache.FeatureCache``).
     """
 
     def __init__(self, data_root, carhynet, carhynet_fingerprint: str, count: int = 50,
                  max_keypoints: int = 1024, graph_method: str = "gims",
-                 cache_root: str | Path = "cache", thresholds=THRESHOLDS, seed: int = 0,
+                 cache_root: str | Path = "cache", thresholds=THRESHOLDS, seeds=(0,),
                  heldout: int = 200, val: int = 50, split_seed: int = 0):
         from evaluation.cache import FeatureCache
         from evaluation.sets import heldout_set
         from matching.pipeline import Matcher, MatchOptions
         self.thresholds = tuple(sorted(thresholds))
-        self.pairs = heldout_set(data_root, seed, count, part="val", heldout=heldout, val=val,
-                                 split_seed=split_seed).pairs
+        self.pairs = [pair for seed in seeds
+                      for pair in heldout_set(data_root, seed, count, part="val", heldout=heldout,
+                                              val=val, split_seed=split_seed).pairs]
         self.options = MatchOptions(method=graph_method, max_keypoints=max_keypoints,
                                     match_threshold=self.thresholds[0])
         front = Matcher(replace(self.options, method="scn"), carhynet=carhynet,
