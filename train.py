@@ -198,7 +198,8 @@ def export_best(args, task, metrics=None) -> None:
             "best_val_score": ckpt["best"]}
     validation = ckpt.get("validation") or {}
     if validation:
-        meta["validation"] = {k: v for k, v in validation.items() if k != "by_threshold"}
+        meta["validation"] = {k: v for k, v in validation.items()
+                              if k not in ("by_threshold", "per_pair")}
     if args.model == "gims" and "match_threshold" in validation:
         # The threshold validation picked travels with the weights (match.py's default).
         model.config.match_threshold = float(validation["match_threshold"])

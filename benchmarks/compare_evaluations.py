@@ -1,9 +1,13 @@
 """Is one evaluation better than another on the same pairs? Paired intervals from two runs.
 
     python benchmarks/compare_evaluations.py outputs/val_start outputs/val_bin --methods dgims gims
+    python benchmarks/compare_evaluations.py runs/gims_gnn2/log.jsonl:0 runs/gims_gnn2/log.jsonl:300
 
 Reads ``per_pair.csv`` of two ``evaluate.py`` output folders (e.g. the same set scored with two
-weight folders), keeps the pairs both scored for a method, and prints B minus A for AUC@5/10/25
+weight folders), or the per-pair records of a training validation (``RUN/log.jsonl:STEP``, the
+matcher's; at that validation's chosen match threshold unless ``--threshold T``, under the
+run's method: gims for AGC, dgims for Delaunay), keeps the pairs both scored for a method, and
+prints B minus A for AUC@5/10/25
 (failures = infinite error, as the report) and for the mean GT-correct matches, each with a 95 %
 paired-bootstrap interval over the pairs (``evaluation.metrics.paired_auc_difference``; the
 GT-correct interval resamples the per-pair differences the same way). An interval that holds 0
@@ -13,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import sys
 from pathlib import Path
 
@@ -38,6 +43,50 @@ def read_pairs(folder: Path, method: str) -> dict[str, tuple[float, float]]:
     return rows
 
 
+def read_validation(source: str, threshold: float | None = None) -> tuple[str, dict]:
+    """(method, {pair: (corner error or inf, GT-correct)}) of ``RUN/log.jsonl:STEP``'s
+    validation; raises ValueError (one line) for a missing step or a log without records."""
+    path, _, step = source.rpartition(":")
+    log = Path(path)
+    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    found = [r["validation"] for r in records
+             if r.get("step") == int(step) and "validation" in r]
+    if not found:
+        raise ValueError(f"{log} has no validation at step {step}")
+    val = found[-1]                       # a resumed run may have validated a step twice
+    if "per_pair" not in val:
+        raise ValueError(f"{log} step {step}: no per-pair records (a run from before they "
+                         "were logged); evaluate its checkpoint with evaluate.py instead")
+    t = val["match_threshold"] if threshold is None else threshold
+    key = f"t{t:g}"
+    if key not in val["per_pair"]:
+        raise ValueError(f"{log} step {step}: no threshold {t:g} (has "
+                         + ", ".join(k[1:] for k in val["per_pair"] if k != "names") + ")")
+    rows = val["per_pair"][key]
+    pairs = {name: (float("inf") if e is None else float(e), float(c))
+             for name, e, c in zip(val["per_pair"]["names"], rows["corner_error"],
+                                   rows["correct"])}
+    args_file = log.parent / "args.json"
+    graph = json.loads(args_file.read_text()).get("graph", "agc") if args_file.is_file() \
+        else "agc"
+    return ("dgims" if graph == "delaunay" else "gims"), pairs
+
+
+def load_source(source: str, method: str, threshold: float | None) -> dict:
+    """{pair: (error, correct)} of one method from a folder or a ``log.jsonl:STEP``."""
+    if Path(source).is_dir():
+        return read_pairs(Path(source), method)
+    logged_method, pairs = read_validation(source, threshold)
+    return pairs if logged_method == method else {}
+
+
+def is_source(source: str) -> bool:
+    if Path(source).is_dir():
+        return (Path(source) / "per_pair.csv").is_file()
+    path, _, step = source.rpartition(":")
+    return bool(path) and step.isdigit() and Path(path).is_file()
+
+
 def compare(a: dict, b: dict, samples: int = 2000, seed: int = 0) -> dict:
     """B minus A on the pairs both hold: {'pairs', 'auc': [AUCDifference...], 'correct':
     (difference, low, high)}."""
@@ -56,19 +105,28 @@ def compare(a: dict, b: dict, samples: int = 2000, seed: int = 0) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("a", type=Path, help="evaluate.py output folder A (the baseline)")
-    p.add_argument("b", type=Path, help="evaluate.py output folder B")
+    p.add_argument("a", help="A (the baseline): an evaluate.py output folder or RUN/log.jsonl:STEP")
+    p.add_argument("b", help="B: the same")
     p.add_argument("--methods", nargs="+", default=["ssn", "scn", "dgims", "gims"])
+    p.add_argument("--threshold", type=float,
+                   help="match threshold of a log.jsonl:STEP source (default: its chosen one)")
     p.add_argument("--samples", type=int, default=2000)
     args = p.parse_args(argv)
-    for folder in (args.a, args.b):
-        if not (folder / "per_pair.csv").is_file():
-            print(f"error: no per_pair.csv in {folder}", file=sys.stderr)
+    for source in (args.a, args.b):
+        if not is_source(source):
+            print(f"error: {source} is neither a folder with per_pair.csv nor a "
+                  "RUN/log.jsonl:STEP", file=sys.stderr)
             return 2
+    try:
+        sources = {m: (load_source(args.a, m, args.threshold),
+                       load_source(args.b, m, args.threshold)) for m in args.methods}
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(f"B = {args.b}  minus  A = {args.a}  (95 % paired-bootstrap intervals, "
           f"{args.samples} resamples)")
     for method in args.methods:
-        a, b = read_pairs(args.a, method), read_pairs(args.b, method)
+        a, b = sources[method]
         if not (a and b):
             print(f"{method}: not in both runs")
             continue

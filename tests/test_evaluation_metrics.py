@@ -96,13 +96,18 @@ def test_paired_auc_difference_and_its_bootstrap_interval():
         paired_auc_difference(a, a[:10], 5.0)
 
 
-def test_compare_evaluations_pairs_two_runs_by_pair_name(tmp_path, capsys):
+def _compare_evaluations_module():
     import importlib.util
     from pathlib import Path
     path = Path(__file__).resolve().parent.parent / "benchmarks" / "compare_evaluations.py"
     spec = importlib.util.spec_from_file_location("compare_evaluations", path)
     cmp = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cmp)
+    return cmp
+
+
+def test_compare_evaluations_pairs_two_runs_by_pair_name(tmp_path, capsys):
+    cmp = _compare_evaluations_module()
     header = "method,pair,corner_error,failed,correct,error\n"
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
@@ -123,3 +128,39 @@ def test_compare_evaluations_pairs_two_runs_by_pair_name(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "gims (2 pairs): AUC@5 +45.00" in text and "dgims: not in both runs" in text
     assert cmp.main([str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
+
+
+def test_compare_evaluations_reads_a_training_runs_validations(tmp_path, capsys):
+    """RUN/log.jsonl:STEP: the per-pair records of that validation, at its chosen threshold."""
+    import json
+    cmp = _compare_evaluations_module()
+
+    def validation(errors, correct, chosen):
+        per_pair = {"names": ["0/x.jpg", "1/x.jpg"]}
+        for t in ("t0.02", "t0.2"):
+            per_pair[t] = {"corner_error": errors[t], "correct": correct[t]}
+        return {"match_threshold": chosen, "per_pair": per_pair}
+
+    lines = [{"step": 0, "validation": validation({"t0.02": [1.0, None], "t0.2": [1.0, 2.0]},
+                                                  {"t0.02": [10, 0], "t0.2": [8, 7]}, 0.2)},
+             {"step": 5, "loss": 1.0},
+             {"step": 10, "validation": validation({"t0.02": [0.5, 1.0], "t0.2": [1.0, 1.0]},
+                                                   {"t0.02": [12, 9], "t0.2": [8, 8]}, 0.02)},
+             {"step": 20, "validation": {"match_threshold": 0.02}}]      # an older run's line
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "log.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    (run / "args.json").write_text(json.dumps({"graph": "delaunay"}))
+    method, pairs = cmp.read_validation(f"{run}/log.jsonl:0")
+    assert method == "dgims" and pairs == {"0/x.jpg": (1.0, 8.0), "1/x.jpg": (2.0, 7.0)}
+    _, pairs = cmp.read_validation(f"{run}/log.jsonl:0", threshold=0.02)
+    assert pairs["1/x.jpg"] == (float("inf"), 0.0)                     # None: the pair failed
+    assert cmp.main([f"{run}/log.jsonl:0", f"{run}/log.jsonl:10", "--methods", "dgims",
+                     "--threshold", "0.02"]) == 0
+    assert "dgims (2 pairs):" in capsys.readouterr().out
+    for bad in (f"{run}/log.jsonl:7", f"{run}/log.jsonl:20"):
+        assert cmp.main([f"{run}/log.jsonl:0", bad]) == 2
+    assert cmp.main([f"{run}/log.jsonl:0", f"{run}/log.jsonl:10", "--threshold", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "no validation at step 7" in err and "no per-pair records" in err
+    assert "no threshold 0.1" in err and "Traceback" not in err

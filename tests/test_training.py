@@ -80,6 +80,9 @@ def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_
     val = [json.loads(line) for line in open(out_g / "log.jsonl") if "validation" in line]
     assert [v["step"] for v in val] == [0, 2]          # the start is validated too
     assert {"auc5", "auc10", "correct", "match_threshold", "by_threshold"} <= set(val[-1]["validation"])
+    per_pair = val[-1]["validation"]["per_pair"]          # paired comparisons between steps
+    assert len(per_pair["names"]) == 1 and per_pair["names"][0].startswith("0/")  # seed/image
+    assert len(per_pair["t0.02"]["corner_error"]) == len(per_pair["t0.2"]["correct"]) == 1
     exported = torch.load(weights / "gims_matcher.pt", weights_only=True)
     assert exported["meta"]["carhynet_sha1"] and "run_args" in exported["meta"]
     # --init fine-tunes from a shipped weight file: step 0 starts from those weights

@@ -39,9 +39,12 @@ class MatcherValidation:
         from evaluation.sets import heldout_set
         from matching.pipeline import Matcher, MatchOptions
         self.thresholds = tuple(sorted(thresholds))
-        self.pairs = [pair for seed in seeds
-                      for pair in heldout_set(data_root, seed, count, part="val", heldout=heldout,
-                                              val=val, split_seed=split_seed).pairs]
+        self.pairs, self.names = [], []      # names: 'seed/image', unique across seeds
+        for seed in seeds:
+            drawn = heldout_set(data_root, seed, count, part="val", heldout=heldout, val=val,
+                                split_seed=split_seed).pairs
+            self.pairs += drawn
+            self.names += [f"{seed}/{pair.name}" for pair in drawn]
         self.options = MatchOptions(method=graph_method, max_keypoints=max_keypoints,
                                     match_threshold=self.thresholds[0])
         front = Matcher(replace(self.options, method="scn"), carhynet=carhynet,
@@ -74,15 +77,26 @@ class MatcherValidation:
                                              self.options.method, protocol)
                 errors[t].append(record.corner_error)
                 correct[t].append(record.correct)
-        out = {}
+        out, per_pair = {}, {"names": list(self.names)}
         for t in self.thresholds:
             auc5, auc10, auc25 = pose_auc(np.array(errors[t]), (5, 10, 25))
             out[f"t{t:g}"] = {"auc5": auc5, "auc10": auc10, "auc25": auc25,
                               "correct": float(np.mean(correct[t]))}
+            # Per pair (inf: failed), so two checkpoints compare with paired intervals
+            # (benchmarks/compare_evaluations.py RUN/log.jsonl:STEP) without a rerun.
+            per_pair[f"t{t:g}"] = {"corner_error": [_finite_or_none(e) for e in errors[t]],
+                                   "correct": [int(c) for c in correct[t]]}
         best = max(self.thresholds, key=lambda t: (out[f"t{t:g}"]["auc5"],
                                                     out[f"t{t:g}"]["correct"]))
         chosen = out[f"t{best:g}"]
         # AUC@5 decides; GT-correct matches only break ties (they are < 1e6 per pair).
         score = chosen["auc5"] + 1e-6 * chosen["correct"]
         return {"score": score, "auc5": chosen["auc5"], "auc10": chosen["auc10"],
-                "correct": chosen["correct"], "match_threshold": best, "by_threshold": out}
+                "correct": chosen["correct"], "match_threshold": best, "by_threshold": out,
+                "per_pair": per_pair}
+
+
+def _finite_or_none(error: float) -> float | None:
+    """A corner error for JSON: None for a failed pair (inf / nan are not JSON)."""
+    error = float(error)
+    return error if np.isfinite(error) else None
