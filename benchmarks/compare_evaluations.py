@@ -4,7 +4,8 @@
     python benchmarks/compare_evaluations.py runs/gims_gnn2/log.jsonl:0 runs/gims_gnn2/log.jsonl:300
 
 Reads ``per_pair.csv`` of two ``evaluate.py`` output folders (e.g. the same set scored with two
-weight folders), or the per-pair records of a training validation (``RUN/log.jsonl:STEP``, the
+weight folders; a comma list of folders pools them, e.g. three warp seeds, matching A's
+folders to B's by position), or the per-pair records of a training validation (``RUN/log.jsonl:STEP``, the
 matcher's; at that validation's chosen match threshold unless ``--threshold T``, under the
 run's method: gims for AGC, dgims for Delaunay), keeps the pairs both scored for a method, and
 prints B minus A for AUC@5/10/25
@@ -73,16 +74,23 @@ def read_validation(source: str, threshold: float | None = None) -> tuple[str, d
 
 
 def load_source(source: str, method: str, threshold: float | None) -> dict:
-    """{pair: (error, correct)} of one method from a folder or a ``log.jsonl:STEP``."""
-    if Path(source).is_dir():
-        return read_pairs(Path(source), method)
+    """{pair: (error, correct)} of one method from a folder, a comma list of folders (pairs
+    named '<position in the list>/<pair>', so that e.g. three warp seeds pool) or a
+    ``log.jsonl:STEP``."""
+    folders = source.split(",")
+    if all(Path(f).is_dir() for f in folders):
+        if len(folders) == 1:
+            return read_pairs(Path(source), method)
+        return {f"{i}/{pair}": row for i, folder in enumerate(folders)
+                for pair, row in read_pairs(Path(folder), method).items()}
     logged_method, pairs = read_validation(source, threshold)
     return pairs if logged_method == method else {}
 
 
 def is_source(source: str) -> bool:
-    if Path(source).is_dir():
-        return (Path(source) / "per_pair.csv").is_file()
+    folders = source.split(",")
+    if all(Path(f).is_dir() for f in folders):
+        return all((Path(f) / "per_pair.csv").is_file() for f in folders)
     path, _, step = source.rpartition(":")
     return bool(path) and step.isdigit() and Path(path).is_file()
 
@@ -105,7 +113,8 @@ def compare(a: dict, b: dict, samples: int = 2000, seed: int = 0) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("a", help="A (the baseline): an evaluate.py output folder or RUN/log.jsonl:STEP")
+    p.add_argument("a", help="A (the baseline): an evaluate.py output folder, a comma list of "
+                   "them (pooled, matched to B's by position) or RUN/log.jsonl:STEP")
     p.add_argument("b", help="B: the same")
     p.add_argument("--methods", nargs="+", default=["ssn", "scn", "dgims", "gims"])
     p.add_argument("--threshold", type=float,

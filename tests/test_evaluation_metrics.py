@@ -128,6 +128,13 @@ def test_compare_evaluations_pairs_two_runs_by_pair_name(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "gims (2 pairs): AUC@5 +45.00" in text and "dgims: not in both runs" in text
     assert cmp.main([str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
+    # comma lists pool folders position by position: the same pair name in two folders counts
+    # twice
+    pooled_a = cmp.load_source(f"{tmp_path / 'a'},{tmp_path / 'b'}", "gims", None)
+    assert pooled_a["0/p"] == (float("inf"), 10.0) and pooled_a["1/p"] == (0.5, 11.0)
+    assert cmp.main([f"{tmp_path / 'a'},{tmp_path / 'b'}", f"{tmp_path / 'b'},{tmp_path / 'a'}",
+                     "--methods", "gims"]) == 0
+    assert "gims (4 pairs):" in capsys.readouterr().out
 
 
 def test_compare_evaluations_reads_a_training_runs_validations(tmp_path, capsys):
