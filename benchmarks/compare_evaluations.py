@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import sys
 from pathlib import Path
@@ -44,6 +45,7 @@ def read_pairs(folder: Path, method: str) -> dict[str, tuple[float, float]]:
     return rows
 
 
+@functools.lru_cache(maxsize=None)    # main() asks once per method: parse each log once
 def read_validation(source: str, threshold: float | None = None) -> tuple[str, dict]:
     """(method, {pair: (corner error or inf, GT-correct)}) of ``RUN/log.jsonl:STEP``'s
     validation; raises ValueError (one line) for a missing step or a log without records."""

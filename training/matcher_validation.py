@@ -27,7 +27,8 @@ class MatcherValidation:
     data_root: the training image folder (the split of train.py, seed 0); count: pairs per
     warp seed; seeds: the warp seeds (``evaluate.py --set val --seed S``), so 50 images under
     three seeds give 150 pairs: one warp of 50 images is too noisy to pick a checkpoint by (its
-    AUC@5 swings by ±4 between checkpoints that differ by chance); max_keypoints: per image; graph_method: 'gims' (AGC) or 'dgims' (Delaunay);
+    AUC@5 swings by ±4 between checkpoints that differ by chance); max_keypoints: per image;
+    graph_method: 'gims' (AGC) or 'dgims' (Delaunay);
     cache_root: folder for the per-image feature cache (``evaluation.cache.FeatureCache``).
     """
 
