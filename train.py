@@ -211,7 +211,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     from datasets.errors import DatasetError
     from training.checkpoint import CheckpointError
-    from training.distributed import DeviceError, launch, parse_devices
+    from training.distributed import DeviceError, bf16_warning, launch, parse_devices
     from models.weights import WeightsNotFoundError
     try:
         if args.export_only:
@@ -219,6 +219,9 @@ def main(argv=None) -> int:
             export_best(args, TASKS[args.model](args))
             return 0
         devices = parse_devices(args.gpus, args.procs)
+        warning = bf16_warning(devices, args.bf16)
+        if warning:
+            print(warning, file=sys.stderr)
         if args.resume and not (Path(args.output) / "last.pt").is_file():
             raise CheckpointError(f"--resume: no checkpoint at {Path(args.output) / 'last.pt'}")
         if args.init and not args.resume:

@@ -10,7 +10,8 @@ import train
 from models.carhynet import CARHyNet
 from models.hynet_loss import hynet_loss
 from training import checkpoint
-from training.distributed import DeviceError, launch, parse_devices
+from training.distributed import (DeviceError, bf16_warning, launch, native_cpu_bf16,
+                                  parse_devices)
 
 TINY = ["--size", "160", "120", "--max_keypoints", "96", "--heldout", "1", "--val", "1",
         "--val_pairs", "1", "--cache_workers", "1", "--log_every", "1", "--save_every", "1"]
@@ -142,6 +143,21 @@ def test_bad_inputs_are_clear_errors(tmp_path, capsys, photo_folder):
     assert "unreadable" in err and "GPU" in err
     with pytest.raises(DeviceError):
         parse_devices("0,0", 1)
+
+
+AVX2_CPU = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu sse avx2 fma\n"
+AMX_CPU = "model name\t: Xeon\nflags\t\t: avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n"
+
+
+def test_bf16_on_a_cpu_without_native_bf16_warns():
+    assert native_cpu_bf16(AVX2_CPU) is False and native_cpu_bf16(AMX_CPU) is True
+    assert native_cpu_bf16("no flags here") is None
+    warning = bf16_warning(["cpu"], True, AVX2_CPU)
+    assert warning.startswith("warning: --bf16") and "AMD EPYC" in warning
+    assert bf16_warning(["cpu"], True, AMX_CPU) is None
+    assert bf16_warning(["cpu"], False, AVX2_CPU) is None
+    assert bf16_warning(["cuda:0"], True, AVX2_CPU) is None   # GPUs have bf16 units
+    assert bf16_warning(["cpu"], True, "") is None            # unknown CPU: no guess
 
 
 def test_unreadable_images_are_skipped_with_a_count(photo_folder, tmp_path, capsys):

@@ -18,6 +18,45 @@ class DeviceError(ValueError):
     """An impossible device request (e.g. a GPU id that is not there)."""
 
 
+def _cpuinfo_field(name: str, cpuinfo: str | None) -> str | None:
+    """The first ``name : value`` of /proc/cpuinfo (or of the text given); None off Linux."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = open("/proc/cpuinfo", encoding="utf-8", errors="replace").read()
+        except OSError:
+            return None
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == name:
+            return value.strip()
+    return None
+
+
+def cpu_model(cpuinfo: str | None = None) -> str:
+    return _cpuinfo_field("model name", cpuinfo) or "unknown"
+
+
+def native_cpu_bf16(cpuinfo: str | None = None) -> bool | None:
+    """Whether the CPU computes bfloat16 natively (AVX512-BF16 or AMX-BF16); None if unknown.
+
+    Without either, torch's CPU bf16 matmuls are emulated: measured 50x slower than float32 on
+    an AVX2-only AMD EPYC (benchmarks/bench_bf16.py), so `--bf16` would slow training down.
+    """
+    flags = _cpuinfo_field("flags", cpuinfo)
+    if flags is None:
+        return None
+    return bool({"avx512_bf16", "amx_bf16"} & set(flags.split()))
+
+
+def bf16_warning(devices: list[str], bf16: bool, cpuinfo: str | None = None) -> str | None:
+    """The line train.py prints when --bf16 would run emulated on this CPU, else None."""
+    if not bf16 or not devices[0].startswith("cpu") or native_cpu_bf16(cpuinfo) is not False:
+        return None
+    return (f"warning: --bf16 on a CPU without native bfloat16 ({cpu_model(cpuinfo)}: no "
+            "avx512_bf16 or amx_bf16 flag): its bf16 matmuls are emulated, tens of times "
+            "slower than float32 (benchmarks/bench_bf16.py); leave --bf16 out here")
+
+
 def parse_devices(gpus: str | None, procs: int) -> list[str]:
     """--gpus '0,1,2,3' -> ['cuda:0', ...]; no --gpus -> ``procs`` CPU processes."""
     if gpus is None or gpus.strip() == "":
