@@ -51,6 +51,24 @@ def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_para
     return out
 
 
+def describe_pair(item: dict, size, max_keypoints: int, sift, carhynet, device: str = "cpu"
+                  ) -> dict:
+    """SIFT (strongest K), patches and CAR-HyNet descriptors of both views of a pair item
+    (``HomographyPairDataset``'s image0 / image1 / H_0to1); patches and descriptors are
+    computed on ``device``. Returns the record ``build_training_pair`` takes."""
+    from features.patches import extract_patches
+    from features.sift import detect_sift
+    from models.carhynet import describe_patches
+    record = {"H": item["H_0to1"].numpy(), "size": tuple(size)}
+    for k in ("0", "1"):
+        image = item[f"image{k}"].numpy()
+        kp = detect_sift(image, max_keypoints, sift)
+        patches = extract_patches(image, kp, device=device)
+        record[f"kpts{k}"] = kp.xy.astype(np.float32)
+        record[f"desc{k}"] = describe_patches(carhynet, patches, device)
+    return record
+
+
 class OnlineMatcherPairs(torch.utils.data.IterableDataset):
     """Iterate one rank's training pairs for one epoch, computing each from its image.
 
@@ -88,21 +106,10 @@ class OnlineMatcherPairs(torch.utils.data.IterableDataset):
 
     def describe(self, index: int) -> dict:
         """The described pair of image ``index`` in this epoch (before graphs and GT)."""
-        from features.patches import extract_patches
-        from features.sift import detect_sift
-        from models.carhynet import describe_patches
         if self._front_end is None:
             self._setup()
         pairs, sift, carhynet = self._front_end
-        item = pairs[index]
-        record = {"H": item["H_0to1"].numpy(), "size": self.size}
-        for k in ("0", "1"):
-            image = item[f"image{k}"].numpy()
-            kp = detect_sift(image, self.max_keypoints, sift)
-            patches = extract_patches(image, kp)
-            record[f"kpts{k}"] = kp.xy.astype(np.float32)
-            record[f"desc{k}"] = describe_patches(carhynet, patches, "cpu")
-        return record
+        return describe_pair(pairs[index], self.size, self.max_keypoints, sift, carhynet)
 
     def __iter__(self) -> Iterator[dict]:
         order = shard_indices(len(self.paths), self.epoch, self.seed, self.rank, self.world)

@@ -160,6 +160,38 @@ def weights_fingerprint(path: Path) -> str:
     return hashlib.sha1(Path(path).read_bytes()).hexdigest()[:12]
 
 
+def matcher_inputs(pair: dict, device: str) -> dict:
+    """The matcher's input dict of a training pair (``build_training_pair``): keypoints,
+    descriptors and local edges of the kept vertices of each side."""
+    data = {}
+    for s in ("0", "1"):
+        g = pair[f"graph{s}"]
+        data[f"keypoints{s}"] = torch.from_numpy(pair[f"kpts{s}"][g.kept]).to(device)
+        data[f"descriptors{s}"] = torch.from_numpy(pair[f"desc{s}"][g.kept]).to(device)
+        data[f"edges{s}"] = torch.from_numpy(g.local_edges()).to(device)
+        data[f"image_size{s}"] = pair["size"]
+    return data
+
+
+def matcher_pair_loss(model, pair: dict, device: str):
+    """(assignment NLL of one training pair, its scalars for the log)."""
+    from models.losses import assignment_nll
+    out = model(matcher_inputs(pair, device))
+    la = out["log_assignment"]
+    if min(la.shape) < 3:
+        # Fewer than 2 vertices on a side: the matcher returns the all-unmatched assignment
+        # without touching its parameters. A zero loss that still touches every parameter
+        # keeps DDP's gradient exchange in step across processes.
+        zero = sum(p.sum() * 0.0 for p in model.parameters())
+        return zero, {"skipped": 1.0}
+    gt0 = torch.from_numpy(pair["gt0"]).to(device)
+    gt1 = torch.from_numpy(pair["gt1"]).to(device)
+    result = assignment_nll(la, gt0, gt1)
+    scalars = {k: float(v) for k, v in result.items() if k != "total"}
+    scalars["gt_matches"] = float((gt0 >= 0).sum())
+    return result["total"], scalars
+
+
 class MatcherTask:
     """One image pair per step: training graphs on both sides, GNN matcher, assignment NLL.
 
@@ -243,32 +275,10 @@ class MatcherTask:
             return dict(beta=self.args.beta, alpha=self.args.alpha, theta=self.args.theta)
         return {}
 
-    @staticmethod
-    def model_inputs(pair: dict, device: str) -> dict:
-        data = {}
-        for s in ("0", "1"):
-            g = pair[f"graph{s}"]
-            data[f"keypoints{s}"] = torch.from_numpy(pair[f"kpts{s}"][g.kept]).to(device)
-            data[f"descriptors{s}"] = torch.from_numpy(pair[f"desc{s}"][g.kept]).to(device)
-            data[f"edges{s}"] = torch.from_numpy(g.local_edges()).to(device)
-            data[f"image_size{s}"] = pair["size"]
-        return data
+    model_inputs = staticmethod(matcher_inputs)
 
     def loss(self, model, pair, device):
-        from models.losses import assignment_nll
-        out = model(self.model_inputs(pair, device))
-        la = out["log_assignment"]
-        if not la.requires_grad:
-            # Too few vertices for a match: a zero loss that still touches every parameter
-            # keeps DDP's gradient exchange in step across processes.
-            zero = sum(p.sum() * 0.0 for p in model.parameters())
-            return zero, {"skipped": 1.0}
-        gt0 = torch.from_numpy(pair["gt0"]).to(device)
-        gt1 = torch.from_numpy(pair["gt1"]).to(device)
-        result = assignment_nll(la, gt0, gt1)
-        scalars = {k: float(v) for k, v in result.items() if k != "total"}
-        scalars["gt_matches"] = float((gt0 >= 0).sum())
-        return result["total"], scalars
+        return matcher_pair_loss(model, pair, device)
 
     def validation(self):
         """The validation pairs with their frozen features (built on first use)."""
