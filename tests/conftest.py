@@ -27,6 +27,19 @@ def warped_pair(photo_bgr):
     return photo_bgr, cv2.warpPerspective(photo_bgr, H, (w, h)), H
 
 
+@pytest.fixture(scope="session")
+def random_carhynet_dir(tmp_path_factory):
+    """A random CAR-HyNet weight file (seed 0) in its own folder: the matcher's frozen front
+    end in training tests, and a --weights folder for the CLI tests."""
+    import torch
+    from models.carhynet import CARHyNet
+    from models.weights import save_carhynet
+    folder = tmp_path_factory.mktemp("carhynet")
+    torch.manual_seed(0)
+    save_carhynet(CARHyNet(), folder / "car_hynet.pt")
+    return folder
+
+
 @pytest.fixture
 def one_torch_thread():
     """Small tensors on a shared 2-core box: one intra-op thread avoids OpenMP oversubscription."""

@@ -7,9 +7,7 @@ import torch
 
 from datasets.feature_cache import split_images
 from datasets.images import list_images
-from models.carhynet import CARHyNet
 from models.gnn_matcher import load_gnn_matcher
-from models.weights import save_carhynet
 from training import device_run
 
 
@@ -24,14 +22,6 @@ def photos(tmp_path_factory):
         size = (1280, 960) if k == 7 else (200, 150)
         crop = bgr[(k // 4) * 100:, :]
         cv2.imwrite(str(folder / f"img{k}.png"), cv2.resize(crop, size))
-    return folder
-
-
-@pytest.fixture(scope="module")
-def carhynet_dir(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("carhynet")
-    torch.manual_seed(0)
-    save_carhynet(CARHyNet(), folder / "car_hynet.pt")
     return folder
 
 
@@ -56,7 +46,7 @@ def test_pack_takes_only_training_images_and_never_upsamples(photos, tmp_path):
     assert small["packed"] < 6 and len(list(out.glob("*.jpg"))) == small["packed"]
 
 
-def test_dry_run_on_cpu_trains_probes_and_joins(photos, carhynet_dir, tmp_path, capsys):
+def test_dry_run_on_cpu_trains_probes_and_joins(photos, random_carhynet_dir, tmp_path, capsys):
     from models.gnn_matcher import GNNMatcher, save_gnn_matcher
     from models.matcher_init import DEFAULT_SCALE, descriptor_preserving_init_
     start = GNNMatcher({})
@@ -66,7 +56,7 @@ def test_dry_run_on_cpu_trains_probes_and_joins(photos, carhynet_dir, tmp_path, 
     out = tmp_path / "out"
     rc = device_run.main(["train", "--data", str(photos), "--out", str(out), "--device", "cpu",
                           "--workers", "1", "--init", str(init),
-                          "--carhynet_weights", str(carhynet_dir), "--size", "160", "120",
+                          "--carhynet_weights", str(random_carhynet_dir), "--size", "160", "120",
                           "--max_keypoints", "64", "--max_steps", "4", "--pairs_per_step", "2",
                           "--probe_pairs", "1", "--probe_every", "2", "--log_every", "1",
                           "--lr", "1e-3", "--minutes", "5"])
@@ -80,7 +70,7 @@ def test_dry_run_on_cpu_trains_probes_and_joins(photos, carhynet_dir, tmp_path, 
     parts = sorted(out.glob("matcher_final.part*.pt"))
     assert len(parts) >= 2 and all(p.stat().st_size < 16 * 2 ** 20 for p in parts)
 
-    target = device_run.join(out, "final", tmp_path / "joined", str(carhynet_dir))
+    target = device_run.join(out, "final", tmp_path / "joined", str(random_carhynet_dir))
     assert (tmp_path / "joined" / "car_hynet.pt").is_file()
     trained = load_gnn_matcher(target)
     assert trained.meta["device_run"]["step"] == 4

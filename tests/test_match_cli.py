@@ -6,12 +6,9 @@ import sys
 import cv2
 import numpy as np
 import pytest
-import torch
 
 import match
 from matching.io import save_npz
-from models.carhynet import CARHyNet
-from models.weights import save_carhynet
 
 KEYS = {"keypoints0", "keypoints1", "matches", "match_confidence", "homography", "inliers"}
 
@@ -27,15 +24,6 @@ def pair_files(tmp_path, warped_pair):
     cv2.imwrite(str(p0), img0)
     cv2.imwrite(str(p1), img1)
     return p0, p1, H
-
-
-@pytest.fixture(scope="module")
-def random_carhynet_dir(tmp_path_factory):
-    """An explicitly random CAR-HyNet saved where --weights can find it."""
-    folder = tmp_path_factory.mktemp("weights")
-    torch.manual_seed(0)
-    save_carhynet(CARHyNet(), folder / "car_hynet.pt")
-    return folder
 
 
 def test_ssn_end_to_end_writes_npz_and_picture(tmp_path, pair_files):

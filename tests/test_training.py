@@ -234,36 +234,26 @@ def test_carhynet_trains_on_online_pairs_and_validates_beside_sift(photo_folder,
 GIMS = ["--model", "gims", "--pair_workers", "0", "--warmup", "2"]
 
 
-@pytest.fixture(scope="module")
-def carhynet_dir(tmp_path_factory):
-    """A random CAR-HyNet weight file (the matcher's frozen front end in these tests)."""
-    from models.weights import save_carhynet
-    folder = tmp_path_factory.mktemp("carhynet")
-    torch.manual_seed(0)
-    save_carhynet(CARHyNet(), folder / "car_hynet.pt")
-    return folder
-
-
-def _online(photo_folder, carhynet_dir, **kw):
+def _online(photo_folder, random_carhynet_dir, **kw):
     from datasets.online_pairs import OnlineMatcherPairs
     paths = sorted(photo_folder.glob("*.jpg"))
-    return OnlineMatcherPairs(paths, carhynet_dir, size=(160, 120), max_keypoints=64,
+    return OnlineMatcherPairs(paths, random_carhynet_dir, size=(160, 120), max_keypoints=64,
                               graph_params=dict(beta=25.0, alpha=7.0, theta=8), **kw)
 
 
 def test_online_pairs_are_fresh_every_epoch_and_the_same_through_a_worker(photo_folder,
-                                                                          carhynet_dir):
+                                                                          random_carhynet_dir):
     from datasets.online_pairs import online_loader
-    inline = list(_online(photo_folder, carhynet_dir, epoch=0))
+    inline = list(_online(photo_folder, random_carhynet_dir, epoch=0))
     count = len(list(photo_folder.glob("*.jpg")))
     assert len(inline) == count and sorted(p["index"] for p in inline) == list(range(count))
-    worker = list(online_loader(_online(photo_folder, carhynet_dir, epoch=0, start=5), 1))
+    worker = list(online_loader(_online(photo_folder, random_carhynet_dir, epoch=0, start=5), 1))
     assert [p["index"] for p in worker] == [p["index"] for p in inline[5:]]
     for a, b in zip(worker, inline[5:]):
         for key in ("kpts0", "desc1", "gt0", "H"):
             np.testing.assert_array_equal(a[key], b[key])
         np.testing.assert_array_equal(a["graph1"].edges, b["graph1"].edges)
-    again = {p["index"]: p for p in _online(photo_folder, carhynet_dir, epoch=1)}
+    again = {p["index"]: p for p in _online(photo_folder, random_carhynet_dir, epoch=1)}
     for p in inline:
         assert not np.allclose(again[p["index"]]["H"], p["H"])    # a new homography per visit
     pair = inline[0]
@@ -284,9 +274,9 @@ def test_cached_carhynet_batches_resume_at_the_same_batch(photo_folder, tmp_path
         assert torch.equal(a, a2) and torch.equal(p, p2)
 
 
-def test_resumed_matcher_run_equals_an_uninterrupted_one(photo_folder, carhynet_dir, tmp_path):
+def test_resumed_matcher_run_equals_an_uninterrupted_one(photo_folder, random_carhynet_dir, tmp_path):
     """Model, optimiser, schedule, data position and RNG all come back from last.pt."""
-    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(carhynet_dir),
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
               "--val_every", "100", *TINY]
     assert run([*common, "--output", str(tmp_path / "whole"), "--max_steps", "3"], tmp_path) == 0
     assert run([*common, "--output", str(tmp_path / "cut"), "--max_steps", "2"], tmp_path) == 0
@@ -400,8 +390,8 @@ def test_group_learning_rates_and_freezing():
         make_optimizer(nn.Linear(2, 2), 1e-3, 0.0, "adam", {"weight": 0, "bias": 0})
 
 
-def test_a_run_that_trains_only_the_bin_score(photo_folder, carhynet_dir, tmp_path, capsys):
-    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(carhynet_dir),
+def test_a_run_that_trains_only_the_bin_score(photo_folder, random_carhynet_dir, tmp_path, capsys):
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
               "--val_every", "100", *TINY, "--max_steps", "2", "--warmup", "0"]
     only_bin = ["--group_lr", "bin_score=0.1", "sage=0", "kenc=0", "gnn=0", "final_proj=0"]
     assert run([*common, "--output", str(tmp_path / "bin"), *only_bin], tmp_path) == 0
@@ -417,12 +407,12 @@ def test_a_run_that_trains_only_the_bin_score(photo_folder, carhynet_dir, tmp_pa
     assert "no parameter group bin" in err and "Traceback" not in err
 
 
-def test_matcher_validation_over_several_warp_seeds(photo_folder, carhynet_dir, tmp_path):
+def test_matcher_validation_over_several_warp_seeds(photo_folder, random_carhynet_dir, tmp_path):
     """--val_seeds 0 1: the validation images under both seeds' warps, seed 0's pairs first."""
     from models.weights import load_carhynet
     from training.matcher_validation import MatcherValidation
     common = dict(count=1, max_keypoints=64, cache_root=tmp_path / "cache", heldout=1, val=1)
-    carhynet = load_carhynet(carhynet_dir)
+    carhynet = load_carhynet(random_carhynet_dir)
     one = MatcherValidation(photo_folder, carhynet, "fp", seeds=(0,), **common)
     two = MatcherValidation(photo_folder, carhynet, "fp", seeds=(0, 1), **common)
     assert len(one.pairs) == 1 and len(two.pairs) == 2
