@@ -66,7 +66,7 @@ def test_dry_run_on_cpu_trains_probes_and_joins(photos, random_carhynet_dir, tmp
     assert [r["step"] for r in probes] == [0, 2, 4]
     assert all(r["probe_loss"] > 0 for r in probes)        # a real loss, not a skipped pair
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["steps"] == 4 and summary["fresh_steps"] >= 1
+    assert summary["steps"] == 4 and summary["fresh_pairs"] >= 1 and summary["error"] is None
     parts = sorted(out.glob("matcher_final.part*.pt"))
     assert len(parts) >= 2 and all(p.stat().st_size < 16 * 2 ** 20 for p in parts)
 
@@ -101,3 +101,48 @@ def test_bad_flags_are_one_line_errors(tmp_path, capsys):
     assert device_run.main(["join", str(tmp_path), "--output", str(tmp_path / "j")]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.count("error:") >= 3
+
+
+class _Done:
+    def __init__(self, value):
+        self.value = value
+
+    def ready(self):
+        return True
+
+    def wait(self):
+        pass
+
+    def get(self):
+        if isinstance(self.value, Exception):
+            raise self.value
+        return self.value
+
+
+class _Pool:
+    """Runs the task at once; images listed in ``bad`` raise like a broken file would."""
+
+    def __init__(self, bad):
+        self.bad = bad
+
+    def apply_async(self, fn, args):
+        index, visit = args[0]
+        return _Done(ValueError(f"image {index}") if index in self.bad else (index, visit))
+
+
+def test_pair_pipeline_visits_every_image_with_new_warps_and_survives_bad_ones():
+    pipe = device_run.PairPipeline(_Pool(bad=set()), count=5, depth=3, seed=0)
+    got = []
+    while len(got) < 10:
+        got += pipe.ready(block=True)
+    assert sorted(got[:5]) == [(i, 0) for i in range(5)]        # pass 0: each image once
+    assert sorted(got[5:10]) == [(i, 1) for i in range(5)]      # pass 1: new warps
+    pipe = device_run.PairPipeline(_Pool(bad={2}), count=5, depth=3, seed=0)
+    got = []
+    while len(got) < 8:
+        got += pipe.ready(block=True)
+    assert pipe.failed >= 1 and "image 2" in pipe.last_error and (2, 0) not in got
+    broken = device_run.PairPipeline(_Pool(bad=set(range(5))), count=5, depth=3, seed=0)
+    with pytest.raises(RuntimeError, match="pairs failed"):     # nothing works: stop
+        for _ in range(10):
+            broken.ready()

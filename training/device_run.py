@@ -139,7 +139,7 @@ class PairPipeline:
         self.rng = np.random.default_rng(seed)
         self.pending: collections.deque = collections.deque()
         self.visit, self.order = -1, []
-        self.made = 0
+        self.made, self.failed, self.last_error = 0, 0, None
 
     def _next_task(self) -> tuple[int, int]:
         if not self.order:
@@ -158,7 +158,14 @@ class PairPipeline:
             self.pending[0].wait()
         done = []
         while self.pending and self.pending[0].ready():
-            done.append(self.pending.popleft().get())   # re-raises a worker's exception
+            try:
+                done.append(self.pending.popleft().get())
+            except Exception as exc:        # one bad image must not end a device call
+                self.failed += 1
+                self.last_error = repr(exc)
+                if self.failed > max(10, self.made):
+                    raise RuntimeError(f"{self.failed} pairs failed, {self.made} made; "
+                                       f"last: {self.last_error}") from exc
         self.made += len(done)
         self.fill()
         return done
@@ -211,91 +218,128 @@ def save_parts(model, out: Path, tag: str, meta: dict) -> list[str]:
     return names
 
 
+class RunLog:
+    """log.jsonl of the run (and the same lines on stdout), each with its time since start."""
+
+    def __init__(self, path: Path):
+        self.start = time.perf_counter()
+        self.file = open(path, "w")
+
+    def write(self, **record) -> None:
+        record["t"] = round(time.perf_counter() - self.start, 1)
+        line = json.dumps(record)
+        self.file.write(line + "\n")
+        self.file.flush()
+        print(line, flush=True)
+
+
+def next_pair(pipe: PairPipeline, fresh: collections.deque, buffer: collections.deque,
+              workers: int) -> tuple[dict, bool]:
+    """The oldest fresh pair if one is ready, else one of the recent pairs again; bool: fresh.
+    Fresh pairs are only collected while fewer than ``workers`` wait, so memory stays bounded
+    when the GPU is slower than the pool (the pool then idles on its finished jobs)."""
+    if len(fresh) < workers:
+        fresh.extend(pipe.ready(block=not buffer and not fresh))
+    if fresh:
+        buffer.append(fresh.popleft())
+        return buffer[-1], True
+    return buffer[random.randrange(len(buffer))], False
+
+
+def train_steps(model, opt, sched, pipe, probe, args, log: RunLog, save_mid,
+                counts: dict) -> None:
+    """Optimiser steps until --max_steps or the time left for the final save, counted in
+    ``counts`` (steps, fresh_pairs, skipped_pairs: kept if a step raises). A pair whose loss
+    is not finite is left out of its step (counted), so one bad pair cannot end the run."""
+    from training.tasks import matcher_pair_loss
+    device, workers = args.device, args.workers
+    fresh, buffer = collections.deque(), collections.deque(maxlen=args.buffer)
+    losses, mid_at = [], log.start + (args.train_until - log.start) / 2
+    while counts["steps"] < args.max_steps and time.perf_counter() < args.train_until:
+        opt.zero_grad(set_to_none=True)
+        for _ in range(args.pairs_per_step):          # the mean gradient of several pairs
+            pair, is_fresh = next_pair(pipe, fresh, buffer, workers)
+            counts["fresh_pairs"] += is_fresh
+            with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=args.bf16):
+                loss, _ = matcher_pair_loss(model, pair, device)
+            if not torch.isfinite(loss):
+                counts["skipped_pairs"] += 1
+                continue
+            (loss / args.pairs_per_step).backward()
+            losses.append(float(loss.detach()))
+        torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
+        opt.step()
+        sched.step()
+        counts["steps"] += 1
+        step = counts["steps"]
+        if step % args.log_every == 0:
+            log.write(step=step, loss=float(np.mean(losses)) if losses else None,
+                      pairs_made=pipe.made, pairs_failed=pipe.failed,
+                      bin_score=float(model.bin_score), **counts)
+            losses = []
+        if step % args.probe_every == 0:
+            log.write(event="probe", step=step, probe_loss=probe_loss(model, probe, device))
+        if save_mid is not None and time.perf_counter() > mid_at:
+            save_mid(step)
+            save_mid = None
+
+
 def train(args) -> dict:
-    """The device run: pairs from a process pool, matcher steps on the GPU, until --minutes."""
+    """The device run: pairs from a process pool, matcher steps on the GPU, until --minutes.
+    Whatever happens after the first pairs, the weights trained so far are saved: a device
+    call cannot be repeated at will."""
     import multiprocessing as mp
     from datasets.images import list_images
     from training.optim import make_optimizer, make_scheduler, parse_group_lrs
-    from training.tasks import matcher_pair_loss
-    start = time.perf_counter()
-    deadline = start + 60 * args.minutes
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    log = RunLog(out / "log.jsonl")
+    args.train_until = log.start + 60 * args.minutes - args.reserve_s
+    args.workers = args.workers or max(1, (os.cpu_count() or 2) - 1)
     torch.manual_seed(args.seed)
     random.seed(args.seed)
     paths = [str(p) for p in list_images(args.data).paths]
-    device = args.device
-    model = build_matcher(args.init, device)
+    model = build_matcher(args.init, args.device)
     model.train()
     opt = make_optimizer(model, args.lr, args.weight_decay, args.optimizer,
                          parse_group_lrs(args.group_lr))
     sched = make_scheduler(opt, args.warmup, args.max_steps, "constant")
     graph_params = dict(beta=args.beta, alpha=args.alpha, theta=args.theta) \
         if args.graph == "agc" else {}
-    workers = args.workers or max(1, (os.cpu_count() or 2) - 1)
+    meta = {"command": " ".join(sys.argv), "args": {k: v for k, v in vars(args).items()},
+            "images": len(paths)}
+    log.write(event="start", images=len(paths), workers=args.workers, device=args.device,
+              gpu=torch.cuda.get_device_name(0) if torch.cuda.is_available() else None)
+
+    def save(tag: str, step: int) -> None:
+        save_parts(model, out, tag, dict(meta, step=step))
+        log.write(event="saved", tag=tag, step=step)
+
     ctx = mp.get_context("spawn")          # CUDA in the workers needs spawned processes
-    log = open(out / "log.jsonl", "w")
-
-    def write(**record):
-        record["t"] = round(time.perf_counter() - start, 1)
-        log.write(json.dumps(record) + "\n")
-        log.flush()
-        print(json.dumps(record), flush=True)
-
-    meta = {"command": " ".join(sys.argv), "args": vars(args), "images": len(paths)}
-    write(event="start", images=len(paths), workers=workers, device=device,
-          gpu=torch.cuda.get_device_name(0) if torch.cuda.is_available() else None)
-    with ctx.Pool(workers, _init_worker,
+    with ctx.Pool(args.workers, _init_worker,
                   (paths, tuple(args.size), args.max_keypoints, args.carhynet_weights,
                    args.pair_device, args.graph, graph_params, args.seed)) as pool:
-        pipe = PairPipeline(pool, len(paths), depth=2 * workers, seed=args.seed)
+        pipe = PairPipeline(pool, len(paths), depth=2 * args.workers, seed=args.seed)
         probe = []
         while len(probe) < args.probe_pairs:
             probe += pipe.ready(block=True)
-        probe = probe[:args.probe_pairs]
-        write(event="probe", step=0, probe_loss=probe_loss(model, probe, device))
-        buffer: collections.deque = collections.deque(maxlen=args.buffer)
-        fresh_queue: collections.deque = collections.deque()
-        step, fresh_steps, saved_mid, losses = 0, 0, False, []
-        train_until = deadline - args.reserve_s
-        while step < args.max_steps and time.perf_counter() < train_until:
-            opt.zero_grad(set_to_none=True)
-            for _ in range(args.pairs_per_step):       # the mean gradient of several pairs
-                if len(fresh_queue) < workers:   # else the pool waits: pairs stay bounded
-                    fresh_queue.extend(pipe.ready(block=not buffer and not fresh_queue))
-                if fresh_queue:
-                    pair = fresh_queue.popleft()
-                    buffer.append(pair)
-                    fresh_steps += 1
-                else:
-                    pair = buffer[random.randrange(len(buffer))]
-                with torch.autocast(device.split(":")[0], dtype=torch.bfloat16,
-                                    enabled=args.bf16):
-                    loss, _ = matcher_pair_loss(model, pair, device)
-                (loss / args.pairs_per_step).backward()
-                losses.append(float(loss.detach()))
-            torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
-            opt.step()
-            sched.step()
-            step += 1
-            if step % args.log_every == 0:
-                write(step=step, loss=float(np.mean(losses)), fresh=fresh_steps,
-                      pairs_made=pipe.made, bin_score=float(model.bin_score))
-                losses = []
-            if step % args.probe_every == 0:
-                write(event="probe", step=step, probe_loss=probe_loss(model, probe, device))
-            if not saved_mid and time.perf_counter() > start + (train_until - start) / 2:
-                save_parts(model, out, "mid", dict(meta, step=step))
-                write(event="saved", tag="mid", step=step)
-                saved_mid = True
+        probe = probe[:args.probe_pairs]      # never trained on
+        log.write(event="probe", step=0, probe_loss=probe_loss(model, probe, args.device))
+        counts, error = {"steps": 0, "fresh_pairs": 0, "skipped_pairs": 0}, None
+        try:
+            train_steps(model, opt, sched, pipe, probe, args, log,
+                        lambda step: save("mid", step), counts)
+        except Exception as exc:          # keep what was trained: see the docstring
+            error = repr(exc)
+            log.write(event="error", error=error)
         pool.terminate()
-    final_probe = probe_loss(model, probe, device)
-    save_parts(model, out, "final", dict(meta, step=step))
-    summary = {"steps": step, "fresh_steps": fresh_steps, "pairs_made": pipe.made,
-               "probe_loss_final": final_probe, "seconds": round(time.perf_counter() - start, 1)}
-    write(event="end", **summary)
+    summary = {**counts, "pairs_made": pipe.made, "pairs_failed": pipe.failed,
+               "error": error, "probe_loss_final": probe_loss(model, probe, args.device)}
+    save("final", counts["steps"])
+    summary["seconds"] = round(time.perf_counter() - log.start, 1)
+    log.write(event="end", **summary)
+    log.file.close()
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    log.close()
     return summary
 
 
