@@ -146,3 +146,18 @@ def test_pair_pipeline_visits_every_image_with_new_warps_and_survives_bad_ones()
     with pytest.raises(RuntimeError, match="pairs failed"):     # nothing works: stop
         for _ in range(10):
             broken.ready()
+
+
+def test_probing_leaves_the_model_as_it_was(photos, random_carhynet_dir):
+    from datasets.online_pairs import OnlineMatcherPairs
+    from models.gnn_matcher import GNNMatcher
+    pairs = list(OnlineMatcherPairs(sorted(photos.glob("*.png"))[:2], random_carhynet_dir,
+                                    size=(160, 120), max_keypoints=64,
+                                    graph_params=dict(beta=25.0, alpha=7.0, theta=8)))
+    torch.manual_seed(0)
+    model = GNNMatcher({"sage_backend": "torch"}).train()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    first = device_run.probe_loss(model, pairs, "cpu")
+    assert first > 0 and device_run.probe_loss(model, pairs, "cpu") == first
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, before[k]), k

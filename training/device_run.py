@@ -189,10 +189,15 @@ def build_matcher(init: str | None, device: str):
 
 
 def probe_loss(model, pairs: list[dict], device: str) -> float:
-    """Mean training loss (train mode, 100 Sinkhorn iterations, no update) over ``pairs``."""
+    """Mean training loss (train mode, 100 Sinkhorn iterations, no update) over ``pairs``.
+    BatchNorm's running statistics are put back afterwards: probing must not change the model."""
     from training.tasks import matcher_pair_loss
+    saved = {name: b.clone() for name, b in model.named_buffers()}
     with torch.no_grad():
-        return float(np.mean([float(matcher_pair_loss(model, p, device)[0]) for p in pairs]))
+        loss = float(np.mean([float(matcher_pair_loss(model, p, device)[0]) for p in pairs]))
+        for name, b in model.named_buffers():
+            b.copy_(saved[name])
+    return loss
 
 
 def save_parts(model, out: Path, tag: str, meta: dict) -> list[str]:
