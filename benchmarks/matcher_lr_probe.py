@@ -59,8 +59,8 @@ def cached_pairs(path: str | None, make) -> list[dict]:
 
 def pair_loss(model, pair) -> torch.Tensor:
     from models.losses import assignment_nll
-    from training.tasks import MatcherTask
-    out = model(MatcherTask.model_inputs(pair, "cpu"))
+    from training.tasks import matcher_inputs
+    out = model(matcher_inputs(pair, "cpu"))
     gt0, gt1 = (torch.from_numpy(pair[k]) for k in ("gt0", "gt1"))
     return assignment_nll(out["log_assignment"], gt0, gt1)["total"]
 

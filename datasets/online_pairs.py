@@ -51,6 +51,22 @@ def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_para
     return out
 
 
+def make_front_end(paths: Sequence[Path], carhynet_dir, size, photometric: bool, seed: int,
+                   device: str = "cpu"):
+    """(pair maker over ``paths`` with the TRAIN preset, SIFT, CAR-HyNet on ``device``), made
+    in the process that uses them; OpenCV limited to one thread (the pair makers run beside
+    the trainer)."""
+    import cv2
+    from datasets.homographies import TRAIN_PRESET
+    from datasets.pairs import HomographyPairDataset
+    from features.sift import create_sift
+    from models.weights import load_carhynet
+    cv2.setNumThreads(1)
+    pairs = HomographyPairDataset([Path(p) for p in paths], TRAIN_PRESET, tuple(size),
+                                  photometric=photometric, seed=seed)
+    return pairs, create_sift(), load_carhynet(carhynet_dir, device)
+
+
 def describe_pair(item: dict, size, max_keypoints: int, sift, carhynet, device: str = "cpu"
                   ) -> dict:
     """SIFT (strongest K), patches and CAR-HyNet descriptors of both views of a pair item
@@ -93,16 +109,10 @@ class OnlineMatcherPairs(torch.utils.data.IterableDataset):
 
     def _setup(self):
         """Heavy state, made in the process that iterates (the DataLoader worker)."""
-        import cv2
-        from datasets.homographies import TRAIN_PRESET
-        from datasets.pairs import HomographyPairDataset
-        from features.sift import create_sift
-        from models.weights import load_carhynet
-        cv2.setNumThreads(1)
-        pairs = HomographyPairDataset(self.paths, TRAIN_PRESET, self.size,
-                                      photometric=self.photometric, seed=self.seed)
+        pairs, sift, carhynet = make_front_end(self.paths, self.carhynet_dir, self.size,
+                                               self.photometric, self.seed)
         pairs.set_epoch(self.epoch)
-        self._front_end = (pairs, create_sift(), load_carhynet(self.carhynet_dir, "cpu"))
+        self._front_end = (pairs, sift, carhynet)
 
     def describe(self, index: int) -> dict:
         """The described pair of image ``index`` in this epoch (before graphs and GT)."""

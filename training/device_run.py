@@ -100,18 +100,11 @@ _WORKER: dict = {}
 def _init_worker(paths: list[str], size, max_keypoints: int, carhynet_dir: str, device: str,
                  graph: str, graph_params: dict, seed: int) -> None:
     """Per-process front end: the pair maker, SIFT and CAR-HyNet (on ``device``)."""
-    import cv2
-    from datasets.homographies import TRAIN_PRESET
-    from datasets.pairs import HomographyPairDataset
-    from features.sift import create_sift
-    from models.weights import load_carhynet
-    cv2.setNumThreads(1)
+    from datasets.online_pairs import make_front_end
     torch.set_num_threads(1)
-    _WORKER.update(
-        pairs=HomographyPairDataset([Path(p) for p in paths], TRAIN_PRESET, tuple(size),
-                                    photometric=True, seed=seed),
-        sift=create_sift(), carhynet=load_carhynet(carhynet_dir, device), device=device,
-        size=tuple(size), max_keypoints=max_keypoints, graph=graph, graph_params=graph_params)
+    pairs, sift, carhynet = make_front_end(paths, carhynet_dir, size, True, seed, device)
+    _WORKER.update(pairs=pairs, sift=sift, carhynet=carhynet, device=device, size=tuple(size),
+                   max_keypoints=max_keypoints, graph=graph, graph_params=graph_params)
 
 
 def _make_pair(task: tuple[int, int]) -> dict:
@@ -252,15 +245,15 @@ def next_pair(pipe: PairPipeline, fresh: collections.deque, buffer: collections.
 
 
 def train_steps(model, opt, sched, pipe, probe, args, log: RunLog, save_mid,
-                counts: dict) -> None:
-    """Optimiser steps until --max_steps or the time left for the final save, counted in
+                counts: dict, until: float, workers: int) -> None:
+    """Optimiser steps until --max_steps or ``until`` (perf_counter), counted in
     ``counts`` (steps, fresh_pairs, skipped_pairs: kept if a step raises). A pair whose loss
     is not finite is left out of its step (counted), so one bad pair cannot end the run."""
     from training.tasks import matcher_pair_loss
-    device, workers = args.device, args.workers
+    device = args.device
     fresh, buffer = collections.deque(), collections.deque(maxlen=args.buffer)
-    losses, mid_at = [], log.start + (args.train_until - log.start) / 2
-    while counts["steps"] < args.max_steps and time.perf_counter() < args.train_until:
+    losses, mid_at = [], log.start + (until - log.start) / 2
+    while counts["steps"] < args.max_steps and time.perf_counter() < until:
         opt.zero_grad(set_to_none=True)
         for _ in range(args.pairs_per_step):          # the mean gradient of several pairs
             pair, is_fresh = next_pair(pipe, fresh, buffer, workers)
@@ -299,8 +292,8 @@ def train(args) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = RunLog(out / "log.jsonl")
-    args.train_until = log.start + 60 * args.minutes - args.reserve_s
-    args.workers = args.workers or max(1, (os.cpu_count() or 2) - 1)
+    until = log.start + 60 * args.minutes - args.reserve_s    # then the final probe and save
+    workers = args.workers or max(1, (os.cpu_count() or 2) - 1)
     torch.manual_seed(args.seed)
     random.seed(args.seed)
     paths = [str(p) for p in list_images(args.data).paths]
@@ -311,9 +304,9 @@ def train(args) -> dict:
     sched = make_scheduler(opt, args.warmup, args.max_steps, "constant")
     graph_params = dict(beta=args.beta, alpha=args.alpha, theta=args.theta) \
         if args.graph == "agc" else {}
-    meta = {"command": " ".join(sys.argv), "args": {k: v for k, v in vars(args).items()},
+    meta = {"command": " ".join(sys.argv), "args": dict(vars(args)),
             "images": len(paths)}
-    log.write(event="start", images=len(paths), workers=args.workers, device=args.device,
+    log.write(event="start", images=len(paths), workers=workers, device=args.device,
               gpu=torch.cuda.get_device_name(0) if torch.cuda.is_available() else None)
 
     def save(tag: str, step: int) -> None:
@@ -321,10 +314,10 @@ def train(args) -> dict:
         log.write(event="saved", tag=tag, step=step)
 
     ctx = mp.get_context("spawn")          # CUDA in the workers needs spawned processes
-    with ctx.Pool(args.workers, _init_worker,
+    with ctx.Pool(workers, _init_worker,
                   (paths, tuple(args.size), args.max_keypoints, args.carhynet_weights,
                    args.pair_device, args.graph, graph_params, args.seed)) as pool:
-        pipe = PairPipeline(pool, len(paths), depth=2 * args.workers, seed=args.seed)
+        pipe = PairPipeline(pool, len(paths), depth=2 * workers, seed=args.seed)
         probe = []
         while len(probe) < args.probe_pairs:
             probe += pipe.ready(block=True)
@@ -333,7 +326,7 @@ def train(args) -> dict:
         counts, error = {"steps": 0, "fresh_pairs": 0, "skipped_pairs": 0}, None
         try:
             train_steps(model, opt, sched, pipe, probe, args, log,
-                        lambda step: save("mid", step), counts)
+                        lambda step: save("mid", step), counts, until, workers)
         except Exception as exc:          # keep what was trained: see the docstring
             error = repr(exc)
             log.write(event="error", error=error)

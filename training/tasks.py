@@ -275,8 +275,6 @@ class MatcherTask:
             return dict(beta=self.args.beta, alpha=self.args.alpha, theta=self.args.theta)
         return {}
 
-    model_inputs = staticmethod(matcher_inputs)
-
     def loss(self, model, pair, device):
         return matcher_pair_loss(model, pair, device)
 
