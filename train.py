@@ -84,6 +84,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="bfloat16 autocast (fast on CPUs with AMX/AVX512-BF16 and on GPUs)")
     p.add_argument("--clip_grad", type=float, default=10.0)
     p.add_argument("--margin", type=float, default=1.2, help="carhynet: HyNet margin")
+    p.add_argument("--positive_px", type=float, default=3.0,
+                   help="carhynet, online pairs: radius (px) of a true correspondence")
     p.add_argument("--max_keypoints", type=int, default=1024, help="keypoints per image")
     p.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"),
                    help="training image size (default 640 480, as the paper)")
@@ -114,6 +116,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--val_every", type=int, default=200)
     p.add_argument("--save_every", type=int, default=50)
     p.add_argument("--export", help="at the end, write the best model's weights into this folder")
+    p.add_argument("--export_checkpoint", default="best.pt", metavar="NAME",
+                   help="the run's checkpoint that --export writes (best.pt, last.pt, ...)")
     p.add_argument("--export_only", action="store_true",
                    help="write the best model of --output into --export now and stop (also "
                         "while that run is still training)")
@@ -131,6 +135,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.init_scale = DEFAULT_SCALE
     if args.warmup < 0:
         p.error("--warmup must be >= 0")
+    if not args.positive_px > 0:
+        p.error("--positive_px must be > 0")
     from training.optim import parse_group_lrs
     try:
         parse_group_lrs(args.group_lr)
@@ -184,11 +190,12 @@ def worker(rank: int, world: int, device: str, args) -> None:
 
 
 def export_best(args, task, metrics=None) -> None:
-    """Write the run's best.pt as a weight file into --export (fp16 for the matcher)."""
+    """Write the run's --export_checkpoint (best.pt unless told) as a weight file into --export
+    (fp16 for the matcher)."""
     from models.reference_checkpoints import apply_keypoint_normalization
     from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE
     from training.checkpoint import load as load_checkpoint, plain_args
-    ckpt = load_checkpoint(Path(args.output) / "best.pt", args.model)
+    ckpt = load_checkpoint(Path(args.output) / args.export_checkpoint, args.model)
     model = task.build_model()
     model.load_state_dict(ckpt["model"])
     apply_keypoint_normalization(model, args, ckpt.get("args"))   # e.g. the authors' convention
@@ -204,7 +211,8 @@ def export_best(args, task, metrics=None) -> None:
         # The threshold validation picked travels with the weights (match.py's default).
         model.config.match_threshold = float(validation["match_threshold"])
     task.export(model, Path(args.export) / name, meta)
-    print(f"exported {Path(args.export) / name} (step {ckpt['step']}, val score {ckpt['best']:.4f})")
+    print(f"exported {Path(args.export) / name} from {args.export_checkpoint} (step "
+          f"{ckpt['step']}, the run's best val score {ckpt['best']:.4f})")
 
 
 def main(argv=None) -> int:

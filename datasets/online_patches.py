@@ -30,10 +30,13 @@ from datasets.online_pairs import shard_indices
 
 def positive_patches(image0: np.ndarray, image1: np.ndarray, H: np.ndarray,
                      max_keypoints: int, count: int, rng: np.random.Generator,
-                     sift=None) -> tuple[np.ndarray, np.ndarray]:
+                     sift=None, positive_px: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
     """Patches of up to ``count`` random true correspondences of one pair (image 0 -> 1).
 
     image0/1: (H,W,3) uint8 BGR of the same size; H: (3,3) image 0 -> image 1.
+    positive_px: a keypoint pair is a true correspondence when the projection lies closer than
+    this (image-1 pixels; mutual nearest neighbours). 3 is the evaluation's GT-correct radius;
+    a smaller one trains on precise partners only.
     Returns (P,3,32,32) uint8 twice, row i of the second the partner of row i of the first.
     """
     from datasets.ground_truth import gt_matches
@@ -46,7 +49,7 @@ def positive_patches(image0: np.ndarray, image1: np.ndarray, H: np.ndarray,
     empty = np.zeros((0, 3, 32, 32), np.uint8)
     if len(kp0) == 0 or len(kp1) == 0:
         return empty, empty.copy()
-    gt0, _ = gt_matches(kp0.xy, kp1.xy, H, size, size)
+    gt0, _ = gt_matches(kp0.xy, kp1.xy, H, size, size, thresh=positive_px)
     idx = positive_pair_indices(gt0, count, rng)
     if len(idx) == 0:
         return empty, empty.copy()
@@ -60,12 +63,14 @@ class OnlinePatchPairs(torch.utils.data.IterableDataset):
 
     def __init__(self, paths: Sequence[Path], *, size=(640, 480), max_keypoints: int = 1024,
                  photometric: bool = True, images_per_batch: int = 4, pairs_per_image: int = 64,
-                 seed: int = 0, epoch: int = 0, rank: int = 0, world: int = 1, start: int = 0):
+                 seed: int = 0, epoch: int = 0, rank: int = 0, world: int = 1, start: int = 0,
+                 positive_px: float = 3.0):
         super().__init__()
         self.paths = [Path(p) for p in paths]
         self.size, self.max_keypoints, self.photometric = tuple(size), max_keypoints, photometric
         self.images_per_batch, self.pairs_per_image = images_per_batch, pairs_per_image
         self.seed, self.epoch, self.rank, self.world, self.start = seed, epoch, rank, world, start
+        self.positive_px = positive_px
         self._front_end = None
 
     def batches_per_epoch(self) -> int:
@@ -95,7 +100,7 @@ class OnlinePatchPairs(torch.utils.data.IterableDataset):
         rng = np.random.default_rng([self.seed, self.epoch, index, 7])
         return positive_patches(item["image0"].numpy(), item["image1"].numpy(),
                                 item["H_0to1"].numpy(), self.max_keypoints,
-                                self.pairs_per_image, rng, sift)
+                                self.pairs_per_image, rng, sift, self.positive_px)
 
     def __iter__(self) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
         order = shard_indices(len(self.paths), self.epoch, self.seed, self.rank, self.world)

@@ -200,6 +200,20 @@ def test_positive_patches_are_true_correspondences(photo_bgr):
     assert a.shape == p.shape == (0, 3, 32, 32)
 
 
+def test_positive_patches_radius_keeps_only_precise_partners(photo_bgr):
+    from datasets.online_patches import positive_patches
+    # The view is shifted by (7, 5) px, but the homography says (7, 3): every re-detected
+    # partner lies 2 px from its projection, inside the 3 px default and outside 1 px (only
+    # a keypoint that happens to lie near another's projection can still pair up).
+    shifted = np.roll(photo_bgr, (5, 7), axis=(0, 1))
+    H = np.array([[1, 0, 7], [0, 1, 3], [0, 0, 1]], float)
+    loose, _ = positive_patches(photo_bgr, shifted, H, 300, 300, np.random.default_rng(0))
+    tight, _ = positive_patches(photo_bgr, shifted, H, 300, 300, np.random.default_rng(0),
+                                positive_px=1.0)
+    assert len(loose) >= 40
+    assert len(tight) < 0.1 * len(loose)
+
+
 def test_online_patch_batches_are_fresh_every_epoch_and_resume_exactly(photo_folder):
     from datasets.online_pairs import online_loader
     full = list(_patch_pairs(photo_folder, epoch=0))
@@ -228,6 +242,13 @@ def test_carhynet_trains_on_online_pairs_and_validates_beside_sift(photo_folder,
     for v in val:
         assert 0 <= v["top1_accuracy"] <= 1 and 0 < v["sift_top1"] <= 1 and v["val_positives"] > 0
     assert checkpoint.load(out / "last.pt", "carhynet")["step"] == 2
+    # --export_checkpoint writes another checkpoint of the run than best.pt
+    last = tmp_path / "w_last"
+    assert run(["--model", "carhynet", "--output", str(out), "--export", str(last),
+                "--export_only", "--export_checkpoint", "last.pt"], tmp_path) == 0
+    assert torch.load(last / "car_hynet.pt", weights_only=True)["meta"]["step"] == 2
+    assert run(["--model", "carhynet", "--output", str(out), "--export", str(last),
+                "--export_only", "--export_checkpoint", "step9.pt"], tmp_path) != 0
 
 
 # --- the matcher's fresh pairs, resume and best-checkpoint guarantees ---------------------------

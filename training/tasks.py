@@ -97,7 +97,7 @@ class CARHyNetTask:
             self.train_paths, size=tuple(a.size), max_keypoints=a.max_keypoints,
             photometric=not a.no_photometric, images_per_batch=self.pairs_per_batch,
             pairs_per_image=a.batch_size // self.pairs_per_batch, seed=a.seed, epoch=epoch,
-            rank=rank, world=world, start=start)
+            rank=rank, world=world, start=start, positive_px=a.positive_px)
         yield from online_loader(dataset, a.pair_workers)
 
     def loss(self, model, batch, device):
