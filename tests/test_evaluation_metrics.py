@@ -171,3 +171,30 @@ def test_compare_evaluations_reads_a_training_runs_validations(tmp_path, capsys)
     err = capsys.readouterr().err
     assert "no validation at step 7" in err and "no per-pair records" in err
     assert "no threshold 0.1" in err and "Traceback" not in err
+
+
+def test_match_offsets_buckets_matches_by_their_true_offset(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "match_offsets.py"
+    spec = importlib.util.spec_from_file_location("match_offsets", path)
+    offsets = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(offsets)
+    H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])          # shift right by 10 px
+    k0 = np.array([[0.0, 0], [20, 0], [40, 0], [60, 0], [80, 0]], np.float32)
+    # partners 0.5, 1.5, 2.5 and 5 px off their projections; keypoint 4 is unmatched
+    k1 = np.array([[10.5, 0], [30, 1.5], [52.5, 0], [70, 5], [0, 0]], np.float32)
+    z = dict(keypoints0=k0, keypoints1=k1, matches=np.array([0, 1, 2, 3, -1]),
+             inliers=np.array([True, True, False, False, False]), H_true=H,
+             homography=H, size0=np.array([100, 100]))
+    off, inlier = offsets.pair_offsets(z)
+    np.testing.assert_allclose(off, [0.5, 1.5, 2.5, 5.0], atol=1e-5)
+    assert offsets.bucket_shares(off) == [0.25, 0.25, 0.25, 0.25]
+    assert offsets.pair_error(z) == float("inf")                # 4 matches < 12: a failure
+    assert offsets.precise_refit_error(z, off, inlier) == float("inf")
+    np.savez(tmp_path / "p.npz", **z)
+    summary = offsets.summarize(tmp_path)
+    assert summary["pairs"] == 1 and summary["matches"] == 4 and summary["inliers"] == 2
+    assert summary["inlier_shares"] == [0.5, 0.5, 0.0, 0.0]
+    assert offsets.main([str(tmp_path / "missing")]) == 2
+    assert "no prediction files" in capsys.readouterr().err

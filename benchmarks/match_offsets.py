@@ -1,0 +1,135 @@
+"""How precise are a method's matches? Their offsets under the true homography, from the
+predictions ``evaluate.py`` cached.
+
+    python benchmarks/match_offsets.py ssn=outputs/eval/cache/predictions/ssn/KEY \
+        scn=outputs/eval/cache/predictions/scn/KEY [...]
+
+Each argument is ``LABEL=FOLDER`` (or just FOLDER), a folder of per-pair prediction files
+(``evaluation.cache.PredictionCache``: keypoints0/1, matches, inliers, homography, H_true,
+size0). For every match (i, j) the offset is |H_true x_i - x_j| in image-1 pixels. Printed per
+folder: matches and RANSAC inliers per pair, the share of each within 1, 1-2, 2-3 and >= 3 px,
+and AUC@5 from the cached homographies (the evaluation's rule: no H or < 12 matches fails).
+Beside it, an oracle: AUC@5 when the final least-squares fit (OpenCV refits H on RANSAC's
+inliers) uses only the inliers within 1 px of the truth, so the part of the AUC that the few
+imprecise or wrong inliers cost is visible.
+
+Why: AUC rewards precise correspondences, and a matcher can find more GT-correct matches (all
+within 3 px) yet lose AUC when more of them are 1-3 px off (weights/README.md).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from datasets.homographies import warp_points  # noqa: E402
+from evaluation.harness import MIN_MATCHES  # noqa: E402
+from evaluation.metrics import corner_error, pose_auc  # noqa: E402
+
+EDGES = (1.0, 2.0, 3.0)       # px: buckets [0, 1), [1, 2), [2, 3), [3, inf)
+
+
+def pair_offsets(z: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) offsets of one prediction's matches and (K,) bool: is the match a RANSAC inlier."""
+    rows = np.flatnonzero(z["matches"] >= 0)
+    proj = warp_points(z["H_true"], z["keypoints0"][rows].astype(np.float64))
+    offsets = np.linalg.norm(proj - z["keypoints1"][z["matches"][rows]], axis=1)
+    return offsets, z["inliers"][rows].astype(bool)
+
+
+def pair_error(z: dict) -> float:
+    """The evaluation's corner error of one cached prediction (inf when it fails)."""
+    H = z["homography"]
+    if not np.isfinite(H).all() or int((z["matches"] >= 0).sum()) < MIN_MATCHES:
+        return float("inf")
+    w, h = (int(v) for v in z["size0"])
+    return corner_error(H, z["H_true"], w, h)
+
+
+def precise_refit_error(z: dict, offsets: np.ndarray, inlier: np.ndarray,
+                        radius: float = 1.0) -> float:
+    """Corner error of H refitted (plain least squares) on the inliers within ``radius`` px
+    of the truth; inf when the prediction failed or fewer than 4 such inliers remain."""
+    if not np.isfinite(pair_error(z)):
+        return float("inf")
+    rows = np.flatnonzero(z["matches"] >= 0)
+    keep = inlier & (offsets < radius)
+    if keep.sum() < 4:
+        return float("inf")
+    p0 = z["keypoints0"][rows][keep].astype(np.float64)
+    p1 = z["keypoints1"][z["matches"][rows]][keep].astype(np.float64)
+    H, _ = cv2.findHomography(p0, p1, 0)
+    w, h = (int(v) for v in z["size0"])
+    return corner_error(H, z["H_true"], w, h) if H is not None else float("inf")
+
+
+def bucket_shares(offsets: np.ndarray) -> list[float]:
+    """Share of offsets in each bucket of EDGES (sums to 1; nan when there are none)."""
+    if len(offsets) == 0:
+        return [float("nan")] * (len(EDGES) + 1)
+    index = np.searchsorted(np.asarray(EDGES), offsets, side="right")
+    return list(np.bincount(index, minlength=len(EDGES) + 1) / len(offsets))
+
+
+def summarize(folder: Path) -> dict:
+    """Totals over every prediction file of one folder."""
+    files = sorted(folder.glob("*.npz"))
+    if not files:
+        raise FileNotFoundError(f"{folder}: no prediction files (*.npz)")
+    offsets, inlier, errors, refit = [], [], [], []
+    for path in files:
+        with np.load(path, allow_pickle=False) as npz:
+            z = {k: npz[k] for k in npz.files}
+        o, i = pair_offsets(z)
+        offsets.append(o)
+        inlier.append(i)
+        errors.append(pair_error(z))
+        refit.append(precise_refit_error(z, o, i))
+    offsets, inlier = np.concatenate(offsets), np.concatenate(inlier)
+    return {"pairs": len(files), "matches": len(offsets) / len(files),
+            "inliers": int(inlier.sum()) / len(files), "match_shares": bucket_shares(offsets),
+            "inlier_shares": bucket_shares(offsets[inlier]),
+            "auc5": pose_auc(errors, (5,))[0], "refit_auc5": pose_auc(refit, (5,))[0]}
+
+
+def describe(folder: Path) -> str:
+    """method, max keypoints and weights of a folder (from its settings.json), for a label."""
+    settings = folder / "settings.json"
+    if not settings.is_file():
+        return folder.name
+    s = json.loads(settings.read_text())
+    return f"{s['method']} {s['options'].get('max_keypoints')} {s['weights'][:20]}".strip()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("folders", nargs="+", metavar="[LABEL=]FOLDER")
+    args = p.parse_args(argv)
+    names = ("< 1", "1-2", "2-3", ">= 3")
+    print("| method | pairs | AUC@5 | AUC@5, refit on < 1 px inliers | matches | " + " | ".join(f"{n} px" for n in names)
+          + " | inliers | " + " | ".join(f"inliers {n} px" for n in names) + " |")
+    print("|---" * (6 + 2 * len(names)) + "|")
+    for item in args.folders:
+        label, _, path = item.rpartition("=")
+        folder = Path(path)
+        try:
+            s = summarize(folder)
+        except FileNotFoundError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        shares = lambda v: " | ".join(f"{100 * x:.1f} %" for x in v)  # noqa: E731
+        print(f"| {label or describe(folder)} | {s['pairs']} | {s['auc5']:.2f} | "
+              f"{s['refit_auc5']:.2f} | "
+              f"{s['matches']:.1f} | {shares(s['match_shares'])} | {s['inliers']:.1f} | "
+              f"{shares(s['inlier_shares'])} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
