@@ -137,6 +137,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--warmup must be >= 0")
     if not args.positive_px > 0:
         p.error("--positive_px must be > 0")
+    if args.positive_px != 3.0 and not (args.model == "carhynet" and args.pairs == "online"):
+        # Cached pairs hold 3 px ground truth, and the matcher's labels are its own.
+        p.error("--positive_px applies to --model carhynet with --pairs online only")
     from training.optim import parse_group_lrs
     try:
         parse_group_lrs(args.group_lr)
@@ -210,6 +213,9 @@ def export_best(args, task, metrics=None) -> None:
     if args.model == "gims" and "match_threshold" in validation:
         # The threshold validation picked travels with the weights (match.py's default).
         model.config.match_threshold = float(validation["match_threshold"])
+    elif args.model == "gims":
+        print(f"note: {args.export_checkpoint} holds no validation; the matcher keeps the match "
+              f"threshold {model.config.match_threshold:g} (--match_threshold)")
     task.export(model, Path(args.export) / name, meta)
     print(f"exported {Path(args.export) / name} from {args.export_checkpoint} (step "
           f"{ckpt['step']}, the run's best val score {ckpt['best']:.4f})")

@@ -56,7 +56,7 @@ def test_hynet_loss_decreases_when_overfitting_one_batch():
     assert losses[-1] < losses[0]
 
 
-def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_path):
+def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_path, capsys):
     out, weights = tmp_path / "run_c", tmp_path / "weights"
     assert run([*CARHYNET, "--pairs", "cache", "--data", str(photo_folder), "--output", str(out),
                 "--max_steps", "2", "--val_every", "2", "--export", str(weights), *TINY],
@@ -86,6 +86,11 @@ def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_
     assert len(per_pair["t0.02"]["corner_error"]) == len(per_pair["t0.2"]["correct"]) == 1
     exported = torch.load(weights / "gims_matcher.pt", weights_only=True)
     assert exported["meta"]["carhynet_sha1"] and "run_args" in exported["meta"]
+    # last.pt holds no validation: its export says which threshold it keeps
+    capsys.readouterr()
+    assert run(["--model", "gims", "--output", str(out_g), "--export", str(tmp_path / "w_last"),
+                "--export_only", "--export_checkpoint", "last.pt"], tmp_path) == 0
+    assert "holds no validation" in capsys.readouterr().out
     # --init fine-tunes from a shipped weight file: step 0 starts from those weights
     out_i = tmp_path / "run_init"
     assert run(["--model", "gims", "--data", str(photo_folder), "--output", str(out_i),
