@@ -69,6 +69,28 @@ def precise_refit_error(z: dict, offsets: np.ndarray, inlier: np.ndarray,
     return corner_error(H, z["H_true"], w, h) if H is not None else float("inf")
 
 
+def tight_refit_error(z: dict, radius: float = 1.0, rounds: int = 2) -> float:
+    """Corner error after ``rounds`` least-squares refits of RANSAC's H on the inliers within
+    ``radius`` px of the current estimate (no ground truth used); inf when the prediction
+    failed. Stops early when fewer than 8 inliers would remain."""
+    if not np.isfinite(pair_error(z)):
+        return float("inf")
+    rows = np.flatnonzero(z["matches"] >= 0)
+    p0 = z["keypoints0"][rows].astype(np.float64)
+    p1 = z["keypoints1"][z["matches"][rows]].astype(np.float64)
+    inlier, H = z["inliers"][rows].astype(bool), z["homography"]
+    for _ in range(rounds):
+        keep = inlier & (np.linalg.norm(warp_points(H, p0) - p1, axis=1) < radius)
+        if keep.sum() < 8:
+            break
+        refit, _ = cv2.findHomography(p0[keep], p1[keep], 0)
+        if refit is None:
+            break
+        H = refit
+    w, h = (int(v) for v in z["size0"])
+    return corner_error(H, z["H_true"], w, h)
+
+
 def bucket_shares(offsets: np.ndarray) -> list[float]:
     """Share of offsets in each bucket of EDGES (sums to 1; nan when there are none)."""
     if len(offsets) == 0:
@@ -82,7 +104,7 @@ def summarize(folder: Path) -> dict:
     files = sorted(folder.glob("*.npz"))
     if not files:
         raise FileNotFoundError(f"{folder}: no prediction files (*.npz)")
-    offsets, inlier, errors, refit = [], [], [], []
+    offsets, inlier, errors, refit, tight = [], [], [], [], []
     for path in files:
         with np.load(path, allow_pickle=False) as npz:
             z = {k: npz[k] for k in npz.files}
@@ -91,11 +113,13 @@ def summarize(folder: Path) -> dict:
         inlier.append(i)
         errors.append(pair_error(z))
         refit.append(precise_refit_error(z, o, i))
+        tight.append(tight_refit_error(z))
     offsets, inlier = np.concatenate(offsets), np.concatenate(inlier)
     return {"pairs": len(files), "matches": len(offsets) / len(files),
             "inliers": int(inlier.sum()) / len(files), "match_shares": bucket_shares(offsets),
             "inlier_shares": bucket_shares(offsets[inlier]),
-            "auc5": pose_auc(errors, (5,))[0], "refit_auc5": pose_auc(refit, (5,))[0]}
+            "auc5": pose_auc(errors, (5,))[0], "refit_auc5": pose_auc(refit, (5,))[0],
+            "tight_auc5": pose_auc(tight, (5,))[0]}
 
 
 def describe(folder: Path) -> str:
@@ -112,9 +136,10 @@ def main(argv=None) -> int:
     p.add_argument("folders", nargs="+", metavar="[LABEL=]FOLDER")
     args = p.parse_args(argv)
     names = ("< 1", "1-2", "2-3", ">= 3")
-    print("| method | pairs | AUC@5 | AUC@5, refit on < 1 px inliers | matches | " + " | ".join(f"{n} px" for n in names)
+    print("| method | pairs | AUC@5 | AUC@5, refit on < 1 px inliers (oracle) | AUC@5, refit "
+          "within 1 px of RANSAC's H | matches | " + " | ".join(f"{n} px" for n in names)
           + " | inliers | " + " | ".join(f"inliers {n} px" for n in names) + " |")
-    print("|---" * (6 + 2 * len(names)) + "|")
+    print("|---" * (7 + 2 * len(names)) + "|")
     for item in args.folders:
         label, _, path = item.rpartition("=")
         folder = Path(path)
@@ -125,7 +150,7 @@ def main(argv=None) -> int:
             return 2
         shares = lambda v: " | ".join(f"{100 * x:.1f} %" for x in v)  # noqa: E731
         print(f"| {label or describe(folder)} | {s['pairs']} | {s['auc5']:.2f} | "
-              f"{s['refit_auc5']:.2f} | "
+              f"{s['refit_auc5']:.2f} | {s['tight_auc5']:.2f} | "
               f"{s['matches']:.1f} | {shares(s['match_shares'])} | {s['inliers']:.1f} | "
               f"{shares(s['inlier_shares'])} |")
     return 0

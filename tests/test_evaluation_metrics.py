@@ -192,6 +192,14 @@ def test_match_offsets_buckets_matches_by_their_true_offset(tmp_path, capsys):
     assert offsets.bucket_shares(off) == [0.25, 0.25, 0.25, 0.25]
     assert offsets.pair_error(z) == float("inf")                # 4 matches < 12: a failure
     assert offsets.precise_refit_error(z, off, inlier) == float("inf")
+    assert offsets.tight_refit_error(z) == float("inf")
+    # 20 exact matches of a shift plus 4 inliers 2 px off: the tight refit drops those 4
+    g0 = np.array([[x, y] for x in range(10, 90, 16) for y in range(10, 90, 20)], float)
+    bad = g0[:4] + [10, 2]
+    z2 = dict(keypoints0=np.vstack([g0, g0[:4]]), keypoints1=np.vstack([g0 + [10, 0], bad]),
+              matches=np.arange(len(g0) + 4), inliers=np.ones(len(g0) + 4, bool), H_true=H,
+              homography=H + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]], size0=np.array([100, 100]))
+    assert offsets.tight_refit_error(z2) < 1e-6 < offsets.pair_error(z2)
     np.savez(tmp_path / "p.npz", **z)
     summary = offsets.summarize(tmp_path)
     assert summary["pairs"] == 1 and summary["matches"] == 4 and summary["inliers"] == 2
