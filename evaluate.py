@@ -100,6 +100,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--match_threshold", type=float, help="GNN confidence (default: the weights')")
     g.add_argument("--ratio", type=float, default=0.8, help="NNDR ratio (ssn, scn)")
     g.add_argument("--mutual", action="store_true", help="NNDR: mutual nearest neighbours only")
+    g.add_argument("--refit_px", type=float,
+                   help="after RANSAC, refit H twice on its inliers within this many px of the "
+                        "estimate (default: off, OpenCV's fit; the paper's protocol)")
     g = p.add_argument_group("protocol (changing these reuses the cached predictions)")
     g.add_argument("--thresholds", type=_csv(float), default=[5.0, 10.0, 25.0],
                    help="AUC thresholds in px")
@@ -170,7 +173,8 @@ def _device(name: str) -> str:
 def _options(args, device: str) -> MatchOptions:
     opts = MatchOptions(method="ssn", max_keypoints=args.max_keypoints, resize=None,
                         device=device, ratio=args.ratio, mutual=args.mutual, beta=args.beta,
-                        alpha=args.alpha, theta=args.theta, match_threshold=args.match_threshold)
+                        alpha=args.alpha, theta=args.theta, match_threshold=args.match_threshold,
+                        refit_px=args.refit_px)
     opts.validate()
     return opts
 
@@ -262,7 +266,12 @@ def _auc(ctx, records) -> None:
     summaries = {m: summarize(recs, ctx["protocol"]) for m, recs in records.items()}
     ctx["tables"]["auc"] = summaries
     differences = paired_differences(records, "ssn", ctx["protocol"].thresholds[0])
-    print(report.auc_report(ctx["set"].name, ctx["set"].description, summaries, ctx["skipped"],
+    description = ctx["set"].description
+    if ctx["options"].refit_px is not None:
+        description += (f". Not the paper's protocol: after RANSAC, H refitted twice on its "
+                        f"inliers within {ctx['options'].refit_px:g} px of the estimate "
+                        f"(--refit_px)")
+    print(report.auc_report(ctx["set"].name, description, summaries, ctx["skipped"],
                             ctx["protocol"], ctx["out"], differences))
     ctx["outputs"] += ["auc.md", "auc.csv", "auc.json"]
 

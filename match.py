@@ -55,6 +55,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="allow a full unpickle of a weight file the safe loader refuses (it can "
                         "run code from the file: only for files you trust)")
     p.add_argument("--mutual", action="store_true", help="ssn/scn: mutual nearest neighbours only")
+    p.add_argument("--refit_px", type=float,
+                   help="after RANSAC, refit H twice on its inliers within this many px of the "
+                        "estimate (default: off, OpenCV's fit)")
     p.add_argument("--beta", type=float, default=15.0, help="AGC radius in px (default 15)")
     p.add_argument("--alpha", type=float, default=2.0, help="AGC percentile (default 2)")
     p.add_argument("--theta", type=int, default=7, help="AGC minimum subgraph size (default 7)")
@@ -150,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
     opts = MatchOptions(method=method, max_keypoints=args.max_keypoints,
                         resize=tuple(args.resize) if args.resize else None, device=args.device,
                         mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
-                        match_threshold=args.match_threshold)
+                        match_threshold=args.match_threshold, refit_px=args.refit_px)
     with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
         warnings.simplefilter("ignore", PairingWarning)
         matcher = Matcher(opts, weights_dir=args.weights, trust_checkpoint=args.trust_checkpoint)

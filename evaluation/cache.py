@@ -94,6 +94,9 @@ def prediction_settings(method: str, options, weights_fingerprint: str) -> dict:
     """Everything that determines a method's predictions, as a JSON-able dict."""
     opts = {k: v for k, v in asdict(options).items() if k not in UNUSED_OPTIONS[method]}
     opts["device"] = str(opts["device"]).split(":")[0]
+    if opts.get("refit_px") is None:
+        # Off (the protocol): left out, so predictions cached before the option keep their key.
+        opts.pop("refit_px", None)
     return dict(version=PREDICTION_VERSION, method=method, weights=weights_fingerprint,
                 options=opts, sift=sift_settings(),
                 ransac=dict(iterations=ransac_mod.RANSAC_ITERATIONS,

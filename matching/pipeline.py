@@ -24,7 +24,7 @@ from features.patches import extract_patches
 from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
 from matching.io import MAX_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
-from matching.ransac import RANSAC_THRESHOLD, ransac_homography
+from matching.ransac import RANSAC_THRESHOLD, ransac_homography, refine_homography
 
 METHODS = ("ssn", "scn", "dgims", "gims")
 GRAPH_METHODS = {"gims": "agc", "dgims": "delaunay"}
@@ -45,6 +45,7 @@ class MatchOptions:
     match_threshold: float | None = None        # GNNMatcher; None = the weights' own setting
     initial_blur: bool = True                   # SIFT-consistent pyramid (reference: False)
     ransac_threshold: float = RANSAC_THRESHOLD
+    refit_px: float | None = None               # refit H on RANSAC's inliers within this many px
 
     def validate(self) -> None:
         if self.method not in METHODS:
@@ -57,6 +58,8 @@ class MatchOptions:
             raise ValueError("ratio must be in (0, 1]")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError("--device cuda asked for, but this torch build sees no CUDA device")
+        if self.refit_px is not None and not self.refit_px > 0:
+            raise ValueError("refit_px must be > 0 (or None: OpenCV's fit, the protocol)")
         if self.beta <= 0 or not 0 <= self.alpha <= 100 or self.theta < 0:
             raise ValueError("AGC needs beta > 0, 0 <= alpha <= 100 and theta >= 0")
 
@@ -269,6 +272,9 @@ class Matcher:
         t = time.perf_counter()
         valid = np.flatnonzero(matches >= 0)
         ransac = ransac_homography(k0[valid], k1[matches[valid]], self.opts.ransac_threshold)
+        if self.opts.refit_px is not None and ransac.H is not None:
+            ransac.H = refine_homography(k0[valid], k1[matches[valid]], ransac.H,
+                                         ransac.inliers, self.opts.refit_px)
         inliers = np.zeros(len(k0), bool)
         inliers[valid] = ransac.inliers
         _add(timings, "ransac", t)

@@ -39,3 +39,29 @@ def ransac_homography(pts0: np.ndarray, pts1: np.ndarray, threshold: float = RAN
     if H is None or mask is None:
         return RansacResult(None, np.zeros(k, bool))
     return RansacResult(H, mask.ravel().astype(bool))
+
+
+def refine_homography(pts0: np.ndarray, pts1: np.ndarray, H: np.ndarray, inliers: np.ndarray,
+                      radius: float, rounds: int = 2) -> np.ndarray:
+    """Local optimisation after RANSAC: refit H by least squares, ``rounds`` times, on the
+    inliers within ``radius`` px of the current estimate (image-1 pixels).
+
+    OpenCV's final fit weighs every inlier of the 3 px model alike, and the few that lie 1-3 px
+    off pull the corners by several pixels (weights/README.md, "Where the AUC goes"). A round
+    that would keep fewer than 8 inliers, or whose fit fails, keeps the H it had.
+    pts0, pts1: (K,2) matched pixel coordinates; H: (3,3) RANSAC's estimate; inliers: (K,) bool.
+    Returns the refined (3,3) H; the inlier set is left to the caller (RANSAC's).
+    """
+    p0 = np.asarray(pts0, np.float64).reshape(-1, 2)
+    p1 = np.asarray(pts1, np.float64).reshape(-1, 2)
+    inliers = np.asarray(inliers, bool)
+    for _ in range(rounds):
+        proj = cv2.perspectiveTransform(p0.reshape(-1, 1, 2), H).reshape(-1, 2)
+        keep = inliers & (np.linalg.norm(proj - p1, axis=1) < radius)
+        if keep.sum() < 8:
+            break
+        refit, _ = cv2.findHomography(p0[keep], p1[keep], 0)
+        if refit is None or not np.isfinite(refit).all():
+            break
+        H = refit
+    return H

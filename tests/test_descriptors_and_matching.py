@@ -1,4 +1,5 @@
 """CAR-HyNet, NNDR and RANSAC with known answers."""
+import cv2
 import numpy as np
 import torch
 
@@ -59,6 +60,25 @@ def test_ransac_recovers_a_known_homography_and_repeats():
     np.testing.assert_array_equal(r.H, r2.H)
     empty = ransac_homography(p[:3], q[:3])
     assert empty.H is None and empty.inliers.shape == (3,)
+
+
+def test_refit_on_tight_inliers_drops_the_ones_a_few_px_off():
+    from evaluation.metrics import corner_error
+    from matching.ransac import refine_homography
+    rng = np.random.default_rng(1)
+    H = np.array([[1.1, 0.05, 10], [-0.03, 0.95, -5], [1e-4, 2e-5, 1]])
+    p = rng.uniform(0, 200, (150, 2))                  # points in one corner of a 800x600 view
+    q = np.c_[p, np.ones(150)] @ H.T
+    q = q[:, :2] / q[:, 2:] + rng.normal(0, 0.2, (150, 2))
+    q[:15] += [2.5, 0.0]                               # 10 % inliers 2.5 px off, one way
+    # OpenCV's final fit: least squares on every inlier of the 3 px model, the 15 included
+    inliers = np.ones(150, bool)
+    pulled, _ = cv2.findHomography(p, q, 0)
+    refined = refine_homography(p, q, pulled, inliers, radius=1.0)
+    assert corner_error(refined, H, 800, 600) < 0.5 * corner_error(pulled, H, 800, 600)
+    # too few inliers within the radius: the estimate is kept as it was
+    kept = refine_homography(p, q, pulled, inliers, radius=1e-3)
+    np.testing.assert_array_equal(kept, pulled)
 
 
 def test_fused_frn_computes_filter_response_normalisation():

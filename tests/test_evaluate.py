@@ -174,6 +174,11 @@ def test_prediction_key_follows_the_settings_a_method_uses():
     assert key("ssn", opts) == key("ssn", replace(opts, beta=20.0))   # ssn builds no graph
     assert key("ssn", opts) != key("ssn", replace(opts, ratio=0.7))
     assert prediction_settings("gims", opts, "a") != prediction_settings("gims", opts, "b")
+    # the refit after RANSAC: off leaves the key as it was before the option existed
+    assert "refit_px" not in prediction_settings("ssn", opts, "w")["options"]
+    assert key("ssn", opts) != key("ssn", replace(opts, refit_px=1.0))
+    with pytest.raises(ValueError, match="refit_px"):
+        replace(opts, refit_px=0.0).validate()
 
 
 @pytest.fixture

@@ -112,3 +112,17 @@ def test_a_broken_dgl_install_falls_back_to_the_torch_sage(monkeypatch):
     assert any("does not import" in str(w.message) for w in caught)
     with pytest.raises(ImportError, match="does not import"):
         sage.GraphSAGEEncoder(backend="dgl")
+
+
+def test_refit_after_ransac_keeps_the_inliers_and_moves_only_h():
+    import cv2
+    from evaluation.sets import sample_image
+    img = cv2.resize(sample_image("astronaut"), (320, 240), interpolation=cv2.INTER_AREA)
+    H = np.array([[0.95, 0.08, 12.0], [-0.05, 1.02, 6.0], [1e-4, 0.0, 1.0]])
+    warped = cv2.warpPerspective(img, H, (320, 240))
+    plain = Matcher(MatchOptions(method="ssn", max_keypoints=300)).match(img, warped)
+    refit = Matcher(MatchOptions(method="ssn", max_keypoints=300, refit_px=1.0)).match(img, warped)
+    np.testing.assert_array_equal(plain.matches, refit.matches)
+    np.testing.assert_array_equal(plain.inliers, refit.inliers)    # RANSAC's set, unchanged
+    assert refit.H is not None and np.isfinite(refit.H).all()
+    assert not np.allclose(plain.H, refit.H, rtol=0, atol=1e-12)
