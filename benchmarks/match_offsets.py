@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from datasets.homographies import warp_points  # noqa: E402
 from evaluation.harness import MIN_MATCHES  # noqa: E402
 from evaluation.metrics import corner_error, pose_auc  # noqa: E402
+from matching.ransac import refine_homography  # noqa: E402
 
 EDGES = (1.0, 2.0, 3.0)       # px: buckets [0, 1), [1, 2), [2, 3), [3, inf)
 
@@ -69,24 +70,15 @@ def precise_refit_error(z: dict, offsets: np.ndarray, inlier: np.ndarray,
     return corner_error(H, z["H_true"], w, h) if H is not None else float("inf")
 
 
-def tight_refit_error(z: dict, radius: float = 1.0, rounds: int = 2) -> float:
-    """Corner error after ``rounds`` least-squares refits of RANSAC's H on the inliers within
-    ``radius`` px of the current estimate (no ground truth used); inf when the prediction
-    failed. Stops early when fewer than 8 inliers would remain."""
+def tight_refit_error(z: dict, radius: float = 1.0) -> float:
+    """Corner error after ``matching.ransac.refine_homography`` (two least-squares refits on the
+    inliers within ``radius`` px of the current estimate; no ground truth used), which is what
+    ``evaluate.py --refit_px`` does; inf when the prediction failed."""
     if not np.isfinite(pair_error(z)):
         return float("inf")
     rows = np.flatnonzero(z["matches"] >= 0)
-    p0 = z["keypoints0"][rows].astype(np.float64)
-    p1 = z["keypoints1"][z["matches"][rows]].astype(np.float64)
-    inlier, H = z["inliers"][rows].astype(bool), z["homography"]
-    for _ in range(rounds):
-        keep = inlier & (np.linalg.norm(warp_points(H, p0) - p1, axis=1) < radius)
-        if keep.sum() < 8:
-            break
-        refit, _ = cv2.findHomography(p0[keep], p1[keep], 0)
-        if refit is None:
-            break
-        H = refit
+    H = refine_homography(z["keypoints0"][rows], z["keypoints1"][z["matches"][rows]],
+                          z["homography"], z["inliers"][rows], radius)
     w, h = (int(v) for v in z["size0"])
     return corner_error(H, z["H_true"], w, h)
 
