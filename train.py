@@ -137,7 +137,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--warmup must be >= 0")
     if not args.positive_px > 0:
         p.error("--positive_px must be > 0")
-    if args.positive_px != 3.0 and not (args.model == "carhynet" and args.pairs == "online"):
+    if args.positive_px != p.get_default("positive_px") and not (args.model == "carhynet" and args.pairs == "online"):
         # Cached pairs hold 3 px ground truth, and the matcher's labels are its own.
         p.error("--positive_px applies to --model carhynet with --pairs online only")
     from training.optim import parse_group_lrs

@@ -29,6 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from datasets.homographies import warp_points  # noqa: E402
+from evaluation.cache import load_npz  # noqa: E402
 from evaluation.harness import MIN_MATCHES  # noqa: E402
 from evaluation.metrics import corner_error, pose_auc  # noqa: E402
 from matching.ransac import refine_homography  # noqa: E402
@@ -36,12 +37,19 @@ from matching.ransac import refine_homography  # noqa: E402
 EDGES = (1.0, 2.0, 3.0)       # px: buckets [0, 1), [1, 2), [2, 3), [3, inf)
 
 
+def matched_points(z: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K,2) image-0 and (K,2) image-1 points of one prediction's K matches (float64), and
+    (K,) bool: is the match a RANSAC inlier."""
+    rows = np.flatnonzero(z["matches"] >= 0)
+    return (z["keypoints0"][rows].astype(np.float64),
+            z["keypoints1"][z["matches"][rows]].astype(np.float64),
+            z["inliers"][rows].astype(bool))
+
+
 def pair_offsets(z: dict) -> tuple[np.ndarray, np.ndarray]:
     """(K,) offsets of one prediction's matches and (K,) bool: is the match a RANSAC inlier."""
-    rows = np.flatnonzero(z["matches"] >= 0)
-    proj = warp_points(z["H_true"], z["keypoints0"][rows].astype(np.float64))
-    offsets = np.linalg.norm(proj - z["keypoints1"][z["matches"][rows]], axis=1)
-    return offsets, z["inliers"][rows].astype(bool)
+    p0, p1, inlier = matched_points(z)
+    return np.linalg.norm(warp_points(z["H_true"], p0) - p1, axis=1), inlier
 
 
 def pair_error(z: dict) -> float:
@@ -59,13 +67,11 @@ def precise_refit_error(z: dict, offsets: np.ndarray, inlier: np.ndarray,
     of the truth; inf when the prediction failed or fewer than 4 such inliers remain."""
     if not np.isfinite(pair_error(z)):
         return float("inf")
-    rows = np.flatnonzero(z["matches"] >= 0)
     keep = inlier & (offsets < radius)
     if keep.sum() < 4:
         return float("inf")
-    p0 = z["keypoints0"][rows][keep].astype(np.float64)
-    p1 = z["keypoints1"][z["matches"][rows]][keep].astype(np.float64)
-    H, _ = cv2.findHomography(p0, p1, 0)
+    p0, p1, _ = matched_points(z)
+    H, _ = cv2.findHomography(p0[keep], p1[keep], 0)
     w, h = (int(v) for v in z["size0"])
     return corner_error(H, z["H_true"], w, h) if H is not None else float("inf")
 
@@ -76,9 +82,8 @@ def tight_refit_error(z: dict, radius: float = 1.0) -> float:
     ``evaluate.py --refit_px`` does; inf when the prediction failed."""
     if not np.isfinite(pair_error(z)):
         return float("inf")
-    rows = np.flatnonzero(z["matches"] >= 0)
-    H = refine_homography(z["keypoints0"][rows], z["keypoints1"][z["matches"][rows]],
-                          z["homography"], z["inliers"][rows], radius)
+    p0, p1, inlier = matched_points(z)
+    H = refine_homography(p0, p1, z["homography"], inlier, radius)
     w, h = (int(v) for v in z["size0"])
     return corner_error(H, z["H_true"], w, h)
 
@@ -98,8 +103,9 @@ def summarize(folder: Path) -> dict:
         raise FileNotFoundError(f"{folder}: no prediction files (*.npz)")
     offsets, inlier, errors, refit, tight = [], [], [], [], []
     for path in files:
-        with np.load(path, allow_pickle=False) as npz:
-            z = {k: npz[k] for k in npz.files}
+        z = load_npz(path)
+        if z is None:
+            raise FileNotFoundError(f"{path}: unreadable prediction file")
         o, i = pair_offsets(z)
         offsets.append(o)
         inlier.append(i)
@@ -127,24 +133,24 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("folders", nargs="+", metavar="[LABEL=]FOLDER")
     args = p.parse_args(argv)
+    rows = []
+    for item in args.folders:       # every folder read before anything is printed
+        label, _, path = item.rpartition("=")
+        try:
+            rows.append((label or describe(Path(path)), summarize(Path(path))))
+        except FileNotFoundError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     names = ("< 1", "1-2", "2-3", ">= 3")
     print("| method | pairs | AUC@5 | AUC@5, refit on < 1 px inliers (oracle) | AUC@5, refit "
           "within 1 px of RANSAC's H | matches | " + " | ".join(f"{n} px" for n in names)
           + " | inliers | " + " | ".join(f"inliers {n} px" for n in names) + " |")
     print("|---" * (7 + 2 * len(names)) + "|")
-    for item in args.folders:
-        label, _, path = item.rpartition("=")
-        folder = Path(path)
-        try:
-            s = summarize(folder)
-        except FileNotFoundError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        shares = lambda v: " | ".join(f"{100 * x:.1f} %" for x in v)  # noqa: E731
-        print(f"| {label or describe(folder)} | {s['pairs']} | {s['auc5']:.2f} | "
-              f"{s['refit_auc5']:.2f} | {s['tight_auc5']:.2f} | "
-              f"{s['matches']:.1f} | {shares(s['match_shares'])} | {s['inliers']:.1f} | "
-              f"{shares(s['inlier_shares'])} |")
+    shares = lambda v: " | ".join(f"{100 * x:.1f} %" for x in v)  # noqa: E731
+    for label, s in rows:
+        print(f"| {label} | {s['pairs']} | {s['auc5']:.2f} | {s['refit_auc5']:.2f} | "
+              f"{s['tight_auc5']:.2f} | {s['matches']:.1f} | {shares(s['match_shares'])} | "
+              f"{s['inliers']:.1f} | {shares(s['inlier_shares'])} |")
     return 0
 
 

@@ -271,10 +271,11 @@ class Matcher:
         k1 = f1.kpts.xy * np.array(f1.to_input, np.float32)
         t = time.perf_counter()
         valid = np.flatnonzero(matches >= 0)
-        ransac = ransac_homography(k0[valid], k1[matches[valid]], self.opts.ransac_threshold)
+        pts0, pts1 = k0[valid], k1[matches[valid]]
+        ransac = ransac_homography(pts0, pts1, self.opts.ransac_threshold)
         if self.opts.refit_px is not None and ransac.H is not None:
-            ransac.H = refine_homography(k0[valid], k1[matches[valid]], ransac.H,
-                                         ransac.inliers, self.opts.refit_px)
+            ransac.H = refine_homography(pts0, pts1, ransac.H, ransac.inliers,
+                                         self.opts.refit_px)
         inliers = np.zeros(len(k0), bool)
         inliers[valid] = ransac.inliers
         _add(timings, "ransac", t)
