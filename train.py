@@ -86,6 +86,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--margin", type=float, default=1.2, help="carhynet: HyNet margin")
     p.add_argument("--positive_px", type=float, default=3.0,
                    help="carhynet, online pairs: radius (px) of a true correspondence")
+    p.add_argument("--shift_negatives", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                   help="carhynet, online pairs: also cut each partner's patch LOW-HIGH px off "
+                        "the true projection, a near-duplicate the positive must beat "
+                        "(models/hynet_loss.shift_loss; off by default)")
+    p.add_argument("--shift_margin", type=float, default=0.1,
+                   help="carhynet: hybrid-similarity margin of --shift_negatives")
+    p.add_argument("--shift_weight", type=float, default=1.0,
+                   help="carhynet: weight of the --shift_negatives term in the loss")
     p.add_argument("--max_keypoints", type=int, default=1024, help="keypoints per image")
     p.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"),
                    help="training image size (default 640 480, as the paper)")
@@ -140,6 +148,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.positive_px != p.get_default("positive_px") and not (args.model == "carhynet" and args.pairs == "online"):
         # Cached pairs hold 3 px ground truth, and the matcher's labels are its own.
         p.error("--positive_px applies to --model carhynet with --pairs online only")
+    shift_tuned = any(getattr(args, k) != p.get_default(k) for k in ("shift_margin", "shift_weight"))
+    if shift_tuned and args.shift_negatives is None:
+        p.error("--shift_margin and --shift_weight need --shift_negatives LOW HIGH")
+    if args.shift_negatives is not None:
+        if not (args.model == "carhynet" and args.pairs == "online"):
+            p.error("--shift_negatives applies to --model carhynet with --pairs online only")
+        low, high = args.shift_negatives
+        if not 0 < low <= high:
+            p.error("--shift_negatives needs 0 < LOW <= HIGH (px)")
+        if low <= args.positive_px:
+            p.error(f"--shift_negatives LOW ({low:g} px) must exceed --positive_px "
+                    f"({args.positive_px:g}): a shifted patch must be further off than a partner")
     from training.optim import parse_group_lrs
     try:
         parse_group_lrs(args.group_lr)

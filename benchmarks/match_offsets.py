@@ -11,7 +11,9 @@ folder: matches and RANSAC inliers per pair, the share of each within 1, 1-2, 2-
 and AUC@5 from the cached homographies (the evaluation's rule: no H or < 12 matches fails).
 Beside it, an oracle: AUC@5 when the final least-squares fit (OpenCV refits H on RANSAC's
 inliers) uses only the inliers within 1 px of the truth, so the part of the AUC that the few
-imprecise or wrong inliers cost is visible.
+imprecise or wrong inliers cost is visible. A second oracle runs the protocol's RANSAC again
+on the matches without those 1-3 px off (the wrong ones, >= 3 px, stay for RANSAC to reject):
+the AUC a matcher would reach if it could tell a precise partner from an imprecise one.
 
 Why: AUC rewards precise correspondences, and a matcher can find more GT-correct matches (all
 within 3 px) yet lose AUC when more of them are 1-3 px off (weights/README.md).
@@ -32,7 +34,7 @@ from datasets.homographies import warp_points  # noqa: E402
 from evaluation.cache import load_npz  # noqa: E402
 from evaluation.harness import MIN_MATCHES  # noqa: E402
 from evaluation.metrics import corner_error, pose_auc  # noqa: E402
-from matching.ransac import refine_homography  # noqa: E402
+from matching.ransac import ransac_homography, refine_homography  # noqa: E402
 
 EDGES = (1.0, 2.0, 3.0)       # px: buckets [0, 1), [1, 2), [2, 3), [3, inf)
 
@@ -76,6 +78,22 @@ def precise_refit_error(z: dict, offsets: np.ndarray, inlier: np.ndarray,
     return corner_error(H, z["H_true"], w, h) if H is not None else float("inf")
 
 
+def precise_matches_error(z: dict, offsets: np.ndarray, low: float = 1.0,
+                          high: float = 3.0) -> float:
+    """Corner error of the protocol's RANSAC run again on the matches whose offset is not in
+    [low, high) px (an oracle filter of the imprecise ones; the wrong ones stay); inf when the
+    prediction failed or fewer than MIN_MATCHES matches remain."""
+    if not np.isfinite(pair_error(z)):
+        return float("inf")
+    p0, p1, _ = matched_points(z)
+    keep = (offsets < low) | (offsets >= high)
+    if keep.sum() < MIN_MATCHES:
+        return float("inf")
+    H = ransac_homography(p0[keep], p1[keep]).H
+    w, h = (int(v) for v in z["size0"])
+    return corner_error(H, z["H_true"], w, h) if H is not None else float("inf")
+
+
 def tight_refit_error(z: dict, radius: float = 1.0) -> float:
     """Corner error after ``matching.ransac.refine_homography`` (two least-squares refits on the
     inliers within ``radius`` px of the current estimate; no ground truth used), which is what
@@ -101,7 +119,7 @@ def summarize(folder: Path) -> dict:
     files = sorted(folder.glob("*.npz"))
     if not files:
         raise FileNotFoundError(f"{folder}: no prediction files (*.npz)")
-    offsets, inlier, errors, refit, tight = [], [], [], [], []
+    offsets, inlier, errors, refit, tight, precise = [], [], [], [], [], []
     for path in files:
         z = load_npz(path)
         if z is None:
@@ -112,12 +130,13 @@ def summarize(folder: Path) -> dict:
         errors.append(pair_error(z))
         refit.append(precise_refit_error(z, o, i))
         tight.append(tight_refit_error(z))
+        precise.append(precise_matches_error(z, o))
     offsets, inlier = np.concatenate(offsets), np.concatenate(inlier)
     return {"pairs": len(files), "matches": len(offsets) / len(files),
             "inliers": int(inlier.sum()) / len(files), "match_shares": bucket_shares(offsets),
             "inlier_shares": bucket_shares(offsets[inlier]),
             "auc5": pose_auc(errors, (5,))[0], "refit_auc5": pose_auc(refit, (5,))[0],
-            "tight_auc5": pose_auc(tight, (5,))[0]}
+            "tight_auc5": pose_auc(tight, (5,))[0], "precise_auc5": pose_auc(precise, (5,))[0]}
 
 
 def describe(folder: Path) -> str:
@@ -143,13 +162,14 @@ def main(argv=None) -> int:
             return 2
     names = ("< 1", "1-2", "2-3", ">= 3")
     print("| method | pairs | AUC@5 | AUC@5, refit on < 1 px inliers (oracle) | AUC@5, refit "
-          "within 1 px of RANSAC's H | matches | " + " | ".join(f"{n} px" for n in names)
+          "within 1 px of RANSAC's H | AUC@5, RANSAC without the 1-3 px matches (oracle) "
+          "| matches | " + " | ".join(f"{n} px" for n in names)
           + " | inliers | " + " | ".join(f"inliers {n} px" for n in names) + " |")
-    print("|---" * (7 + 2 * len(names)) + "|")
+    print("|---" * (8 + 2 * len(names)) + "|")
     shares = lambda v: " | ".join(f"{100 * x:.1f} %" for x in v)  # noqa: E731
     for label, s in rows:
         print(f"| {label} | {s['pairs']} | {s['auc5']:.2f} | {s['refit_auc5']:.2f} | "
-              f"{s['tight_auc5']:.2f} | {s['matches']:.1f} | {shares(s['match_shares'])} | "
+              f"{s['tight_auc5']:.2f} | {s['precise_auc5']:.2f} | {s['matches']:.1f} | {shares(s['match_shares'])} | "
               f"{s['inliers']:.1f} | {shares(s['inlier_shares'])} |")
     return 0
 

@@ -8,6 +8,12 @@ keypoints' 32x32 colour patches. ``images_per_batch`` images make one batch:
 
     (anchors (B,3,32,32) uint8, positives (B,3,32,32) uint8), row i of both is one true match
 
+With ``shift_px = (low, high)`` a third tensor, shifted (B,3,32,32) uint8, is added: row i is
+cut in image 1 with the positive's scale and orientation, but centred ``low``-``high`` px
+(a random direction) away from the true projection of anchor i. It is the same scene point
+seen slightly off, the near-duplicate that HyNet's in-batch negatives never contain; the
+loss (``models.hynet_loss.shift_loss``) asks the positive to be closer to the anchor than it.
+
 B <= images_per_batch * pairs_per_image (an image with fewer correspondences gives fewer).
 HyNet's loss takes its negatives from the rest of the batch, so keeping many pairs from one
 image gives the hard, same-scene negatives the validation's nearest-neighbour search meets.
@@ -28,16 +34,36 @@ from datasets.online_pairs import shard_indices
 # Batches come through ``datasets.online_pairs.online_loader`` (one spawned worker, exact order).
 
 
+def shifted_keypoints(kp0, kp1, pairs: np.ndarray, H: np.ndarray, shift_px: tuple[float, float],
+                      rng: np.random.Generator):
+    """Keypoints of image 1 with the scale and orientation of each pair's partner, centred
+    ``shift_px[0]``-``shift_px[1]`` px from the true projection of its image-0 keypoint.
+
+    pairs: (P,2) rows (index in kp0, index in kp1). Returns features.sift.Keypoints (P)."""
+    from datasets.homographies import warp_points
+    projected = warp_points(H, kp0.xy[pairs[:, 0]].astype(np.float64))
+    radius = rng.uniform(shift_px[0], shift_px[1], len(pairs))
+    angle = rng.uniform(0.0, 2.0 * np.pi, len(pairs))
+    offset = radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], 1)
+    out = kp1.subset(pairs[:, 1])
+    out.xy = (projected + offset).astype(np.float32)
+    return out
+
+
 def positive_patches(image0: np.ndarray, image1: np.ndarray, H: np.ndarray,
                      max_keypoints: int, count: int, rng: np.random.Generator,
-                     sift=None, positive_px: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+                     sift=None, positive_px: float = 3.0,
+                     shift_px: tuple[float, float] | None = None) -> tuple[np.ndarray, ...]:
     """Patches of up to ``count`` random true correspondences of one pair (image 0 -> 1).
 
     image0/1: (H,W,3) uint8 BGR of the same size; H: (3,3) image 0 -> image 1.
     positive_px: a keypoint pair is a true correspondence when the projection lies closer than
     this (image-1 pixels; mutual nearest neighbours). 3 is the evaluation's GT-correct radius;
     a smaller one trains on precise partners only.
-    Returns (P,3,32,32) uint8 twice, row i of the second the partner of row i of the first.
+    shift_px: (low, high) px; also cut each partner's patch off the true projection
+    (``shifted_keypoints``).
+    Returns (P,3,32,32) uint8 twice, row i of the second the partner of row i of the first;
+    with shift_px a third, the shifted patches.
     """
     from datasets.ground_truth import gt_matches
     from datasets.patch_pairs import positive_pair_indices
@@ -46,16 +72,18 @@ def positive_patches(image0: np.ndarray, image1: np.ndarray, H: np.ndarray,
     size = (image0.shape[1], image0.shape[0])
     kp0 = detect_sift(image0, max_keypoints, sift)
     kp1 = detect_sift(image1, max_keypoints, sift)
-    empty = np.zeros((0, 3, 32, 32), np.uint8)
+    parts = 2 if shift_px is None else 3
+    empty = tuple(np.zeros((0, 3, 32, 32), np.uint8) for _ in range(parts))
     if len(kp0) == 0 or len(kp1) == 0:
-        return empty, empty.copy()
+        return empty
     gt0, _ = gt_matches(kp0.xy, kp1.xy, H, size, size, thresh=positive_px)
     idx = positive_pair_indices(gt0, count, rng)
     if len(idx) == 0:
-        return empty, empty.copy()
-    out = [extract_patches(image, kp.subset(rows))
-           for image, kp, rows in ((image0, kp0, idx[:, 0]), (image1, kp1, idx[:, 1]))]
-    return tuple(np.round(p * 255).astype(np.uint8) for p in out)
+        return empty
+    cuts = [(image0, kp0.subset(idx[:, 0])), (image1, kp1.subset(idx[:, 1]))]
+    if shift_px is not None:
+        cuts.append((image1, shifted_keypoints(kp0, kp1, idx, H, shift_px, rng)))
+    return tuple(np.round(extract_patches(image, kp) * 255).astype(np.uint8) for image, kp in cuts)
 
 
 class OnlinePatchPairs(torch.utils.data.IterableDataset):
@@ -64,13 +92,14 @@ class OnlinePatchPairs(torch.utils.data.IterableDataset):
     def __init__(self, paths: Sequence[Path], *, size=(640, 480), max_keypoints: int = 1024,
                  photometric: bool = True, images_per_batch: int = 4, pairs_per_image: int = 64,
                  seed: int = 0, epoch: int = 0, rank: int = 0, world: int = 1, start: int = 0,
-                 positive_px: float = 3.0):
+                 positive_px: float = 3.0, shift_px: tuple[float, float] | None = None):
         super().__init__()
         self.paths = [Path(p) for p in paths]
         self.size, self.max_keypoints, self.photometric = tuple(size), max_keypoints, photometric
         self.images_per_batch, self.pairs_per_image = images_per_batch, pairs_per_image
         self.seed, self.epoch, self.rank, self.world, self.start = seed, epoch, rank, world, start
         self.positive_px = positive_px
+        self.shift_px = None if shift_px is None else tuple(shift_px)
         self._front_end = None
 
     def batches_per_epoch(self) -> int:
@@ -91,7 +120,7 @@ class OnlinePatchPairs(torch.utils.data.IterableDataset):
         pairs.set_epoch(self.epoch)
         self._front_end = (pairs, create_sift())
 
-    def image_positives(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+    def image_positives(self, index: int) -> tuple[np.ndarray, ...]:
         """The positive patch pairs drawn from image ``index`` in this epoch."""
         if self._front_end is None:
             self._setup()
@@ -100,12 +129,11 @@ class OnlinePatchPairs(torch.utils.data.IterableDataset):
         rng = np.random.default_rng([self.seed, self.epoch, index, 7])
         return positive_patches(item["image0"].numpy(), item["image1"].numpy(),
                                 item["H_0to1"].numpy(), self.max_keypoints,
-                                self.pairs_per_image, rng, sift, self.positive_px)
+                                self.pairs_per_image, rng, sift, self.positive_px, self.shift_px)
 
-    def __iter__(self) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    def __iter__(self) -> Iterator[tuple[torch.Tensor, ...]]:
         order = shard_indices(len(self.paths), self.epoch, self.seed, self.rank, self.world)
         per = self.images_per_batch
         for number in range(self.start, self.batches_per_epoch()):
             drawn = [self.image_positives(int(i)) for i in order[number * per:(number + 1) * per]]
-            yield (torch.from_numpy(np.concatenate([a for a, _ in drawn])),
-                   torch.from_numpy(np.concatenate([p for _, p in drawn])))
+            yield tuple(torch.from_numpy(np.concatenate(part)) for part in zip(*drawn))

@@ -10,6 +10,11 @@ descriptor to a_i or p_i (by L2), and the loss is
 
 (margin 1.2, alpha 2, norm weight 0.1 in HyNet's defaults); the second term asks the raw,
 unnormalised outputs of a positive pair to have equal norms.
+
+``shift_loss`` is this project's addition (off by default; ``train.py --shift_negatives``):
+with a third patch per pair, cut a few pixels off the true projection (``datasets.
+online_patches``), it asks s_H(a_i, p_i) to exceed s_H(a_i, shifted_i) by a small margin, so
+that the descriptor tells a precise partner from a near-duplicate 2-5 px off.
 """
 from __future__ import annotations
 
@@ -40,3 +45,20 @@ def hynet_loss(raw_a: torch.Tensor, raw_p: torch.Tensor, margin: float = 1.2, al
     loss = triplet.mean() + norm_weight * norm_term
     return loss, {"triplet": float(triplet.mean()), "pos_sim": float(pos.mean()),
                   "neg_sim": float(hardest.mean())}
+
+
+def _unit(raw: torch.Tensor) -> torch.Tensor:
+    return raw / raw.norm(dim=1, keepdim=True).clamp_min(1e-8)
+
+
+def shift_loss(raw_a: torch.Tensor, raw_p: torch.Tensor, raw_s: torch.Tensor, margin: float = 0.1,
+               alpha: float = 2.0) -> tuple[torch.Tensor, dict]:
+    """mean_i max(0, margin + s_H(a_i, s_i) - s_H(a_i, p_i)).
+
+    raw_a, raw_p, raw_s: (P,128) raw descriptors of anchors, their partners and the partners'
+    shifted patches (row i belongs together)."""
+    a, p, sh = _unit(raw_a), _unit(raw_p), _unit(raw_s)
+    pos, off = (a * p).sum(1), (a * sh).sum(1)
+    term = (margin + hybrid_similarity(off, alpha) - hybrid_similarity(pos, alpha)).clamp_min(0)
+    return term.mean(), {"shift": float(term.mean()), "shift_sim": float(off.mean()),
+                         "shift_violations": float((off >= pos).float().mean())}

@@ -200,6 +200,9 @@ def test_match_offsets_buckets_matches_by_their_true_offset(tmp_path, capsys):
               matches=np.arange(len(g0) + 4), inliers=np.ones(len(g0) + 4, bool), H_true=H,
               homography=H + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]], size0=np.array([100, 100]))
     assert offsets.tight_refit_error(z2) < 1e-6 < offsets.pair_error(z2)
+    off2, _ = offsets.pair_offsets(z2)                           # RANSAC without the 2-px four
+    assert offsets.precise_matches_error(z2, off2) < 1e-6
+    assert offsets.precise_matches_error(z2, off2, low=0.0, high=np.inf) == float("inf")  # < 12 left
     np.savez(tmp_path / "p.npz", **z)
     summary = offsets.summarize(tmp_path)
     assert summary["pairs"] == 1 and summary["matches"] == 4 and summary["inliers"] == 2

@@ -219,6 +219,45 @@ def test_positive_patches_radius_keeps_only_precise_partners(photo_bgr):
     assert len(tight) < 0.1 * len(loose)
 
 
+def test_shifted_patches_are_cut_off_the_true_projection(photo_bgr):
+    from datasets.online_patches import positive_patches, shifted_keypoints
+    from features.sift import detect_sift
+    kp = detect_sift(photo_bgr, 200)
+    pairs = np.stack([np.arange(len(kp)), np.arange(len(kp))], 1)
+    H = np.array([[1, 0, 7], [0, 1, 5], [0, 0, 1]], float)
+    moved = shifted_keypoints(kp, kp, pairs, H, (2.0, 5.0), np.random.default_rng(0))
+    off = np.linalg.norm(moved.xy - (kp.xy + [7, 5]), axis=1)
+    assert off.min() >= 2.0 - 1e-4 and off.max() <= 5.0 + 1e-4
+    np.testing.assert_array_equal(moved.size, kp.size)            # the partner's scale and
+    np.testing.assert_array_equal(moved.angle, kp.angle)          # orientation are kept
+    # The same view twice: partners equal their anchors, the shifted patches do not.
+    a, p, s = positive_patches(photo_bgr, photo_bgr.copy(), np.eye(3), 200, 30,
+                               np.random.default_rng(0), shift_px=(2.0, 5.0))
+    assert a.shape == p.shape == s.shape == (30, 3, 32, 32)
+    np.testing.assert_array_equal(a, p)
+    assert np.abs(a.astype(int) - s).mean() > 1.0
+    blank = np.zeros_like(photo_bgr)
+    parts = positive_patches(blank, blank, np.eye(3), 200, 30, np.random.default_rng(0),
+                             shift_px=(2.0, 5.0))
+    assert len(parts) == 3 and all(x.shape == (0, 3, 32, 32) for x in parts)
+
+
+def test_shift_loss_asks_the_partner_to_beat_its_shifted_patch():
+    import torch
+    from models.hynet_loss import shift_loss
+    a = torch.nn.functional.normalize(torch.randn(8, 128), dim=1)
+    far = torch.nn.functional.normalize(torch.randn(8, 128), dim=1)
+    loss, s = shift_loss(a, a.clone(), far)            # partner exact, shifted unrelated
+    assert float(loss) == 0.0 and s["shift_violations"] == 0.0
+    loss, s = shift_loss(a, far, a.clone())            # the shifted patch is the closer one
+    assert float(loss) > 0.1 and s["shift_violations"] == 1.0
+    raw_s = (0.8 * a + 0.2 * far.roll(1, 0)).requires_grad_(True)
+    shift_loss(a, 0.9 * a + 0.1 * far, raw_s)[0].backward()
+    # a step down the loss moves the shifted descriptor away from the anchor
+    cos = lambda x: torch.nn.functional.cosine_similarity(a, x).mean()  # noqa: E731
+    assert float(cos(raw_s.detach() - 0.1 * raw_s.grad)) < float(cos(raw_s.detach()))
+
+
 def test_online_patch_batches_are_fresh_every_epoch_and_resume_exactly(photo_folder):
     from datasets.online_pairs import online_loader
     full = list(_patch_pairs(photo_folder, epoch=0))
@@ -254,6 +293,27 @@ def test_carhynet_trains_on_online_pairs_and_validates_beside_sift(photo_folder,
     assert torch.load(last / "car_hynet.pt", weights_only=True)["meta"]["step"] == 2
     assert run(["--model", "carhynet", "--output", str(out), "--export", str(last),
                 "--export_only", "--export_checkpoint", "step9.pt"], tmp_path) != 0
+
+
+def test_carhynet_trains_with_shifted_negatives(photo_folder, tmp_path):
+    out = tmp_path / "run_shift"
+    assert run([*CARHYNET, "--data", str(photo_folder), "--output", str(out), "--max_steps", "1",
+                "--val_every", "1", "--positive_px", "1", "--shift_negatives", "2", "5",
+                *TINY], tmp_path) == 0
+    steps = [json.loads(line) for line in open(out / "log.jsonl") if '"shift"' in line]
+    assert steps and {"shift", "shift_sim", "shift_violations"} <= set(steps[0])
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--shift_negatives", "5", "2"], "0 < LOW <= HIGH"),
+    (["--shift_negatives", "2", "5"], "must exceed --positive_px"),        # 3 px partners
+    (["--shift_negatives", "4", "6", "--pairs", "cache"], "online only"),
+    (["--shift_margin", "0.2"], "need --shift_negatives"),
+])
+def test_shifted_negative_flags_are_checked(photo_folder, flags, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        train.parse_args([*CARHYNET, "--data", str(photo_folder), *flags])
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
 
 
 # --- the matcher's fresh pairs, resume and best-checkpoint guarantees ---------------------------

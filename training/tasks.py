@@ -97,14 +97,23 @@ class CARHyNetTask:
             self.train_paths, size=tuple(a.size), max_keypoints=a.max_keypoints,
             photometric=not a.no_photometric, images_per_batch=self.pairs_per_batch,
             pairs_per_image=a.batch_size // self.pairs_per_batch, seed=a.seed, epoch=epoch,
-            rank=rank, world=world, start=start, positive_px=a.positive_px)
+            rank=rank, world=world, start=start, positive_px=a.positive_px,
+            shift_px=getattr(a, "shift_negatives", None))
         yield from online_loader(dataset, a.pair_workers)
 
     def loss(self, model, batch, device):
-        from models.hynet_loss import hynet_loss
-        a, p = (b.to(device).float() / 255.0 for b in batch)
-        raw = model(torch.cat([a, p]), raw=True)     # through DDP, so gradients are shared
-        return hynet_loss(raw[:len(a)], raw[len(a):], self.args.margin)
+        """HyNet's loss of (anchors, positives[, shifted]) uint8 (B,3,32,32) patches; with the
+        shifted patches (``--shift_negatives``) plus ``shift_weight`` x ``shift_loss``."""
+        from models.hynet_loss import hynet_loss, shift_loss
+        parts = [b.to(device).float() / 255.0 for b in batch]
+        raw = model(torch.cat(parts), raw=True)      # through DDP, so gradients are shared
+        raw = raw.split(len(parts[0]))
+        loss, scalars = hynet_loss(raw[0], raw[1], self.args.margin)
+        if len(parts) == 3:
+            extra, more = shift_loss(raw[0], raw[1], raw[2], self.args.shift_margin)
+            loss = loss + self.args.shift_weight * extra
+            scalars.update(more)
+        return loss, scalars
 
     def _val_queries(self):
         """(cached pair, indices of its image-0 keypoints that have a true partner) per
