@@ -85,7 +85,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--clip_grad", type=float, default=10.0)
     p.add_argument("--margin", type=float, default=1.2, help="carhynet: HyNet margin")
     p.add_argument("--positive_px", type=float, default=3.0,
-                   help="carhynet, online pairs: radius (px) of a true correspondence")
+                   help="radius (px) of a true correspondence in training: carhynet's positive "
+                        "patch pairs (online pairs only), gims' matches (validation keeps 3 px)")
     p.add_argument("--shift_negatives", type=float, nargs=2, metavar=("LOW", "HIGH"),
                    help="carhynet, online pairs: also cut each partner's patch LOW-HIGH px off "
                         "the true projection, a near-duplicate the positive must beat "
@@ -145,8 +146,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--warmup must be >= 0")
     if not args.positive_px > 0:
         p.error("--positive_px must be > 0")
-    if args.positive_px != p.get_default("positive_px") and not (args.model == "carhynet" and args.pairs == "online"):
-        # Cached pairs hold 3 px ground truth, and the matcher's labels are its own.
+    if (args.positive_px != p.get_default("positive_px") and args.model == "carhynet"
+            and args.pairs != "online"):
+        # Cached patch pairs were cut at 3 px; the matcher labels every pair when it loads it.
         p.error("--positive_px applies to --model carhynet with --pairs online only")
     shift_tuned = any(getattr(args, k) != p.get_default(k) for k in ("shift_margin", "shift_weight"))
     if shift_tuned and args.shift_negatives is None:

@@ -30,10 +30,14 @@ def shard_indices(count: int, epoch: int, seed: int, rank: int, world: int) -> n
     return order[rank * per_rank:(rank + 1) * per_rank]
 
 
-def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_params: dict) -> dict:
+def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_params: dict,
+                        positive_px: float = 3.0) -> dict:
     """Strongest K keypoints per side of a described pair, their graphs, GT on kept vertices.
 
     record: kpts{k} (N,2), desc{k} (N,128) (any float dtype), H (3,3), size (W, H).
+    positive_px: a kept pair is a training match when its projection lies closer than this
+    (the evaluation's GT-correct radius is 3 px; smaller labels send the imprecise partners to
+    the dustbin).
     """
     from datasets.ground_truth import gt_matches
     from graph.builders import build_graph
@@ -47,7 +51,7 @@ def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_para
         out[f"graph{s}"] = build_graph(graph, kp, desc, **graph_params)
     k0 = out["kpts0"][out["graph0"].kept]
     k1 = out["kpts1"][out["graph1"].kept]
-    out["gt0"], out["gt1"] = gt_matches(k0, k1, out["H"], size, size)
+    out["gt0"], out["gt1"] = gt_matches(k0, k1, out["H"], size, size, thresh=positive_px)
     return out
 
 
@@ -89,14 +93,16 @@ class OnlineMatcherPairs(torch.utils.data.IterableDataset):
     """Iterate one rank's training pairs for one epoch, computing each from its image.
 
     paths: training images; carhynet_dir: folder with car_hynet.pt (loaded in the worker);
-    graph / graph_params: the training graph (``graph.builders.build_graph`` name and kwargs).
+    graph / graph_params: the training graph (``graph.builders.build_graph`` name and kwargs);
+    positive_px: the labels' radius (``build_training_pair``).
     """
 
     def __init__(self, paths: Sequence[Path], carhynet_dir, *, size=(640, 480),
                  max_keypoints: int = 1024, photometric: bool = True, graph: str = "agc",
                  graph_params: dict | None = None, seed: int = 0, epoch: int = 0,
-                 rank: int = 0, world: int = 1, start: int = 0):
+                 rank: int = 0, world: int = 1, start: int = 0, positive_px: float = 3.0):
         super().__init__()
+        self.positive_px = positive_px
         self.paths = [Path(p) for p in paths]
         self.carhynet_dir = carhynet_dir
         self.size, self.max_keypoints, self.photometric = tuple(size), max_keypoints, photometric
@@ -125,7 +131,7 @@ class OnlineMatcherPairs(torch.utils.data.IterableDataset):
         order = shard_indices(len(self.paths), self.epoch, self.seed, self.rank, self.world)
         for index in order[self.start:]:
             pair = build_training_pair(self.describe(int(index)), self.max_keypoints,
-                                       self.graph, self.graph_params)
+                                       self.graph, self.graph_params, self.positive_px)
             pair["index"] = int(index)
             yield pair
 

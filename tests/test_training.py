@@ -347,6 +347,27 @@ def test_online_pairs_are_fresh_every_epoch_and_the_same_through_a_worker(photo_
     assert pair["gt0"].shape == (pair["graph0"].num_kept,)
 
 
+def test_matcher_labels_follow_positive_px(photo_folder):
+    from datasets.online_pairs import build_training_pair
+    # Image 1 is image 0 shifted by (5, 0); the odd keypoints' partners lie 2 px off their
+    # projection: matches at the 3 px default, dustbin at 1 px.
+    rng = np.random.default_rng(0)
+    # x 3 px apart, so that every keypoint's nearest projection is its own partner's.
+    kpts0 = np.stack([20 + 3 * np.arange(40), rng.uniform(20, 100, 40)], 1).astype(np.float32)
+    kpts1 = kpts0 + [5, 0]
+    kpts1[1::2, 1] += 2.0
+    desc = rng.normal(size=(40, 128)).astype(np.float32)
+    record = {"kpts0": kpts0, "kpts1": kpts1, "desc0": desc, "desc1": desc,
+              "H": np.array([[1, 0, 5], [0, 1, 0], [0, 0, 1]], float), "size": (160, 120)}
+    loose = build_training_pair(record, 64, "delaunay", {})
+    tight = build_training_pair(record, 64, "delaunay", {}, positive_px=1.0)
+    np.testing.assert_array_equal(loose["gt0"], np.arange(40))
+    np.testing.assert_array_equal(tight["gt0"][::2], np.arange(0, 40, 2))
+    assert (tight["gt0"][1::2] == -1).all() and (tight["gt1"][1::2] == -1).all()
+    args = train.parse_args([*GIMS, "--data", str(photo_folder), "--positive_px", "1"])
+    assert args.positive_px == 1.0
+
+
 def test_cached_carhynet_batches_resume_at_the_same_batch(photo_folder, tmp_path):
     from training.tasks import CARHyNetTask
     args = train.parse_args([*CARHYNET, "--pairs", "cache", "--data", str(photo_folder),

@@ -267,7 +267,8 @@ class MatcherTask:
                 self.train_paths, self.args.carhynet_weights, size=tuple(self.args.size),
                 max_keypoints=self.args.max_keypoints, photometric=not self.args.no_photometric,
                 graph=self.args.graph, graph_params=self._graph_params(), seed=self.args.seed,
-                epoch=epoch, rank=rank, world=world, start=start)
+                epoch=epoch, rank=rank, world=world, start=start,
+                positive_px=self.args.positive_px)
             yield from online_loader(dataset, self.args.pair_workers)
             return
         for path in _shard(self.files, epoch, self.args.seed, rank, world)[start:]:
@@ -277,7 +278,7 @@ class MatcherTask:
         """Strongest K keypoints per side, training graphs, GT on the kept vertices."""
         from datasets.online_pairs import build_training_pair
         return build_training_pair(z, self.args.max_keypoints, self.args.graph,
-                                   self._graph_params())
+                                   self._graph_params(), self.args.positive_px)
 
     def _graph_params(self) -> dict:
         if self.args.graph == "agc":
