@@ -209,3 +209,37 @@ def test_match_offsets_buckets_matches_by_their_true_offset(tmp_path, capsys):
     assert summary["inlier_shares"] == [0.5, 0.5, 0.0, 0.0]
     assert offsets.main([str(tmp_path / "missing")]) == 2
     assert "no prediction files" in capsys.readouterr().err
+
+
+def test_precision_by_scale_buckets_inliers_by_the_larger_keypoint_size(tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+    bench = Path(__file__).resolve().parent.parent / "benchmarks"
+    spec = importlib.util.spec_from_file_location("precision_by_scale", bench / "precision_by_scale.py")
+    scale = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scale)
+    H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])
+    k0 = np.array([[0.0, 0], [20, 0], [40, 0], [60, 0]], np.float32)
+    k1 = np.array([[10.0, 0], [30, 2], [50, 0], [70, 0.5]], np.float32)   # 0, 2, 0, 0.5 px off
+    (tmp_path / "cache" / "features" / "ab").mkdir(parents=True)
+    np.savez(tmp_path / "cache" / "features" / "ab" / "a.npz", xy=k0,
+             size=np.array([2.0, 4.0, 20.0, 2.0], np.float32))
+    np.savez(tmp_path / "cache" / "features" / "ab" / "b.npz", xy=k1,
+             size=np.array([2.0, 2.0, 2.0, 9.0], np.float32))
+    z = dict(keypoints0=k0, keypoints1=k1, matches=np.array([0, 1, 2, 3]),
+             inliers=np.array([True, True, True, True]), H_true=H, homography=H,
+             size0=np.array([100, 100]))
+    sizes = scale.size_index(tmp_path / "cache")
+    np.testing.assert_array_equal(scale.match_sizes(z, sizes), [2, 4, 20, 9])
+    (tmp_path / "pred").mkdir()
+    np.savez(tmp_path / "pred" / "p.npz", **z)
+    s = scale.summarize(tmp_path / "pred", sizes, [8.0])
+    shares = [round(b[0], 2) for b in s["buckets"]]          # sizes 2 | 4 | - | 9 | 20
+    assert shares == [0.25, 0.25, 0.0, 0.25, 0.25]
+    assert s["buckets"][1][2] == 1.0                         # the 4 px match is 2 px off
+    assert s["auc5"]["protocol"] == 0.0 and s["auc5"][8.0] == 0.0   # 4 matches < 12: failures
+    z["keypoints0"] = k0 + 1                                  # features not in the cache
+    np.savez(tmp_path / "pred" / "p.npz", **z)
+    assert scale.main(["--cache", str(tmp_path / "cache"), str(tmp_path / "pred")]) == 2
+    assert "not in the feature cache" in capsys.readouterr().err
+    assert scale.main(["--cache", str(tmp_path / "none"), str(tmp_path / "pred")]) == 2
