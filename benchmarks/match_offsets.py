@@ -78,20 +78,23 @@ def precise_refit_error(z: dict, offsets: np.ndarray, inlier: np.ndarray,
     return corner_error(H, z["H_true"], w, h) if H is not None else float("inf")
 
 
-def precise_matches_error(z: dict, offsets: np.ndarray, low: float = 1.0,
-                          high: float = 3.0) -> float:
-    """Corner error of the protocol's RANSAC run again on the matches whose offset is not in
-    [low, high) px (an oracle filter of the imprecise ones; the wrong ones stay); inf when the
-    prediction failed or fewer than MIN_MATCHES matches remain."""
-    if not np.isfinite(pair_error(z)):
+def filtered_error(z: dict, keep: np.ndarray) -> float:
+    """Corner error of the protocol's RANSAC run again on the kept matches only ((K,) bool over
+    the prediction's K matches); inf when the prediction failed or fewer than MIN_MATCHES
+    remain."""
+    if not np.isfinite(pair_error(z)) or keep.sum() < MIN_MATCHES:
         return float("inf")
     p0, p1, _ = matched_points(z)
-    keep = (offsets < low) | (offsets >= high)
-    if keep.sum() < MIN_MATCHES:
-        return float("inf")
     H = ransac_homography(p0[keep], p1[keep]).H
     w, h = (int(v) for v in z["size0"])
     return corner_error(H, z["H_true"], w, h) if H is not None else float("inf")
+
+
+def precise_matches_error(z: dict, offsets: np.ndarray, low: float = 1.0,
+                          high: float = 3.0) -> float:
+    """``filtered_error`` without the matches whose offset is in [low, high) px (an oracle
+    filter of the imprecise ones; the wrong ones stay)."""
+    return filtered_error(z, (offsets < low) | (offsets >= high))
 
 
 def tight_refit_error(z: dict, radius: float = 1.0) -> float:

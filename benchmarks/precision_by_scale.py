@@ -29,10 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from evaluation.cache import load_npz  # noqa: E402
-from evaluation.harness import MIN_MATCHES  # noqa: E402
-from evaluation.metrics import corner_error, pose_auc  # noqa: E402
-from match_offsets import matched_points, pair_error, pair_offsets  # noqa: E402
-from matching.ransac import ransac_homography  # noqa: E402
+from evaluation.metrics import pose_auc  # noqa: E402
+from match_offsets import filtered_error, pair_error, pair_offsets  # noqa: E402
 
 SIZE_EDGES = (3.0, 5.0, 8.0, 15.0)      # px: buckets [0, 3), [3, 5), [5, 8), [8, 15), [15, inf)
 
@@ -55,17 +53,6 @@ def match_sizes(z: dict, sizes: dict[bytes, np.ndarray]) -> np.ndarray:
         raise KeyError("a prediction's keypoints are not in the feature cache")
     rows = np.flatnonzero(z["matches"] >= 0)
     return np.maximum(found[0][rows], found[1][z["matches"][rows]])
-
-
-def filtered_error(z: dict, keep: np.ndarray) -> float:
-    """Corner error of the protocol's RANSAC on the kept matches only; inf when the prediction
-    failed or fewer than MIN_MATCHES remain."""
-    if not np.isfinite(pair_error(z)) or keep.sum() < MIN_MATCHES:
-        return float("inf")
-    p0, p1, _ = matched_points(z)
-    H = ransac_homography(p0[keep], p1[keep]).H
-    w, h = (int(v) for v in z["size0"])
-    return corner_error(H, z["H_true"], w, h) if H is not None else float("inf")
 
 
 def summarize(folder: Path, sizes: dict[bytes, np.ndarray], below: list[float]) -> dict:

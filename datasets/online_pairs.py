@@ -102,11 +102,11 @@ class OnlineMatcherPairs(torch.utils.data.IterableDataset):
                  graph_params: dict | None = None, seed: int = 0, epoch: int = 0,
                  rank: int = 0, world: int = 1, start: int = 0, positive_px: float = 3.0):
         super().__init__()
-        self.positive_px = positive_px
         self.paths = [Path(p) for p in paths]
         self.carhynet_dir = carhynet_dir
         self.size, self.max_keypoints, self.photometric = tuple(size), max_keypoints, photometric
         self.graph, self.graph_params = graph, dict(graph_params or {})
+        self.positive_px = positive_px
         self.seed, self.epoch, self.rank, self.world, self.start = seed, epoch, rank, world, start
         self._front_end = None
 
