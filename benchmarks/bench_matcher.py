@@ -9,6 +9,12 @@ sparse spatial graph (each vertex linked to its nearest neighbours, about 8 edge
 average), like the AGC graphs the matcher sees. Timings are wall-clock medians.
 
 Usage:  python benchmarks/bench_matcher.py [--sizes 2000 10000] [--repeats 3 1] [--threads 2]
+        python benchmarks/bench_matcher.py --start ...   # the untrained start, skip on and off
+
+``--start`` times the descriptor-preserving start (models/matcher_init.py, what ships today)
+twice per size: with the attention layers whose update is zero skipped
+(``AttentionalPropagation.is_identity``, the default) and with them computed, as before the
+skip existed. Same inputs, same process settings, run back to back.
 """
 
 from __future__ import annotations
@@ -70,16 +76,28 @@ def time_module(module, store: List[float]) -> None:
     module.register_forward_hook(post)
 
 
-def worker(n: int, repeats: int, threads: int, warmup: bool) -> Dict:
+def build_model(variant: str):
+    """'random': a freshly built matcher; 'start': the descriptor-preserving start;
+    'start_noskip': the start with its zero attention layers computed anyway."""
+    from models.attention import AttentionalPropagation
+    from models.gnn_matcher import GNNMatcher
+    from models.matcher_init import descriptor_preserving_init_
+    model = GNNMatcher()
+    if variant != "random":
+        descriptor_preserving_init_(model)
+    if variant == "start_noskip":
+        AttentionalPropagation.is_identity = lambda self: False
+    return model.eval()
+
+
+def worker(n: int, repeats: int, threads: int, warmup: bool, variant: str = "random") -> Dict:
     """Run in the subprocess: build model and inputs, then time ``repeats`` forwards."""
     import torch
 
     sys.path.insert(0, ROOT)
-    from models.gnn_matcher import GNNMatcher
-
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    model = GNNMatcher().eval()
+    model = build_model(variant)
     data = make_inputs(n, seed=n)
     sage_t: List[float] = []
     gnn_t: List[float] = []
@@ -99,7 +117,7 @@ def worker(n: int, repeats: int, threads: int, warmup: bool) -> Dict:
     skip = int(warmup)
     total, sage, gnn = (statistics.median(x[skip:]) for x in (totals, sage_t, gnn_t))
     return {
-        "keypoints": n, "repeats": repeats, "threads": threads, "mean_degree": round(degree, 2),
+        "keypoints": n, "variant": variant, "repeats": repeats, "threads": threads, "mean_degree": round(degree, 2),
         "sage_backend": model.sage.resolve_backend(torch.device("cpu")),
         "median_s": round(total, 3), "sage_s": round(sage, 3), "attention_s": round(gnn, 3),
         "sinkhorn_and_rest_s": round(total - sage - gnn, 3),
@@ -108,9 +126,9 @@ def worker(n: int, repeats: int, threads: int, warmup: bool) -> Dict:
     }
 
 
-def run_size(n: int, repeats: int, threads: int, warmup: bool) -> Dict:
+def run_size(n: int, repeats: int, threads: int, warmup: bool, variant: str = "random") -> Dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", str(n),
-           "--repeats", str(repeats), "--threads", str(threads)]
+           "--repeats", str(repeats), "--threads", str(threads), "--variant", variant]
     if not warmup:
         cmd.append("--no-warmup")
     proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
@@ -127,30 +145,44 @@ def main() -> None:
     parser.add_argument("--no-warmup", action="store_true",
                         help="skip the untimed first forward (default: warm up for sizes "
                              "< 5000 only, the large size is too slow to run twice)")
+    parser.add_argument("--start", action="store_true",
+                        help="time the untrained start, with and without the zero-layer skip")
     parser.add_argument("--json", help="also write the results to this file")
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--variant", default="random", help=argparse.SUPPRESS)
     args = parser.parse_args()
 
     if args.worker is not None:
         warm = not args.no_warmup and args.worker < 5000
-        print(json.dumps(worker(args.worker, args.repeats[0], args.threads, warm)))
+        print(json.dumps(worker(args.worker, args.repeats[0], args.threads, warm, args.variant)))
         return
 
     results = []
+    variants = ["start", "start_noskip"] if args.start else ["random"]
     for i, n in enumerate(args.sizes):
         repeats = args.repeats[min(i, len(args.repeats) - 1)]
-        result = run_size(n, repeats, args.threads, warmup=not args.no_warmup)
-        results.append(result)
-        print(f"{n:>6} + {n:<6} kpts | median {result['median_s']:8.2f} s "
+        timed = {}
+        for variant in variants:
+            result = run_size(n, repeats, args.threads, not args.no_warmup, variant)
+            results.append(result)
+            timed[variant] = result["median_s"]
+            report(n, repeats, result)
+        if args.start:
+            print(f"{n:>6} + {n:<6} kpts | start without / with the skip: "
+                  f"{timed['start_noskip'] / timed['start']:.2f}x", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+def report(n: int, repeats: int, result: Dict) -> None:
+    print(f"{n:>6} + {n:<6} kpts {result['variant']:<12} | median {result['median_s']:8.2f} s "
               f"(sage {result['sage_s']:.2f}, attention {result['attention_s']:.2f}, "
               f"sinkhorn+rest {result['sinkhorn_and_rest_s']:.2f}) | "
               f"peak RSS {result['peak_rss_mb']:7.0f} MB, "
               f"forward {result['forward_peak_mb']:7.0f} MB"
               f" | degree {result['mean_degree']}, {result['sage_backend']}, "
               f"{result['threads']} threads, {repeats} runs", flush=True)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -84,6 +84,19 @@ class AttentionalPropagation(nn.Module):
         message = self.attn(x, source, source)
         return self.mlp(torch.cat([x, message], dim=1))
 
+    def is_identity(self) -> bool:
+        """True when this layer's update is exactly 0 and no gradient needs it.
+
+        Its MLP's last conv (weight and bias) is all zero, as in the descriptor-preserving start
+        (models/matcher_init.py), so delta = 0 whatever the input; and either autograd is off or
+        none of the layer's parameters trains (a zero layer that trains still needs its forward
+        for the gradient of that last conv). Skipping such a layer gives the same output.
+        """
+        last = self.mlp[-1]
+        if torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()):
+            return False
+        return not (last.weight.any() or (last.bias is not None and last.bias.any()))
+
 
 class AttentionalGNN(nn.Module):
     """Stack of self / cross propagation layers applied to both images with shared weights.
@@ -91,6 +104,10 @@ class AttentionalGNN(nn.Module):
     layer_names: e.g. ('self', 'cross') * 9 = 18 layers. Both images' deltas are computed from the
     pre-update descriptors before either is updated (the order is then irrelevant).
     forward(desc0 (1, d, N), desc1 (1, d, M)) -> same shapes.
+    A layer whose update is exactly zero (``AttentionalPropagation.is_identity``) is skipped:
+    the untrained start has 18 of them, and at 10,000 keypoints each costs two 10k x 10k
+    attentions. (A skipped layer's BatchNorm running statistics are not updated in train mode;
+    they multiply into the zero conv only.)
     """
 
     def __init__(self, d_model: int, layer_names: Sequence[str], num_heads: int = 4):
@@ -105,6 +122,8 @@ class AttentionalGNN(nn.Module):
     def forward(self, desc0: torch.Tensor, desc1: torch.Tensor
                 ) -> Tuple[torch.Tensor, torch.Tensor]:
         for layer, name in zip(self.layers, self.names):
+            if layer.is_identity():
+                continue
             src0, src1 = (desc1, desc0) if name == "cross" else (desc0, desc1)
             delta0, delta1 = layer(desc0, src0), layer(desc1, src1)
             desc0, desc1 = desc0 + delta0, desc1 + delta1

@@ -89,3 +89,40 @@ def test_init_matches_true_partners_of_a_noisy_copy():
     m = out["matches0"]
     correct = ((m == gt0) & (gt0 >= 0)).sum()
     assert correct >= 55
+
+
+def test_zero_attention_layers_are_skipped_without_changing_the_output(monkeypatch):
+    """The start's 18 attention layers update nothing: skipping them (the fast path) gives
+    the very log-assignment that computing them gives; a layer with a non-zero update, or one
+    whose zero conv still trains, is computed."""
+    from models.attention import AttentionalPropagation
+    torch.manual_seed(0)
+    model = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"})).eval()
+    gen = torch.Generator().manual_seed(3)
+    data = pair_data(image(70, gen), image(60, gen))
+    calls = []
+    original = AttentionalPropagation.forward
+
+    def counted(self, x, source):
+        calls.append(1)
+        return original(self, x, source)
+
+    monkeypatch.setattr(AttentionalPropagation, "forward", counted)
+    with torch.no_grad():
+        fast = model(data)["log_assignment"]
+        assert calls == []                                   # every layer skipped
+        monkeypatch.setattr(AttentionalPropagation, "is_identity", lambda self: False)
+        full = model(data)["log_assignment"]
+        assert len(calls) == 2 * len(model.gnn.layers)       # both images, every layer
+    torch.testing.assert_close(fast, full, rtol=0, atol=0)
+    monkeypatch.undo()
+
+    layer = model.gnn.layers[5]
+    with torch.no_grad():
+        assert layer.is_identity()
+    assert not layer.is_identity()                           # trains: the gradient needs it
+    layer.requires_grad_(False)
+    assert layer.is_identity()
+    with torch.no_grad():
+        layer.mlp[-1].bias[3] = 0.1
+        assert not layer.is_identity()
