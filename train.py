@@ -72,9 +72,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "sgd: Nesterov momentum 0.9 (training/optim.py)")
     p.add_argument("--lr", type=float)
     p.add_argument("--group_lr", nargs="+", metavar="NAME=LR",
-                   help="learning rate of one top-level module (gims: sage, kenc, gnn, "
-                        "final_proj, bin_score); 0 freezes it. E.g. --group_lr bin_score=2e-2 "
-                        "sage=0 kenc=0 gnn=0 final_proj=0 trains the dustbin score alone")
+                   help="learning rate of one module (gims: sage, kenc, gnn, final_proj, "
+                        "bin_score, or a submodule such as gnn.layers.17; the most specific "
+                        "name wins); 0 freezes it. E.g. --group_lr bin_score=2e-2 sage=0 "
+                        "kenc=0 gnn=0 final_proj=0 trains the dustbin score alone")
     p.add_argument("--weight_decay", type=float)
     p.add_argument("--batch_size", type=int, help="carhynet: positive pairs per step")
     p.add_argument("--pairs_per_batch", type=int, default=8, help="carhynet: images per step")

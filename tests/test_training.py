@@ -497,6 +497,28 @@ def test_group_learning_rates_and_freezing():
         make_optimizer(nn.Linear(2, 2), 1e-3, 0.0, "adam", {"weight": 0, "bias": 0})
 
 
+def test_group_learning_rates_of_submodules():
+    """A dotted name sets one submodule's rate; the most specific name wins, and
+    'gnn.layers.1' does not hold 'gnn.layers.17'."""
+    from training.optim import group_of, make_optimizer
+    from models.gnn_matcher import GNNMatcher
+    assert group_of("gnn.layers.17.mlp.2.weight", ["gnn", "gnn.layers.1", "gnn.layers.17"]) \
+        == "gnn.layers.17"
+    assert group_of("gnn.layers.17.mlp.2.weight", ["gnn.layers.1"]) is None
+    assert group_of("bin_score", ["bin_score", "bin"]) == "bin_score"
+    net = GNNMatcher()
+    opt = make_optimizer(net, 1e-4, 0.0, "sgd", {"sage": 0, "kenc": 0, "final_proj": 0,
+                                                  "bin_score": 1e-2, "gnn": 0,
+                                                  "gnn.layers.17": 3e-4})
+    trained = {n for n, p in net.named_parameters() if p.requires_grad}
+    assert trained == {"bin_score"} | {n for n, _ in net.named_parameters()
+                                       if n.startswith("gnn.layers.17.")}
+    lrs = {g["lr"] for g in opt.param_groups}
+    assert lrs == {1e-2, 3e-4}
+    with pytest.raises(ValueError, match="no parameter group gnn.layers.99"):
+        make_optimizer(GNNMatcher(), 1e-3, 0.0, "adam", {"gnn.layers.99": 0})
+
+
 def test_a_run_that_trains_only_the_bin_score(photo_folder, random_carhynet_dir, tmp_path, capsys):
     common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
               "--val_every", "100", *TINY, "--max_steps", "2", "--warmup", "0"]
@@ -528,3 +550,4 @@ def test_matcher_validation_over_several_warp_seeds(photo_folder, random_carhyne
     with pytest.raises(SystemExit) as exit_:
         train.parse_args([*GIMS, "--data", str(photo_folder), "--val_seeds", "1", "1"])
     assert exit_.value.code == 2
+

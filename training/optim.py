@@ -64,24 +64,38 @@ def top_level_name(param_name: str) -> str:
     return param_name.split(".")[0]
 
 
+def group_of(param_name: str, group_names) -> str | None:
+    """The most specific of ``group_names`` that names this parameter or a module holding it
+    ('gnn.layers.17' holds 'gnn.layers.17.mlp.2.weight', 'gnn' too; 'gnn.layers.1' does not
+    hold 'gnn.layers.17...'); None when none does."""
+    best = None
+    for name in group_names:
+        if (param_name == name or param_name.startswith(name + ".")) and \
+                (best is None or len(name) > len(best)):
+            best = name
+    return best
+
+
 def freeze_zero_lr_groups(model: nn.Module, group_lrs: dict[str, float]) -> None:
     """Parameters of a group with learning rate 0 stop requiring gradients, so backward skips
     them. Unknown group names raise (a typo must not train everything silently)."""
-    names = {top_level_name(n) for n, _ in model.named_parameters()}
-    unknown = sorted(set(group_lrs) - names)
+    params = [n for n, _ in model.named_parameters()]
+    unknown = sorted(g for g in group_lrs if not any(group_of(n, [g]) for n in params))
     if unknown:
+        names = {top_level_name(n) for n in params}
         raise ValueError(f"--group_lr: no parameter group {', '.join(unknown)} "
-                         f"(the model has {', '.join(sorted(names))})")
+                         f"(the model has {', '.join(sorted(names))}, and their submodules)")
     for name, p in model.named_parameters():
-        if group_lrs.get(top_level_name(name)) == 0:
+        if group_lrs.get(group_of(name, group_lrs)) == 0:
             p.requires_grad_(False)
 
 
 def split_by_group_lr(model: nn.Module, groups: list[dict], lr: float,
                       group_lrs: dict[str, float]) -> list[dict]:
-    """Split each optimiser group by the top-level module its parameters belong to, giving
-    the parameters of a named group that group's learning rate (the rest keep theirs)."""
-    owner = {id(p): top_level_name(n) for n, p in model.named_parameters()}
+    """Split each optimiser group by the named group its parameters belong to (the most
+    specific name that holds them, ``group_of``), giving those parameters that group's
+    learning rate (the rest keep theirs)."""
+    owner = {id(p): group_of(n, group_lrs) for n, p in model.named_parameters()}
     out = []
     for group in groups:
         by_lr: dict[float, list] = {}
@@ -99,8 +113,9 @@ def make_optimizer(model: nn.Module, lr: float, weight_decay: float,
     with lr / fan_in per weight (``fan_in_groups``); 'sgd': SGD with Nesterov momentum 0.9,
     whose steps follow the gradient's size instead of its sign.
 
-    ``group_lrs`` ({top-level module name: lr}) overrides the learning rate of those modules'
-    parameters; 0 freezes them (``freeze_zero_lr_groups``). Why: one Adam step moves every
+    ``group_lrs`` ({module name: lr}; a top-level module such as 'gnn' or a dotted submodule
+    such as 'gnn.layers.17', the most specific winning) overrides the learning rate of those
+    modules' parameters; 0 freezes them (``freeze_zero_lr_groups``). Why: one Adam step moves every
     parameter by about lr, so a single scalar such as the matcher's dustbin score would need
     ~1e5 steps at the network's 1e-5 to move by 1.
     """
