@@ -12,7 +12,10 @@ in one ``.npz`` per pair:
     baseline CAR-HyNet's validation reports beside its own figure)
 
 ``add_descriptors`` later appends CAR-HyNet descriptors desc0 (N,128) / desc1 (M,128) float16
-computed by a given network, for the matcher's training.
+computed by a given network, for the matcher's training, with the stamp that says which:
+desc_carhynet (the network file's ``carhynet_fingerprint``) and desc_keypoints (K: only the
+strongest K keypoints per side are described; 0 = all). ``describe_record`` does the same for a
+pair in memory, which is how ``datasets.grow_pair_cache`` writes complete pairs one at a time.
 """
 from __future__ import annotations
 
@@ -74,10 +77,7 @@ def _worker(args):
         target = Path(folder) / f"{i:06d}.npz"
         if target.exists():
             continue
-        record = _pair_record(ds, i, max_keypoints)
-        tmp = target.with_suffix(".tmp.npz")
-        np.savez(tmp, **record)
-        os.replace(tmp, target)
+        save_record(_pair_record(ds, i, max_keypoints), target)
         done += 1
     return done
 
@@ -89,17 +89,22 @@ def cache_key(paths: list[Path], seed: int, size, max_keypoints: int, photometri
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
+def write_settings(target: Path, paths: list[Path], seed: int, size, max_keypoints: int,
+                   photometric: bool) -> None:
+    """Create a cache folder and record what its pairs were made from."""
+    target.mkdir(parents=True, exist_ok=True)
+    (target / "settings.json").write_text(json.dumps(
+        {"seed": seed, "size": list(size), "max_keypoints": max_keypoints,
+         "photometric": photometric, "images": [str(p) for p in paths]}, indent=1))
+
+
 def build_cache(paths: list[Path], folder: str | Path, seed: int = 0, size=(640, 480),
                 max_keypoints: int = 1024, photometric: bool = True, workers: int = 2) -> Path:
     """Fill ``folder/<key>/`` with one npz per image; resumable (existing pairs are kept)."""
     if not paths:
         raise DatasetError("no training images to cache")
-    key = cache_key(paths, seed, size, max_keypoints, photometric)
-    target = Path(folder) / key
-    target.mkdir(parents=True, exist_ok=True)
-    (target / "settings.json").write_text(json.dumps(
-        {"seed": seed, "size": list(size), "max_keypoints": max_keypoints,
-         "photometric": photometric, "images": [str(p) for p in paths]}, indent=1))
+    target = Path(folder) / cache_key(paths, seed, size, max_keypoints, photometric)
+    write_settings(target, paths, seed, size, max_keypoints, photometric)
     chunks = [list(range(w, len(paths), workers)) for w in range(workers)]
     jobs = [(paths, c, str(target), seed, tuple(size), max_keypoints, photometric) for c in chunks]
     if workers <= 1:
@@ -117,24 +122,59 @@ def cached_pairs(folder: str | Path) -> list[Path]:
     return files
 
 
+def carhynet_fingerprint(weights_dir) -> str:
+    """First 12 hex digits of the sha1 of ``weights_dir/car_hynet.pt``: which network described
+    a cached pair."""
+    return hashlib.sha1((Path(weights_dir) / "car_hynet.pt").read_bytes()).hexdigest()[:12]
+
+
+def describe_record(record: dict, model, fingerprint: str, device: str = "cpu",
+                    tag: str = "desc", max_keypoints: int = 0) -> dict:
+    """Add ``{tag}0/{tag}1`` (K,128) float16 CAR-HyNet descriptors of a pair record's patches
+    (the strongest ``max_keypoints`` per side; 0 = all) and their stamp; returns the record."""
+    from models.carhynet import describe_patches
+    for k in ("0", "1"):
+        patches = record[f"patches{k}"]
+        patches = (patches[:max_keypoints] if max_keypoints else patches).astype(np.float32) / 255
+        record[f"{tag}{k}"] = describe_patches(model, patches, device).astype(np.float16)
+    record[f"{tag}_carhynet"] = np.array(fingerprint)
+    record[f"{tag}_keypoints"] = np.array(max_keypoints, np.int64)
+    return record
+
+
+def has_descriptors(path: Path, fingerprint: str, max_keypoints: int, tag: str = "desc") -> bool:
+    """Does this cached pair hold descriptors of that network for that many keypoints? An
+    unreadable file, or one described before the stamp existed, answers False."""
+    try:
+        with np.load(path) as z:
+            names = set(z.files)
+            if not {f"{tag}0", f"{tag}1", f"{tag}_carhynet", f"{tag}_keypoints"} <= names:
+                return False
+            return str(z[f"{tag}_carhynet"]) == fingerprint and \
+                int(z[f"{tag}_keypoints"]) == max_keypoints
+    except (OSError, ValueError, EOFError):
+        return False
+
+
+def save_record(record: dict, target: Path) -> None:
+    """Write a pair record atomically (a reader never sees half a file)."""
+    tmp = Path(target).with_suffix(".tmp.npz")
+    np.savez(tmp, **record)
+    os.replace(tmp, target)
+
+
 def _describe_files(job) -> int:
     files, weights_dir, device, tag, max_keypoints, threads = job
     import torch
-    from models.carhynet import describe_patches
     from models.weights import load_carhynet
     if threads:
         torch.set_num_threads(threads)
     model = load_carhynet(weights_dir, device)
+    fingerprint = carhynet_fingerprint(weights_dir)
     for path in files:
         with np.load(path) as z:
             record = dict(z)
-        for k in ("0", "1"):
-            patches = record[f"patches{k}"]
-            patches = (patches[:max_keypoints] if max_keypoints else patches).astype(np.float32) / 255
-            record[f"{tag}{k}"] = describe_patches(model, patches, device).astype(np.float16)
-        tmp = Path(path).with_suffix(".tmp.npz")
-        np.savez(tmp, **record)
-        os.replace(tmp, path)
+        save_record(describe_record(record, model, fingerprint, device, tag, max_keypoints), path)
     return len(files)
 
 

@@ -551,3 +551,74 @@ def test_matcher_validation_over_several_warp_seeds(photo_folder, random_carhyne
         train.parse_args([*GIMS, "--data", str(photo_folder), "--val_seeds", "1", "1"])
     assert exit_.value.code == 2
 
+
+def test_grown_cache_is_the_folder_train_builds_and_resumes(photo_folder, random_carhynet_dir,
+                                                            tmp_path):
+    """datasets.grow_pair_cache writes train.py's own cache folder (same key, same pairs), each
+    file complete with stamped descriptors; a rerun writes only what is missing or stale, and
+    the trainer reads the grown folder without describing it again."""
+    from datasets import grow_pair_cache
+    from datasets.feature_cache import build_cache, carhynet_fingerprint, has_descriptors
+    common = ["--data", str(photo_folder), "--size", "160", "120", "--max_keypoints", "96",
+              "--heldout", "1", "--val", "1", "--carhynet_weights", str(random_carhynet_dir)]
+    assert grow_pair_cache.main([*common, "--cache", str(tmp_path / "grown")]) == 0
+    grown = next((tmp_path / "grown" / "train").iterdir())
+    files = sorted(grown.glob("*.npz"))
+    assert len(files) == 5                                  # 7 photos, 1 held out, 1 val
+    fp = carhynet_fingerprint(random_carhynet_dir)
+    assert all(has_descriptors(f, fp, 96) for f in files)
+    assert not has_descriptors(files[0], fp, 128) and not has_descriptors(files[0], "x" * 12, 96)
+
+    paths = grow_pair_cache.training_paths(grow_pair_cache.parse_args(common))
+    built = build_cache(paths, tmp_path / "built" / "train", seed=0, size=(160, 120),
+                        max_keypoints=96, workers=1)
+    assert built.name == grown.name
+    for a, b in zip(files, sorted(built.glob("*.npz"))):
+        with np.load(a) as za, np.load(b) as zb:
+            for key in ("kpts0", "kpts1", "gt0", "gt1", "H", "patches1"):
+                np.testing.assert_array_equal(za[key], zb[key])
+            assert not has_descriptors(b, fp, 96)           # build_cache leaves them to train.py
+
+    files[1].unlink()                                       # a pair never written
+    files[2].write_bytes(b"broken")                         # a half-copied file
+    stamps = {f: f.stat().st_mtime_ns for f in files[3:]}
+    assert grow_pair_cache.main([*common, "--cache", str(tmp_path / "grown")]) == 0
+    assert all(has_descriptors(f, fp, 96) for f in files)
+    assert all(f.stat().st_mtime_ns == t for f, t in stamps.items())   # complete ones kept
+
+    stamps = {f: f.stat().st_mtime_ns for f in files}
+    assert run(["--model", "gims", "--data", str(photo_folder), "--output", str(tmp_path / "g"),
+                "--max_steps", "1", "--val_every", "5", "--carhynet_weights",
+                str(random_carhynet_dir), "--use_cache", str(grown), str(grown), *TINY],
+               tmp_path) == 0
+    assert all(f.stat().st_mtime_ns == t for f, t in stamps.items())   # nothing re-described
+
+    # a pair added after training started, by another network, stops training with one line
+    import argparse
+    from datasets.errors import DatasetError
+    from models.weights import save_carhynet
+    from training.tasks import MatcherTask
+    other = tmp_path / "other"
+    other.mkdir()
+    torch.manual_seed(1)
+    save_carhynet(CARHyNet(), other / "car_hynet.pt")
+    args = argparse.Namespace(pairs="cache", limit=0, seed=0, carhynet_weights=str(other),
+                              max_keypoints=96, graph="delaunay", positive_px=3.0)
+    with pytest.raises(DatasetError, match="descriptors are not from"):
+        next(MatcherTask(args, grown).batches(0, 0, 1))
+
+
+def test_grow_pair_cache_bad_input(tmp_path, capsys):
+    from datasets import grow_pair_cache
+    assert grow_pair_cache.main(["--data", str(tmp_path / "none"), "--cache", str(tmp_path)]) == 2
+    assert "error: image source not found" in capsys.readouterr().err
+    (tmp_path / "photos").mkdir()
+    cv2.imwrite(str(tmp_path / "photos" / "a.jpg"), np.full((60, 80, 3), 128, np.uint8))
+    assert grow_pair_cache.main(["--data", str(tmp_path / "photos"), "--cache",
+                                 str(tmp_path / "c"), "--heldout", "1", "--val", "0"]) == 2
+    assert "cannot give 1 held out" in capsys.readouterr().err
+    assert grow_pair_cache.main(["--data", str(tmp_path / "photos"), "--cache",
+                                 str(tmp_path / "c"), "--heldout", "0", "--val", "0",
+                                 "--carhynet_weights", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1

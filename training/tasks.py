@@ -7,14 +7,14 @@ checkpoint).
 """
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from datasets.feature_cache import add_descriptors, cached_pairs
+from datasets.errors import DatasetError
+from datasets.feature_cache import (add_descriptors, cached_pairs, carhynet_fingerprint,
+                                    has_descriptors)
 from datasets.online_pairs import shard_indices
 
 
@@ -160,15 +160,6 @@ class CARHyNetTask:
         save_carhynet(model, path, meta)
 
 
-def _has_descriptors(path: Path) -> bool:
-    with np.load(path) as z:
-        return "desc0" in z.files and "desc1" in z.files
-
-
-def weights_fingerprint(path: Path) -> str:
-    return hashlib.sha1(Path(path).read_bytes()).hexdigest()[:12]
-
-
 def matcher_inputs(pair: dict, device: str) -> dict:
     """The matcher's input dict of a training pair (``build_training_pair``): keypoints,
     descriptors and local edges of the kept vertices of each side."""
@@ -226,23 +217,19 @@ class MatcherTask:
     def prepare(self, device: str) -> None:
         """Describe the cached patches once with the frozen CAR-HyNet (main process only).
 
-        Online pairs are described as they are made, so there is nothing to do for them. A
-        stamp file per cache folder records which CAR-HyNet and how many keypoints; with the
-        same stamp only pairs that have no descriptors yet are described, otherwise all are.
+        Online pairs are described as they are made, so there is nothing to do for them. Each
+        cached pair carries a stamp of the network and keypoint count its descriptors came
+        from (``feature_cache.has_descriptors``); the pairs without this network's are
+        described, the rest are kept, so an interrupted description resumes where it stopped.
         """
         if self.online:
             return
-        fp = weights_fingerprint(Path(self.args.carhynet_weights) / "car_hynet.pt")
-        want = {"carhynet": fp, "max_keypoints": self.args.max_keypoints}
-        stamp = self.train_dir / "descriptors.json"
-        same = stamp.exists() and {k: json.loads(stamp.read_text()).get(k) for k in want} == want
-        todo = [f for f in self.files if not same or not _has_descriptors(f)]
+        fp = carhynet_fingerprint(self.args.carhynet_weights)
+        k = self.args.max_keypoints
+        todo = [f for f in self.files if not has_descriptors(f, fp, k)]
         if todo:
-            stamp.unlink(missing_ok=True)  # mixed descriptors must never look complete
-            add_descriptors(todo, self.args.carhynet_weights, device,
-                            max_keypoints=self.args.max_keypoints,
+            add_descriptors(todo, self.args.carhynet_weights, device, max_keypoints=k,
                             workers=self.args.cache_workers)
-        stamp.write_text(json.dumps(want))
 
     def build_model(self):
         """The matcher, in the descriptor-preserving initialisation unless --matcher_init random
@@ -271,8 +258,18 @@ class MatcherTask:
                 positive_px=self.args.positive_px)
             yield from online_loader(dataset, self.args.pair_workers)
             return
+        # A cache still being filled (datasets.grow_pair_cache) grows between epochs. Resuming
+        # inside an epoch of a grown cache then starts from the same position in a longer
+        # shuffle: other pairs, the same count.
+        self.files = cached_pairs(self.train_dir)[: self.args.limit or None]
+        fp = carhynet_fingerprint(self.args.carhynet_weights)
         for path in _shard(self.files, epoch, self.args.seed, rank, world)[start:]:
-            yield self.pair_inputs(_load(path))
+            z = _load(path)
+            if str(z.get("desc_carhynet", "")) != fp:
+                raise DatasetError(f"{path}: its descriptors are not from "
+                                   f"{self.args.carhynet_weights}/car_hynet.pt (added to the "
+                                   "cache after training started?)")
+            yield self.pair_inputs(z)
 
     def pair_inputs(self, z: dict) -> dict:
         """Strongest K keypoints per side, training graphs, GT on the kept vertices."""
@@ -294,7 +291,7 @@ class MatcherTask:
             from models.weights import load_carhynet
             from training.matcher_validation import MatcherValidation
             a = self.args
-            fp = weights_fingerprint(Path(a.carhynet_weights) / "car_hynet.pt")
+            fp = carhynet_fingerprint(a.carhynet_weights)
             graph_method = "gims" if a.graph == "agc" else "dgims"
             self._validation = MatcherValidation(
                 a.data, load_carhynet(a.carhynet_weights), fp, count=a.val_pairs,
