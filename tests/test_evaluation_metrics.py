@@ -243,3 +243,48 @@ def test_precision_by_scale_buckets_inliers_by_the_larger_keypoint_size(tmp_path
     assert scale.main(["--cache", str(tmp_path / "cache"), str(tmp_path / "pred")]) == 2
     assert "not in the feature cache" in capsys.readouterr().err
     assert scale.main(["--cache", str(tmp_path / "none"), str(tmp_path / "pred")]) == 2
+
+
+def test_size_dustbin_recomputes_the_start_and_drops_large_keypoints(tmp_path, capsys):
+    """benchmarks/size_dustbin.py: the start (A = 0) matches every keypoint of an exact copy;
+    a steep size dustbin sends the large keypoints to the dustbin and keeps the small ones."""
+    import importlib.util
+    from pathlib import Path
+    bench = Path(__file__).resolve().parent.parent / "benchmarks"
+    spec = importlib.util.spec_from_file_location("size_dustbin", bench / "size_dustbin.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(0)
+    grid = np.stack(np.meshgrid(np.arange(8), np.arange(5)), -1).reshape(-1, 2)
+    k0 = (grid * 20 + 15).astype(np.float32)                       # 40 keypoints
+    H = np.array([[1.0, 0, 7], [0, 1, -3], [0, 0, 1]])
+    k1 = (k0 + np.array([7, -3])).astype(np.float32)
+    d = rng.normal(size=(40, 128)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    size = np.where(np.arange(40) % 2 == 0, 2.0, 40.0).astype(np.float32)
+    folder = tmp_path / "cache" / "features" / "ab"
+    folder.mkdir(parents=True)
+    for name, xy in (("a", k0), ("b", k1)):
+        np.savez(folder / f"{name}.npz", xy=xy, size=size, descriptors=d)
+    (tmp_path / "pred").mkdir()
+    np.savez(tmp_path / "pred" / "p.npz", keypoints0=k0, keypoints1=k1, H_true=H,
+             matches=np.full(40, -1), homography=H, size0=np.array([200, 120]))
+    index = mod.carhynet_index(tmp_path / "cache")
+    z = dict(np.load(tmp_path / "pred" / "p.npz"))
+    features = [index[k0.tobytes()], index[k1.tobytes()]]
+    error, correct = mod.predict(z, features, 0.0, 1.0, 0.02)
+    assert correct == 40 and error < 1e-6
+    error, correct = mod.predict(z, features, 50.0, 8.0, 0.02)
+    assert correct == 20 and error < 1e-6                          # the 20 small ones
+    assert mod.main(["--cache", str(tmp_path / "cache"), "--pairs", str(tmp_path / "pred"),
+                     "--workers", "1", "50:8"]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| start") or
+            line.startswith("| 50 ")]
+    assert [(r[1], r[2], r[-1]) for r in rows] == [("-", "100.00", "40.0 |"),
+                                                   ("8", "100.00", "20.0 |")]
+    assert mod.main(["--cache", str(tmp_path / "none"), "--pairs", str(tmp_path / "pred"),
+                     "50:8"]) == 2
+    assert "no CAR-HyNet features" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        mod.main(["--cache", str(tmp_path / "cache"), "--pairs", str(tmp_path / "pred"), "x:8"])
