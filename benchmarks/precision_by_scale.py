@@ -35,14 +35,18 @@ from match_offsets import filtered_error, pair_error, pair_offsets  # noqa: E402
 SIZE_EDGES = (3.0, 5.0, 8.0, 15.0)      # px: buckets [0, 3), [3, 5), [5, 8), [8, 15), [15, inf)
 
 
-def size_index(cache: Path) -> dict[bytes, np.ndarray]:
-    """Keypoint sizes (N,) of every cached image, keyed by its float32 (N,2) positions' bytes."""
-    index = {}
+def cached_features(cache: Path):
+    """(key, features) of every readable cached image that has sizes: key is its float32 (N,2)
+    positions' bytes (how a prediction's keypoints find their image), features the npz dict."""
     for path in (cache / "features").glob("*/*.npz"):
         z = load_npz(path)
         if z is not None and "xy" in z and "size" in z:
-            index[np.asarray(z["xy"], np.float32).tobytes()] = np.asarray(z["size"], np.float64)
-    return index
+            yield np.asarray(z["xy"], np.float32).tobytes(), z
+
+
+def size_index(cache: Path) -> dict[bytes, np.ndarray]:
+    """Keypoint sizes (N,) of every cached image, keyed by its positions' bytes."""
+    return {key: np.asarray(z["size"], np.float64) for key, z in cached_features(cache)}
 
 
 def match_sizes(z: dict, sizes: dict[bytes, np.ndarray]) -> np.ndarray:

@@ -37,7 +37,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from evaluation.cache import load_npz  # noqa: E402
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
-from match_offsets import pair_error  # noqa: E402
+from match_offsets import matched_points, pair_error, pair_offsets  # noqa: E402
+from precision_by_scale import cached_features  # noqa: E402
 
 SCALE = 10.0          # the start's s (models/matcher_init.py): scores (s^2 / 8) cos
 ITERATIONS = 20       # the matcher's Sinkhorn iterations in evaluation
@@ -46,13 +47,8 @@ ITERATIONS = 20       # the matcher's Sinkhorn iterations in evaluation
 def carhynet_index(cache: Path) -> dict[bytes, tuple[np.ndarray, np.ndarray]]:
     """(sizes (N,), CAR-HyNet descriptors (N,128)) of every cached image, keyed by its float32
     (N,2) positions' bytes. SIFT's entries are non-negative; CAR-HyNet's are signed unit rows."""
-    index = {}
-    for path in (cache / "features").glob("*/*.npz"):
-        z = load_npz(path)
-        if z is not None and "size" in z and z["descriptors"].min() < 0:
-            index[np.asarray(z["xy"], np.float32).tobytes()] = (
-                np.asarray(z["size"], np.float64), np.asarray(z["descriptors"], np.float32))
-    return index
+    return {key: (np.asarray(z["size"], np.float64), np.asarray(z["descriptors"], np.float32))
+            for key, z in cached_features(cache) if z["descriptors"].min() < 0}
 
 
 def size_bins(size: np.ndarray, a: float, s0: float):
@@ -64,7 +60,6 @@ def size_bins(size: np.ndarray, a: float, s0: float):
 def predict(z: dict, features, a: float, s0: float, threshold: float) -> tuple[float, int]:
     """Corner error and GT-correct count of the start with size dustbins on one cached pair."""
     import torch
-    from datasets.homographies import warp_points
     from matching.ransac import ransac_homography
     from models.sinkhorn import extract_matches, sinkhorn_log
     (size0, d0), (size1, d1) = features
@@ -75,12 +70,11 @@ def predict(z: dict, features, a: float, s0: float, threshold: float) -> tuple[f
     couplings[n, :m] = size_bins(size1, a, s0)
     couplings[n, m] = 1.0
     matches = extract_matches(sinkhorn_log(couplings, ITERATIONS), threshold)["matches0"].numpy()
-    rows = np.flatnonzero(matches >= 0)
-    p0 = z["keypoints0"][rows].astype(np.float64)
-    p1 = z["keypoints1"][matches[rows]].astype(np.float64)
+    scored = dict(z, matches=matches, inliers=np.zeros(n, bool))
+    p0, p1, _ = matched_points(scored)
     H = ransac_homography(p0, p1).H
-    scored = dict(z, matches=matches, homography=H if H is not None else np.full((3, 3), np.nan))
-    offsets = np.linalg.norm(warp_points(z["H_true"], p0) - p1, axis=1)
+    scored["homography"] = H if H is not None else np.full((3, 3), np.nan)
+    offsets, _ = pair_offsets(scored)
     return pair_error(scored), int((offsets < 3).sum())
 
 

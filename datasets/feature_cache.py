@@ -43,7 +43,8 @@ def split_images(paths: list[Path], heldout: int, val: int, seed: int = 0) -> di
             "train": pick[heldout + val:]}
 
 
-def _pair_record(dataset, index: int, max_keypoints: int) -> dict:
+def pair_record(dataset, index: int, max_keypoints: int) -> dict:
+    """One cached pair (the module doc's fields, without descriptors) of ``dataset[index]``."""
     from datasets.ground_truth import gt_matches
     from features.patches import extract_patches
     from features.sift import detect_sift, sift_descriptors
@@ -77,7 +78,7 @@ def _worker(args):
         target = Path(folder) / f"{i:06d}.npz"
         if target.exists():
             continue
-        save_record(_pair_record(ds, i, max_keypoints), target)
+        save_record(pair_record(ds, i, max_keypoints), target)
         done += 1
     return done
 

@@ -28,7 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from datasets.errors import DatasetError  # noqa: E402
-from datasets.feature_cache import (_pair_record, cache_key, carhynet_fingerprint,  # noqa: E402
+from datasets.feature_cache import (pair_record, cache_key, carhynet_fingerprint,  # noqa: E402
                                     describe_record, has_descriptors, save_record,
                                     split_images, write_settings)
 
@@ -92,7 +92,7 @@ def grow(args) -> tuple[Path, int, int]:
             continue
         if time.monotonic() > deadline:
             break
-        record = _pair_record(dataset, index, args.max_keypoints)
+        record = pair_record(dataset, index, args.max_keypoints)
         save_record(describe_record(record, model, fingerprint,
                                     max_keypoints=args.max_keypoints), target)
         written += 1
