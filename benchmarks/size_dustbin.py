@@ -21,7 +21,9 @@ one to use it.
 
 ``--cache`` is the evaluation's ``--cache_dir`` (its features hold SIFT sizes and the CAR-HyNet
 descriptors); ``--pairs`` is any cached prediction folder of those pairs (it gives the keypoints,
-their order and the true homography).
+their order and the true homography). Only the descriptors of ``--carhynet_weights`` are read:
+a cache holds one entry per image for every CAR-HyNet evaluated on it, and each entry says
+which network made it (evaluation/cache.py).
 """
 from __future__ import annotations
 
@@ -36,6 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from evaluation.cache import load_npz  # noqa: E402
+from evaluation.harness import weight_file_fingerprint  # noqa: E402
+from models.weights import WeightsNotFoundError  # noqa: E402
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
 from match_offsets import matched_points, pair_error, pair_offsets  # noqa: E402
 from precision_by_scale import cached_features  # noqa: E402
@@ -44,11 +48,12 @@ SCALE = 10.0          # the start's s (models/matcher_init.py): scores (s^2 / 8)
 ITERATIONS = 20       # the matcher's Sinkhorn iterations in evaluation
 
 
-def carhynet_index(cache: Path) -> dict[bytes, tuple[np.ndarray, np.ndarray]]:
-    """(sizes (N,), CAR-HyNet descriptors (N,128)) of every cached image, keyed by its float32
-    (N,2) positions' bytes. SIFT's entries are non-negative; CAR-HyNet's are signed unit rows."""
+def carhynet_index(cache: Path, fingerprint: str) -> dict[bytes, tuple[np.ndarray, np.ndarray]]:
+    """(sizes (N,), CAR-HyNet descriptors (N,128)) of every image the CAR-HyNet of this
+    fingerprint described, keyed by its float32 (N,2) positions' bytes. Entries of other
+    networks, and of SIFT, are left out by their stamp."""
     return {key: (np.asarray(z["size"], np.float64), np.asarray(z["descriptors"], np.float32))
-            for key, z in cached_features(cache) if z["descriptors"].min() < 0}
+            for key, z in cached_features(cache) if str(z.get("carhynet", "")) == fingerprint}
 
 
 def size_bins(size: np.ndarray, a: float, s0: float):
@@ -85,7 +90,8 @@ def _pair(job):
     z = load_npz(path)
     features = [index.get(np.asarray(z[k], np.float32).tobytes()) for k in ("keypoints0", "keypoints1")]
     if features[0] is None or features[1] is None:
-        raise KeyError(f"{path.name}: its CAR-HyNet features are not in the cache")
+        raise KeyError(f"{path.name}: these weights' CAR-HyNet features of the pair are not in "
+                       "the cache (run evaluate.py with them and this --cache_dir first)")
     return [predict(z, features, a, s0, threshold) for a, s0 in settings]
 
 
@@ -103,15 +109,23 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--cache", required=True, type=Path, help="the evaluation's --cache_dir")
     p.add_argument("--pairs", required=True, type=Path, help="a cached prediction folder")
+    p.add_argument("--carhynet_weights", default="weights", type=Path,
+                   help="weights folder of the CAR-HyNet whose cached descriptors to read")
     p.add_argument("--threshold", type=float, default=0.02, help="match threshold")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("settings", nargs="+", type=parse_setting, metavar="A:S0")
     args = p.parse_args(argv)
     files = sorted(args.pairs.glob("*.npz"))
-    index = carhynet_index(args.cache)
+    try:
+        fingerprint = weight_file_fingerprint("carhynet", args.carhynet_weights)
+    except WeightsNotFoundError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    index = carhynet_index(args.cache, fingerprint)
     if not files or not index:
         print(f"error: no {'prediction files' if not files else 'CAR-HyNet features'} "
-              f"in {args.pairs if not files else args.cache}", file=sys.stderr)
+              f"in {args.pairs if not files else args.cache}"
+              f"{'' if not files else ' made by ' + str(args.carhynet_weights)}", file=sys.stderr)
         return 2
     settings = [(0.0, 1.0), *args.settings]          # the start first: the baseline
     jobs = [(f, index, settings, args.threshold) for f in files]

@@ -13,7 +13,9 @@ are recomputed from the cached predictions.
 Feature cache: ``<cache>/features/<key[:2]>/<key>.npz`` holds one image's SIFT keypoints and
 descriptors (SIFT or CAR-HyNet), keyed by the image's pixels, ``Matcher.descriptor_settings()``
 and, for CAR-HyNet, the network fingerprint. scn, dgims and gims share the CAR-HyNet entries,
-and a parameter sweep reuses them for every graph setting.
+and a parameter sweep reuses them for every graph setting. A CAR-HyNet entry also holds that
+fingerprint (field ``carhynet``): readers that walk the folder without the images (the
+benchmarks) cannot recompute keys, and one image has one entry per network it was described by.
 
 All writes are atomic (matching/io.save_npz), so parallel workers and interrupted runs never
 leave half-written files.
@@ -159,10 +161,16 @@ class FeatureCache:
             return None
         self.hits += 1
         kpts = Keypoints(z["xy"], z["size"], z["angle"], z["response"], z["octave"])
+        if settings.get("descriptor") == "carhynet" and "carhynet" not in z:
+            # Written before entries held their network: the key proves which one it was.
+            self.save(image, settings, kpts, z["descriptors"])
         return kpts, z["descriptors"]
 
     def save(self, image: np.ndarray, settings: dict, kpts: Keypoints,
              descriptors: np.ndarray) -> None:
+        stamp = {}
+        if settings.get("descriptor") == "carhynet":
+            stamp["carhynet"] = np.array(self.carhynet_fingerprint)
         save_npz(self._path(self.key(image, settings)), xy=kpts.xy, size=kpts.size,
                  angle=kpts.angle, response=kpts.response, octave=kpts.octave,
-                 descriptors=descriptors)
+                 descriptors=descriptors, **stamp)

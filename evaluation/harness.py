@@ -69,6 +69,12 @@ class MethodSpec:
     trust_checkpoint: bool = False    # full unpickle of weight files the safe loader refuses
 
 
+def weight_file_fingerprint(net: str, weights_dir=None) -> str:
+    """How a method's spec names a weight file ("file:<sha1>"); the CAR-HyNet one is also the
+    stamp of its feature-cache entries. WeightsNotFoundError when the file is missing."""
+    return "file:" + file_sha1(resolve_weight_file(net, weights_dir).path)
+
+
 def resolve_methods(names, weights_dir=None, nets: dict | None = None,
                     trust_checkpoint: bool = False
                     ) -> tuple[list[MethodSpec], dict[str, str]]:
@@ -90,8 +96,7 @@ def resolve_methods(names, weights_dir=None, nets: dict | None = None,
                     given[net] = nets[net]
                     prints[net] = "state:" + state_fingerprint(nets[net])
                 else:
-                    path = resolve_weight_file(net, weights_dir).path
-                    prints[net] = "file:" + file_sha1(path)
+                    prints[net] = weight_file_fingerprint(net, weights_dir)
         except WeightsNotFoundError as exc:
             skipped[name] = str(exc)
             continue

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import evaluate
-from evaluation.cache import prediction_settings
+from evaluation.cache import FeatureCache, load_npz, prediction_settings
 from evaluation.latency import STAGES
 from evaluation.sets import sample_image
 from matching.pipeline import MatchOptions
@@ -164,6 +164,32 @@ def test_cache_reused_when_unchanged_and_invalidated_by_a_setting(tmp_path):
     # a changed setting computes afresh, under another key
     assert run(*base, "--max_keypoints", 128) == 0 and cached() == 0
     assert len(list((out / "cache" / "predictions" / "ssn").rglob("*.npz"))) == 2
+
+
+def test_carhynet_feature_entries_name_their_network(tmp_path):
+    """A CAR-HyNet entry holds its network's fingerprint, so a reader without the images can
+    tell two networks' entries of one image apart; an entry written before that gets it when
+    it is next read. SIFT entries hold none."""
+    from features.sift import Keypoints
+    image = np.arange(48 * 64, dtype=np.uint8).reshape(48, 64)
+    kpts = Keypoints(np.zeros((3, 2), np.float32), np.ones(3, np.float32), np.zeros(3, np.float32),
+                     np.ones(3, np.float32), np.zeros(3, np.int32))
+    desc = np.eye(3, 128, dtype=np.float32)
+    carhynet = dict(descriptor="carhynet", max_keypoints=3, initial_blur=True)
+    sift = dict(descriptor="sift", max_keypoints=3)
+    a, b = FeatureCache(tmp_path, "file:aaa"), FeatureCache(tmp_path, "file:bbb")
+    a.save(image, carhynet, kpts, desc)
+    b.save(image, carhynet, kpts, -desc)
+    a.save(image, sift, kpts, desc)
+    stamps = sorted(str(z.get("carhynet")) for z in map(load_npz, tmp_path.rglob("*.npz")))
+    assert stamps == ["None", "file:aaa", "file:bbb"]
+    path = a._path(a.key(image, carhynet))
+    np.savez(path, xy=kpts.xy, size=kpts.size, angle=kpts.angle, response=kpts.response,
+             octave=kpts.octave, descriptors=desc)                 # the old, unstamped format
+    _, got = a.load(image, carhynet)
+    assert np.array_equal(got, desc) and str(load_npz(path)["carhynet"]) == "file:aaa"
+    a.load(image, sift)
+    assert "carhynet" not in load_npz(a._path(a.key(image, sift)))
 
 
 def test_prediction_key_follows_the_settings_a_method_uses():

@@ -247,7 +247,8 @@ def test_precision_by_scale_buckets_inliers_by_the_larger_keypoint_size(tmp_path
 
 def test_size_dustbin_recomputes_the_start_and_drops_large_keypoints(tmp_path, capsys):
     """benchmarks/size_dustbin.py: the start (A = 0) matches every keypoint of an exact copy;
-    a steep size dustbin sends the large keypoints to the dustbin and keeps the small ones."""
+    a steep size dustbin sends the large keypoints to the dustbin and keeps the small ones.
+    Only the entries of the given CAR-HyNet are read, whatever else the cache holds."""
     import importlib.util
     from pathlib import Path
     bench = Path(__file__).resolve().parent.parent / "benchmarks"
@@ -262,14 +263,24 @@ def test_size_dustbin_recomputes_the_start_and_drops_large_keypoints(tmp_path, c
     d = rng.normal(size=(40, 128)).astype(np.float32)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     size = np.where(np.arange(40) % 2 == 0, 2.0, 40.0).astype(np.float32)
+    weights, other = tmp_path / "weights", tmp_path / "other"
+    for folder, text in ((weights, b"this network"), (other, b"another network")):
+        folder.mkdir()
+        (folder / "car_hynet.pt").write_bytes(text)
+    stamp = mod.weight_file_fingerprint("carhynet", weights)
+    decoy = -np.abs(rng.normal(size=(40, 128))).astype(np.float32)   # signed, like CAR-HyNet's
     folder = tmp_path / "cache" / "features" / "ab"
     folder.mkdir(parents=True)
     for name, xy in (("a", k0), ("b", k1)):
-        np.savez(folder / f"{name}.npz", xy=xy, size=size, descriptors=d)
+        np.savez(folder / f"{name}.npz", xy=xy, size=size, descriptors=d, carhynet=stamp)
+        np.savez(folder / f"z{name}.npz", xy=xy, size=size, descriptors=decoy,
+                 carhynet=mod.weight_file_fingerprint("carhynet", other))
+        np.savez(folder / f"s{name}.npz", xy=xy, size=size, descriptors=np.abs(d))   # SIFT
     (tmp_path / "pred").mkdir()
     np.savez(tmp_path / "pred" / "p.npz", keypoints0=k0, keypoints1=k1, H_true=H,
              matches=np.full(40, -1), homography=H, size0=np.array([200, 120]))
-    index = mod.carhynet_index(tmp_path / "cache")
+    index = mod.carhynet_index(tmp_path / "cache", stamp)
+    assert len(index) == 2 and np.array_equal(index[k0.tobytes()][1], d)
     z = dict(np.load(tmp_path / "pred" / "p.npz"))
     features = [index[k0.tobytes()], index[k1.tobytes()]]
     error, correct = mod.predict(z, features, 0.0, 1.0, 0.02)
@@ -277,14 +288,21 @@ def test_size_dustbin_recomputes_the_start_and_drops_large_keypoints(tmp_path, c
     error, correct = mod.predict(z, features, 50.0, 8.0, 0.02)
     assert correct == 20 and error < 1e-6                          # the 20 small ones
     assert mod.main(["--cache", str(tmp_path / "cache"), "--pairs", str(tmp_path / "pred"),
-                     "--workers", "1", "50:8"]) == 0
+                     "--workers", "1", "--carhynet_weights", str(weights), "50:8"]) == 0
     out = capsys.readouterr().out
     rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| start") or
             line.startswith("| 50 ")]
     assert [(r[1], r[2], r[-1]) for r in rows] == [("-", "100.00", "40.0 |"),
                                                    ("8", "100.00", "20.0 |")]
     assert mod.main(["--cache", str(tmp_path / "none"), "--pairs", str(tmp_path / "pred"),
-                     "50:8"]) == 2
+                     "--carhynet_weights", str(weights), "50:8"]) == 2
     assert "no CAR-HyNet features" in capsys.readouterr().err
+    (other / "car_hynet.pt").write_bytes(b"a third, new network")   # cached for neither
+    assert mod.main(["--cache", str(tmp_path / "cache"), "--pairs", str(tmp_path / "pred"),
+                     "--carhynet_weights", str(other), "50:8"]) == 2
+    assert "made by" in capsys.readouterr().err
+    assert mod.main(["--cache", str(tmp_path / "cache"), "--pairs", str(tmp_path / "pred"),
+                     "--carhynet_weights", str(tmp_path / "nowhere"), "50:8"]) == 2
+    assert "not found" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         mod.main(["--cache", str(tmp_path / "cache"), "--pairs", str(tmp_path / "pred"), "x:8"])
