@@ -65,7 +65,6 @@ def size_bins(size: np.ndarray, a: float, s0: float):
 def predict(z: dict, features, a: float, s0: float, threshold: float) -> tuple[float, int]:
     """Corner error and GT-correct count of the start with size dustbins on one cached pair."""
     import torch
-    from matching.ransac import ransac_homography
     from models.sinkhorn import extract_matches, sinkhorn_log
     (size0, d0), (size1, d1) = features
     n, m = len(d0), len(d1)
@@ -75,7 +74,14 @@ def predict(z: dict, features, a: float, s0: float, threshold: float) -> tuple[f
     couplings[n, :m] = size_bins(size1, a, s0)
     couplings[n, m] = 1.0
     matches = extract_matches(sinkhorn_log(couplings, ITERATIONS), threshold)["matches0"].numpy()
-    scored = dict(z, matches=matches, inliers=np.zeros(n, bool))
+    return protocol_score(z, matches)
+
+
+def protocol_score(z: dict, matches: np.ndarray) -> tuple[float, int]:
+    """Corner error and GT-correct count of matches (N,) (index into image 1, or -1) of the
+    cached pair z, through the evaluation's RANSAC (3 px, seeded)."""
+    from matching.ransac import ransac_homography
+    scored = dict(z, matches=matches, inliers=np.zeros(len(matches), bool))
     p0, p1, _ = matched_points(scored)
     H = ransac_homography(p0, p1).H
     scored["homography"] = H if H is not None else np.full((3, 3), np.nan)

@@ -8,6 +8,17 @@ from evaluation.metrics import (auc_table, average_match_number, corner_error, h
                                 match_precision_recall, pose_auc)
 
 
+def _benchmark(name: str):
+    """Import benchmarks/<name>.py (the folder is not a package)."""
+    import importlib.util
+    from pathlib import Path
+    bench = Path(__file__).resolve().parent.parent / "benchmarks"
+    spec = importlib.util.spec_from_file_location(name, bench / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def test_corner_error_known_cases():
     H_true = np.array([[1.1, 0.1, 5], [0, 0.9, -3], [1e-4, 0, 1.0]])
     shift = np.array([[1, 0, 3], [0, 1, 4], [0, 0, 1.0]])
@@ -62,12 +73,7 @@ def test_amn_and_precision_recall():
 
 
 def test_gt_ceiling_finds_the_largest_one_to_one_set_of_true_correspondences():
-    import importlib.util
-    from pathlib import Path
-    path = Path(__file__).resolve().parent.parent / "benchmarks" / "gt_ceiling.py"
-    spec = importlib.util.spec_from_file_location("gt_ceiling", path)
-    ceiling = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ceiling)
+    ceiling = _benchmark("gt_ceiling")
     H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])          # shift right by 10 px
     xy0 = np.array([[0.0, 0], [1.5, 0], [50, 50], [90, 90]])
     # 0 and 1 both lie within 2 px of image-1 point A; point B is near 1 only: a greedy
@@ -97,13 +103,7 @@ def test_paired_auc_difference_and_its_bootstrap_interval():
 
 
 def _compare_evaluations_module():
-    import importlib.util
-    from pathlib import Path
-    path = Path(__file__).resolve().parent.parent / "benchmarks" / "compare_evaluations.py"
-    spec = importlib.util.spec_from_file_location("compare_evaluations", path)
-    cmp = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cmp)
-    return cmp
+    return _benchmark("compare_evaluations")
 
 
 def test_compare_evaluations_pairs_two_runs_by_pair_name(tmp_path, capsys):
@@ -174,12 +174,7 @@ def test_compare_evaluations_reads_a_training_runs_validations(tmp_path, capsys)
 
 
 def test_match_offsets_buckets_matches_by_their_true_offset(tmp_path, capsys):
-    import importlib.util
-    from pathlib import Path
-    path = Path(__file__).resolve().parent.parent / "benchmarks" / "match_offsets.py"
-    spec = importlib.util.spec_from_file_location("match_offsets", path)
-    offsets = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(offsets)
+    offsets = _benchmark("match_offsets")
     H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])          # shift right by 10 px
     k0 = np.array([[0.0, 0], [20, 0], [40, 0], [60, 0], [80, 0]], np.float32)
     # partners 0.5, 1.5, 2.5 and 5 px off their projections; keypoint 4 is unmatched
@@ -212,12 +207,7 @@ def test_match_offsets_buckets_matches_by_their_true_offset(tmp_path, capsys):
 
 
 def test_precision_by_scale_buckets_inliers_by_the_larger_keypoint_size(tmp_path, capsys):
-    import importlib.util
-    from pathlib import Path
-    bench = Path(__file__).resolve().parent.parent / "benchmarks"
-    spec = importlib.util.spec_from_file_location("precision_by_scale", bench / "precision_by_scale.py")
-    scale = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(scale)
+    scale = _benchmark("precision_by_scale")
     H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])
     k0 = np.array([[0.0, 0], [20, 0], [40, 0], [60, 0]], np.float32)
     k1 = np.array([[10.0, 0], [30, 2], [50, 0], [70, 0.5]], np.float32)   # 0, 2, 0, 0.5 px off
@@ -245,16 +235,11 @@ def test_precision_by_scale_buckets_inliers_by_the_larger_keypoint_size(tmp_path
     assert scale.main(["--cache", str(tmp_path / "none"), str(tmp_path / "pred")]) == 2
 
 
-def test_size_dustbin_recomputes_the_start_and_drops_large_keypoints(tmp_path, capsys):
-    """benchmarks/size_dustbin.py: the start (A = 0) matches every keypoint of an exact copy;
-    a steep size dustbin sends the large keypoints to the dustbin and keeps the small ones.
-    Only the entries of the given CAR-HyNet are read, whatever else the cache holds."""
-    import importlib.util
-    from pathlib import Path
-    bench = Path(__file__).resolve().parent.parent / "benchmarks"
-    spec = importlib.util.spec_from_file_location("size_dustbin", bench / "size_dustbin.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+def _shifted_copy_cache(tmp_path, fingerprint):
+    """An evaluation cache of one pair: 40 keypoints on a grid and their copy shifted by (7, -3)
+    with the same unit descriptors, alternately small (2 px) and large (40 px). Beside the
+    entries of network ``weights`` it holds a decoy of network ``other`` and SIFT entries.
+    Returns (keypoints0, keypoints1, descriptors, weights folder, other folder)."""
     rng = np.random.default_rng(0)
     grid = np.stack(np.meshgrid(np.arange(8), np.arange(5)), -1).reshape(-1, 2)
     k0 = (grid * 20 + 15).astype(np.float32)                       # 40 keypoints
@@ -267,18 +252,28 @@ def test_size_dustbin_recomputes_the_start_and_drops_large_keypoints(tmp_path, c
     for folder, text in ((weights, b"this network"), (other, b"another network")):
         folder.mkdir()
         (folder / "car_hynet.pt").write_bytes(text)
-    stamp = mod.weight_file_fingerprint("carhynet", weights)
     decoy = -np.abs(rng.normal(size=(40, 128))).astype(np.float32)   # signed, like CAR-HyNet's
     folder = tmp_path / "cache" / "features" / "ab"
     folder.mkdir(parents=True)
     for name, xy in (("a", k0), ("b", k1)):
-        np.savez(folder / f"{name}.npz", xy=xy, size=size, descriptors=d, carhynet=stamp)
+        np.savez(folder / f"{name}.npz", xy=xy, size=size, descriptors=d,
+                 carhynet=fingerprint("carhynet", weights))
         np.savez(folder / f"z{name}.npz", xy=xy, size=size, descriptors=decoy,
-                 carhynet=mod.weight_file_fingerprint("carhynet", other))
+                 carhynet=fingerprint("carhynet", other))
         np.savez(folder / f"s{name}.npz", xy=xy, size=size, descriptors=np.abs(d))   # SIFT
     (tmp_path / "pred").mkdir()
     np.savez(tmp_path / "pred" / "p.npz", keypoints0=k0, keypoints1=k1, H_true=H,
              matches=np.full(40, -1), homography=H, size0=np.array([200, 120]))
+    return k0, k1, d, weights, other
+
+
+def test_size_dustbin_recomputes_the_start_and_drops_large_keypoints(tmp_path, capsys):
+    """benchmarks/size_dustbin.py: the start (A = 0) matches every keypoint of an exact copy;
+    a steep size dustbin sends the large keypoints to the dustbin and keeps the small ones.
+    Only the entries of the given CAR-HyNet are read, whatever else the cache holds."""
+    mod = _benchmark("size_dustbin")
+    k0, k1, d, weights, other = _shifted_copy_cache(tmp_path, mod.weight_file_fingerprint)
+    stamp = mod.weight_file_fingerprint("carhynet", weights)
     index = mod.carhynet_index(tmp_path / "cache", stamp)
     assert len(index) == 2 and np.array_equal(index[k0.tobytes()][1], d)
     z = dict(np.load(tmp_path / "pred" / "p.npz"))
@@ -306,3 +301,40 @@ def test_size_dustbin_recomputes_the_start_and_drops_large_keypoints(tmp_path, c
     assert "not found" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         mod.main(["--cache", str(tmp_path / "cache"), "--pairs", str(tmp_path / "pred"), "x:8"])
+
+
+def test_descriptor_whitening_fit_and_its_score_on_a_cached_pair(tmp_path, capsys):
+    """benchmarks/descriptor_whitening.py: T = 1 whitens the positive differences exactly,
+    T = U = 0 is a rotation (inner products kept); whitened exact copies still match all 40
+    keypoints; training pairs of another network are refused."""
+    mod = _benchmark("descriptor_whitening")
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(500, 128))
+    b = a + rng.normal(size=(500, 128)) * np.r_[np.full(8, 1.0), np.full(120, 0.05)]
+    P = mod.fit_whitening(a, b, a, 1.0, 0.0)
+    diff = (a - b) @ P.T
+    assert np.allclose(diff.T @ diff / len(diff), np.eye(128), atol=1e-6)
+    R = mod.fit_whitening(a, b, a, 0.0, 0.0)
+    assert np.allclose(R @ R.T, np.eye(128), atol=1e-9)
+    x = (a / np.linalg.norm(a, axis=1, keepdims=True)).astype(np.float32)
+    assert np.allclose(mod.whiten(x, R) @ mod.whiten(x, R).T, x @ x.T, atol=1e-5)
+
+    k0, k1, d, weights, other = _shifted_copy_cache(tmp_path, mod.weight_file_fingerprint)
+    train = tmp_path / "train"
+    train.mkdir()
+    noisy = d + rng.normal(size=d.shape).astype(np.float32) * 0.1
+    for k in range(2):
+        np.savez(train / f"{k:06d}.npz", desc0=d.astype(np.float16), desc1=noisy.astype(np.float16),
+                 gt0=np.arange(40), desc_carhynet=mod.carhynet_fingerprint(weights))
+    args = ["--train", str(train), "--cache", str(tmp_path / "cache"), "--pairs",
+            str(tmp_path / "pred"), "--workers", "1", "--carhynet_weights"]
+    assert mod.main([*args, str(weights), "0.5:0", "1:0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "fitted on 80 true correspondences; 1 validation pairs" in out
+    rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| scn") or
+            line.startswith("| dgims")]
+    assert len(rows) == 6 and all(r[3] == "100.00" and r[-1] == "40.0 |" for r in rows)
+    assert mod.main([*args, str(other), "0.5:0"]) == 2          # no training pairs of it
+    assert "no training pairs" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        mod.main([*args, str(weights), "3:0"])
