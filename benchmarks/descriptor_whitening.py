@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +38,7 @@ from evaluation.cache import load_npz  # noqa: E402
 from evaluation.harness import weight_file_fingerprint  # noqa: E402
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
-from size_dustbin import carhynet_index, predict, protocol_score  # noqa: E402
+from size_dustbin import carhynet_index, map_pairs, predict, protocol_score  # noqa: E402
 
 METHODS = ("scn", "dgims")
 
@@ -137,11 +136,7 @@ def main(argv=None) -> int:
     projections = [np.eye(128)] + [fit_whitening(*fitted, t, u) for t, u in args.settings]
     jobs = [(f, index, projections) for f in files]
     try:
-        if args.workers <= 1:
-            results = [_pair(job) for job in jobs]
-        else:
-            with Pool(args.workers) as pool:
-                results = pool.map(_pair, jobs, chunksize=4)
+        results = map_pairs(_pair, jobs, args.workers)
     except KeyError as exc:
         print(f"error: {exc.args[0]}", file=sys.stderr)
         return 2

@@ -101,6 +101,14 @@ def _pair(job):
     return [predict(z, features, a, s0, threshold) for a, s0 in settings]
 
 
+def map_pairs(worker, jobs: list, workers: int) -> list:
+    """[worker(job) for job in jobs], in ``workers`` processes (1: this one)."""
+    if workers <= 1:
+        return [worker(job) for job in jobs]
+    with Pool(workers) as pool:
+        return pool.map(worker, jobs, chunksize=4)
+
+
 def parse_setting(text: str) -> tuple[float, float]:
     try:
         a, s0 = (float(v) for v in text.split(":"))
@@ -136,11 +144,7 @@ def main(argv=None) -> int:
     settings = [(0.0, 1.0), *args.settings]          # the start first: the baseline
     jobs = [(f, index, settings, args.threshold) for f in files]
     try:
-        if args.workers <= 1:
-            results = [_pair(job) for job in jobs]
-        else:
-            with Pool(args.workers) as pool:
-                results = pool.map(_pair, jobs, chunksize=4)
+        results = map_pairs(_pair, jobs, args.workers)
     except KeyError as exc:
         print(f"error: {exc.args[0]}", file=sys.stderr)
         return 2
