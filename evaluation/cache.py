@@ -163,7 +163,12 @@ class FeatureCache:
         kpts = Keypoints(z["xy"], z["size"], z["angle"], z["response"], z["octave"])
         if settings.get("descriptor") == "carhynet" and "carhynet" not in z:
             # Written before entries held their network: the key proves which one it was.
-            self.save(image, settings, kpts, z["descriptors"])
+            # Best effort: a read-only cache still serves the entry (the benchmarks that need
+            # the stamp then say it is missing).
+            try:
+                self.save(image, settings, kpts, z["descriptors"])
+            except OSError:
+                pass
         return kpts, z["descriptors"]
 
     def save(self, image: np.ndarray, settings: dict, kpts: Keypoints,

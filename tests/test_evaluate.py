@@ -186,6 +186,12 @@ def test_carhynet_feature_entries_name_their_network(tmp_path):
     path = a._path(a.key(image, carhynet))
     np.savez(path, xy=kpts.xy, size=kpts.size, angle=kpts.angle, response=kpts.response,
              octave=kpts.octave, descriptors=desc)                 # the old, unstamped format
+    def read_only(*_):
+        raise OSError("read-only file system")
+    a.save, save = read_only, a.save
+    _, got = a.load(image, carhynet)                                # still served, unstamped
+    assert np.array_equal(got, desc) and "carhynet" not in load_npz(path)
+    a.save = save
     _, got = a.load(image, carhynet)
     assert np.array_equal(got, desc) and str(load_npz(path)["carhynet"]) == "file:aaa"
     a.load(image, sift)
