@@ -39,9 +39,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from evaluation.cache import load_npz  # noqa: E402
 from evaluation.harness import weight_file_fingerprint  # noqa: E402
-from models.weights import WeightsNotFoundError  # noqa: E402
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
 from match_offsets import matched_points, pair_error, pair_offsets  # noqa: E402
+from models.weights import WeightsNotFoundError  # noqa: E402
 from precision_by_scale import cached_features  # noqa: E402
 
 SCALE = 10.0          # the start's s (models/matcher_init.py): scores (s^2 / 8) cos

@@ -186,6 +186,7 @@ def test_carhynet_feature_entries_name_their_network(tmp_path):
     path = a._path(a.key(image, carhynet))
     np.savez(path, xy=kpts.xy, size=kpts.size, angle=kpts.angle, response=kpts.response,
              octave=kpts.octave, descriptors=desc)                 # the old, unstamped format
+
     def read_only(*_):
         raise OSError("read-only file system")
     a.save, save = read_only, a.save
