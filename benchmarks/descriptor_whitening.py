@@ -37,8 +37,8 @@ from datasets.feature_cache import carhynet_fingerprint  # noqa: E402
 from evaluation.cache import load_npz  # noqa: E402
 from evaluation.harness import weight_file_fingerprint  # noqa: E402
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
-from models.weights import WeightsNotFoundError  # noqa: E402
-from size_dustbin import carhynet_index, map_pairs, predict, protocol_score  # noqa: E402
+from size_dustbin import (SHARED, carhynet_index, map_pairs, pair_features, predict,  # noqa: E402
+                          protocol_score)
 
 METHODS = ("scn", "dgims")
 
@@ -81,12 +81,8 @@ def _pair(job):
     import torch
     from matching.nndr import nndr_match
     torch.set_num_threads(1)
-    path, index, projections = job
-    z = load_npz(path)
-    features = [index.get(np.asarray(z[k], np.float32).tobytes()) for k in ("keypoints0", "keypoints1")]
-    if features[0] is None or features[1] is None:
-        raise KeyError(f"{path.name}: these weights' CAR-HyNet features of the pair are not in "
-                       "the cache (run evaluate.py with them and this --cache_dir first)")
+    path, projections = job
+    z, features = pair_features(path, SHARED["index"])
     out = []
     for P in projections:
         (s0, d0), (s1, d1) = ((s, whiten(d, P)) for s, d in features)
@@ -117,11 +113,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         stamp = weight_file_fingerprint("carhynet", args.carhynet_weights)
-    except WeightsNotFoundError as exc:
+        train_stamp = carhynet_fingerprint(args.carhynet_weights)   # train.py's pair-cache stamp
+    except OSError as exc:                # WeightsNotFoundError, or only the authors' file there
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    fitted = training_correspondences(args.train, carhynet_fingerprint(args.carhynet_weights),
-                                      args.train_pairs)
+    fitted = training_correspondences(args.train, train_stamp, args.train_pairs)
     files = sorted(args.pairs.glob("*.npz"))
     index = carhynet_index(args.cache, stamp)
     for missing, what in ((fitted is None, f"training pairs described by {args.carhynet_weights} "
@@ -134,9 +130,9 @@ def main(argv=None) -> int:
             return 2
     settings = [(0.0, 0.0), *args.settings]
     projections = [np.eye(128)] + [fit_whitening(*fitted, t, u) for t, u in args.settings]
-    jobs = [(f, index, projections) for f in files]
+    jobs = [(f, projections) for f in files]
     try:
-        results = map_pairs(_pair, jobs, args.workers)
+        results = map_pairs(_pair, jobs, args.workers, {"index": index})
     except KeyError as exc:
         print(f"error: {exc.args[0]}", file=sys.stderr)
         return 2

@@ -89,23 +89,41 @@ def protocol_score(z: dict, matches: np.ndarray) -> tuple[float, int]:
     return pair_error(scored), int((offsets < 3).sum())
 
 
-def _pair(job):
-    import torch
-    torch.set_num_threads(1)
-    path, index, settings, threshold = job
+def pair_features(path: Path, index: dict) -> tuple[dict, list]:
+    """(cached pair, [(sizes, descriptors) of image 0, of image 1]) from ``carhynet_index``;
+    KeyError when its images are not in the index."""
     z = load_npz(path)
     features = [index.get(np.asarray(z[k], np.float32).tobytes()) for k in ("keypoints0", "keypoints1")]
     if features[0] is None or features[1] is None:
         raise KeyError(f"{path.name}: these weights' CAR-HyNet features of the pair are not in "
                        "the cache (run evaluate.py with them and this --cache_dir first)")
+    return z, features
+
+
+def _pair(job):
+    import torch
+    torch.set_num_threads(1)
+    path, settings, threshold = job
+    z, features = pair_features(path, SHARED["index"])
     return [predict(z, features, a, s0, threshold) for a, s0 in settings]
 
 
-def map_pairs(worker, jobs: list, workers: int) -> list:
-    """[worker(job) for job in jobs], in ``workers`` processes (1: this one)."""
+SHARED: dict = {}        # what every job of map_pairs reads (the descriptor index), per process
+
+
+def _share(data: dict) -> None:
+    SHARED.clear()
+    SHARED.update(data)
+
+
+def map_pairs(worker, jobs: list, workers: int, shared: dict) -> list:
+    """[worker(job) for job in jobs], in ``workers`` processes (1: this one). ``shared`` (read
+    as SHARED) goes to each process once, not pickled again with every job: the index of 200
+    images at 2,048 keypoints is 200 MB."""
     if workers <= 1:
+        _share(shared)
         return [worker(job) for job in jobs]
-    with Pool(workers) as pool:
+    with Pool(workers, initializer=_share, initargs=(shared,)) as pool:
         return pool.map(worker, jobs, chunksize=4)
 
 
@@ -142,9 +160,9 @@ def main(argv=None) -> int:
               f"{'' if not files else ' made by ' + str(args.carhynet_weights)}", file=sys.stderr)
         return 2
     settings = [(0.0, 1.0), *args.settings]          # the start first: the baseline
-    jobs = [(f, index, settings, args.threshold) for f in files]
+    jobs = [(f, settings, args.threshold) for f in files]
     try:
-        results = map_pairs(_pair, jobs, args.workers)
+        results = map_pairs(_pair, jobs, args.workers, {"index": index})
     except KeyError as exc:
         print(f"error: {exc.args[0]}", file=sys.stderr)
         return 2
