@@ -35,7 +35,7 @@ from evaluation.cache import (FeatureCache, PredictionCache, array_digest, file_
 from evaluation.metrics import (AUC_THRESHOLDS, auc_table, average_match_number, corner_error,
                                 paired_auc_difference)
 from evaluation.sets import PairSpec
-from matching.io import ImageError, save_npz
+from matching.io import save_npz
 from matching.pipeline import GRAPH_METHODS, METHODS, MatchOptions, Matcher
 from models.weights import WeightsNotFoundError, resolve_weight_file
 
