@@ -122,7 +122,10 @@ def map_pairs(worker, jobs: list, workers: int, shared: dict) -> list:
     images at 2,048 keypoints is 200 MB."""
     if workers <= 1:
         _share(shared)
-        return [worker(job) for job in jobs]
+        try:
+            return [worker(job) for job in jobs]
+        finally:
+            SHARED.clear()       # the index is not kept alive by this module after the run
     with Pool(workers, initializer=_share, initargs=(shared,)) as pool:
         return pool.map(worker, jobs, chunksize=4)
 
