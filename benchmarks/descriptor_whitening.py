@@ -37,8 +37,9 @@ from datasets.feature_cache import carhynet_fingerprint  # noqa: E402
 from evaluation.cache import load_npz  # noqa: E402
 from evaluation.harness import weight_file_fingerprint  # noqa: E402
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
-from size_dustbin import (SHARED, carhynet_index, map_pairs, pair_features, predict,  # noqa: E402
+from cached_pairs import (SHARED, carhynet_index, map_pairs, pair_features,  # noqa: E402
                           protocol_score)
+from size_dustbin import predict  # noqa: E402
 
 METHODS = ("scn", "dgims")
 

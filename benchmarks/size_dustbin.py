@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
@@ -37,23 +36,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from evaluation.cache import load_npz  # noqa: E402
+from cached_pairs import (SHARED, carhynet_index, map_pairs, pair_features,  # noqa: E402
+                          protocol_score, start_matches)
 from evaluation.harness import weight_file_fingerprint  # noqa: E402
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
-from match_offsets import matched_points, pair_error, pair_offsets  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
-from precision_by_scale import cached_features  # noqa: E402
-
-SCALE = 10.0          # the start's s (models/matcher_init.py): scores (s^2 / 8) cos
-ITERATIONS = 20       # the matcher's Sinkhorn iterations in evaluation
-
-
-def carhynet_index(cache: Path, fingerprint: str) -> dict[bytes, tuple[np.ndarray, np.ndarray]]:
-    """(sizes (N,), CAR-HyNet descriptors (N,128)) of every image the CAR-HyNet of this
-    fingerprint described, keyed by its float32 (N,2) positions' bytes. Entries of other
-    networks, and of SIFT, are left out by their stamp."""
-    return {key: (np.asarray(z["size"], np.float64), np.asarray(z["descriptors"], np.float32))
-            for key, z in cached_features(cache) if str(z.get("carhynet", "")) == fingerprint}
 
 
 def size_bins(size: np.ndarray, a: float, s0: float):
@@ -64,40 +51,9 @@ def size_bins(size: np.ndarray, a: float, s0: float):
 
 def predict(z: dict, features, a: float, s0: float, threshold: float) -> tuple[float, int]:
     """Corner error and GT-correct count of the start with size dustbins on one cached pair."""
-    import torch
-    from models.sinkhorn import extract_matches, sinkhorn_log
     (size0, d0), (size1, d1) = features
-    n, m = len(d0), len(d1)
-    couplings = torch.empty(n + 1, m + 1)
-    couplings[:n, :m] = (SCALE ** 2 / 8) * (torch.from_numpy(d0) @ torch.from_numpy(d1).t())
-    couplings[:n, m] = size_bins(size0, a, s0)
-    couplings[n, :m] = size_bins(size1, a, s0)
-    couplings[n, m] = 1.0
-    matches = extract_matches(sinkhorn_log(couplings, ITERATIONS), threshold)["matches0"].numpy()
+    matches = start_matches(d0, d1, size_bins(size0, a, s0), size_bins(size1, a, s0), threshold)
     return protocol_score(z, matches)
-
-
-def protocol_score(z: dict, matches: np.ndarray) -> tuple[float, int]:
-    """Corner error and GT-correct count of matches (N,) (index into image 1, or -1) of the
-    cached pair z, through the evaluation's RANSAC (3 px, seeded)."""
-    from matching.ransac import ransac_homography
-    scored = dict(z, matches=matches, inliers=np.zeros(len(matches), bool))
-    p0, p1, _ = matched_points(scored)
-    H = ransac_homography(p0, p1).H
-    scored["homography"] = H if H is not None else np.full((3, 3), np.nan)
-    offsets, _ = pair_offsets(scored)
-    return pair_error(scored), int((offsets < 3).sum())
-
-
-def pair_features(path: Path, index: dict) -> tuple[dict, list]:
-    """(cached pair, [(sizes, descriptors) of image 0, of image 1]) from ``carhynet_index``;
-    KeyError when its images are not in the index."""
-    z = load_npz(path)
-    features = [index.get(np.asarray(z[k], np.float32).tobytes()) for k in ("keypoints0", "keypoints1")]
-    if features[0] is None or features[1] is None:
-        raise KeyError(f"{path.name}: these weights' CAR-HyNet features of the pair are not in "
-                       "the cache (run evaluate.py with them and this --cache_dir first)")
-    return z, features
 
 
 def _pair(job):
@@ -106,28 +62,6 @@ def _pair(job):
     path, settings, threshold = job
     z, features = pair_features(path, SHARED["index"])
     return [predict(z, features, a, s0, threshold) for a, s0 in settings]
-
-
-SHARED: dict = {}        # what every job of map_pairs reads (the descriptor index), per process
-
-
-def _share(data: dict) -> None:
-    SHARED.clear()
-    SHARED.update(data)
-
-
-def map_pairs(worker, jobs: list, workers: int, shared: dict) -> list:
-    """[worker(job) for job in jobs], in ``workers`` processes (1: this one). ``shared`` (read
-    as SHARED) goes to each process once, not pickled again with every job: the index of 200
-    images at 2,048 keypoints is 200 MB."""
-    if workers <= 1:
-        _share(shared)
-        try:
-            return [worker(job) for job in jobs]
-        finally:
-            SHARED.clear()       # the index is not kept alive by this module after the run
-    with Pool(workers, initializer=_share, initargs=(shared,)) as pool:
-        return pool.map(worker, jobs, chunksize=4)
 
 
 def parse_setting(text: str) -> tuple[float, float]:
