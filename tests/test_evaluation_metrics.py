@@ -338,3 +338,32 @@ def test_descriptor_whitening_fit_and_its_score_on_a_cached_pair(tmp_path, capsy
     assert "no training pairs" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         mod.main([*args, str(weights), "3:0"])
+
+
+def test_training_graph_pruning_counts_what_agc_keeps(tmp_path, capsys):
+    """benchmarks/training_graph_pruning.py: a 20-point cluster and three far-off pairs of
+    points; AGC with theta 7 drops the three pairs (components of 2), theta 0 and Delaunay keep
+    all 26 keypoints and their 26 true matches (identity homography)."""
+    mod = _benchmark("training_graph_pruning")
+    grid = np.stack(np.meshgrid(np.arange(5) * 5.0 + 100, np.arange(4) * 5.0 + 100), -1)
+    far = [[400, 50], [404, 50], [600, 400], [604, 400], [50, 400], [54, 400]]
+    k = np.concatenate([grid.reshape(-1, 2), far]).astype(np.float32)
+    d = np.tile(np.random.default_rng(0).normal(size=(1, 128)), (len(k), 1)).astype(np.float32)
+    record = dict(kpts0=k, kpts1=k, desc0=d, desc1=d, H=np.eye(3), size=np.array([640, 480]))
+    assert mod.pair_counts(record, 1024, "delaunay", {}) == (1.0, 26)
+    assert mod.pair_counts(record, 1024, "agc", dict(beta=15, alpha=2, theta=0)) == (1.0, 26)
+    assert mod.pair_counts(record, 1024, "agc", dict(beta=15, alpha=2, theta=7)) == (20 / 26, 20)
+
+    folder = tmp_path / "train"
+    folder.mkdir()
+    np.savez(folder / "000000.npz", **record)
+    np.savez(folder / "000001.npz", kpts0=k, kpts1=k, H=np.eye(3), size=[640, 480])  # undescribed
+    assert mod.main(["--cache", str(folder), "--settings", "15:2:7", "15:2:0"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("1 cached training pairs")
+    assert "| AGC 15/2/7 | 76.9 % | 20.0 |" in out and "| AGC 15/2/0 | 100.0 % | 26.0 |" in out
+    (tmp_path / "empty").mkdir()
+    assert mod.main(["--cache", str(tmp_path / "empty")]) == 2
+    assert "no cached pairs" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        mod.main(["--cache", str(folder), "--settings", "15:2"])
