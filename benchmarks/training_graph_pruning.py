@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -64,9 +65,13 @@ def main(argv=None) -> int:
         return 2
     records = []
     for path in files:
-        with np.load(path) as z:
-            if "desc0" in z.files and "desc1" in z.files:     # complete (described) pairs only
-                records.append(dict(z))
+        try:
+            with np.load(path) as z:
+                if "desc0" in z.files and "desc1" in z.files:   # complete (described) pairs only
+                    records.append(dict(z))
+        except (OSError, ValueError, zipfile.BadZipFile) as exc:
+            print(f"error: {path}: unreadable cached pair ({exc})", file=sys.stderr)
+            return 2
     if not records:
         print(f"error: no described pairs in {args.cache}", file=sys.stderr)
         return 2

@@ -367,3 +367,6 @@ def test_training_graph_pruning_counts_what_agc_keeps(tmp_path, capsys):
     assert "no cached pairs" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         mod.main(["--cache", str(folder), "--settings", "15:2"])
+    (folder / "000002.npz").write_bytes(b"not a zip archive")
+    assert mod.main(["--cache", str(folder)]) == 2
+    assert "unreadable cached pair" in capsys.readouterr().err
