@@ -18,7 +18,7 @@ make a good P shippable.
 
 Each T:U is scored on the validation pairs through the protocol (RANSAC 3 px, corner error),
 paired against the unwhitened descriptors: scn (ratio test 0.8) and the matcher start (D-GIMS:
-log-Sinkhorn over (s^2/8) cos, dustbin 1, threshold 0.02; benchmarks/size_dustbin.py).
+log-Sinkhorn over (s^2/8) cos, dustbin 1, threshold 0.02; benchmarks/cached_pairs.py).
 ``--cache`` and ``--pairs`` are as in size_dustbin; the training pairs and the validation
 features must both come from ``--carhynet_weights``.
 """
@@ -38,8 +38,7 @@ from evaluation.cache import load_npz  # noqa: E402
 from evaluation.harness import weight_file_fingerprint  # noqa: E402
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
 from cached_pairs import (SHARED, carhynet_index, map_pairs, pair_features,  # noqa: E402
-                          protocol_score)
-from size_dustbin import predict  # noqa: E402
+                          protocol_score, start_matches)
 
 METHODS = ("scn", "dgims")
 
@@ -86,9 +85,10 @@ def _pair(job):
     z, features = pair_features(path, SHARED["index"])
     out = []
     for P in projections:
-        (s0, d0), (s1, d1) = ((s, whiten(d, P)) for s, d in features)
+        d0, d1 = (whiten(d, P) for _, d in features)
         scn = protocol_score(z, nndr_match(d0, d1, 0.8)[0])
-        out.append((scn, predict(z, [(s0, d0), (s1, d1)], 0.0, 1.0, 0.02)))
+        bins0, bins1 = torch.ones(len(d0)), torch.ones(len(d1))          # the start's dustbin 1
+        out.append((scn, protocol_score(z, start_matches(d0, d1, bins0, bins1, 0.02))))
     return out
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from datasets.errors import DatasetError  # noqa: E402
 from datasets.feature_cache import cached_pairs  # noqa: E402
 from datasets.online_pairs import build_training_pair  # noqa: E402
+from evaluation.cache import load_npz  # noqa: E402
 
 
 def parse_setting(text: str) -> tuple[float, float, int]:
@@ -65,13 +65,12 @@ def main(argv=None) -> int:
         return 2
     records = []
     for path in files:
-        try:
-            with np.load(path) as z:
-                if "desc0" in z.files and "desc1" in z.files:   # complete (described) pairs only
-                    records.append(dict(z))
-        except (OSError, ValueError, zipfile.BadZipFile) as exc:
-            print(f"error: {path}: unreadable cached pair ({exc})", file=sys.stderr)
+        z = load_npz(path)
+        if z is None:
+            print(f"error: {path}: unreadable cached pair", file=sys.stderr)
             return 2
+        if "desc0" in z and "desc1" in z:             # complete (described) pairs only
+            records.append(z)
     if not records:
         print(f"error: no described pairs in {args.cache}", file=sys.stderr)
         return 2
