@@ -84,6 +84,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--bf16", action="store_true",
                    help="bfloat16 autocast (fast on CPUs with AMX/AVX512-BF16 and on GPUs)")
     p.add_argument("--clip_grad", type=float, default=10.0)
+    p.add_argument("--accumulate", type=int, default=1, metavar="K",
+                   help="average the gradients of K batches per optimiser step (gims: K pairs "
+                        "per step; --max_steps, --warmup, --val_every count steps)")
     p.add_argument("--margin", type=float, default=1.2, help="carhynet: HyNet margin")
     p.add_argument("--positive_px", type=float, default=3.0,
                    help="radius (px) of a true correspondence in training: carhynet's positive "
@@ -143,6 +146,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.init_scale is None:
         from models.matcher_init import DEFAULT_SCALE
         args.init_scale = DEFAULT_SCALE
+    if args.accumulate < 1:
+        p.error("--accumulate must be >= 1")
     if args.warmup < 0:
         p.error("--warmup must be >= 0")
     if not args.positive_px > 0:

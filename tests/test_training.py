@@ -112,10 +112,13 @@ def _train_and_save(rank, world, device, args):
     torch.save(model.state_dict(), f"{args.output}/replica{rank}.pt")
 
 
-def test_two_process_cpu_ddp_keeps_replicas_identical(photo_folder, tmp_path):
+@pytest.mark.parametrize("accumulate", ["1", "2"])
+def test_two_process_cpu_ddp_keeps_replicas_identical(photo_folder, tmp_path, accumulate):
+    # With --accumulate 2 the first batch of each step is backpropagated under no_sync().
     args = train.parse_args([*CARHYNET, "--pairs", "cache", "--data", str(photo_folder),
                              "--output", str(tmp_path), "--max_steps", "2", "--val_every", "10",
-                             "--procs", "2",
+                             "--procs", "2", "--accumulate", accumulate,
+                             "--pairs_per_batch", "1",         # 3 batches per process
                              "--cache", str(tmp_path / "cache"), *TINY])
     args.train_dir, args.val_dir = train.prepare_data(args)
     launch(_train_and_save, parse_devices(None, 2), args)
@@ -622,3 +625,63 @@ def test_grow_pair_cache_bad_input(tmp_path, capsys):
                                  "--carhynet_weights", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1
+
+
+# --- gradient accumulation (--accumulate K) ---------------------------------------------------
+
+class _SquareTask:
+    """A toy task: the loss of batch x is mean((w · x)²)."""
+
+    def loss(self, model, batch, device):
+        loss = (model(batch) ** 2).mean()
+        return loss, {"size": float(batch.shape[0])}
+
+
+def test_an_accumulated_step_follows_the_mean_gradient_of_its_batches():
+    from types import SimpleNamespace
+    from training.loop import _accumulated_step
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 1, bias=False)
+    start = model.weight.detach().clone()
+    group = [torch.randn(4, 3), torch.randn(2, 3), torch.randn(5, 3)]
+    expected = torch.zeros_like(start)
+    for x in group:
+        w = start.clone().requires_grad_(True)
+        ((x @ w.T) ** 2).mean().backward()
+        expected += w.grad / len(group)
+    opt = torch.optim.SGD(model.parameters(), lr=1.0)
+    args = SimpleNamespace(bf16=False, clip_grad=1e9)
+    loss, scalars = _accumulated_step(model, model, opt, _SquareTask(), group, "cpu", args, 1)
+    torch.testing.assert_close(model.weight.detach(), start - expected)
+    with torch.no_grad():
+        losses = [float(((x @ start.T) ** 2).mean()) for x in group]
+    assert loss == pytest.approx(sum(losses) / 3)
+    assert scalars == {"size": pytest.approx(11 / 3)}
+
+
+def test_accumulated_matcher_run_resumes_exactly_and_refuses_another_k(
+        photo_folder, random_carhynet_dir, tmp_path):
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "100", "--accumulate", "2", *TINY]
+    assert run([*common, "--output", str(tmp_path / "whole"), "--max_steps", "2"], tmp_path) == 0
+    assert run([*common, "--output", str(tmp_path / "cut"), "--max_steps", "1"], tmp_path) == 0
+    cut = checkpoint.load(tmp_path / "cut" / "last.pt", "gims")
+    assert (cut["step"], cut["batch_in_epoch"]) == (1, 2)     # 2 pairs per step
+    assert run([*common, "--output", str(tmp_path / "cut"), "--max_steps", "2", "--resume"],
+               tmp_path) == 0
+    whole = checkpoint.load(tmp_path / "whole" / "last.pt", "gims")
+    cut = checkpoint.load(tmp_path / "cut" / "last.pt", "gims")
+    assert whole["step"] == cut["step"] == 2
+    assert whole["batch_in_epoch"] == cut["batch_in_epoch"]
+    for k, v in whole["model"].items():
+        assert torch.equal(v, cut["model"][k]), k
+    # the stored position counts pairs, so K cannot change under --resume
+    assert run([*common, "--accumulate", "1", "--output", str(tmp_path / "cut"),
+                "--max_steps", "3", "--resume"], tmp_path) == 2
+    assert checkpoint.load(tmp_path / "cut" / "last.pt", "gims")["step"] == 2
+    with pytest.raises(SystemExit) as refused:
+        run([*common, "--output", str(tmp_path / "bad"), "--accumulate", "0"], tmp_path)
+    assert refused.value.code == 2
+    # more pairs per step than an epoch holds: a clear error, not an endless loop
+    assert run([*common, "--output", str(tmp_path / "big"), "--max_steps", "1",
+                "--accumulate", "100"], tmp_path) == 2

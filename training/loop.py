@@ -1,7 +1,11 @@
 """The training loop every task shares: DDP, schedule, checkpoints, logs, validation.
 
+One step is one optimiser update. With ``--accumulate K`` it averages the gradients of K
+batches (K pairs for the matcher, whose batch is one pair); DDP then synchronises once per step.
+
 Files in ``args.output``:
-    last.pt      full state (model, optimiser, schedule, step, epoch, RNG, best score), atomic
+    last.pt      full state (model, optimiser, schedule, step, epoch, position in the epoch, RNG,
+                 best score), atomic
     best.pt      the model with the best validation score so far (same format)
     log.jsonl    one JSON line per logged step / validation
     args.json    the arguments of the run
@@ -11,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 import torch
@@ -23,11 +28,12 @@ from training.distributed import all_reduce_mean, is_main
 from training.optim import make_optimizer, make_scheduler, parse_group_lrs
 
 
-def _state(model, opt, sched, step, epoch, best, args, task) -> dict:
+def _state(model, opt, sched, step, epoch, best, args, task, drawn: int) -> dict:
+    """``drawn``: batches of ``epoch`` already trained on, where a resumed run continues."""
     return {"model_name": task.model_name, "model": model.state_dict(),
             "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
-            "epoch": epoch, "best": best, "rng": checkpoint.rng_state(),
-            "args": checkpoint.plain_args(vars(args))}
+            "epoch": epoch, "batch_in_epoch": drawn, "best": best,
+            "rng": checkpoint.rng_state(), "args": checkpoint.plain_args(vars(args))}
 
 
 class Logger:
@@ -40,10 +46,21 @@ class Logger:
                 f.write(json.dumps(record) + "\n")
 
 
+def accumulation(args) -> int:
+    """--accumulate (train.py checks K >= 1; argument sets built elsewhere may lack it)."""
+    return int(getattr(args, "accumulate", 1))
+
+
+def steps_per_epoch(task, world: int, accumulate: int) -> int:
+    """Optimiser steps in one epoch: the task's batches per rank, ``accumulate`` per step (the
+    last batches of an epoch that do not fill a step are left out)."""
+    return max(1, task.steps_per_epoch(world) // accumulate)
+
+
 def total_steps(args, task, world: int) -> int:
     if args.max_steps:
         return args.max_steps
-    return args.epochs * task.steps_per_epoch(world)
+    return args.epochs * steps_per_epoch(task, world, accumulation(args))
 
 
 def train(rank: int, world: int, device: str, args, task):
@@ -57,6 +74,7 @@ def train(rank: int, world: int, device: str, args, task):
     total = total_steps(args, task, world)
     sched = make_scheduler(opt, args.warmup, total, args.schedule)
     step, epoch, best = 0, 0, -math.inf
+    drawn = 0           # batches of this epoch trained on
     recorded = None
     if getattr(args, "init", None) and not args.resume:
         # Start from trained weights: a training checkpoint, a shipped weight file or the
@@ -68,11 +86,15 @@ def train(rank: int, world: int, device: str, args, task):
         ckpt = checkpoint.load(out / "last.pt", task.model_name)
         model.load_state_dict(ckpt["model"])
         recorded = ckpt.get("args")
+        check_same_validation(args, recorded)
+        check_same_accumulation(args, recorded)
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         step, epoch, best = ckpt["step"], ckpt["epoch"], ckpt["best"]
+        # Checkpoints from before the position was stored: infer it from the step count
+        # (exact unless the cache grew since the epoch began).
+        drawn = ckpt.get("batch_in_epoch", step - sum_steps_before(epoch, task, world))
         checkpoint.set_rng_state(ckpt["rng"])
-        check_same_validation(args, recorded)
     # The matcher's keypoint normalisation: --keypoint_normalization, else what --init's source
     # (the authors': 'reference') or the resumed run used; it is recorded with the run's args.
     from models.reference_checkpoints import apply_keypoint_normalization
@@ -83,23 +105,22 @@ def train(rank: int, world: int, device: str, args, task):
     bar = tqdm(total=total, initial=step, disable=not main, desc=task.model_name,
                dynamic_ncols=True)
     metrics: dict = {}
-    done_in_epoch = step - sum_steps_before(epoch, task, world)
+    k = accumulation(args)
     t_last = time.perf_counter()
     if step == 0 and args.val_every:
         # The starting point is a candidate too: training never ships worse than its start.
         metrics, best = _validate(model, task, device, main, step, best, log, out,
-                                  (opt, sched, epoch, args), world)
+                                  (opt, sched, epoch, args, drawn), world)
     while step < total:
-        for batch in task.batches(epoch, rank, world, start=done_in_epoch):
-            with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=args.bf16):
-                loss, scalars = task.loss(ddp, batch, device)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
-            opt.step()
+        # Every rank gets as many batches as the others (the task's shards), so the ranks step
+        # together; an epoch's last batches that do not fill a step are skipped.
+        step_before = step if drawn == 0 else None
+        for group in _groups(task.batches(epoch, rank, world, start=drawn), k):
+            loss_value, scalars = _accumulated_step(ddp, model, opt, task, group, device,
+                                                    args, world)
             sched.step()
             step += 1
-            loss_value = all_reduce_mean(float(loss.detach()), world, device)
+            drawn += k
             if main:
                 now = time.perf_counter()
                 bar.set_postfix(loss=f"{loss_value:.3f}", s_per_step=f"{now - t_last:.2f}")
@@ -110,19 +131,56 @@ def train(rank: int, world: int, device: str, args, task):
                               lr=sched.get_last_lr()[0], **scalars)
             if args.val_every and (step % args.val_every == 0 or step == total):
                 metrics, best = _validate(model, task, device, main, step, best, log, out,
-                                          (opt, sched, epoch, args), world)
+                                          (opt, sched, epoch, args, drawn), world)
             if main and (step % args.save_every == 0 or step == total):
-                checkpoint.atomic_save(_state(model, opt, sched, step, epoch, best, args, task),
-                                       out / "last.pt")
+                checkpoint.atomic_save(
+                    _state(model, opt, sched, step, epoch, best, args, task, drawn),
+                    out / "last.pt")
             if step >= total:
                 break
         else:
+            if step == step_before:     # a whole epoch without a step would loop for ever
+                raise ValueError(f"an epoch holds fewer than --accumulate {k} batches per "
+                                 "process: use more training images or a smaller --accumulate")
             epoch += 1
-            done_in_epoch = 0
+            drawn = 0
             continue
         break
     bar.close()
     return model, metrics
+
+
+def _groups(batches, k: int):
+    """Consecutive groups of ``k`` batches; a last, shorter group is dropped."""
+    group = []
+    for batch in batches:
+        group.append(batch)
+        if len(group) == k:
+            yield group
+            group = []
+
+
+def _accumulated_step(ddp, model, opt, task, group, device, args, world):
+    """One optimiser step on the mean loss of ``group``'s batches.
+
+    Returns (mean loss over the processes, the batches' mean logged scalars). Each batch is
+    backpropagated on its own (memory of one batch); DDP all-reduces only on the last one.
+    """
+    opt.zero_grad(set_to_none=True)
+    losses, sums = [], {}
+    for i, batch in enumerate(group):
+        sync = i == len(group) - 1 or world == 1
+        with (nullcontext() if sync else ddp.no_sync()):
+            with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=args.bf16):
+                loss, scalars = task.loss(ddp, batch, device)
+            (loss / len(group)).backward()
+        losses.append(float(loss.detach()))
+        for name, value in scalars.items():
+            sums[name] = sums.get(name, 0.0) + float(value)
+    torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
+    opt.step()
+    mean = all_reduce_mean(sum(losses) / len(losses), world, device)
+    return mean, {name: value / len(group) for name, value in sums.items()}
 
 
 def sum_steps_before(epoch: int, task, world: int) -> int:
@@ -146,8 +204,17 @@ def check_same_validation(args, recorded: dict | None) -> None:
                          + "): start a new --output, e.g. with --init <run>/best.pt")
 
 
+def check_same_accumulation(args, recorded: dict | None) -> None:
+    """Refuse to resume with another --accumulate: the stored position in the epoch counts
+    batches, the step count optimiser steps, and the two would no longer agree."""
+    before = int((recorded or {}).get("accumulate") or 1)
+    if before != accumulation(args):
+        raise ValueError(f"--resume with --accumulate {accumulation(args)}, the run used "
+                         f"{before}: start a new --output, e.g. with --init <run>/last.pt")
+
+
 def _validate(model, task, device, main, step, best, log, out, extra, world):
-    opt, sched, epoch, args = extra
+    opt, sched, epoch, args, drawn = extra
     metrics = {}
     if main:
         metrics = task.validate(model, device)
@@ -157,7 +224,7 @@ def _validate(model, task, device, main, step, best, log, out, extra, world):
                              if isinstance(v, (int, float))))
         if metrics["score"] > best:
             best = metrics["score"]
-            state = _state(model, opt, sched, step, epoch, best, args, task)
+            state = _state(model, opt, sched, step, epoch, best, args, task, drawn)
             state["validation"] = metrics
             checkpoint.atomic_save(state, out / "best.pt")
     if world > 1:
