@@ -74,6 +74,13 @@ def main(argv=None) -> int:
     if not records:
         print(f"error: no described pairs in {args.cache}", file=sys.stderr)
         return 2
+    # AGC's similarity threshold depends on the descriptors: figures over pairs described by
+    # different CAR-HyNets (the stamp datasets.feature_cache writes) would mix two graphs.
+    stamps = sorted({str(r.get("desc_carhynet", "unstamped")) for r in records})
+    if len(stamps) > 1:
+        print(f"error: {args.cache} holds pairs described by {len(stamps)} networks "
+              f"({', '.join(stamps)}): describe them with one (train.py does)", file=sys.stderr)
+        return 2
     rows = [("Delaunay", "delaunay", {})] + [
         (f"AGC {b:g}/{a:g}/{t}", "agc", dict(beta=b, alpha=a, theta=t)) for b, a, t in args.settings]
     print(f"{len(records)} cached training pairs, {args.max_keypoints} keypoints per view")

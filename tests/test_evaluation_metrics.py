@@ -367,6 +367,9 @@ def test_training_graph_pruning_counts_what_agc_keeps(tmp_path, capsys):
     assert "no cached pairs" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         mod.main(["--cache", str(folder), "--settings", "15:2"])
+    np.savez(folder / "000002.npz", **record, desc_carhynet="file:other")
+    assert mod.main(["--cache", str(folder)]) == 2
+    assert "described by 2 networks" in capsys.readouterr().err
     (folder / "000002.npz").write_bytes(b"not a zip archive")
     assert mod.main(["--cache", str(folder)]) == 2
     assert "unreadable cached pair" in capsys.readouterr().err
