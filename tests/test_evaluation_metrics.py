@@ -373,3 +373,59 @@ def test_training_graph_pruning_counts_what_agc_keeps(tmp_path, capsys):
     (folder / "000002.npz").write_bytes(b"not a zip archive")
     assert mod.main(["--cache", str(folder)]) == 2
     assert "unreadable cached pair" in capsys.readouterr().err
+
+
+def _translated_pair(rng, shift=(5.0, 3.0)) -> dict:
+    """60 keypoints on a jittered grid, seen again shifted by ``shift`` px in a shuffled order,
+    with the same random unit descriptors: a pair every matcher solves."""
+    grid = np.stack(np.meshgrid(np.arange(10) * 50.0 + 60, np.arange(6) * 50.0 + 80), -1)
+    k0 = (grid.reshape(-1, 2) + rng.uniform(-5, 5, (60, 2))).astype(np.float32)
+    d0 = rng.normal(size=(60, 128))
+    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
+    order = rng.permutation(60)
+    H = np.array([[1.0, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1]])
+    return dict(kpts0=k0, kpts1=(k0 + np.float32(shift))[order], desc0=d0.astype(np.float16),
+                desc1=d0[order].astype(np.float16), H=H, size=np.array([640, 480]))
+
+
+def test_memorisation_probe_scores_pairs_under_the_protocol(tmp_path, capsys):
+    """benchmarks/memorisation_probe.py: the untrained start solves translated pairs of
+    distinct descriptors exactly (AUC@5 100, every keypoint a correct match), one epoch of
+    training runs and is logged, and a cache too small or described by another network is
+    refused in one line."""
+    import json
+    mod = _benchmark("memorisation_probe")
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    (weights / "car_hynet.pt").write_bytes(b"a stand-in network")
+    from datasets.feature_cache import carhynet_fingerprint
+    stamp = carhynet_fingerprint(weights)
+    cache = tmp_path / "train"
+    cache.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        np.savez(cache / f"{i:06d}.npz", **_translated_pair(rng), desc_carhynet=stamp)
+    log = tmp_path / "probe.jsonl"
+    common = ["--cache", str(cache), "--carhynet_weights", str(weights),
+              "--graph_params", "15", "2", "0", "--lr", "1e-6", "--warmup", "0"]
+    assert mod.main([*common, "--train_pairs", "2", "--unseen_pairs", "1", "--epochs", "1",
+                     "--log", str(log)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert [line.split()[:3] for line in out] == [
+        ["epoch", "0", "train"], ["epoch", "0", "unseen"],
+        ["epoch", "1", "train"], ["epoch", "1", "unseen"]]
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["epoch"] for r in records] == [0, 1]
+    start = records[0]
+    assert start["train"]["auc5"] > 99 and start["unseen"]["auc5"] > 99
+    assert start["train"]["correct"] == 60 and len(start["train"]["errors"]) == 2
+    assert records[1]["train_loss"] > 0
+
+    assert mod.main([*common, "--train_pairs", "3", "--unseen_pairs", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "grow it" in err
+    np.savez(cache / "000001.npz", **_translated_pair(rng), desc_carhynet="file:other")
+    assert mod.main([*common, "--train_pairs", "2", "--unseen_pairs", "0"]) == 2
+    assert "not described by" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        mod.main([*common, "--epochs", "0"])

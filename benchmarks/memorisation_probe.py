@@ -1,0 +1,217 @@
+"""Can training raise the matcher's AUC@5 on the very pairs it trains on?
+
+    python benchmarks/memorisation_probe.py --cache cache/train/940c347f5640 \
+        --train_pairs 48 --unseen_pairs 48 --epochs 20 --group_lr sage=1e-4 bin_score=0 \
+        kenc=0 gnn=0 final_proj=0 --log runs/memorise_sage.jsonl
+
+Every matcher run so far left validation AUC@5 within chance of the descriptor-preserving
+start, while its training loss fell. Two explanations predict different things here:
+- the objective (assignment NLL with 3 px labels) serves AUC@5, and what fails is carrying it
+  over to unseen pairs: then AUC@5 rises on the pairs trained on, and more pairs (a GPU) are
+  the way forward;
+- the objective does not serve AUC@5 on these keypoints: then AUC@5 stays level even on the
+  pairs trained on, while their loss falls, and more pairs of the same loss would not help.
+
+The probe trains the matcher, from the start, for whole epochs over the first
+``--train_pairs`` described pairs of a training cache (``datasets.grow_pair_cache``), and after
+every epoch scores those pairs and ``--unseen_pairs`` further ones under the evaluation's
+protocol: mutual matches above ``--threshold``, RANSAC 3 px, the corner error of the estimate
+against the pair's true H, AUC@5/10/25 (failures count), GT-correct matches (< 3 px), and the
+mean loss in eval mode. Each line also gives the paired AUC@5 change since epoch 0 with its
+95 % bootstrap interval. One process; --threads torch threads.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("DGLBACKEND", "pytorch")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+THRESHOLDS = (5.0, 10.0, 25.0)
+
+
+def load_pairs(cache: Path, carhynet_dir: Path, count: int, skip: int, keypoints: int,
+               graph_params: dict, positive_px: float) -> list[dict]:
+    """Training pairs ``skip`` .. ``skip + count`` of ``cache`` (``build_training_pair``: AGC
+    graphs, GT on the kept vertices), described by the CAR-HyNet of ``carhynet_dir``."""
+    from datasets.errors import DatasetError
+    from datasets.feature_cache import cached_pairs, carhynet_fingerprint
+    from datasets.online_pairs import build_training_pair
+    fp = carhynet_fingerprint(carhynet_dir)
+    files = cached_pairs(cache)[skip:skip + count]
+    if len(files) < count:
+        raise DatasetError(f"{cache} holds {len(files) + skip} complete pairs, the probe needs "
+                           f"{skip + count}: grow it (datasets.grow_pair_cache)")
+    pairs = []
+    for path in files:
+        with np.load(path) as z:
+            record = dict(z)
+        if str(record.get("desc_carhynet", "")) != fp:
+            raise DatasetError(f"{path}: not described by {carhynet_dir}/car_hynet.pt")
+        pairs.append(build_training_pair(record, keypoints, "agc", graph_params, positive_px))
+    return pairs
+
+
+def pair_outcome(model, pair: dict, threshold: float) -> tuple[float, int, float]:
+    """(corner error, GT-correct matches, loss) of one pair under the protocol, eval mode."""
+    from evaluation.metrics import corner_error
+    from matching.ransac import ransac_homography
+    from models.sinkhorn import extract_matches
+    from training.tasks import matcher_inputs, matcher_pair_loss
+    loss, _ = matcher_pair_loss(model, pair, "cpu")
+    out = model(matcher_inputs(pair, "cpu"))
+    matches = extract_matches(out["log_assignment"], threshold)["matches0"].numpy()
+    k0 = pair["kpts0"][pair["graph0"].kept]
+    k1 = pair["kpts1"][pair["graph1"].kept]
+    i = np.flatnonzero(matches >= 0)
+    p0, p1 = k0[i], k1[matches[i]]
+    H = ransac_homography(p0, p1).H
+    width, height = pair["size"]
+    # GT-correct as the evaluation counts it: the partner lies within 3 px of the projection.
+    correct = int((np.linalg.norm(_project(pair["H"], p0) - p1, axis=1) < 3.0).sum())
+    return corner_error(H, pair["H"], width, height), correct, float(loss)
+
+
+def _project(H: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(K,2) points mapped by the homography H."""
+    ones = np.ones((len(points), 1))
+    mapped = np.hstack([points, ones]) @ H.T
+    return mapped[:, :2] / mapped[:, 2:3]
+
+
+@torch.no_grad()
+def score(model, pairs: list[dict], threshold: float) -> dict:
+    """Protocol scores of ``pairs`` (errors kept for the paired comparison)."""
+    from evaluation.metrics import pose_auc
+    was_training = model.training
+    model.eval()
+    try:
+        outcomes = [pair_outcome(model, pair, threshold) for pair in pairs]
+    finally:
+        model.train(was_training)
+    errors = [o[0] for o in outcomes]
+    aucs = pose_auc(errors, THRESHOLDS)
+    return {"auc5": aucs[0], "auc10": aucs[1], "auc25": aucs[2],
+            "correct": float(np.mean([o[1] for o in outcomes])),
+            "loss": float(np.mean([o[2] for o in outcomes])), "errors": errors}
+
+
+def train_epoch(model, opt, sched, pairs: list[dict], rng: np.random.Generator,
+                clip: float) -> float:
+    """One pass over ``pairs`` in a fresh order, one Adam step a pair; the mean training loss."""
+    from training.tasks import matcher_pair_loss
+    model.train()
+    losses = []
+    for k in rng.permutation(len(pairs)):
+        loss, _ = matcher_pair_loss(model, pairs[k], "cpu")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+    return float(np.mean(losses))
+
+
+def build_matcher():
+    """The descriptor-preserving start (what ships as weights/gims_matcher.pt)."""
+    from models.gnn_matcher import GNNMatcher
+    from models.matcher_init import DEFAULT_SCALE, descriptor_preserving_init_
+    model = GNNMatcher({})
+    descriptor_preserving_init_(model, DEFAULT_SCALE)
+    return model
+
+
+def _line(epoch: int, name: str, now: dict, start: dict, extra: str = "") -> str:
+    from evaluation.metrics import paired_auc_difference
+    d = paired_auc_difference(start["errors"], now["errors"], 5.0)
+    return (f"epoch {epoch:3d} {name:6s} AUC@5 {now['auc5']:6.2f} ({d.difference:+.2f} "
+            f"[{d.low:+.2f}, {d.high:+.2f}]) AUC@10 {now['auc10']:6.2f} AUC@25 "
+            f"{now['auc25']:6.2f} GT-correct {now['correct']:6.1f} loss {now['loss']:.3f}{extra}")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--cache", required=True, type=Path, help="a training pair cache folder")
+    p.add_argument("--carhynet_weights", default=Path("weights"), type=Path)
+    p.add_argument("--train_pairs", type=int, default=48)
+    p.add_argument("--unseen_pairs", type=int, default=48)
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--lr", type=float, default=1e-5)
+    p.add_argument("--warmup", type=int, default=20,
+                   help="steps of linear warm-up (Adam's first steps at full rate wreck the start)")
+    p.add_argument("--group_lr", nargs="*", default=[], metavar="NAME=LR")
+    p.add_argument("--clip_grad", type=float, default=10.0)
+    p.add_argument("--keypoints", type=int, default=1024)
+    p.add_argument("--graph_params", type=float, nargs=3, default=(15.0, 2.0, 7),
+                   metavar=("BETA", "ALPHA", "THETA"), help="AGC in training and scoring")
+    p.add_argument("--positive_px", type=float, default=3.0)
+    p.add_argument("--threshold", type=float, default=0.02, help="match threshold")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--log", type=Path, help="also write one JSON line per epoch here")
+    args = p.parse_args(argv)
+    for name in ("train_pairs", "epochs", "keypoints", "threads"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1")
+    if args.unseen_pairs < 0 or args.warmup < 0:
+        p.error("--unseen_pairs and --warmup must be >= 0")
+    return args
+
+
+def main(argv=None) -> int:
+    from datasets.errors import DatasetError
+    from training.optim import make_optimizer, make_scheduler, parse_group_lrs
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    beta, alpha, theta = args.graph_params
+    graph = dict(beta=beta, alpha=alpha, theta=int(theta))
+    try:
+        train = load_pairs(args.cache, args.carhynet_weights, args.train_pairs, 0,
+                           args.keypoints, graph, args.positive_px)
+        unseen = load_pairs(args.cache, args.carhynet_weights, args.unseen_pairs,
+                            args.train_pairs, args.keypoints, graph, args.positive_px)
+        model = build_matcher()
+        opt = make_optimizer(model, args.lr, 0.0, group_lrs=parse_group_lrs(args.group_lr))
+        sched = make_scheduler(opt, args.warmup, args.epochs * args.train_pairs, "constant")
+    except (DatasetError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    rng = np.random.default_rng(args.seed)
+    sets = {"train": train, "unseen": unseen} if unseen else {"train": train}
+    start = {name: score(model, pairs, args.threshold) for name, pairs in sets.items()}
+    for name, now in start.items():
+        print(_line(0, name, now, now), flush=True)
+    _log(args.log, 0, start, None, 0.0)
+    for epoch in range(1, args.epochs + 1):
+        t0 = time.perf_counter()
+        train_loss = train_epoch(model, opt, sched, train, rng, args.clip_grad)
+        took = time.perf_counter() - t0
+        now = {name: score(model, pairs, args.threshold) for name, pairs in sets.items()}
+        for name in sets:
+            extra = f"  (train mode loss {train_loss:.3f}, {took:.0f} s)" if name == "train" else ""
+            print(_line(epoch, name, now[name], start[name], extra), flush=True)
+        _log(args.log, epoch, now, train_loss, took)
+    return 0
+
+
+def _log(path: Path | None, epoch: int, scores: dict, train_loss, seconds: float) -> None:
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {"epoch": epoch, "train_loss": train_loss, "seconds": seconds, **scores}
+    with open(path, "a") as f:
+        f.write(json.dumps(record, allow_nan=True) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
