@@ -60,15 +60,20 @@ def load_pairs(cache: Path, carhynet_dir: Path, count: int, skip: int, keypoints
     return pairs
 
 
-def pair_outcome(model, pair: dict, threshold: float) -> tuple[float, int, float]:
-    """(corner error, GT-correct matches, loss) of one pair under the protocol, eval mode."""
+def pair_outcome(model, pair: dict, threshold: float) -> tuple[float, int, float, np.ndarray]:
+    """(corner error, GT-correct matches, loss, matches (N,) into the kept vertices of image 1
+    or -1) of one pair under the protocol, in the model's current mode."""
     from evaluation.metrics import corner_error
     from matching.ransac import ransac_homography
+    from models.losses import assignment_nll
     from models.sinkhorn import extract_matches
-    from training.tasks import matcher_inputs, matcher_pair_loss
-    loss, _ = matcher_pair_loss(model, pair, "cpu")
-    out = model(matcher_inputs(pair, "cpu"))
-    matches = extract_matches(out["log_assignment"], threshold)["matches0"].numpy()
+    from training.tasks import matcher_inputs
+    la = model(matcher_inputs(pair, "cpu"))["log_assignment"]
+    loss = 0.0           # fewer than 2 vertices on a side: the all-unmatched assignment
+    if min(la.shape) >= 3:
+        loss = float(assignment_nll(la, torch.from_numpy(pair["gt0"]),
+                                    torch.from_numpy(pair["gt1"]))["total"])
+    matches = extract_matches(la, threshold)["matches0"].numpy()
     k0 = pair["kpts0"][pair["graph0"].kept]
     k1 = pair["kpts1"][pair["graph1"].kept]
     i = np.flatnonzero(matches >= 0)
@@ -77,7 +82,7 @@ def pair_outcome(model, pair: dict, threshold: float) -> tuple[float, int, float
     width, height = pair["size"]
     # GT-correct as the evaluation counts it: the partner lies within 3 px of the projection.
     correct = int((np.linalg.norm(_project(pair["H"], p0) - p1, axis=1) < 3.0).sum())
-    return corner_error(H, pair["H"], width, height), correct, float(loss)
+    return corner_error(H, pair["H"], width, height), correct, loss, matches
 
 
 def _project(H: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -89,7 +94,7 @@ def _project(H: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 @torch.no_grad()
 def score(model, pairs: list[dict], threshold: float) -> dict:
-    """Protocol scores of ``pairs`` (errors kept for the paired comparison)."""
+    """Protocol scores of ``pairs`` (errors and matches kept to compare with the start)."""
     from evaluation.metrics import pose_auc
     was_training = model.training
     model.eval()
@@ -101,7 +106,15 @@ def score(model, pairs: list[dict], threshold: float) -> dict:
     aucs = pose_auc(errors, THRESHOLDS)
     return {"auc5": aucs[0], "auc10": aucs[1], "auc25": aucs[2],
             "correct": float(np.mean([o[1] for o in outcomes])),
-            "loss": float(np.mean([o[2] for o in outcomes])), "errors": errors}
+            "loss": float(np.mean([o[2] for o in outcomes])), "errors": errors,
+            "matches": [o[3] for o in outcomes]}
+
+
+def kept_share(start: list[np.ndarray], now: list[np.ndarray]) -> float:
+    """Share of the start's matches (pairs i -> j) that are still output: is training
+    changing which matches the matcher makes, or only how sure it is of them?"""
+    same = sum(int(((a >= 0) & (a == b)).sum()) for a, b in zip(start, now))
+    return same / max(1, sum(int((a >= 0).sum()) for a in start))
 
 
 def train_epoch(model, opt, sched, pairs: list[dict], rng: np.random.Generator,
@@ -135,7 +148,9 @@ def _line(epoch: int, name: str, now: dict, start: dict, extra: str = "") -> str
     d = paired_auc_difference(start["errors"], now["errors"], 5.0)
     return (f"epoch {epoch:3d} {name:6s} AUC@5 {now['auc5']:6.2f} ({d.difference:+.2f} "
             f"[{d.low:+.2f}, {d.high:+.2f}]) AUC@10 {now['auc10']:6.2f} AUC@25 "
-            f"{now['auc25']:6.2f} GT-correct {now['correct']:6.1f} loss {now['loss']:.3f}{extra}")
+            f"{now['auc25']:6.2f} GT-correct {now['correct']:6.1f} loss {now['loss']:.3f} "
+            f"start's matches kept {100 * kept_share(start['matches'], now['matches']):.1f} %"
+            f"{extra}")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -208,7 +223,9 @@ def _log(path: Path | None, epoch: int, scores: dict, train_loss, seconds: float
     if path is None:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    record = {"epoch": epoch, "train_loss": train_loss, "seconds": seconds, **scores}
+    record = {"epoch": epoch, "train_loss": train_loss, "seconds": seconds,
+              **{name: {k: v for k, v in s.items() if k != "matches"}
+                 for name, s in scores.items()}}
     with open(path, "a") as f:
         f.write(json.dumps(record, allow_nan=True) + "\n")
 

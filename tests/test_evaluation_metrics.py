@@ -414,12 +414,15 @@ def test_memorisation_probe_scores_pairs_under_the_protocol(tmp_path, capsys):
     assert [line.split()[:3] for line in out] == [
         ["epoch", "0", "train"], ["epoch", "0", "unseen"],
         ["epoch", "1", "train"], ["epoch", "1", "unseen"]]
+    assert out[0].endswith("start's matches kept 100.0 %")
     records = [json.loads(line) for line in log.read_text().splitlines()]
     assert [r["epoch"] for r in records] == [0, 1]
     start = records[0]
     assert start["train"]["auc5"] > 99 and start["unseen"]["auc5"] > 99
     assert start["train"]["correct"] == 60 and len(start["train"]["errors"]) == 2
     assert records[1]["train_loss"] > 0
+    assert mod.kept_share([np.array([1, -1, 2]), np.array([0])],
+                          [np.array([1, 3, -1]), np.array([0])]) == pytest.approx(2 / 3)
 
     assert mod.main([*common, "--train_pairs", "3", "--unseen_pairs", "1"]) == 2
     err = capsys.readouterr().err
