@@ -16,9 +16,11 @@ The probe trains the matcher, from the start, for whole epochs over the first
 ``--train_pairs`` described pairs of a training cache (``datasets.grow_pair_cache``), and after
 every epoch scores those pairs and ``--unseen_pairs`` further ones under the evaluation's
 protocol: mutual matches above ``--threshold``, RANSAC 3 px, the corner error of the estimate
-against the pair's true H, AUC@5/10/25 (failures count), GT-correct matches (< 3 px), and the
-mean loss in eval mode. Each line also gives the paired AUC@5 change since epoch 0 with its
-95 % bootstrap interval. One process; --threads torch threads.
+against the pair's true H, AUC@5/10/25 (failures count), GT-correct matches (< 3 px, and how
+many of them lie within 1 px), and the mean loss in eval mode. Each line also gives the paired
+AUC@5 change since epoch 0 with its 95 % bootstrap interval, and the share of the start's
+matches still output. ``--score_every N`` scores every N epochs (and the last); ``--bn_frozen``
+keeps BatchNorm in eval mode while training. One process; --threads torch threads.
 """
 from __future__ import annotations
 
@@ -60,9 +62,11 @@ def load_pairs(cache: Path, carhynet_dir: Path, count: int, skip: int, keypoints
     return pairs
 
 
-def pair_outcome(model, pair: dict, threshold: float) -> tuple[float, int, float, np.ndarray]:
-    """(corner error, GT-correct matches, loss, matches (N,) into the kept vertices of image 1
-    or -1) of one pair under the protocol, in the model's current mode."""
+def pair_outcome(model, pair: dict, threshold: float
+                 ) -> tuple[float, int, int, float, np.ndarray]:
+    """(corner error, GT-correct matches (< 3 px), precise ones (< 1 px), loss, matches (N,)
+    into the kept vertices of image 1 or -1) of one pair under the protocol, in the model's
+    current mode."""
     from evaluation.metrics import corner_error
     from matching.ransac import ransac_homography
     from models.losses import assignment_nll
@@ -81,8 +85,10 @@ def pair_outcome(model, pair: dict, threshold: float) -> tuple[float, int, float
     H = ransac_homography(p0, p1).H
     width, height = pair["size"]
     # GT-correct as the evaluation counts it: the partner lies within 3 px of the projection.
-    correct = int((np.linalg.norm(_project(pair["H"], p0) - p1, axis=1) < 3.0).sum())
-    return corner_error(H, pair["H"], width, height), correct, loss, matches
+    # The < 1 px ones are what RANSAC's final fit needs (weights/README.md).
+    offsets = np.linalg.norm(_project(pair["H"], p0) - p1, axis=1)
+    correct, precise = int((offsets < 3.0).sum()), int((offsets < 1.0).sum())
+    return corner_error(H, pair["H"], width, height), correct, precise, loss, matches
 
 
 def _project(H: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -106,8 +112,9 @@ def score(model, pairs: list[dict], threshold: float) -> dict:
     aucs = pose_auc(errors, THRESHOLDS)
     return {"auc5": aucs[0], "auc10": aucs[1], "auc25": aucs[2],
             "correct": float(np.mean([o[1] for o in outcomes])),
-            "loss": float(np.mean([o[2] for o in outcomes])), "errors": errors,
-            "matches": [o[3] for o in outcomes]}
+            "precise": float(np.mean([o[2] for o in outcomes])),
+            "loss": float(np.mean([o[3] for o in outcomes])), "errors": errors,
+            "matches": [o[4] for o in outcomes]}
 
 
 def kept_share(start: list[np.ndarray], now: list[np.ndarray]) -> float:
@@ -118,10 +125,16 @@ def kept_share(start: list[np.ndarray], now: list[np.ndarray]) -> float:
 
 
 def train_epoch(model, opt, sched, pairs: list[dict], rng: np.random.Generator,
-                clip: float) -> float:
-    """One pass over ``pairs`` in a fresh order, one Adam step a pair; the mean training loss."""
+                clip: float, bn_frozen: bool = False) -> float:
+    """One pass over ``pairs`` in a fresh order, one Adam step a pair; the mean training loss.
+    ``bn_frozen``: BatchNorm layers stay in eval mode (their running statistics, not the
+    pair's), so training optimises the very function that is scored."""
     from training.tasks import matcher_pair_loss
     model.train()
+    if bn_frozen:
+        for module in model.modules():
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.eval()
     losses = []
     for k in rng.permutation(len(pairs)):
         loss, _ = matcher_pair_loss(model, pairs[k], "cpu")
@@ -148,7 +161,8 @@ def _line(epoch: int, name: str, now: dict, start: dict, extra: str = "") -> str
     d = paired_auc_difference(start["errors"], now["errors"], 5.0)
     return (f"epoch {epoch:3d} {name:6s} AUC@5 {now['auc5']:6.2f} ({d.difference:+.2f} "
             f"[{d.low:+.2f}, {d.high:+.2f}]) AUC@10 {now['auc10']:6.2f} AUC@25 "
-            f"{now['auc25']:6.2f} GT-correct {now['correct']:6.1f} loss {now['loss']:.3f} "
+            f"{now['auc25']:6.2f} GT-correct {now['correct']:6.1f} (< 1 px {now['precise']:6.1f}) "
+            f"loss {now['loss']:.3f} "
             f"start's matches kept {100 * kept_share(start['matches'], now['matches']):.1f} %"
             f"{extra}")
 
@@ -170,11 +184,14 @@ def parse_args(argv=None) -> argparse.Namespace:
                    metavar=("BETA", "ALPHA", "THETA"), help="AGC in training and scoring")
     p.add_argument("--positive_px", type=float, default=3.0)
     p.add_argument("--threshold", type=float, default=0.02, help="match threshold")
+    p.add_argument("--bn_frozen", action="store_true",
+                   help="BatchNorm in eval mode while training (train and score one function)")
+    p.add_argument("--score_every", type=int, default=1, help="score after every N epochs")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--log", type=Path, help="also write one JSON line per epoch here")
     args = p.parse_args(argv)
-    for name in ("train_pairs", "epochs", "keypoints", "threads"):
+    for name in ("train_pairs", "epochs", "keypoints", "threads", "score_every"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1")
     if args.unseen_pairs < 0 or args.warmup < 0:
@@ -209,8 +226,11 @@ def main(argv=None) -> int:
     _log(args.log, 0, start, None, 0.0)
     for epoch in range(1, args.epochs + 1):
         t0 = time.perf_counter()
-        train_loss = train_epoch(model, opt, sched, train, rng, args.clip_grad)
+        train_loss = train_epoch(model, opt, sched, train, rng, args.clip_grad, args.bn_frozen)
         took = time.perf_counter() - t0
+        if epoch % args.score_every and epoch != args.epochs:
+            print(f"epoch {epoch:3d} train loss {train_loss:.3f} ({took:.0f} s)", flush=True)
+            continue
         now = {name: score(model, pairs, args.threshold) for name, pairs in sets.items()}
         for name in sets:
             extra = f"  (train mode loss {train_loss:.3f}, {took:.0f} s)" if name == "train" else ""

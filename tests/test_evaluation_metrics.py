@@ -424,6 +424,28 @@ def test_memorisation_probe_scores_pairs_under_the_protocol(tmp_path, capsys):
     assert mod.kept_share([np.array([1, -1, 2]), np.array([0])],
                           [np.array([1, 3, -1]), np.array([0])]) == pytest.approx(2 / 3)
 
+    assert mod.main([*common, "--train_pairs", "2", "--unseen_pairs", "0", "--epochs", "3",
+                     "--score_every", "2", "--bn_frozen"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert [line.split()[:3] for line in out] == [
+        ["epoch", "0", "train"], ["epoch", "1", "train"], ["epoch", "2", "train"],
+        ["epoch", "3", "train"]]
+    assert out[1].split()[3] == "loss" and "AUC@5" not in out[1]   # epoch 1 is not scored
+    assert "(< 1 px   60.0)" in out[0]      # translated pairs: every match is exact
+
+    import torch
+    from training.optim import make_optimizer, make_scheduler
+    pairs = mod.load_pairs(cache, weights, 2, 0, 1024, dict(beta=15, alpha=2, theta=0), 3.0)
+    for frozen in (True, False):
+        model = mod.build_matcher()
+        bn = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+        before = [m.running_mean.clone() for m in bn]
+        opt = make_optimizer(model, 1e-6, 0.0)
+        mod.train_epoch(model, opt, make_scheduler(opt, 0, 2, "constant"), pairs,
+                        np.random.default_rng(0), 10.0, bn_frozen=frozen)
+        moved = any(not torch.equal(a, m.running_mean) for a, m in zip(before, bn))
+        assert moved is not frozen      # frozen: the running statistics stay as they were
+
     assert mod.main([*common, "--train_pairs", "3", "--unseen_pairs", "1"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1 and "grow it" in err
