@@ -87,6 +87,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--accumulate", type=int, default=1, metavar="K",
                    help="average the gradients of K batches per optimiser step (gims: K pairs "
                         "per step; --max_steps, --warmup, --val_every count steps)")
+    p.add_argument("--bn_frozen", action="store_true",
+                   help="BatchNorm layers in eval mode while training: they normalise with their "
+                        "running statistics, not the batch's, and keep them (fine-tuning a start)")
     p.add_argument("--margin", type=float, default=1.2, help="carhynet: HyNet margin")
     p.add_argument("--positive_px", type=float, default=3.0,
                    help="radius (px) of a true correspondence in training: carhynet's positive "

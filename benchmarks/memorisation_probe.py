@@ -129,12 +129,11 @@ def train_epoch(model, opt, sched, pairs: list[dict], rng: np.random.Generator,
     """One pass over ``pairs`` in a fresh order, one Adam step a pair; the mean training loss.
     ``bn_frozen``: BatchNorm layers stay in eval mode (their running statistics, not the
     pair's), so training optimises the very function that is scored."""
+    from training.optim import freeze_batchnorm
     from training.tasks import matcher_pair_loss
     model.train()
     if bn_frozen:
-        for module in model.modules():
-            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
-                module.eval()
+        freeze_batchnorm(model)
     losses = []
     for k in rng.permutation(len(pairs)):
         loss, _ = matcher_pair_loss(model, pairs[k], "cpu")

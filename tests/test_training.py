@@ -539,6 +539,21 @@ def test_a_run_that_trains_only_the_bin_score(photo_folder, random_carhynet_dir,
     assert "no parameter group bin" in err and "Traceback" not in err
 
 
+def test_bn_frozen_keeps_the_batchnorm_statistics(photo_folder, random_carhynet_dir, tmp_path):
+    """--bn_frozen: BatchNorm normalises with (and keeps) its running statistics through
+    training and validation; without it, training moves them."""
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "1", *TINY, "--max_steps", "2", "--warmup", "0"]
+    for flag in ([], ["--bn_frozen"]):
+        out = tmp_path / ("frozen" if flag else "free")
+        assert run([*common, "--output", str(out), *flag], tmp_path) == 0
+        state = checkpoint.load(out / "last.pt", "gims")["model"]
+        means = [v for k, v in state.items() if k.endswith("running_mean")]
+        assert means
+        fresh = all(torch.equal(m, torch.zeros_like(m)) for m in means)
+        assert fresh is bool(flag)
+
+
 def test_matcher_validation_over_several_warp_seeds(photo_folder, random_carhynet_dir, tmp_path):
     """--val_seeds 0 1: the validation images under both seeds' warps, seed 0's pairs first."""
     from models.weights import load_carhynet

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from training import checkpoint
 from training.distributed import all_reduce_mean, is_main
-from training.optim import make_optimizer, make_scheduler, parse_group_lrs
+from training.optim import freeze_batchnorm, make_optimizer, make_scheduler, parse_group_lrs
 
 
 def _state(model, opt, sched, step, epoch, best, args, task, drawn: int) -> dict:
@@ -167,6 +167,8 @@ def _accumulated_step(ddp, model, opt, task, group, device, args, world):
     backpropagated on its own (memory of one batch); DDP all-reduces only on the last one.
     """
     opt.zero_grad(set_to_none=True)
+    if getattr(args, "bn_frozen", False):
+        freeze_batchnorm(model)       # again each step: validation put the model in train mode
     losses, sums = [], {}
     for i, batch in enumerate(group):
         sync = i == len(group) - 1 or world == 1

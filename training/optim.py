@@ -147,3 +147,14 @@ def lr_factor(step: int, warmup: int, total: int, schedule: str) -> float:
 
 def make_scheduler(opt, warmup: int, total: int, schedule: str):
     return torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, warmup, total, schedule))
+
+
+def freeze_batchnorm(model: nn.Module) -> None:
+    """Put every BatchNorm layer of ``model`` in eval mode: it normalises with its running
+    statistics and no longer updates them. Why (``--bn_frozen``): in train mode the matcher's
+    BatchNorm layers normalise with the statistics of the one pair at hand, so the function
+    trained differs from the one validated and shipped; frozen, they are one function.
+    Call it after every ``model.train()``."""
+    for module in model.modules():
+        if isinstance(module, nn.modules.batchnorm._BatchNorm):
+            module.eval()
