@@ -94,6 +94,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--positive_px", type=float, default=3.0,
                    help="radius (px) of a true correspondence in training: carhynet's positive "
                         "patch pairs (online pairs only), gims' matches (validation keeps 3 px)")
+    p.add_argument("--near_miss_weight", type=float, default=0.0, metavar="W",
+                   help="gims: add W x the mean -log(1 - P_ij) over the partners between "
+                        "--positive_px and --near_miss_px off, the imprecise matches "
+                        "(models/losses.near_miss_nll; off by default)")
+    p.add_argument("--near_miss_px", type=float, default=3.0, metavar="R",
+                   help="gims: outer radius (px) of the imprecise partners")
     p.add_argument("--shift_negatives", type=float, nargs=2, metavar=("LOW", "HIGH"),
                    help="carhynet, online pairs: also cut each partner's patch LOW-HIGH px off "
                         "the true projection, a near-duplicate the positive must beat "
@@ -159,6 +165,14 @@ def parse_args(argv=None) -> argparse.Namespace:
             and args.pairs != "online"):
         # Cached patch pairs were cut at 3 px; the matcher labels every pair when it loads it.
         p.error("--positive_px applies to --model carhynet with --pairs online only")
+    if args.near_miss_weight < 0:
+        p.error("--near_miss_weight must be >= 0")
+    if args.near_miss_weight > 0:
+        if args.model != "gims":
+            p.error("--near_miss_weight applies to --model gims only")
+        if not args.near_miss_px > args.positive_px:
+            p.error(f"--near_miss_px ({args.near_miss_px:g}) must exceed --positive_px "
+                    f"({args.positive_px:g}): the imprecise partners lie between the two")
     shift_tuned = any(getattr(args, k) != p.get_default(k) for k in ("shift_margin", "shift_weight"))
     if shift_tuned and args.shift_negatives is None:
         p.error("--shift_margin and --shift_weight need --shift_negatives LOW HIGH")

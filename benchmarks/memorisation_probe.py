@@ -20,7 +20,9 @@ against the pair's true H, AUC@5/10/25 (failures count), GT-correct matches (< 3
 many of them lie within 1 px), and the mean loss in eval mode. Each line also gives the paired
 AUC@5 change since epoch 0 with its 95 % bootstrap interval, and the share of the start's
 matches still output. ``--score_every N`` scores every N epochs (and the last); ``--bn_frozen``
-keeps BatchNorm in eval mode while training. One process; --threads torch threads.
+keeps BatchNorm in eval mode while training; ``--near_miss_weight W`` adds W x the mean
+-log(1 - P_ij) over each pair's partners between ``--positive_px`` and ``--near_miss_px`` off
+(the imprecise matches that cost RANSAC's final fit). One process; --threads torch threads.
 """
 from __future__ import annotations
 
@@ -41,9 +43,10 @@ THRESHOLDS = (5.0, 10.0, 25.0)
 
 
 def load_pairs(cache: Path, carhynet_dir: Path, count: int, skip: int, keypoints: int,
-               graph_params: dict, positive_px: float) -> list[dict]:
+               graph_params: dict, positive_px: float, near_px: float = 0.0) -> list[dict]:
     """Training pairs ``skip`` .. ``skip + count`` of ``cache`` (``build_training_pair``: AGC
-    graphs, GT on the kept vertices), described by the CAR-HyNet of ``carhynet_dir``."""
+    graphs, GT on the kept vertices, imprecise partners within ``near_px``), described by the
+    CAR-HyNet of ``carhynet_dir``."""
     from datasets.errors import DatasetError
     from datasets.feature_cache import cached_pairs, carhynet_fingerprint
     from datasets.online_pairs import build_training_pair
@@ -58,7 +61,8 @@ def load_pairs(cache: Path, carhynet_dir: Path, count: int, skip: int, keypoints
             record = dict(z)
         if str(record.get("desc_carhynet", "")) != fp:
             raise DatasetError(f"{path}: not described by {carhynet_dir}/car_hynet.pt")
-        pairs.append(build_training_pair(record, keypoints, "agc", graph_params, positive_px))
+        pairs.append(build_training_pair(record, keypoints, "agc", graph_params, positive_px,
+                                         near_px))
     return pairs
 
 
@@ -125,10 +129,11 @@ def kept_share(start: list[np.ndarray], now: list[np.ndarray]) -> float:
 
 
 def train_epoch(model, opt, sched, pairs: list[dict], rng: np.random.Generator,
-                clip: float, bn_frozen: bool = False) -> float:
+                clip: float, bn_frozen: bool = False, near_miss_weight: float = 0.0) -> float:
     """One pass over ``pairs`` in a fresh order, one Adam step a pair; the mean training loss.
     ``bn_frozen``: BatchNorm layers stay in eval mode (their running statistics, not the
-    pair's), so training optimises the very function that is scored."""
+    pair's), so training optimises the very function that is scored. ``near_miss_weight``:
+    the imprecise partners' term (``training.tasks.matcher_pair_loss``)."""
     from training.optim import freeze_batchnorm
     from training.tasks import matcher_pair_loss
     model.train()
@@ -136,7 +141,7 @@ def train_epoch(model, opt, sched, pairs: list[dict], rng: np.random.Generator,
         freeze_batchnorm(model)
     losses = []
     for k in rng.permutation(len(pairs)):
-        loss, _ = matcher_pair_loss(model, pairs[k], "cpu")
+        loss, _ = matcher_pair_loss(model, pairs[k], "cpu", near_miss_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
@@ -182,6 +187,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--graph_params", type=float, nargs=3, default=(15.0, 2.0, 7),
                    metavar=("BETA", "ALPHA", "THETA"), help="AGC in training and scoring")
     p.add_argument("--positive_px", type=float, default=3.0)
+    p.add_argument("--near_miss_weight", type=float, default=0.0,
+                   help="weight of the imprecise partners' term (train.py --near_miss_weight)")
+    p.add_argument("--near_miss_px", type=float, default=3.0,
+                   help="outer radius (px) of the imprecise partners")
     p.add_argument("--threshold", type=float, default=0.02, help="match threshold")
     p.add_argument("--bn_frozen", action="store_true",
                    help="BatchNorm in eval mode while training (train and score one function)")
@@ -193,8 +202,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in ("train_pairs", "epochs", "keypoints", "threads", "score_every"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1")
-    if args.unseen_pairs < 0 or args.warmup < 0:
-        p.error("--unseen_pairs and --warmup must be >= 0")
+    if args.unseen_pairs < 0 or args.warmup < 0 or args.near_miss_weight < 0:
+        p.error("--unseen_pairs, --warmup and --near_miss_weight must be >= 0")
+    if args.near_miss_weight > 0 and not args.near_miss_px > args.positive_px:
+        p.error("--near_miss_px must exceed --positive_px")
     return args
 
 
@@ -206,9 +217,10 @@ def main(argv=None) -> int:
     torch.manual_seed(args.seed)
     beta, alpha, theta = args.graph_params
     graph = dict(beta=beta, alpha=alpha, theta=int(theta))
+    near_px = args.near_miss_px if args.near_miss_weight > 0 else 0.0
     try:
         train = load_pairs(args.cache, args.carhynet_weights, args.train_pairs, 0,
-                           args.keypoints, graph, args.positive_px)
+                           args.keypoints, graph, args.positive_px, near_px)
         unseen = load_pairs(args.cache, args.carhynet_weights, args.unseen_pairs,
                             args.train_pairs, args.keypoints, graph, args.positive_px)
         model = build_matcher()
@@ -225,7 +237,8 @@ def main(argv=None) -> int:
     _log(args.log, 0, start, None, 0.0)
     for epoch in range(1, args.epochs + 1):
         t0 = time.perf_counter()
-        train_loss = train_epoch(model, opt, sched, train, rng, args.clip_grad, args.bn_frozen)
+        train_loss = train_epoch(model, opt, sched, train, rng, args.clip_grad, args.bn_frozen,
+                                 args.near_miss_weight)
         took = time.perf_counter() - t0
         if epoch % args.score_every and epoch != args.epochs:
             print(f"epoch {epoch:3d} train loss {train_loss:.3f} ({took:.0f} s)", flush=True)

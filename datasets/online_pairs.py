@@ -31,13 +31,16 @@ def shard_indices(count: int, epoch: int, seed: int, rank: int, world: int) -> n
 
 
 def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_params: dict,
-                        positive_px: float = 3.0) -> dict:
+                        positive_px: float = 3.0, near_px: float = 0.0) -> dict:
     """Strongest K keypoints per side of a described pair, their graphs, GT on kept vertices.
 
     record: kpts{k} (N,2), desc{k} (N,128) (any float dtype), H (3,3), size (W, H).
     positive_px: a kept pair is a training match when its projection lies closer than this
     (the evaluation's GT-correct radius is 3 px; smaller labels send the imprecise partners to
     the dustbin).
+    near_px: when above ``positive_px``, also ``near0`` (N,): for each kept vertex of image 0
+    without a label, its mutual nearest partner within ``near_px`` (an imprecise partner,
+    ``models.losses.near_miss_nll``), else -1.
     """
     from datasets.ground_truth import gt_matches
     from graph.builders import build_graph
@@ -52,6 +55,9 @@ def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_para
     k0 = out["kpts0"][out["graph0"].kept]
     k1 = out["kpts1"][out["graph1"].kept]
     out["gt0"], out["gt1"] = gt_matches(k0, k1, out["H"], size, size, thresh=positive_px)
+    if near_px > positive_px:
+        near0, _ = gt_matches(k0, k1, out["H"], size, size, thresh=near_px)
+        out["near0"] = np.where(out["gt0"] < 0, near0, -1)
     return out
 
 
@@ -94,19 +100,20 @@ class OnlineMatcherPairs(torch.utils.data.IterableDataset):
 
     paths: training images; carhynet_dir: folder with car_hynet.pt (loaded in the worker);
     graph / graph_params: the training graph (``graph.builders.build_graph`` name and kwargs);
-    positive_px: the labels' radius (``build_training_pair``).
+    positive_px, near_px: the labels' radius and the imprecise partners' (``build_training_pair``).
     """
 
     def __init__(self, paths: Sequence[Path], carhynet_dir, *, size=(640, 480),
                  max_keypoints: int = 1024, photometric: bool = True, graph: str = "agc",
                  graph_params: dict | None = None, seed: int = 0, epoch: int = 0,
-                 rank: int = 0, world: int = 1, start: int = 0, positive_px: float = 3.0):
+                 rank: int = 0, world: int = 1, start: int = 0, positive_px: float = 3.0,
+                 near_px: float = 0.0):
         super().__init__()
         self.paths = [Path(p) for p in paths]
         self.carhynet_dir = carhynet_dir
         self.size, self.max_keypoints, self.photometric = tuple(size), max_keypoints, photometric
         self.graph, self.graph_params = graph, dict(graph_params or {})
-        self.positive_px = positive_px
+        self.positive_px, self.near_px = positive_px, near_px
         self.seed, self.epoch, self.rank, self.world, self.start = seed, epoch, rank, world, start
         self._front_end = None
 
@@ -131,7 +138,8 @@ class OnlineMatcherPairs(torch.utils.data.IterableDataset):
         order = shard_indices(len(self.paths), self.epoch, self.seed, self.rank, self.world)
         for index in order[self.start:]:
             pair = build_training_pair(self.describe(int(index)), self.max_keypoints,
-                                       self.graph, self.graph_params, self.positive_px)
+                                       self.graph, self.graph_params, self.positive_px,
+                                       self.near_px)
             pair["index"] = int(index)
             yield pair
 

@@ -83,3 +83,25 @@ def assignment_nll(log_assignment: torch.Tensor, gt_matches0: torch.Tensor,
         "num_pos": torch.tensor(pos_terms.numel()),
         "num_neg": torch.tensor(neg_terms.numel()),
     }
+
+
+def near_miss_nll(log_assignment: torch.Tensor, near_matches0: torch.Tensor) -> torch.Tensor:
+    """Mean over the imprecise pairs (i, near_matches0[i]) of -log(1 - P_ij), P = exp(Z).
+
+    ``near_matches0`` (N,) int64: the partner j of i that lies close to i's projection but
+    outside the labels' radius (1-3 px off with 1-px labels), -1 elsewhere. RANSAC's final
+    least-squares fit takes such a match in and its corners move (weights/README.md). With
+    1-px labels those i are already supervised towards the dustbin, but as a few dozen terms
+    inside a mean over every unmatched keypoint; this term gives them a mean of their own.
+    A scalar (0, still attached to the graph, when no pair is listed).
+    """
+    n = log_assignment.shape[0] - 1
+    if near_matches0.shape != (n,):
+        raise ValueError(f"near_matches0 of shape {tuple(near_matches0.shape)} does not fit an "
+                         f"assignment of shape {tuple(log_assignment.shape)}")
+    rows = (near_matches0 >= 0).nonzero().squeeze(1)
+    z = log_assignment[rows, near_matches0[rows]].clamp(min=MIN_LOG_PROB)
+    # log(1 - e^z) for z <= 0, kept finite where z rounds to 0 (Sinkhorn is not exact).
+    terms = -torch.log1p(-z.exp().clamp(max=1.0 - 1e-6))
+    # An empty sum is 0 and stays attached through the indexing, even where Z holds -inf.
+    return terms.mean() if terms.numel() else terms.sum()

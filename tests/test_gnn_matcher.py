@@ -2,13 +2,15 @@
 
 import copy
 
+import math
+
 import pytest
 import torch
 from torch.nn import functional as F
 
 from models.gnn_matcher import (GNNMatcher, GNNMatcherConfig, load_gnn_matcher,
                                 normalize_keypoints, save_gnn_matcher)
-from models.losses import IGNORE, UNMATCHED, assignment_nll
+from models.losses import IGNORE, UNMATCHED, assignment_nll, near_miss_nll
 from models.weights import WeightsNotFoundError
 
 SIZE = (640, 480)
@@ -258,6 +260,22 @@ def test_assignment_nll_rejects_bad_labels_and_handles_no_terms():
     out = assignment_nll(z, torch.tensor([IGNORE, IGNORE]), torch.tensor([IGNORE, IGNORE]))
     out["total"].backward()
     assert out["total"].item() == 0.0
+
+
+def test_near_miss_nll_value_by_hand_and_its_gradient():
+    """-log(1 - P) over the listed imprecise pairs only: it lowers their assignment."""
+    z = torch.log(torch.tensor([[0.5, 0.1, 0.4], [0.2, 0.7, 0.1], [0.3, 0.2, 0.0]]))
+    z.requires_grad_(True)
+    near0 = torch.tensor([0, -1])           # i 0 has an imprecise partner j 0; i 1 none
+    out = near_miss_nll(z, near0)
+    assert out.item() == pytest.approx(-math.log(1 - 0.5))
+    out.backward()
+    assert z.grad[0, 0] > 0                  # descent lowers Z[0, 0]
+    assert int((z.grad != 0).sum()) == 1     # and nothing else
+    none = near_miss_nll(z, torch.tensor([-1, -1]))
+    assert none.item() == 0.0 and none.requires_grad
+    with pytest.raises(ValueError, match="does not fit"):
+        near_miss_nll(z, torch.tensor([0, -1, -1]))
 
 
 # ----------------------------------------------------------------------------- attention

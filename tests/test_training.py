@@ -369,6 +369,30 @@ def test_matcher_labels_follow_positive_px(photo_folder):
     assert (tight["gt0"][1::2] == -1).all() and (tight["gt1"][1::2] == -1).all()
     args = train.parse_args([*GIMS, "--data", str(photo_folder), "--positive_px", "1"])
     assert args.positive_px == 1.0
+    # The imprecise partners: the odd keypoints' (2 px off), listed only beyond the labels.
+    near = build_training_pair(record, 64, "delaunay", {}, positive_px=1.0, near_px=3.0)
+    np.testing.assert_array_equal(near["gt0"], tight["gt0"])
+    np.testing.assert_array_equal(near["near0"][1::2], np.arange(1, 40, 2))
+    assert (near["near0"][::2] == -1).all()
+    assert "near0" not in tight
+
+
+def test_a_run_with_the_near_miss_term(photo_folder, random_carhynet_dir, tmp_path, capsys):
+    """--near_miss_weight trains (its term is logged) and its flags are checked."""
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "100", *TINY, "--max_steps", "2", "--warmup", "0"]
+    out = tmp_path / "near"
+    assert run([*common, "--output", str(out), "--positive_px", "1",
+                "--near_miss_weight", "1"], tmp_path) == 0
+    logged = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert any("near_miss" in json.dumps(r) for r in logged)
+    for flags, message in ((["--near_miss_weight", "1"], "must exceed --positive_px"),
+                           (["--near_miss_weight", "-1"], "must be >= 0"),
+                           (["--model", "carhynet", "--near_miss_weight", "1",
+                             "--near_miss_px", "4"], "--model gims only")):
+        with pytest.raises(SystemExit) as exit_:
+            train.parse_args([*GIMS, "--data", str(photo_folder), *flags])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_cached_carhynet_batches_resume_at_the_same_batch(photo_folder, tmp_path):

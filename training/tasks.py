@@ -173,9 +173,11 @@ def matcher_inputs(pair: dict, device: str) -> dict:
     return data
 
 
-def matcher_pair_loss(model, pair: dict, device: str):
-    """(assignment NLL of one training pair, its scalars for the log)."""
-    from models.losses import assignment_nll
+def matcher_pair_loss(model, pair: dict, device: str, near_miss_weight: float = 0.0):
+    """(assignment NLL of one training pair, its scalars for the log). With
+    ``near_miss_weight`` > 0 the pair's imprecise partners (``pair['near0']``,
+    ``build_training_pair(near_px=...)``) add that weight x ``losses.near_miss_nll``."""
+    from models.losses import assignment_nll, near_miss_nll
     out = model(matcher_inputs(pair, device))
     la = out["log_assignment"]
     if min(la.shape) < 3:
@@ -189,7 +191,13 @@ def matcher_pair_loss(model, pair: dict, device: str):
     result = assignment_nll(la, gt0, gt1)
     scalars = {k: float(v) for k, v in result.items() if k != "total"}
     scalars["gt_matches"] = float((gt0 >= 0).sum())
-    return result["total"], scalars
+    total = result["total"]
+    if near_miss_weight > 0:
+        near0 = torch.from_numpy(pair["near0"]).to(device)
+        near = near_miss_nll(la, near0)
+        scalars["near_miss"], scalars["near_pairs"] = float(near), float((near0 >= 0).sum())
+        total = total + near_miss_weight * near
+    return total, scalars
 
 
 class MatcherTask:
@@ -255,7 +263,7 @@ class MatcherTask:
                 max_keypoints=self.args.max_keypoints, photometric=not self.args.no_photometric,
                 graph=self.args.graph, graph_params=self._graph_params(), seed=self.args.seed,
                 epoch=epoch, rank=rank, world=world, start=start,
-                positive_px=self.args.positive_px)
+                positive_px=self.args.positive_px, near_px=self._near_px())
             yield from online_loader(dataset, self.args.pair_workers)
             return
         # A cache still being filled (datasets.grow_pair_cache) grows between epochs. Resuming
@@ -275,7 +283,14 @@ class MatcherTask:
         """Strongest K keypoints per side, training graphs, GT on the kept vertices."""
         from datasets.online_pairs import build_training_pair
         return build_training_pair(z, self.args.max_keypoints, self.args.graph,
-                                   self._graph_params(), self.args.positive_px)
+                                   self._graph_params(), self.args.positive_px,
+                                   self._near_px())
+
+    def _near_px(self) -> float:
+        """Radius of the imprecise partners (``--near_miss_px``); 0 when the term is off."""
+        if getattr(self.args, "near_miss_weight", 0.0) > 0:
+            return self.args.near_miss_px
+        return 0.0
 
     def _graph_params(self) -> dict:
         if self.args.graph == "agc":
@@ -283,7 +298,7 @@ class MatcherTask:
         return {}
 
     def loss(self, model, pair, device):
-        return matcher_pair_loss(model, pair, device)
+        return matcher_pair_loss(model, pair, device, getattr(self.args, "near_miss_weight", 0.0))
 
     def validation(self):
         """The validation pairs with their frozen features (built on first use)."""
