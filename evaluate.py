@@ -98,6 +98,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--alpha", type=float, default=2.0, help="AGC percentile α")
     g.add_argument("--theta", type=int, default=7, help="AGC minimum subgraph size θ")
     g.add_argument("--match_threshold", type=float, help="GNN confidence (default: the weights')")
+    g.add_argument("--size_dustbin", type=float, nargs=2, metavar=("SLOPE", "FROM"),
+                   help="GNN: keypoint i's dustbin score + SLOPE x max(0, log2(size_i / FROM)) for its SIFT size in px (default: the weights' own; 0 8 is the paper's single dustbin score)")
     g.add_argument("--ratio", type=float, default=0.8, help="NNDR ratio (ssn, scn)")
     g.add_argument("--mutual", action="store_true", help="NNDR: mutual nearest neighbours only")
     g.add_argument("--refit_px", type=float,
@@ -174,7 +176,8 @@ def _options(args, device: str) -> MatchOptions:
     opts = MatchOptions(method="ssn", max_keypoints=args.max_keypoints, resize=None,
                         device=device, ratio=args.ratio, mutual=args.mutual, beta=args.beta,
                         alpha=args.alpha, theta=args.theta, match_threshold=args.match_threshold,
-                        refit_px=args.refit_px)
+                        refit_px=args.refit_px,
+                        size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     opts.validate()
     return opts
 

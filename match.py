@@ -62,6 +62,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--alpha", type=float, default=2.0, help="AGC percentile (default 2)")
     p.add_argument("--theta", type=int, default=7, help="AGC minimum subgraph size (default 7)")
     p.add_argument("--match_threshold", type=float, help="GNN match confidence threshold")
+    p.add_argument("--size_dustbin", type=float, nargs=2, metavar=("SLOPE", "FROM"),
+                   help="GNN: keypoint i's dustbin score + SLOPE x max(0, log2(size_i / FROM)) for its SIFT size in px (default: the weights' own; 0 8 is the paper's single dustbin score)")
     p.add_argument("--graph_viz", help="gims/dgims: write a picture of image0's graph")
     p.add_argument("--debug", action="store_true", help="show full tracebacks")
     args = p.parse_args(argv)
@@ -153,7 +155,8 @@ def run(args: argparse.Namespace) -> int:
     opts = MatchOptions(method=method, max_keypoints=args.max_keypoints,
                         resize=tuple(args.resize) if args.resize else None, device=args.device,
                         mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
-                        match_threshold=args.match_threshold, refit_px=args.refit_px)
+                        match_threshold=args.match_threshold, refit_px=args.refit_px,
+                        size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
         warnings.simplefilter("ignore", PairingWarning)
         matcher = Matcher(opts, weights_dir=args.weights, trust_checkpoint=args.trust_checkpoint)

@@ -40,8 +40,8 @@ FEATURE_VERSION = 1
 
 # MatchOptions fields a method does not read (changing them must not invalidate its cache).
 UNUSED_OPTIONS = {
-    "ssn": {"beta", "alpha", "theta", "match_threshold", "initial_blur"},
-    "scn": {"beta", "alpha", "theta", "match_threshold"},
+    "ssn": {"beta", "alpha", "theta", "match_threshold", "size_dustbin", "initial_blur"},
+    "scn": {"beta", "alpha", "theta", "match_threshold", "size_dustbin"},
     "dgims": {"beta", "alpha", "theta", "ratio", "mutual"},
     "gims": {"ratio", "mutual"},
 }
@@ -99,6 +99,9 @@ def prediction_settings(method: str, options, weights_fingerprint: str) -> dict:
     if opts.get("refit_px") is None:
         # Off (the protocol): left out, so predictions cached before the option keep their key.
         opts.pop("refit_px", None)
+    if opts.get("size_dustbin") is None:
+        # The weights' own (their file's sha1 is in the key), as before the option existed.
+        opts.pop("size_dustbin", None)
     return dict(version=PREDICTION_VERSION, method=method, weights=weights_fingerprint,
                 options=opts, sift=sift_settings(),
                 ransac=dict(iterations=ransac_mod.RANSAC_ITERATIONS,

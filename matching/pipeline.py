@@ -43,6 +43,7 @@ class MatchOptions:
     alpha: float = 2.0                          # AGC percentile
     theta: int = 7                              # AGC minimum component size
     match_threshold: float | None = None        # GNNMatcher; None = the weights' own setting
+    size_dustbin: tuple[float, float] | None = None  # GNNMatcher (slope, from px); None: weights'
     initial_blur: bool = True                   # SIFT-consistent pyramid (reference: False)
     ransac_threshold: float = RANSAC_THRESHOLD
     refit_px: float | None = None               # refit H on RANSAC's inliers within this many px
@@ -60,6 +61,9 @@ class MatchOptions:
             raise ValueError("--device cuda asked for, but this torch build sees no CUDA device")
         if self.refit_px is not None and not self.refit_px > 0:
             raise ValueError("refit_px must be > 0 (or None: OpenCV's fit, the protocol)")
+        if self.size_dustbin is not None:
+            from models.gnn_matcher import check_size_dustbin
+            check_size_dustbin(self.size_dustbin)
         if self.beta <= 0 or not 0 <= self.alpha <= 100 or self.theta < 0:
             raise ValueError("AGC needs beta > 0, 0 <= alpha <= 100 and theta >= 0")
 
@@ -170,11 +174,14 @@ class Matcher:
                 net.to(self.opts.device).eval()
         # This matcher's own threshold; the network's config (shared by other Matchers that
         # hold the same network) is never written.
-        self.match_threshold = None
+        self.match_threshold = self.size_dustbin = None
         if self.gnn is not None:
             self.match_threshold = float(self.gnn.config.match_threshold
                                          if self.opts.match_threshold is None
                                          else self.opts.match_threshold)
+            self.size_dustbin = tuple(float(v) for v in (
+                self.gnn.config.size_dustbin if self.opts.size_dustbin is None
+                else self.opts.size_dustbin))
 
     # --- per image -------------------------------------------------------------------------
     def features(self, image: np.ndarray, timings: dict, notices: list, name: str) -> ImageFeatures:
@@ -297,7 +304,8 @@ class Matcher:
             data[f"descriptors{k}"] = torch.from_numpy(f.descriptors[g.kept]).float().to(dev)
             data[f"edges{k}"] = torch.from_numpy(g.local_edges()).to(dev)
             data[f"image_size{k}"] = f.size
-        out = self.gnn(data, match_threshold=self.match_threshold)
+            data[f"sizes{k}"] = torch.from_numpy(f.kpts.size[g.kept]).float().to(dev)
+        out = self.gnn(data, match_threshold=self.match_threshold, size_dustbin=self.size_dustbin)
         m_local = out["matches0"].cpu().numpy()
         c_local = out["matching_scores0"].float().cpu().numpy()
         return kept_to_keypoint_matches(m_local, c_local, g0.kept, g1.kept, len(f0.kpts))

@@ -40,6 +40,10 @@ class GNNMatcherConfig:
     sinkhorn_iterations: int = 100       # used in train mode
     sinkhorn_iterations_eval: int = 20   # used in eval mode
     match_threshold: float = 0.2         # reference training config; its eval scripts use 0.02
+    # (slope, from px): keypoint i's dustbin score is bin_score + slope * max(0, log2(s_i /
+    # from)) for SIFT size (diameter) s_i, so large, coarsely located keypoints go unmatched
+    # more readily. Slope 0 is the paper's one dustbin score (docs/DEVIATIONS.md M18).
+    size_dustbin: Tuple[float, float] = (0.0, 8.0)
 
     @classmethod
     def from_any(cls, config: Union[None, Mapping[str, Any], "GNNMatcherConfig"]
@@ -90,6 +94,8 @@ class GNNMatcher(nn.Module):
         edges{k}        (E, 2) int64, undirected edges in local indices 0..N-1, each once
                         (or graph{k}: a prebuilt DGL graph with both directions)
         image_size{k}   (W, H), tuple or tensor
+        sizes{k}        (N,) float, SIFT keypoint sizes in px; needed only when the size
+                        dustbin is on (config ``size_dustbin`` slope > 0)
     outputs:
         log_assignment    (N+1, M+1) float, Z = log P + log(M+N) (see models/sinkhorn.py)
         matches0          (N,) int64, partner in image 1 or -1
@@ -112,6 +118,7 @@ class GNNMatcher(nn.Module):
             raise ValueError("sage_dims must start and end at descriptor_dim")
         if cfg.keypoint_normalization not in KEYPOINT_NORMALIZATIONS:
             raise ValueError(f"keypoint_normalization must be one of {KEYPOINT_NORMALIZATIONS}")
+        check_size_dustbin(cfg.size_dustbin)
         d = cfg.descriptor_dim
         self.sage = GraphSAGEEncoder(cfg.sage_dims, cfg.aggregator, cfg.sage_backend)
         self.kenc = conv_mlp([2, *cfg.keypoint_encoder, d])
@@ -135,7 +142,23 @@ class GNNMatcher(nn.Module):
             raise ValueError(f"descriptors{k} must be {expected}, got {tuple(desc.shape)}")
         if (f"edges{k}" in data) == (f"graph{k}" in data):
             raise ValueError(f"pass exactly one of edges{k} / graph{k}")
+        sizes = data.get(f"sizes{k}")
+        if sizes is not None and tuple(sizes.shape) != (kpts.shape[0],):
+            raise ValueError(f"sizes{k} must be ({kpts.shape[0]},), got {tuple(sizes.shape)}")
         return kpts.shape[0]
+
+    def _size_bins(self, data: Mapping[str, Any], k: int, size_dustbin: Tuple[float, float]
+                   ) -> Optional[torch.Tensor]:
+        """(N,) additions to image k's dustbin scores, or None when the size dustbin is off."""
+        slope, from_px = size_dustbin
+        if slope == 0:
+            return None
+        sizes = data.get(f"sizes{k}")
+        if sizes is None:
+            raise ValueError(f"this matcher's dustbin reads SIFT keypoint sizes (size_dustbin "
+                             f"{slope:g}, {from_px:g}): pass sizes{k}")
+        sizes = sizes.to(self.bin_score.dtype)
+        return slope * torch.log2(sizes.clamp(min=1e-6) / from_px).clamp(min=0.0)
 
     def encode(self, data: Mapping[str, Any], k: int) -> torch.Tensor:
         """GraphSAGE(descriptors) + posenc(keypoints) for image k -> (1, d, N)."""
@@ -146,10 +169,14 @@ class GNNMatcher(nn.Module):
                                  self.config.keypoint_normalization)
         return local.t().unsqueeze(0) + self.kenc(xy.t().unsqueeze(0))
 
-    def forward(self, data: Mapping[str, Any], match_threshold: Optional[float] = None
-                ) -> Dict[str, torch.Tensor]:
-        """See the class doc; ``match_threshold`` overrides the config's for this call."""
+    def forward(self, data: Mapping[str, Any], match_threshold: Optional[float] = None,
+                size_dustbin: Optional[Tuple[float, float]] = None) -> Dict[str, torch.Tensor]:
+        """See the class doc; ``match_threshold`` and ``size_dustbin`` override the config's
+        for this call."""
         threshold = self.config.match_threshold if match_threshold is None else match_threshold
+        if size_dustbin is None:
+            size_dustbin = self.config.size_dustbin
+        check_size_dustbin(size_dustbin)
         n, m = self._check_image(data, 0), self._check_image(data, 1)
         if n < 2 or m < 2:
             return self._unmatched(n, m, data["keypoints0"], threshold)
@@ -157,8 +184,10 @@ class GNNMatcher(nn.Module):
         mdesc0 = self.final_proj(desc0)[0].t()
         mdesc1 = self.final_proj(desc1)[0].t()
         del desc0, desc1  # keep only what the (N+1, M+1) stage needs alive
-        log_assignment = sinkhorn_log(dustbin_scores(mdesc0, mdesc1, self.bin_score),
-                                      self.sinkhorn_steps())
+        couplings = dustbin_scores(mdesc0, mdesc1, self.bin_score,
+                                   self._size_bins(data, 0, size_dustbin),
+                                   self._size_bins(data, 1, size_dustbin))
+        log_assignment = sinkhorn_log(couplings, self.sinkhorn_steps())
         return self._result(log_assignment, threshold)
 
     def _result(self, log_assignment: torch.Tensor, threshold: float) -> Dict[str, torch.Tensor]:
@@ -175,6 +204,14 @@ class GNNMatcher(nn.Module):
                    ) -> Dict[str, torch.Tensor]:
         like = like.to(self.bin_score.dtype)
         return self._result(empty_log_assignment(n, m, like), threshold)
+
+
+def check_size_dustbin(size_dustbin) -> None:
+    """Raise ValueError unless ``size_dustbin`` is (slope >= 0, from > 0)."""
+    slope, from_px = (float(v) for v in size_dustbin)
+    if not (slope >= 0 and from_px > 0):
+        raise ValueError(f"size_dustbin needs slope >= 0 and from > 0 px, got "
+                         f"({slope:g}, {from_px:g})")
 
 
 def save_gnn_matcher(model: GNNMatcher, path: Union[str, os.PathLike],

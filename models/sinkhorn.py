@@ -14,19 +14,23 @@ Z[i, M] / Z[N, j] the log-probability that i / j is unmatched. The corner Z[N, M
 from __future__ import annotations
 
 import math
-from typing import Dict
+from typing import Dict, Optional
 
 import torch
 
 
-def dustbin_scores(desc0: torch.Tensor, desc1: torch.Tensor, bin_score: torch.Tensor
+def dustbin_scores(desc0: torch.Tensor, desc1: torch.Tensor, bin_score: torch.Tensor,
+                   bins0: Optional[torch.Tensor] = None, bins1: Optional[torch.Tensor] = None
                    ) -> torch.Tensor:
     """Score matrix with dustbin row/column, built without a separate (N, M) copy.
 
     desc0 (N, d), desc1 (M, d): final matching descriptors. bin_score: scalar tensor.
-    Returns (N+1, M+1): <desc0_i, desc1_j> / sqrt(d) inside, bin_score on the dustbin row, column
-    and corner. The descriptors get a zero row appended so one matmul writes the whole matrix; the
-    dustbin entries are then overwritten in place (autograd records this as a slice copy).
+    bins0 (N,), bins1 (M,): optional per-keypoint additions to the dustbin score of keypoint i's
+    row (entry [i, M]) and keypoint j's column (entry [N, j]).
+    Returns (N+1, M+1): <desc0_i, desc1_j> / sqrt(d) inside, bin_score (+ bins) on the dustbin
+    row and column, bin_score on the corner. The descriptors get a zero row appended so one
+    matmul writes the whole matrix; the dustbin entries are then overwritten in place (autograd
+    records this as a slice copy).
     """
     d = desc0.shape[1]
     pad0 = torch.cat([desc0 / math.sqrt(d), desc0.new_zeros(1, d)])
@@ -34,6 +38,10 @@ def dustbin_scores(desc0: torch.Tensor, desc1: torch.Tensor, bin_score: torch.Te
     couplings = pad0 @ pad1.t()
     couplings[-1, :] = bin_score
     couplings[:-1, -1] = bin_score
+    if bins1 is not None:
+        couplings[-1, :-1] += bins1
+    if bins0 is not None:
+        couplings[:-1, -1] += bins0
     return couplings
 
 

@@ -153,6 +153,7 @@ def test_very_large_image_is_downscaled_with_a_notice(tmp_path, photo_bgr, capsy
     ["--output", "out.txt"],
     ["--viz", "matches.xyz"],                               # no encoder for it
     ["--graph_viz", "graph"],
+    ["--size_dustbin", "20"],                               # SLOPE and FROM
 ])
 def test_bad_flags_exit_with_usage_error(args):
     with pytest.raises(SystemExit) as exc:
@@ -164,8 +165,10 @@ def test_bad_flag_values_are_one_line_errors(tmp_path, pair_files, capsys):
     p0, p1, _ = pair_files
     assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--resize", 10, 10) == 2
     assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--max_keypoints", -3) == 2
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn",
+                   "--size_dustbin", -1, 8) == 2
     err = capsys.readouterr().err
-    assert err.count("error:") == 2 and "Traceback" not in err
+    assert err.count("error:") == 3 and "Traceback" not in err
     with pytest.raises(SystemExit):                   # an output path that is a folder
         match.parse_args(["--image0", str(p0), "--image1", str(p1), "--output", str(tmp_path)])
 

@@ -8,7 +8,7 @@ from models.gnn_matcher import GNNMatcher
 from models.losses import assignment_nll
 from models.matcher_init import descriptor_preserving_init_, init_score_factor
 from models.sage import dgl_available
-from models.sinkhorn import log_optimal_transport
+from models.sinkhorn import log_optimal_transport, sinkhorn_log
 from test_gnn_matcher import image, pair_data, synthetic_pair
 
 
@@ -37,6 +37,39 @@ def test_untrained_matcher_is_log_sinkhorn_over_scaled_cosine(backend, train, sc
     assert factor == pytest.approx(scale * scale / 8)
     expected = log_optimal_transport(factor * cos, torch.tensor(bin_score), model.sinkhorn_steps())
     torch.testing.assert_close(out["log_assignment"], expected, rtol=0, atol=1e-4)
+
+
+def test_size_dustbin_raises_the_dustbin_score_of_large_keypoints():
+    """Config size_dustbin (A, S0): keypoint i's dustbin entry is bin_score + A * max(0,
+    log2(size_i / S0)); the corner keeps bin_score. A per-call value overrides the config's,
+    and the matcher refuses to guess sizes it was not given."""
+    torch.manual_seed(0)
+    model = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch",
+                                                    "size_dustbin": [20.0, 8.0]}), 10.0)
+    model.eval()
+    data, _, _ = synthetic_pair(70, 50, seed=1)    # image sizes 70 and 70
+    gen = torch.Generator().manual_seed(3)
+    sizes = {k: torch.rand(70, generator=gen) * 30 + 1 for k in "01"}
+    data.update(sizes0=sizes["0"], sizes1=sizes["1"])
+    with torch.no_grad():
+        out = model(data)
+        plain = model(data, size_dustbin=(0.0, 8.0))
+    cos = data["descriptors0"] @ data["descriptors1"].t()
+    couplings = torch.full((71, 71), 1.0)
+    couplings[:70, :70] = 12.5 * cos
+    couplings[:70, 70] += 20 * torch.log2(sizes["0"] / 8).clamp(min=0)
+    couplings[70, :70] += 20 * torch.log2(sizes["1"] / 8).clamp(min=0)
+    expected = sinkhorn_log(couplings, model.sinkhorn_steps())
+    torch.testing.assert_close(out["log_assignment"], expected, rtol=0, atol=1e-4)
+    flat = log_optimal_transport(12.5 * cos, torch.tensor(1.0), model.sinkhorn_steps())
+    torch.testing.assert_close(plain["log_assignment"], flat, rtol=0, atol=1e-4)
+    large = sizes["0"] > 16                       # a doubling and more: dustbin score >= 21
+    assert (plain["matches0"][large] >= 0).sum() > 5 and (out["matches0"][large] >= 0).sum() == 0
+    del data["sizes1"]
+    with pytest.raises(ValueError, match="pass sizes1"):
+        model(data)
+    with pytest.raises(ValueError, match="slope >= 0"):
+        GNNMatcher({"size_dustbin": [-1.0, 8.0]})
 
 
 def test_init_changes_values_only():

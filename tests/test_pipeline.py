@@ -18,9 +18,11 @@ from models.matcher_init import descriptor_preserving_init_
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def _features(xy: np.ndarray, desc: np.ndarray, kept: np.ndarray) -> ImageFeatures:
+def _features(xy: np.ndarray, desc: np.ndarray, kept: np.ndarray,
+              sizes: np.ndarray | None = None) -> ImageFeatures:
     n = len(xy)
-    kpts = Keypoints(xy.astype(np.float32), np.ones(n, np.float32), np.zeros(n, np.float32),
+    sizes = np.ones(n, np.float32) if sizes is None else sizes.astype(np.float32)
+    kpts = Keypoints(xy.astype(np.float32), sizes, np.zeros(n, np.float32),
                      np.ones(n, np.float32), np.zeros(n, np.int32))
     edges = np.stack([kept[:-1], kept[1:]], axis=1).astype(np.int64)    # a path on kept vertices
     graph = Graph(num_points=n, kept=kept.astype(np.int64), edges=edges, builder="test")
@@ -80,6 +82,31 @@ def test_a_matcher_threshold_does_not_leak_into_another_matcher():
     tight = (strict.raw_matches(f0, f1)[0] >= 0).sum()
     assert tight < loose                  # each Matcher applies its own threshold
     assert (default.raw_matches(f0, f1)[0] >= 0).sum() == loose
+
+
+def test_the_size_dustbin_reads_the_kept_keypoints_sizes():
+    """The pipeline hands the matcher the SIFT sizes of the kept vertices: with the size dustbin
+    on (the weights' config, or MatchOptions.size_dustbin), exactly the large keypoints' matches
+    go; off, every match is kept."""
+    rng = np.random.default_rng(5)
+    n = 30
+    xy = rng.uniform(0, 640, (n, 2))
+    desc = F.normalize(torch.randn(n, 128, generator=torch.Generator().manual_seed(6)),
+                       dim=1).numpy()
+    sizes = np.where(np.arange(n) % 3 == 0, 40.0, 4.0)          # every third one is large
+    kept = np.arange(1, n)                                       # vertex 0 removed
+    f0, f1 = _features(xy, desc, kept, sizes), _features(xy, desc, kept, sizes)
+    gnn = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch",
+                                                  "size_dustbin": [20.0, 8.0]}))
+    own = Matcher(MatchOptions(method="gims", match_threshold=0.02), carhynet=CARHyNet(), gnn=gnn)
+    off = Matcher(MatchOptions(method="gims", match_threshold=0.02, size_dustbin=(0.0, 8.0)),
+                  carhynet=CARHyNet(), gnn=gnn)
+    matched = own.raw_matches(f0, f1)[0] >= 0
+    np.testing.assert_array_equal(matched, (sizes < 8) & np.isin(np.arange(n), kept))
+    np.testing.assert_array_equal(off.raw_matches(f0, f1)[0][kept], kept)
+    assert tuple(gnn.config.size_dustbin) == (20.0, 8.0)        # the option did not leak
+    with pytest.raises(ValueError, match="slope >= 0"):
+        MatchOptions(method="gims", size_dustbin=(-1.0, 8.0)).validate()
 
 
 @pytest.mark.parametrize("batch_size", [1, 7, 128])
