@@ -95,7 +95,7 @@ class ExplodingMatcher(torch.nn.Module):
         self.config = GNNMatcher(dict(attention_layers=[])).config
         self.weight = torch.nn.Parameter(torch.zeros(1))
 
-    def forward(self, data, match_threshold=None):
+    def forward(self, data, match_threshold=None, size_dustbin=None):
         raise IndexError("index 7 is out of bounds for dimension 0 with size 3")
 
 
