@@ -175,8 +175,9 @@ class GNNMatcher(nn.Module):
         for this call."""
         threshold = self.config.match_threshold if match_threshold is None else match_threshold
         if size_dustbin is None:
-            size_dustbin = self.config.size_dustbin
-        check_size_dustbin(size_dustbin)
+            size_dustbin = self.config.size_dustbin      # checked when the model was built
+        else:
+            check_size_dustbin(size_dustbin)
         n, m = self._check_image(data, 0), self._check_image(data, 1)
         if n < 2 or m < 2:
             return self._unmatched(n, m, data["keypoints0"], threshold)

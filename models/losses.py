@@ -45,10 +45,11 @@ def check_labels(gt_matches0: torch.Tensor, gt_matches1: torch.Tensor) -> None:
         raise ValueError("gt_matches0 and gt_matches1 positives are not mutual")
 
 
-def _mean_or_zero(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    """Mean of a 1-D tensor; an empty one gives 0 that is still attached to ``like``'s graph."""
+def _mean_or_zero(values: torch.Tensor) -> torch.Tensor:
+    """Mean of a 1-D tensor of terms indexed out of an assignment; an empty one gives 0, still
+    attached to the graph through the indexing (even where the assignment holds -inf)."""
     if values.numel() == 0:
-        return like.sum() * 0.0
+        return values.sum()
     return values.mean()
 
 
@@ -74,8 +75,8 @@ def assignment_nll(log_assignment: torch.Tensor, gt_matches0: torch.Tensor,
     unmatched0 = (gt_matches0 == UNMATCHED).nonzero().squeeze(1)
     unmatched1 = (gt_matches1 == UNMATCHED).nonzero().squeeze(1)
     neg_terms = torch.cat([-z[unmatched0, m], -z[n, unmatched1]])
-    pos = _mean_or_zero(pos_terms, log_assignment)
-    neg = _mean_or_zero(neg_terms, log_assignment)
+    pos = _mean_or_zero(pos_terms)
+    neg = _mean_or_zero(neg_terms)
     return {
         "total": pos_weight * pos + neg_weight * neg,
         "pos": pos,
@@ -103,5 +104,4 @@ def near_miss_nll(log_assignment: torch.Tensor, near_matches0: torch.Tensor) -> 
     z = log_assignment[rows, near_matches0[rows]].clamp(min=MIN_LOG_PROB)
     # log(1 - e^z) for z <= 0, kept finite where z rounds to 0 (Sinkhorn is not exact).
     terms = -torch.log1p(-z.exp().clamp(max=1.0 - 1e-6))
-    # An empty sum is 0 and stays attached through the indexing, even where Z holds -inf.
-    return terms.mean() if terms.numel() else terms.sum()
+    return _mean_or_zero(terms)
