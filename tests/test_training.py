@@ -698,6 +698,67 @@ def test_an_accumulated_step_follows_the_mean_gradient_of_its_batches():
     assert scalars == {"size": pytest.approx(11 / 3)}
 
 
+class _GrowingTask(_SquareTask):
+    """A toy task over a pair cache that holds ``size`` batches, a number the test raises."""
+    model_name = "toy"
+
+    def __init__(self, size: int):
+        self.size = size
+
+    def build_model(self):
+        return torch.nn.Linear(3, 1, bias=False)
+
+    def steps_per_epoch(self, world: int) -> int:
+        return self.size // world
+
+    def batches(self, epoch: int, rank: int, world: int, start: int = 0):
+        for i in range(start, self.size):
+            yield torch.full((2, 3), 0.1 * epoch + 0.01 * i)
+
+
+def _toy_args(out, **overrides):
+    from types import SimpleNamespace
+    args = dict(output=str(out), seed=0, lr=1e-3, weight_decay=0.0, optimizer="sgd",
+                group_lr=None, warmup=0, schedule="cosine", resume=False, init=None,
+                val_every=0, log_every=1, save_every=1, max_steps=0, epochs=2, accumulate=1,
+                bf16=False, clip_grad=1e9, bn_frozen=False, val_seeds=(0,))
+    args.update(overrides)
+    return SimpleNamespace(**args)
+
+
+def test_a_run_on_a_growing_cache_keeps_the_length_it_began_with(tmp_path, capsys):
+    """--epochs becomes steps once: a resume after the cache grew keeps that length (and so
+    its schedule), says so in one line, and only more --epochs or --max_steps change it."""
+    from training.loop import train as train_loop
+    out = tmp_path / "run"
+    out.mkdir()
+    task = _GrowingTask(3)
+    train_loop(0, 1, "cpu", _toy_args(out, max_steps=0), task)
+    first = checkpoint.load(out / "last.pt", "toy")
+    assert first["step"] == first["total_steps"] == 6           # 2 epochs of 3
+
+    ckpt = dict(first, step=2, epoch=0, batch_in_epoch=2)        # as if stopped at step 2
+    ckpt["scheduler"] = dict(first["scheduler"], last_epoch=2, _step_count=3)
+    torch.save(ckpt, out / "last.pt")
+    task.size = 5                                                # the cache grew meanwhile
+    train_loop(0, 1, "cpu", _toy_args(out, resume=True), task)
+    resumed = checkpoint.load(out / "last.pt", "toy")
+    assert resumed["step"] == resumed["total_steps"] == 6         # not 2 x 5
+    assert "the run stops at step 6" in capsys.readouterr().out
+    # steps 3-6 had the first run's learning rates: the cosine schedule did not stretch
+    lrs = {}
+    for line in open(out / "log.jsonl"):
+        record = json.loads(line)
+        lrs.setdefault(record["step"], []).append(record["lr"])
+    assert all(len(lrs[s]) == 2 and lrs[s][0] == pytest.approx(lrs[s][1]) for s in (3, 4, 5, 6))
+    assert lrs[4][0] > 0
+
+    train_loop(0, 1, "cpu", _toy_args(out, resume=True, epochs=3), task)
+    assert checkpoint.load(out / "last.pt", "toy")["step"] == 15  # more epochs: counted anew
+    train_loop(0, 1, "cpu", _toy_args(out, resume=True, epochs=3, max_steps=17), task)
+    assert checkpoint.load(out / "last.pt", "toy")["step"] == 17
+
+
 def test_accumulated_matcher_run_resumes_exactly_and_refuses_another_k(
         photo_folder, random_carhynet_dir, tmp_path):
     common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),

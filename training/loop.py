@@ -28,11 +28,12 @@ from training.distributed import all_reduce_mean, is_main
 from training.optim import freeze_batchnorm, make_optimizer, make_scheduler, parse_group_lrs
 
 
-def _state(model, opt, sched, step, epoch, best, args, task, drawn: int) -> dict:
-    """``drawn``: batches of ``epoch`` already trained on, where a resumed run continues."""
+def _state(model, opt, sched, step, total, epoch, best, args, task, drawn: int) -> dict:
+    """``drawn``: batches of ``epoch`` already trained on, where a resumed run continues;
+    ``total``: the run's length in steps, which a resume keeps (see ``total_steps``)."""
     return {"model_name": task.model_name, "model": model.state_dict(),
             "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
-            "epoch": epoch, "batch_in_epoch": drawn, "best": best,
+            "total_steps": total, "epoch": epoch, "batch_in_epoch": drawn, "best": best,
             "rng": checkpoint.rng_state(), "args": checkpoint.plain_args(vars(args))}
 
 
@@ -57,10 +58,28 @@ def steps_per_epoch(task, world: int, accumulate: int) -> int:
     return max(1, task.steps_per_epoch(world) // accumulate)
 
 
-def total_steps(args, task, world: int) -> int:
+def total_steps(args, task, world: int, recorded: int | None = None) -> int:
+    """--max_steps, else the length a resumed run recorded, else --epochs of the data now.
+
+    The epoch count is turned into steps once, when the run begins: a pair cache that
+    datasets.grow_pair_cache fills meanwhile makes later epochs longer, and recounting would
+    move the schedule's end (and the learning rate) under a resumed run. A run on a growing
+    cache therefore trains that many steps, not that many epochs (``_note_growth`` says so).
+    """
     if args.max_steps:
         return args.max_steps
+    if recorded:
+        return int(recorded)
     return args.epochs * steps_per_epoch(task, world, accumulation(args))
+
+
+def _recorded_length(ckpt: dict, args) -> int | None:
+    """The steps a resumed run was given by the same --epochs (None: count them anew, as for
+    checkpoints from before the length was stored, or a run extended with more epochs)."""
+    recorded = ckpt.get("args") or {}
+    same_epochs = str(recorded.get("epochs")) == str(args.epochs)
+    counted_epochs = str(recorded.get("max_steps")) in ("None", "0")
+    return ckpt.get("total_steps") if same_epochs and counted_epochs else None
 
 
 def train(rank: int, world: int, device: str, args, task):
@@ -71,7 +90,8 @@ def train(rank: int, world: int, device: str, args, task):
     model = task.build_model().to(device)
     opt = make_optimizer(model, args.lr, args.weight_decay, getattr(args, "optimizer", "adam"),
                          parse_group_lrs(getattr(args, "group_lr", None)))
-    total = total_steps(args, task, world)
+    ckpt = checkpoint.load(out / "last.pt", task.model_name) if args.resume else {}
+    total = total_steps(args, task, world, _recorded_length(ckpt, args))
     sched = make_scheduler(opt, args.warmup, total, args.schedule)
     step, epoch, best = 0, 0, -math.inf
     drawn = 0           # batches of this epoch trained on
@@ -83,7 +103,6 @@ def train(rank: int, world: int, device: str, args, task):
         from models.reference_checkpoints import load_init_weights
         load_init_weights(model, args.init, task.model_name, args)
     if args.resume:
-        ckpt = checkpoint.load(out / "last.pt", task.model_name)
         model.load_state_dict(ckpt["model"])
         recorded = ckpt.get("args")
         check_same_validation(args, recorded)
@@ -110,12 +129,14 @@ def train(rank: int, world: int, device: str, args, task):
     if step == 0 and args.val_every:
         # The starting point is a candidate too: training never ships worse than its start.
         metrics, best = _validate(model, task, device, main, step, best, log, out,
-                                  (opt, sched, epoch, args, drawn), world)
+                                  (opt, sched, total, epoch, args, drawn), world)
     while step < total:
         # Every rank gets as many batches as the others (the task's shards), so the ranks step
         # together; an epoch's last batches that do not fill a step are skipped.
         step_before = step if drawn == 0 else None
         for group in _groups(task.batches(epoch, rank, world, start=drawn), k):
+            if main and drawn == 0 and not args.max_steps:
+                _note_growth(task, world, k, total, epoch)   # the epoch's listing is made now
             loss_value, scalars = _accumulated_step(ddp, model, opt, task, group, device,
                                                     args, world)
             sched.step()
@@ -131,10 +152,10 @@ def train(rank: int, world: int, device: str, args, task):
                               lr=sched.get_last_lr()[0], **scalars)
             if args.val_every and (step % args.val_every == 0 or step == total):
                 metrics, best = _validate(model, task, device, main, step, best, log, out,
-                                          (opt, sched, epoch, args, drawn), world)
+                                          (opt, sched, total, epoch, args, drawn), world)
             if main and (step % args.save_every == 0 or step == total):
                 checkpoint.atomic_save(
-                    _state(model, opt, sched, step, epoch, best, args, task, drawn),
+                    _state(model, opt, sched, step, total, epoch, best, args, task, drawn),
                     out / "last.pt")
             if step >= total:
                 break
@@ -148,6 +169,15 @@ def train(rank: int, world: int, device: str, args, task):
         break
     bar.close()
     return model, metrics
+
+
+def _note_growth(task, world: int, k: int, total: int, epoch: int) -> None:
+    """One line when an epoch of a growing cache no longer fits the steps --epochs gave."""
+    per_epoch = steps_per_epoch(task, world, k)
+    if epoch > 0 and per_epoch * (epoch + 1) > total:
+        tqdm.write(f"note: epoch {epoch + 1} holds {per_epoch} steps (the pair cache grew); "
+                   f"the run stops at step {total}, fixed when it began "
+                   "(--max_steps sets another length)")
 
 
 def _groups(batches, k: int):
@@ -216,7 +246,7 @@ def check_same_accumulation(args, recorded: dict | None) -> None:
 
 
 def _validate(model, task, device, main, step, best, log, out, extra, world):
-    opt, sched, epoch, args, drawn = extra
+    opt, sched, total, epoch, args, drawn = extra
     metrics = {}
     if main:
         metrics = task.validate(model, device)
@@ -226,7 +256,7 @@ def _validate(model, task, device, main, step, best, log, out, extra, world):
                              if isinstance(v, (int, float))))
         if metrics["score"] > best:
             best = metrics["score"]
-            state = _state(model, opt, sched, step, epoch, best, args, task, drawn)
+            state = _state(model, opt, sched, step, total, epoch, best, args, task, drawn)
             state["validation"] = metrics
             checkpoint.atomic_save(state, out / "best.pt")
     if world > 1:
