@@ -464,6 +464,13 @@ def test_a_run_that_wrecks_the_matcher_still_exports_its_start(full_size_folder,
            for line in open(out / "log.jsonl") if "validation" in line}
     assert sorted(val) == [0, 1, 2]
     assert val[0]["correct"] > max(val[1]["correct"], val[2]["correct"])
+    # the matches within 1 px, a part of the GT-correct ones (3 px), per threshold and pair
+    assert 0 < val[0]["precise"] <= val[0]["correct"]
+    for v in val.values():
+        for t, scores in v["by_threshold"].items():
+            pairs = v["per_pair"][t]
+            assert scores["precise"] == pytest.approx(np.mean(pairs["precise"]))
+            assert all(0 <= p <= c for p, c in zip(pairs["precise"], pairs["correct"]))
     exported = load_gnn_matcher(weights / "gims_matcher.pt")
     assert exported.meta["step"] == 0
     assert exported.meta["best_val_score"] >= val[0]["score"]

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 
 THRESHOLDS = (0.02, 0.05, 0.1, 0.2)
+PRECISE_PX = 1.0     # "precise": the partner within 1 px of the true projection (the matches
+                     # RANSAC's final fit needs; GT-correct counts those within 3 px)
 
 
 class MatcherValidation:
@@ -60,6 +62,7 @@ class MatcherValidation:
 
     def __call__(self, model) -> dict:
         """Metrics of ``model`` (eval mode inside; the caller restores train mode)."""
+        from datasets.ground_truth import correct_matches
         from evaluation.harness import Protocol, evaluate_prediction, prediction_arrays
         from evaluation.metrics import pose_auc
         from matching.pipeline import Matcher
@@ -68,32 +71,39 @@ class MatcherValidation:
         protocol = Protocol()
         errors = {t: [] for t in self.thresholds}
         correct = {t: [] for t in self.thresholds}
+        precise = {t: [] for t in self.thresholds}
         for pair, f0, f1, H, shape0, shape1 in self.items:
             f0, f1 = matcher.with_graph(f0), matcher.with_graph(f1)
             matches, conf = matcher.raw_matches(f0, f1)
             for t in self.thresholds:
                 kept = np.where(conf > t, matches, -1)
                 result = matcher.verify(f0, f1, kept, np.where(kept >= 0, conf, 0.0))
-                record = evaluate_prediction(prediction_arrays(result, H, shape0, shape1), pair,
-                                             self.options.method, protocol)
+                z = prediction_arrays(result, H, shape0, shape1)
+                record = evaluate_prediction(z, pair, self.options.method, protocol)
                 errors[t].append(record.corner_error)
                 correct[t].append(record.correct)
+                precise[t].append(int(correct_matches(z["keypoints0"], z["keypoints1"],
+                                                      z["matches"], z["H_true"],
+                                                      PRECISE_PX).sum()))
         out, per_pair = {}, {"names": list(self.names)}
         for t in self.thresholds:
             auc5, auc10, auc25 = pose_auc(np.array(errors[t]), (5, 10, 25))
             out[f"t{t:g}"] = {"auc5": auc5, "auc10": auc10, "auc25": auc25,
-                              "correct": float(np.mean(correct[t]))}
+                              "correct": float(np.mean(correct[t])),
+                              "precise": float(np.mean(precise[t]))}
             # Per pair (inf: failed), so two checkpoints compare with paired intervals
             # (benchmarks/compare_evaluations.py RUN/log.jsonl:STEP) without a rerun.
             per_pair[f"t{t:g}"] = {"corner_error": [_finite_or_none(e) for e in errors[t]],
-                                   "correct": [int(c) for c in correct[t]]}
+                                   "correct": [int(c) for c in correct[t]],
+                                   "precise": precise[t]}
         best = max(self.thresholds, key=lambda t: (out[f"t{t:g}"]["auc5"],
                                                     out[f"t{t:g}"]["correct"]))
         chosen = out[f"t{best:g}"]
         # AUC@5 decides; GT-correct matches only break ties (they are < 1e6 per pair).
         score = chosen["auc5"] + 1e-6 * chosen["correct"]
         return {"score": score, "auc5": chosen["auc5"], "auc10": chosen["auc10"],
-                "correct": chosen["correct"], "match_threshold": best, "by_threshold": out,
+                "correct": chosen["correct"], "precise": chosen["precise"],
+                "match_threshold": best, "by_threshold": out,
                 "per_pair": per_pair}
 
 
