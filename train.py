@@ -100,6 +100,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "(models/losses.near_miss_nll; off by default)")
     p.add_argument("--near_miss_px", type=float, default=3.0, metavar="R",
                    help="gims: outer radius (px) of the imprecise partners")
+    p.add_argument("--near_miss_target", choices=("pair", "dustbin"), default="pair",
+                   help="gims: the near-miss term lowers P_ij of each imprecise pair ('pair', "
+                        "-log(1 - P_ij)) or sends both ends to the dustbin ('dustbin', their "
+                        "dustbin NLL)")
     p.add_argument("--shift_negatives", type=float, nargs=2, metavar=("LOW", "HIGH"),
                    help="carhynet, online pairs: also cut each partner's patch LOW-HIGH px off "
                         "the true projection, a near-duplicate the positive must beat "
@@ -167,6 +171,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--positive_px applies to --model carhynet with --pairs online only")
     if args.near_miss_weight < 0:
         p.error("--near_miss_weight must be >= 0")
+    if args.near_miss_target != "pair" and not args.near_miss_weight > 0:
+        p.error("--near_miss_target needs --near_miss_weight W > 0")
     if args.near_miss_weight > 0:
         if args.model != "gims":
             p.error("--near_miss_weight applies to --model gims only")

@@ -86,21 +86,36 @@ def assignment_nll(log_assignment: torch.Tensor, gt_matches0: torch.Tensor,
     }
 
 
-def near_miss_nll(log_assignment: torch.Tensor, near_matches0: torch.Tensor) -> torch.Tensor:
-    """Mean over the imprecise pairs (i, near_matches0[i]) of -log(1 - P_ij), P = exp(Z).
+NEAR_MISS_TARGETS = ("pair", "dustbin")
+
+
+def near_miss_nll(log_assignment: torch.Tensor, near_matches0: torch.Tensor,
+                  target: str = "pair") -> torch.Tensor:
+    """Mean over the imprecise pairs (i, near_matches0[i]) of -log(1 - P_ij), P = exp(Z)
+    (``target`` 'pair'), or of -(Z[i, dustbin] + Z[dustbin, j]) / 2 ('dustbin').
 
     ``near_matches0`` (N,) int64: the partner j of i that lies close to i's projection but
     outside the labels' radius (1-3 px off with 1-px labels), -1 elsewhere. RANSAC's final
     least-squares fit takes such a match in and its corners move (weights/README.md). With
     1-px labels those i are already supervised towards the dustbin, but as a few dozen terms
     inside a mean over every unmatched keypoint; this term gives them a mean of their own.
+    'pair' only lowers P_ij, and its pull fades as P_ij falls (d/dZ = P / (1 - P)): a partner
+    at P 0.2 costs 0.22 and is still output above a match threshold of 0.02. 'dustbin' is the
+    negative NLL of both ends, which keeps pulling until the dustbin holds them.
     A scalar (0, still attached to the graph, when no pair is listed).
     """
+    if target not in NEAR_MISS_TARGETS:
+        raise ValueError(f"near-miss target {target!r} is not one of {NEAR_MISS_TARGETS}")
     n = log_assignment.shape[0] - 1
     if near_matches0.shape != (n,):
         raise ValueError(f"near_matches0 of shape {tuple(near_matches0.shape)} does not fit an "
                          f"assignment of shape {tuple(log_assignment.shape)}")
     rows = (near_matches0 >= 0).nonzero().squeeze(1)
+    if target == "dustbin":
+        m = log_assignment.shape[1] - 1
+        to_bin = (log_assignment[rows, m].clamp(min=MIN_LOG_PROB)
+                  + log_assignment[n, near_matches0[rows]].clamp(min=MIN_LOG_PROB))
+        return _mean_or_zero(-to_bin / 2)
     z = log_assignment[rows, near_matches0[rows]].clamp(min=MIN_LOG_PROB)
     # log(1 - e^z) for z <= 0, kept finite where z rounds to 0 (Sinkhorn is not exact).
     terms = -torch.log1p(-z.exp().clamp(max=1.0 - 1e-6))

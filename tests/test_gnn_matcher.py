@@ -278,6 +278,26 @@ def test_near_miss_nll_value_by_hand_and_its_gradient():
         near_miss_nll(z, torch.tensor([0, -1, -1]))
 
 
+def test_near_miss_nll_towards_the_dustbin_by_hand_and_its_gradient():
+    """target 'dustbin': the dustbin NLL of both ends of each imprecise pair, nothing else."""
+    z = torch.log(torch.tensor([[0.5, 0.1, 0.4], [0.2, 0.7, 0.1], [0.3, 0.2, 0.0]]))
+    z.requires_grad_(True)
+    near0 = torch.tensor([1, -1])           # i 0 has an imprecise partner j 1
+    out = near_miss_nll(z, near0, "dustbin")
+    assert out.item() == pytest.approx(-(math.log(0.4) + math.log(0.2)) / 2)
+    out.backward()
+    assert z.grad[0, 2] < 0 and z.grad[2, 1] < 0     # descent raises both dustbin entries
+    assert int((z.grad != 0).sum()) == 2
+    none = near_miss_nll(z, torch.tensor([-1, -1]), "dustbin")
+    assert none.item() == 0.0 and none.requires_grad
+    # a dustbin entry at log 0 = -inf stays finite
+    sure = z.detach().clone()
+    sure[0, 2] = -math.inf
+    assert math.isfinite(near_miss_nll(sure, near0, "dustbin").item())
+    with pytest.raises(ValueError, match="not one of"):
+        near_miss_nll(z, near0, "nowhere")
+
+
 # ----------------------------------------------------------------------------- attention
 
 

@@ -386,7 +386,10 @@ def test_a_run_with_the_near_miss_term(photo_folder, random_carhynet_dir, tmp_pa
                 "--near_miss_weight", "1"], tmp_path) == 0
     logged = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert any("near_miss" in json.dumps(r) for r in logged)
+    assert run([*common, "--output", str(tmp_path / "bin"), "--positive_px", "1",
+                "--near_miss_weight", "1", "--near_miss_target", "dustbin"], tmp_path) == 0
     for flags, message in ((["--near_miss_weight", "1"], "must exceed --positive_px"),
+                           (["--near_miss_target", "dustbin"], "needs --near_miss_weight"),
                            (["--near_miss_weight", "-1"], "must be >= 0"),
                            (["--model", "carhynet", "--near_miss_weight", "1",
                              "--near_miss_px", "4"], "--model gims only")):

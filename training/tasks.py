@@ -173,10 +173,12 @@ def matcher_inputs(pair: dict, device: str) -> dict:
     return data
 
 
-def matcher_pair_loss(model, pair: dict, device: str, near_miss_weight: float = 0.0):
+def matcher_pair_loss(model, pair: dict, device: str, near_miss_weight: float = 0.0,
+                      near_miss_target: str = "pair"):
     """(assignment NLL of one training pair, its scalars for the log). With
     ``near_miss_weight`` > 0 the pair's imprecise partners (``pair['near0']``,
-    ``build_training_pair(near_px=...)``) add that weight x ``losses.near_miss_nll``."""
+    ``build_training_pair(near_px=...)``) add that weight x ``losses.near_miss_nll`` (towards
+    ``near_miss_target``)."""
     from models.losses import assignment_nll, near_miss_nll
     out = model(matcher_inputs(pair, device))
     la = out["log_assignment"]
@@ -194,7 +196,7 @@ def matcher_pair_loss(model, pair: dict, device: str, near_miss_weight: float = 
     total = result["total"]
     if near_miss_weight > 0:
         near0 = torch.from_numpy(pair["near0"]).to(device)
-        near = near_miss_nll(la, near0)
+        near = near_miss_nll(la, near0, near_miss_target)
         scalars["near_miss"], scalars["near_pairs"] = float(near), float((near0 >= 0).sum())
         total = total + near_miss_weight * near
     return total, scalars
@@ -298,7 +300,8 @@ class MatcherTask:
         return {}
 
     def loss(self, model, pair, device):
-        return matcher_pair_loss(model, pair, device, getattr(self.args, "near_miss_weight", 0.0))
+        return matcher_pair_loss(model, pair, device, getattr(self.args, "near_miss_weight", 0.0),
+                                 getattr(self.args, "near_miss_target", "pair"))
 
     def validation(self):
         """The validation pairs with their frozen features (built on first use)."""
