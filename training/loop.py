@@ -58,8 +58,9 @@ def steps_per_epoch(task, world: int, accumulate: int) -> int:
     return max(1, task.steps_per_epoch(world) // accumulate)
 
 
-def total_steps(args, task, world: int, recorded: int | None = None) -> int:
-    """--max_steps, else the length a resumed run recorded, else --epochs of the data now.
+def total_steps(args, task, world: int, resumed: dict | None = None) -> int:
+    """--max_steps, else the length the resumed checkpoint recorded for the same --epochs, else
+    --epochs of the data now (also for checkpoints from before the length was stored).
 
     The epoch count is turned into steps once, when the run begins: a pair cache that
     datasets.grow_pair_cache fills meanwhile makes later epochs longer, and recounting would
@@ -68,18 +69,12 @@ def total_steps(args, task, world: int, recorded: int | None = None) -> int:
     """
     if args.max_steps:
         return args.max_steps
-    if recorded:
-        return int(recorded)
+    resumed = resumed or {}
+    recorded = resumed.get("args") or {}
+    if (resumed.get("total_steps") and str(recorded.get("epochs")) == str(args.epochs)
+            and str(recorded.get("max_steps")) in ("None", "0")):
+        return int(resumed["total_steps"])
     return args.epochs * steps_per_epoch(task, world, accumulation(args))
-
-
-def _recorded_length(ckpt: dict, args) -> int | None:
-    """The steps a resumed run was given by the same --epochs (None: count them anew, as for
-    checkpoints from before the length was stored, or a run extended with more epochs)."""
-    recorded = ckpt.get("args") or {}
-    same_epochs = str(recorded.get("epochs")) == str(args.epochs)
-    counted_epochs = str(recorded.get("max_steps")) in ("None", "0")
-    return ckpt.get("total_steps") if same_epochs and counted_epochs else None
 
 
 def train(rank: int, world: int, device: str, args, task):
@@ -91,7 +86,7 @@ def train(rank: int, world: int, device: str, args, task):
     opt = make_optimizer(model, args.lr, args.weight_decay, getattr(args, "optimizer", "adam"),
                          parse_group_lrs(getattr(args, "group_lr", None)))
     ckpt = checkpoint.load(out / "last.pt", task.model_name) if args.resume else {}
-    total = total_steps(args, task, world, _recorded_length(ckpt, args))
+    total = total_steps(args, task, world, ckpt)
     sched = make_scheduler(opt, args.warmup, total, args.schedule)
     step, epoch, best = 0, 0, -math.inf
     drawn = 0           # batches of this epoch trained on
