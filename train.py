@@ -131,6 +131,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--matcher_init", choices=["descriptor", "random"], default="descriptor",
                    help="gims from scratch: 'descriptor' starts as log-Sinkhorn over the "
                         "descriptors' cosine (docs/DEVIATIONS.md), 'random' as the reference")
+    p.add_argument("--keypoint_inputs", choices=["xy", "xy_scale"], default="xy",
+                   help="gims: what the position encoder reads, the paper's (x, y) or also each "
+                        "keypoint's log2(SIFT size / 8 px) (docs/DEVIATIONS.md M19; online "
+                        "pairs only); an (x, y) --init is widened, the new input column random")
     p.add_argument("--init_scale", type=float, default=None,
                    help="gims descriptor init: final projection scale s (scores (s^2/8) cos)")
     p.add_argument("--val_keypoints", type=int, default=0,
@@ -171,6 +175,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--positive_px applies to --model carhynet with --pairs online only")
     if args.near_miss_weight < 0:
         p.error("--near_miss_weight must be >= 0")
+    if args.keypoint_inputs != "xy" and (args.model != "gims" or args.pairs != "online"):
+        # The fixed pair cache stores no keypoint sizes.
+        p.error("--keypoint_inputs xy_scale needs --model gims with --pairs online")
     if args.near_miss_target != "pair" and not args.near_miss_weight > 0:
         p.error("--near_miss_target needs --near_miss_weight W > 0")
     if args.near_miss_weight > 0:

@@ -34,7 +34,8 @@ def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_para
                         positive_px: float = 3.0, near_px: float = 0.0) -> dict:
     """Strongest K keypoints per side of a described pair, their graphs, GT on kept vertices.
 
-    record: kpts{k} (N,2), desc{k} (N,128) (any float dtype), H (3,3), size (W, H).
+    record: kpts{k} (N,2), desc{k} (N,128) (any float dtype), H (3,3), size (W, H); and
+    ksize{k} (N,), the SIFT sizes in px, when the record has them (kept, cut to K like kpts).
     positive_px: a kept pair is a training match when its projection lies closer than this
     (the evaluation's GT-correct radius is 3 px; smaller labels send the imprecise partners to
     the dustbin).
@@ -51,6 +52,8 @@ def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_para
         desc = np.asarray(record[f"desc{s}"][:max_keypoints], np.float32)
         desc = desc / np.linalg.norm(desc, axis=1, keepdims=True).clip(1e-8)
         out[f"kpts{s}"], out[f"desc{s}"] = kp, desc
+        if f"ksize{s}" in record:
+            out[f"ksize{s}"] = np.asarray(record[f"ksize{s}"][:max_keypoints], np.float32)
         out[f"graph{s}"] = build_graph(graph, kp, desc, **graph_params)
     k0 = out["kpts0"][out["graph0"].kept]
     k1 = out["kpts1"][out["graph1"].kept]
@@ -81,7 +84,8 @@ def describe_pair(item: dict, size, max_keypoints: int, sift, carhynet, device: 
                   ) -> dict:
     """SIFT (strongest K), patches and CAR-HyNet descriptors of both views of a pair item
     (``HomographyPairDataset``'s image0 / image1 / H_0to1); patches and descriptors are
-    computed on ``device``. Returns the record ``build_training_pair`` takes."""
+    computed on ``device``. Returns the record ``build_training_pair`` takes (with the SIFT
+    sizes, ksize{k})."""
     from features.patches import extract_patches
     from features.sift import detect_sift
     from models.carhynet import describe_patches
@@ -91,6 +95,7 @@ def describe_pair(item: dict, size, max_keypoints: int, sift, carhynet, device: 
         kp = detect_sift(image, max_keypoints, sift)
         patches = extract_patches(image, kp, device=device)
         record[f"kpts{k}"] = kp.xy.astype(np.float32)
+        record[f"ksize{k}"] = kp.size.astype(np.float32)
         record[f"desc{k}"] = describe_patches(carhynet, patches, device)
     return record
 

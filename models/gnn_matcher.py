@@ -21,6 +21,10 @@ from models.sinkhorn import dustbin_scores, empty_log_assignment, extract_matche
 from models.weights import WeightsNotFoundError, atomic_torch_save, half_state, load_checkpoint
 
 KEYPOINT_NORMALIZATIONS = ("center", "reference")
+# What the position encoder reads per keypoint: the paper's (x, y), or (x, y) plus the SIFT
+# keypoint's log-size, as LightGlue does for SIFT (docs/DEVIATIONS.md M19).
+KEYPOINT_INPUTS = ("xy", "xy_scale")
+SCALE_REFERENCE_PX = 8.0     # the size input is log2(size / 8 px): 0 for a mid-sized keypoint
 CHECKPOINT_FORMAT = "gims-gnn-matcher"
 
 
@@ -44,6 +48,9 @@ class GNNMatcherConfig:
     # from)) for SIFT size (diameter) s_i, so large, coarsely located keypoints go unmatched
     # more readily. Slope 0 is the paper's one dustbin score (docs/DEVIATIONS.md M18).
     size_dustbin: Tuple[float, float] = (0.0, 8.0)
+    # 'xy' (the paper) | 'xy_scale': the position encoder also reads log2(size / 8 px) of each
+    # keypoint, a cue for how coarsely SIFT located it (needs sizes{k}; 32 more parameters).
+    keypoint_inputs: str = "xy"
 
     @classmethod
     def from_any(cls, config: Union[None, Mapping[str, Any], "GNNMatcherConfig"]
@@ -95,7 +102,8 @@ class GNNMatcher(nn.Module):
                         (or graph{k}: a prebuilt DGL graph with both directions)
         image_size{k}   (W, H), tuple or tensor
         sizes{k}        (N,) float, SIFT keypoint sizes in px; needed only when the size
-                        dustbin is on (config ``size_dustbin`` slope > 0)
+                        dustbin is on (config ``size_dustbin`` slope > 0) or the position
+                        encoder reads them (``keypoint_inputs`` 'xy_scale')
     outputs:
         log_assignment    (N+1, M+1) float, Z = log P + log(M+N) (see models/sinkhorn.py)
         matches0          (N,) int64, partner in image 1 or -1
@@ -119,9 +127,12 @@ class GNNMatcher(nn.Module):
         if cfg.keypoint_normalization not in KEYPOINT_NORMALIZATIONS:
             raise ValueError(f"keypoint_normalization must be one of {KEYPOINT_NORMALIZATIONS}")
         check_size_dustbin(cfg.size_dustbin)
+        if cfg.keypoint_inputs not in KEYPOINT_INPUTS:
+            raise ValueError(f"keypoint_inputs must be one of {KEYPOINT_INPUTS}, got "
+                             f"{cfg.keypoint_inputs!r}")
         d = cfg.descriptor_dim
         self.sage = GraphSAGEEncoder(cfg.sage_dims, cfg.aggregator, cfg.sage_backend)
-        self.kenc = conv_mlp([2, *cfg.keypoint_encoder, d])
+        self.kenc = conv_mlp([keypoint_input_channels(cfg), *cfg.keypoint_encoder, d])
         self.gnn = AttentionalGNN(d, cfg.attention_layers, cfg.num_heads)
         self.final_proj = nn.Conv1d(d, d, kernel_size=1, bias=True)
         self.bin_score = nn.Parameter(torch.tensor(1.0))
@@ -167,7 +178,18 @@ class GNNMatcher(nn.Module):
         local = self.sage(tiled, edges=data.get(f"edges{k}"), graph=data.get(f"graph{k}"))
         xy = normalize_keypoints(data[f"keypoints{k}"], data[f"image_size{k}"],
                                  self.config.keypoint_normalization)
+        if self.config.keypoint_inputs == "xy_scale":
+            xy = torch.cat([xy, self._log_sizes(data, k, xy)[:, None]], dim=1)
         return local.t().unsqueeze(0) + self.kenc(xy.t().unsqueeze(0))
+
+    def _log_sizes(self, data: Mapping[str, Any], k: int, like: torch.Tensor) -> torch.Tensor:
+        """(N,) log2(size / 8 px) of image k's keypoints, the position encoder's scale input."""
+        sizes = data.get(f"sizes{k}")
+        if sizes is None:
+            raise ValueError(f"this matcher's position encoder reads SIFT keypoint sizes "
+                             f"(keypoint_inputs 'xy_scale'): pass sizes{k}")
+        sizes = sizes.to(like.dtype)
+        return torch.log2(sizes.clamp(min=1e-6) / SCALE_REFERENCE_PX)
 
     def forward(self, data: Mapping[str, Any], match_threshold: Optional[float] = None,
                 size_dustbin: Optional[Tuple[float, float]] = None) -> Dict[str, torch.Tensor]:
@@ -205,6 +227,30 @@ class GNNMatcher(nn.Module):
                    ) -> Dict[str, torch.Tensor]:
         like = like.to(self.bin_score.dtype)
         return self._result(empty_log_assignment(n, m, like), threshold)
+
+
+def keypoint_input_channels(config: GNNMatcherConfig) -> int:
+    """Channels the position encoder reads per keypoint: 2 for (x, y), 3 with the log-size."""
+    return 3 if config.keypoint_inputs == "xy_scale" else 2
+
+
+def widen_keypoint_encoder(state: Dict[str, torch.Tensor], target: Dict[str, torch.Tensor]
+                           ) -> Dict[str, torch.Tensor]:
+    """``state`` (a matcher's) with its position encoder's first conv widened to ``target``'s
+    input channels: an (x, y) matcher loaded into an 'xy_scale' one keeps its (x, y) columns
+    and takes the extra column from ``target`` (a fresh model's random init). A start whose
+    position encoder ends in zeros (the descriptor-preserving one) still computes what it did;
+    the new column gets a gradient once that last layer moves. Anything else is returned as is.
+    """
+    key = "kenc.0.weight"
+    have, want = state.get(key), target.get(key)
+    if have is None or want is None or have.ndim != 3 or have.shape[1] >= want.shape[1]:
+        return state
+    if have.shape[0] != want.shape[0] or have.shape[2] != want.shape[2]:
+        return state
+    widened = dict(state)
+    widened[key] = torch.cat([have.to(want.dtype), want[:, have.shape[1]:]], dim=1)
+    return widened
 
 
 def check_size_dustbin(size_dustbin) -> None:

@@ -355,6 +355,9 @@ def load_init_weights(model, path, model_name: str, args) -> str:
     ckpt = load_checkpoint(path, "cpu", getattr(args, "trust_checkpoint", False))
     state, source, norm, description = init_state(ckpt, path, model_name)
     what = "CAR-HyNet" if model_name == "carhynet" else "GNN matcher"
+    if model_name != "carhynet":
+        from models.gnn_matcher import widen_keypoint_encoder
+        state = widen_keypoint_encoder(state, model.state_dict())   # (x, y) start -> xy_scale
     model.load_state_dict(check_state(state, model.state_dict(), what, source))
     line = f"init: {description}"
     if model_name != "carhynet":

@@ -72,6 +72,48 @@ def test_size_dustbin_raises_the_dustbin_score_of_large_keypoints():
         GNNMatcher({"size_dustbin": [-1.0, 8.0]})
 
 
+def test_scale_input_starts_as_the_same_descriptor_matcher_and_learns_from_the_sizes():
+    """keypoint_inputs 'xy_scale' (DEVIATIONS M19): 32 more parameters, all in the position
+    encoder's first conv. Untrained it is the same log-Sinkhorn over scaled cosine, whatever
+    the sizes; an (x, y) start loaded into it (train.py --init) keeps its values and output;
+    one step later the output depends on the sizes; without sizes it says what it needs."""
+    from models.gnn_matcher import widen_keypoint_encoder
+    torch.manual_seed(0)
+    plain = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"}))
+    model = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch",
+                                                    "keypoint_inputs": "xy_scale"}))
+    assert model.num_parameters() - plain.num_parameters() == 32
+    assert model.kenc[0].weight.shape[1] == 3
+    model.load_state_dict(widen_keypoint_encoder(plain.state_dict(), model.state_dict()))
+    torch.testing.assert_close(model.kenc[0].weight[:, :2], plain.kenc[0].weight)
+    data, gt0, gt1 = synthetic_pair(70, 50, seed=1)
+    gen = torch.Generator().manual_seed(3)
+    data.update(sizes0=torch.rand(70, generator=gen) * 30 + 1,
+                sizes1=torch.rand(70, generator=gen) * 30 + 1)
+    other = dict(data, sizes0=data["sizes0"].flip(0) * 2)
+    model.eval()
+    plain.eval()
+    with torch.no_grad():
+        out, moved = model(data)["log_assignment"], model(other)["log_assignment"]
+        torch.testing.assert_close(out, plain(data)["log_assignment"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(out, moved, rtol=0, atol=1e-5)
+    model.train()
+    opt = torch.optim.SGD(model.parameters(), lr=1e-2)
+    loss = assignment_nll(model(data)["log_assignment"], gt0, gt1)["total"]
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    model.eval()
+    with torch.no_grad():
+        after, after_moved = model(data)["log_assignment"], model(other)["log_assignment"]
+    assert (after - after_moved).abs().max() > 1e-4
+    del data["sizes1"]
+    with pytest.raises(ValueError, match="keypoint_inputs 'xy_scale'.*pass sizes1"):
+        model(data)
+    with pytest.raises(ValueError, match="keypoint_inputs must be one of"):
+        GNNMatcher({"keypoint_inputs": "xyz"})
+
+
 def test_init_changes_values_only():
     reference = GNNMatcher()
     model = descriptor_preserving_init_(GNNMatcher())

@@ -348,6 +348,11 @@ def test_online_pairs_are_fresh_every_epoch_and_the_same_through_a_worker(photo_
     pair = inline[0]
     assert pair["desc0"].shape == (len(pair["kpts0"]), 128)
     assert pair["gt0"].shape == (pair["graph0"].num_kept,)
+    # The SIFT sizes travel with the keypoints, to the matcher's kept vertices.
+    from training.tasks import matcher_inputs
+    assert pair["ksize0"].shape == (len(pair["kpts0"]),) and (pair["ksize0"] > 0).all()
+    data = matcher_inputs(pair, "cpu")
+    np.testing.assert_array_equal(data["sizes1"].numpy(), pair["ksize1"][pair["graph1"].kept])
 
 
 def test_matcher_labels_follow_positive_px(photo_folder):
@@ -396,6 +401,31 @@ def test_a_run_with_the_near_miss_term(photo_folder, random_carhynet_dir, tmp_pa
         with pytest.raises(SystemExit) as exit_:
             train.parse_args([*GIMS, "--data", str(photo_folder), *flags])
         assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_run_with_the_scale_input_from_an_xy_start(photo_folder, random_carhynet_dir,
+                                                     tmp_path, capsys):
+    """--keypoint_inputs xy_scale: an (x, y) matcher's checkpoint is a valid --init (widened);
+    the run trains, exports a matcher that reads sizes, and the flag is checked."""
+    from models.gnn_matcher import load_gnn_matcher_dir
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "100", *TINY, "--max_steps", "2", "--warmup", "0"]
+    assert run([*common, "--output", str(tmp_path / "xy"), "--max_steps", "1"], tmp_path) == 0
+    out = tmp_path / "scale"
+    assert run([*common, "--output", str(out), "--keypoint_inputs", "xy_scale",
+                "--init", str(tmp_path / "xy" / "last.pt"), "--export", str(tmp_path / "w")],
+               tmp_path) == 0
+    model = load_gnn_matcher_dir(tmp_path / "w")
+    assert model.config.keypoint_inputs == "xy_scale" and model.kenc[0].weight.shape[1] == 3
+    capsys.readouterr()
+    assert run([*common, "--output", str(out), "--resume", "--max_steps", "3"], tmp_path) == 2
+    assert "--resume with --keypoint_inputs xy, the run used xy_scale" in capsys.readouterr().err
+    for flags in (["--pairs", "cache"], ["--model", "carhynet"]):
+        with pytest.raises(SystemExit) as exit_:
+            train.parse_args([*GIMS, "--data", str(photo_folder), "--keypoint_inputs",
+                              "xy_scale", *flags])
+        assert exit_.value.code == 2
+        assert "--keypoint_inputs xy_scale needs --model gims" in capsys.readouterr().err
 
 
 def test_cached_carhynet_batches_resume_at_the_same_batch(photo_folder, tmp_path):

@@ -98,8 +98,9 @@ def train(rank: int, world: int, device: str, args, task):
         from models.reference_checkpoints import load_init_weights
         load_init_weights(model, args.init, task.model_name, args)
     if args.resume:
-        model.load_state_dict(ckpt["model"])
         recorded = ckpt.get("args")
+        check_same_architecture(args, recorded)
+        model.load_state_dict(ckpt["model"])
         check_same_validation(args, recorded)
         check_same_accumulation(args, recorded)
         opt.load_state_dict(ckpt["optimizer"])
@@ -229,6 +230,25 @@ def check_same_validation(args, recorded: dict | None) -> None:
         raise ValueError("--resume with other validation settings than the run's ("
                          + ", ".join(f"--{k} {recorded[k]} -> {now[k]}" for k in changed)
                          + "): start a new --output, e.g. with --init <run>/best.pt")
+
+
+# Flags that change the matcher's parameter shapes: a resumed run must keep them.
+ARCHITECTURE_FLAGS = ("keypoint_inputs", "aggregator")
+
+
+def check_same_architecture(args, recorded: dict | None) -> None:
+    """Refuse to resume with a flag that builds other parameters than the checkpoint holds
+    (a run recorded before a flag existed used its default)."""
+    if getattr(args, "model", "gims") != "gims":
+        return
+    defaults = {"keypoint_inputs": "xy", "aggregator": "mean"}
+    for key in ARCHITECTURE_FLAGS:
+        if not hasattr(args, key):
+            continue
+        before = (recorded or {}).get(key, defaults[key])
+        if before != getattr(args, key):
+            raise ValueError(f"--resume with --{key} {getattr(args, key)}, the run used "
+                             f"{before}: start a new --output, e.g. with --init <run>/last.pt")
 
 
 def check_same_accumulation(args, recorded: dict | None) -> None:

@@ -162,7 +162,8 @@ class CARHyNetTask:
 
 def matcher_inputs(pair: dict, device: str) -> dict:
     """The matcher's input dict of a training pair (``build_training_pair``): keypoints,
-    descriptors and local edges of the kept vertices of each side."""
+    descriptors and local edges of the kept vertices of each side, and their SIFT sizes where
+    the pair has them (online pairs do; the fixed pair cache does not)."""
     data = {}
     for s in ("0", "1"):
         g = pair[f"graph{s}"]
@@ -170,6 +171,8 @@ def matcher_inputs(pair: dict, device: str) -> dict:
         data[f"descriptors{s}"] = torch.from_numpy(pair[f"desc{s}"][g.kept]).to(device)
         data[f"edges{s}"] = torch.from_numpy(g.local_edges()).to(device)
         data[f"image_size{s}"] = pair["size"]
+        if f"ksize{s}" in pair:
+            data[f"sizes{s}"] = torch.from_numpy(pair[f"ksize{s}"][g.kept]).to(device)
     return data
 
 
@@ -247,7 +250,8 @@ class MatcherTask:
         from models.gnn_matcher import GNNMatcher
         from models.matcher_init import descriptor_preserving_init_
         model = GNNMatcher({"aggregator": self.args.aggregator,
-                            "match_threshold": self.args.match_threshold})
+                            "match_threshold": self.args.match_threshold,
+                            "keypoint_inputs": getattr(self.args, "keypoint_inputs", "xy")})
         if getattr(self.args, "matcher_init", "descriptor") == "descriptor":
             descriptor_preserving_init_(model, self.args.init_scale)
         return model
