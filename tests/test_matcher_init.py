@@ -201,3 +201,25 @@ def test_zero_attention_layers_are_skipped_without_changing_the_output(monkeypat
     with torch.no_grad():
         layer.mlp[-1].bias[3] = 0.1
         assert not layer.is_identity()
+
+
+def test_encoder_size_response_benchmark(tmp_path, capsys):
+    """benchmarks/encoder_size_response.py: 0 for the untrained start (its encoder ends in
+    zeros), > 0 once the encoder's last layer moves; an (x, y) file is a one-line error."""
+    from models.gnn_matcher import save_gnn_matcher
+    from test_evaluation_metrics import _benchmark
+    bench = _benchmark("encoder_size_response")
+    torch.manual_seed(0)
+    model = descriptor_preserving_init_(GNNMatcher({"keypoint_inputs": "xy_scale"})).eval()
+    base, response = bench.size_response(model, [3.0, 64.0])
+    assert base == 0.0 and response == {3.0: 0.0, 64.0: 0.0}
+    with torch.no_grad():
+        model.kenc[-1].weight.normal_(std=0.1)
+    _, response = bench.size_response(model, [8.0, 64.0])
+    assert response[8.0] == 0.0 and response[64.0] > 0.01
+    save_gnn_matcher(model, tmp_path / "scale.pt")
+    assert bench.main([str(tmp_path / "scale.pt")]) == 0
+    assert "size 64 px" in capsys.readouterr().out
+    save_gnn_matcher(GNNMatcher(), tmp_path / "xy.pt")
+    assert bench.main([str(tmp_path / "xy.pt")]) == 2
+    assert "reads no size" in capsys.readouterr().err
