@@ -232,20 +232,19 @@ def check_same_validation(args, recorded: dict | None) -> None:
                          + "): start a new --output, e.g. with --init <run>/best.pt")
 
 
-# Flags that change the matcher's parameter shapes: a resumed run must keep them.
-ARCHITECTURE_FLAGS = ("keypoint_inputs", "aggregator")
+# Flags that change the matcher's parameter shapes (with their defaults, which a run recorded
+# before the flag existed used): a resumed run must keep them.
+ARCHITECTURE_FLAGS = {"keypoint_inputs": "xy", "aggregator": "mean"}
 
 
 def check_same_architecture(args, recorded: dict | None) -> None:
-    """Refuse to resume with a flag that builds other parameters than the checkpoint holds
-    (a run recorded before a flag existed used its default)."""
+    """Refuse to resume with a flag that builds other parameters than the checkpoint holds."""
     if getattr(args, "model", "gims") != "gims":
         return
-    defaults = {"keypoint_inputs": "xy", "aggregator": "mean"}
-    for key in ARCHITECTURE_FLAGS:
+    for key, default in ARCHITECTURE_FLAGS.items():
         if not hasattr(args, key):
             continue
-        before = (recorded or {}).get(key, defaults[key])
+        before = (recorded or {}).get(key, default)
         if before != getattr(args, key):
             raise ValueError(f"--resume with --{key} {getattr(args, key)}, the run used "
                              f"{before}: start a new --output, e.g. with --init <run>/last.pt")
