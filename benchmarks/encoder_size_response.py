@@ -30,11 +30,14 @@ POSITIONS = 500
 
 
 def load_matcher(path: Path):
-    """The matcher held by a run checkpoint or a weight file, in eval mode."""
+    """(the matcher of a run checkpoint or a weight file in eval mode, the run's step or None);
+    ValueError (the project's checkpoint errors) when ``path`` is neither."""
     from models.gnn_matcher import GNNMatcher, load_gnn_matcher
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    if "config" in ckpt:                                   # an exported weight file
-        return load_gnn_matcher(path).eval(), None
+    from training import checkpoint
+    try:
+        ckpt = checkpoint.load(path, "gims")
+    except checkpoint.CheckpointError:
+        return load_gnn_matcher(path).eval(), None          # an exported weight file, or its error
     model = GNNMatcher({"keypoint_inputs": ckpt.get("args", {}).get("keypoint_inputs", "xy")})
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt.get("step")
@@ -67,7 +70,11 @@ def main(argv=None) -> int:
     if any(s <= 0 for s in args.sizes):
         print("error: --sizes must be > 0 px", file=sys.stderr)
         return 2
-    model, step = load_matcher(args.checkpoint)
+    try:
+        model, step = load_matcher(args.checkpoint)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if model.config.keypoint_inputs != "xy_scale":
         print(f"error: {args.checkpoint} is an (x, y) matcher: its position encoder reads no size",
               file=sys.stderr)

@@ -164,12 +164,16 @@ class GNNMatcher(nn.Module):
         slope, from_px = size_dustbin
         if slope == 0:
             return None
+        sizes = self._sizes(data, k, f"dustbin reads SIFT keypoint sizes (size_dustbin "
+                                     f"{slope:g}, {from_px:g})")
+        return slope * torch.log2(sizes / from_px).clamp(min=0.0)
+
+    def _sizes(self, data: Mapping[str, Any], k: int, reader: str) -> torch.Tensor:
+        """(N,) image k's SIFT sizes (px, at least 1e-6), or ValueError naming ``reader``."""
         sizes = data.get(f"sizes{k}")
         if sizes is None:
-            raise ValueError(f"this matcher's dustbin reads SIFT keypoint sizes (size_dustbin "
-                             f"{slope:g}, {from_px:g}): pass sizes{k}")
-        sizes = sizes.to(self.bin_score.dtype)
-        return slope * torch.log2(sizes.clamp(min=1e-6) / from_px).clamp(min=0.0)
+            raise ValueError(f"this matcher's {reader}: pass sizes{k}")
+        return sizes.to(self.bin_score.dtype).clamp(min=1e-6)
 
     def encode(self, data: Mapping[str, Any], k: int) -> torch.Tensor:
         """GraphSAGE(descriptors) + posenc(keypoints) for image k -> (1, d, N)."""
@@ -179,17 +183,11 @@ class GNNMatcher(nn.Module):
         xy = normalize_keypoints(data[f"keypoints{k}"], data[f"image_size{k}"],
                                  self.config.keypoint_normalization)
         if self.config.keypoint_inputs == "xy_scale":
-            xy = torch.cat([xy, self._log_sizes(data, k, xy)[:, None]], dim=1)
+            sizes = self._sizes(data, k, "position encoder reads SIFT keypoint sizes "
+                                         "(keypoint_inputs 'xy_scale')")
+            log_size = torch.log2(sizes / SCALE_REFERENCE_PX).to(xy.dtype)
+            xy = torch.cat([xy, log_size[:, None]], dim=1)
         return local.t().unsqueeze(0) + self.kenc(xy.t().unsqueeze(0))
-
-    def _log_sizes(self, data: Mapping[str, Any], k: int, like: torch.Tensor) -> torch.Tensor:
-        """(N,) log2(size / 8 px) of image k's keypoints, the position encoder's scale input."""
-        sizes = data.get(f"sizes{k}")
-        if sizes is None:
-            raise ValueError(f"this matcher's position encoder reads SIFT keypoint sizes "
-                             f"(keypoint_inputs 'xy_scale'): pass sizes{k}")
-        sizes = sizes.to(like.dtype)
-        return torch.log2(sizes.clamp(min=1e-6) / SCALE_REFERENCE_PX)
 
     def forward(self, data: Mapping[str, Any], match_threshold: Optional[float] = None,
                 size_dustbin: Optional[Tuple[float, float]] = None) -> Dict[str, torch.Tensor]:
@@ -244,9 +242,8 @@ def widen_keypoint_encoder(state: Dict[str, torch.Tensor], target: Dict[str, tor
     """
     key = "kenc.0.weight"
     have, want = state.get(key), target.get(key)
-    if have is None or want is None or have.ndim != 3 or have.shape[1] >= want.shape[1]:
-        return state
-    if have.shape[0] != want.shape[0] or have.shape[2] != want.shape[2]:
+    if (have is None or want is None or have.ndim != 3 or have.shape[1] >= want.shape[1]
+            or have.shape[0] != want.shape[0] or have.shape[2] != want.shape[2]):
         return state
     widened = dict(state)
     widened[key] = torch.cat([have.to(want.dtype), want[:, have.shape[1]:]], dim=1)
