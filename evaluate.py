@@ -105,6 +105,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--refit_px", type=float,
                    help="after RANSAC, refit H twice on its inliers within this many px of the "
                         "estimate (default: off, OpenCV's fit; the paper's protocol)")
+    g.add_argument("--refine", action="store_true",
+                   help="after RANSAC, move each match's image-1 point to its sub-pixel fit of "
+                        "image 0's patch, then RANSAC again (default: off, the paper's pipeline)")
     g = p.add_argument_group("protocol (changing these reuses the cached predictions)")
     g.add_argument("--thresholds", type=_csv(float), default=[5.0, 10.0, 25.0],
                    help="AUC thresholds in px")
@@ -176,7 +179,7 @@ def _options(args, device: str) -> MatchOptions:
     opts = MatchOptions(method="ssn", max_keypoints=args.max_keypoints, resize=None,
                         device=device, ratio=args.ratio, mutual=args.mutual, beta=args.beta,
                         alpha=args.alpha, theta=args.theta, match_threshold=args.match_threshold,
-                        refit_px=args.refit_px,
+                        refit_px=args.refit_px, refine=args.refine,
                         size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     opts.validate()
     return opts
@@ -274,6 +277,9 @@ def _auc(ctx, records) -> None:
         description += (f". Not the paper's protocol: after RANSAC, H refitted twice on its "
                         f"inliers within {ctx['options'].refit_px:g} px of the estimate "
                         f"(--refit_px)")
+    if ctx["options"].refine:
+        description += (". Not the paper's pipeline: matched points refined to sub-pixel fits "
+                        "and RANSAC run again (--refine)")
     print(report.auc_report(ctx["set"].name, description, summaries, ctx["skipped"],
                             ctx["protocol"], ctx["out"], differences))
     ctx["outputs"] += ["auc.md", "auc.csv", "auc.json"]

@@ -5,7 +5,8 @@
 
 The npz holds keypoints0 (N,2), keypoints1 (M,2) in the input images' pixels, matches (N,)
 (index into keypoints1 or -1), match_confidence (N,), homography (3,3; NaN if none), inliers (N,)
-and, for gims/dgims, the graphs (edges0/1 in keypoint indices, kept0/1).
+and, for gims/dgims, the graphs (edges0/1 in keypoint indices, kept0/1). With --refine it also
+holds refined1 (N,2): each match's image-1 end after the sub-pixel fit (NaN where unmatched).
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import numpy as np
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
 from datasets.ground_truth import correct_matches  # noqa: E402
+from evaluation.metrics import corner_error  # noqa: E402
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.viz import draw_matches  # noqa: E402
@@ -58,6 +60,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--refit_px", type=float,
                    help="after RANSAC, refit H twice on its inliers within this many px of the "
                         "estimate (default: off, OpenCV's fit)")
+    p.add_argument("--refine", action="store_true",
+                   help="after RANSAC, move each match's image-1 point to its sub-pixel fit of "
+                        "image 0's patch, then RANSAC again (default: off)")
     p.add_argument("--beta", type=float, default=15.0, help="AGC radius in px (default 15)")
     p.add_argument("--alpha", type=float, default=2.0, help="AGC percentile (default 2)")
     p.add_argument("--theta", type=int, default=7, help="AGC minimum subgraph size (default 7)")
@@ -118,12 +123,18 @@ def demo_method(weights_dir) -> tuple[str, str]:
     return "gims", f"weights from {folder}"
 
 
-def summary(result: MatchResult, true_H=None) -> list[str]:
+def summary(result: MatchResult, true_H=None, size0=None) -> list[str]:
+    """Printed lines; with the true H (the demo) also the GT-correct matches and, given image
+    0's (W, H), the estimate's mean corner error."""
     lines = [f"method {result.method}: {len(result.keypoints0)} + {len(result.keypoints1)} keypoints, "
              f"{result.num_matches} matches, {result.num_inliers} RANSAC inliers"]
     if true_H is not None:
-        correct = correct_matches(result.keypoints0, result.keypoints1, result.matches, true_H)
+        own = np.where(result.matches >= 0, np.arange(len(result.matches)), -1)
+        correct = correct_matches(result.keypoints0, result.endpoints1, own, true_H)
         lines.append(f"correct matches under the true homography (<3 px): {int(correct.sum())}")
+        if size0 is not None:
+            err = corner_error(result.H, true_H, *size0)
+            lines.append(f"homography: mean corner error {err:.2f} px against the true one")
     if result.graph0 is not None:
         g0, g1 = result.graph0, result.graph1
         lines.append(f"graphs: {g0.num_kept}/{g0.num_points} and {g1.num_kept}/{g1.num_points} "
@@ -155,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
     opts = MatchOptions(method=method, max_keypoints=args.max_keypoints,
                         resize=tuple(args.resize) if args.resize else None, device=args.device,
                         mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
-                        match_threshold=args.match_threshold, refit_px=args.refit_px,
+                        match_threshold=args.match_threshold, refit_px=args.refit_px, refine=args.refine,
                         size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
         warnings.simplefilter("ignore", PairingWarning)
@@ -166,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
     result = matcher.match(image0, image1)
     for note in result.notices:
         print(f"notice: {note}")
-    lines = summary(result, true_H)
+    lines = summary(result, true_H, (image0.shape[1], image0.shape[0]))
     print("\n".join(lines))
     if args.output:
         save_npz(args.output, **result.arrays())

@@ -99,6 +99,8 @@ def prediction_settings(method: str, options, weights_fingerprint: str) -> dict:
     if opts.get("refit_px") is None:
         # Off (the protocol): left out, so predictions cached before the option keep their key.
         opts.pop("refit_px", None)
+    if not opts.get("refine"):
+        opts.pop("refine", None)   # off (the paper's pipeline): keys as before the option
     if opts.get("size_dustbin") is None:
         # The weights' own (their file's sha1 is in the key), as before the option existed.
         opts.pop("size_dustbin", None)

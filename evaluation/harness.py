@@ -36,7 +36,7 @@ from evaluation.metrics import (AUC_THRESHOLDS, auc_table, average_match_number,
                                 paired_auc_difference)
 from evaluation.sets import PairSpec
 from matching.io import save_npz
-from matching.pipeline import GRAPH_METHODS, METHODS, MatchOptions, Matcher
+from matching.pipeline import GRAPH_METHODS, METHODS, MatchOptions, Matcher, match_endpoints
 from models.weights import WeightsNotFoundError, resolve_weight_file
 
 MIN_MATCHES = 12          # the reference's --min_matches
@@ -153,7 +153,10 @@ def evaluate_prediction(z: dict, pair: PairSpec, method: str, protocol: Protocol
     failed = H_est is None or n_matches < protocol.min_matches
     w0, h0 = (int(v) for v in z["size0"])
     err = float("inf") if failed else corner_error(H_est, z["H_true"], w0, h0)
-    correct = correct_matches(k0, k1, matches, z["H_true"], protocol.correct_threshold)
+    # GT-correct judges the matches' image-1 ends as output: the sub-pixel ones when refined.
+    ends = match_endpoints(k1, matches, z.get("refined1"))
+    own = np.where(matches >= 0, np.arange(len(matches)), -1)
+    correct = correct_matches(k0, ends, own, z["H_true"], protocol.correct_threshold)
     kept0 = len(z["kept0"]) if "kept0" in z else len(k0)
     kept1 = len(z["kept1"]) if "kept1" in z else len(k1)
     return PairRecord(pair.name, method, pair.scene, pair.k, len(k0), len(k1), kept0, kept1,

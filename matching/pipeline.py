@@ -25,6 +25,7 @@ from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_
 from matching.io import MAX_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
 from matching.ransac import RANSAC_THRESHOLD, ransac_homography, refine_homography
+from matching.refinement import refine_matches, to_gray
 
 METHODS = ("ssn", "scn", "dgims", "gims")
 GRAPH_METHODS = {"gims": "agc", "dgims": "delaunay"}
@@ -47,6 +48,7 @@ class MatchOptions:
     initial_blur: bool = True                   # SIFT-consistent pyramid (reference: False)
     ransac_threshold: float = RANSAC_THRESHOLD
     refit_px: float | None = None               # refit H on RANSAC's inliers within this many px
+    refine: bool = False                        # sub-pixel fit of matched points, RANSAC again
 
     def validate(self) -> None:
         if self.method not in METHODS:
@@ -77,12 +79,15 @@ class ImageFeatures:
     size: tuple[int, int]            # working (W, H)
     to_input: tuple[float, float]    # multiply working px by this to get input px
     graph: object | None = None      # graph.types.Graph for gims / dgims
+    gray: np.ndarray | None = None   # (H,W) float32 input image, kept when matches are refined
 
 
 @dataclass
 class MatchResult:
     """keypoints0 (N,2) / keypoints1 (M,2) in input px; matches (N,) index into keypoints1 or -1;
-    match_confidence (N,); H (3,3) image0->image1 in input px or None; inliers (N,) bool."""
+    match_confidence (N,); H (3,3) image0->image1 in input px or None; inliers (N,) bool;
+    refined1 (N,2) with ``refine``: the image-1 end of each match after the sub-pixel fit (NaN
+    where unmatched), else None. ``endpoints1`` gives the matches' image-1 ends either way."""
 
     method: str
     keypoints0: np.ndarray
@@ -95,6 +100,11 @@ class MatchResult:
     notices: list = field(default_factory=list)
     graph0: object | None = None
     graph1: object | None = None
+    refined1: np.ndarray | None = None
+
+    @property
+    def endpoints1(self) -> np.ndarray:
+        return match_endpoints(self.keypoints1, self.matches, self.refined1)
 
     @property
     def num_matches(self) -> int:
@@ -111,6 +121,8 @@ class MatchResult:
                    match_confidence=self.match_confidence.astype(np.float32),
                    homography=self.H if self.H is not None else np.full((3, 3), np.nan),
                    inliers=self.inliers)
+        if self.refined1 is not None:
+            out["refined1"] = self.refined1.astype(np.float32)
         for k, g in (("0", self.graph0), ("1", self.graph1)):
             if g is not None:
                 out[f"edges{k}"] = g.edges
@@ -198,6 +210,8 @@ class Matcher:
             if self.feature_cache is not None:
                 self.feature_cache.save(work, self.descriptor_settings(), kpts, desc)
         feats = ImageFeatures(kpts, desc, (work.shape[1], work.shape[0]), to_input)
+        if self.opts.refine:   # refined at the input's resolution, not the working one
+            feats.gray = to_gray(image)
         if self.opts.method in GRAPH_METHODS:
             t = time.perf_counter()
             feats.graph = self._graph(feats)
@@ -280,6 +294,14 @@ class Matcher:
         valid = np.flatnonzero(matches >= 0)
         pts0, pts1 = k0[valid], k1[matches[valid]]
         ransac = ransac_homography(pts0, pts1, self.opts.ransac_threshold)
+        refined1 = None
+        if self.opts.refine:
+            _add(timings, "ransac", t)
+            t = time.perf_counter()
+            pts1, refined1 = self._refine(f0, f1, pts0, pts1, ransac.H, valid, len(k0))
+            _add(timings, "refinement", t)
+            t = time.perf_counter()
+            ransac = ransac_homography(pts0, pts1, self.opts.ransac_threshold)
         if self.opts.refit_px is not None and ransac.H is not None:
             ransac.H = refine_homography(pts0, pts1, ransac.H, ransac.inliers,
                                          self.opts.refit_px)
@@ -287,7 +309,22 @@ class Matcher:
         inliers[valid] = ransac.inliers
         _add(timings, "ransac", t)
         return MatchResult(self.opts.method, k0, k1, matches, conf, ransac.H, inliers, timings,
-                           notices, f0.graph, f1.graph)
+                           notices, f0.graph, f1.graph, refined1)
+
+    @staticmethod
+    def _refine(f0: ImageFeatures, f1: ImageFeatures, pts0: np.ndarray, pts1: np.ndarray,
+                H: np.ndarray | None, valid: np.ndarray, n: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """The matches' image-1 points after the sub-pixel fit (K,2), and the same as the (n,2)
+        ``refined1`` of the result. Without a first homography nothing moves."""
+        if f0.gray is None or f1.gray is None:
+            raise ValueError("refine needs the images: run Matcher.match or features() with "
+                             "refine set, not bare features")
+        if H is not None:
+            pts1 = refine_matches(f0.gray, f1.gray, pts0, pts1, H).points1
+        refined1 = np.full((n, 2), np.nan, np.float32)
+        refined1[valid] = pts1
+        return pts1, refined1
 
     def with_graph(self, feats: ImageFeatures) -> ImageFeatures:
         """The same features with this matcher's graph built on them (graph methods only)."""
@@ -309,6 +346,19 @@ class Matcher:
         m_local = out["matches0"].cpu().numpy()
         c_local = out["matching_scores0"].float().cpu().numpy()
         return kept_to_keypoint_matches(m_local, c_local, g0.kept, g1.kept, len(f0.kpts))
+
+
+def match_endpoints(keypoints1: np.ndarray, matches: np.ndarray,
+                    refined1: np.ndarray | None = None) -> np.ndarray:
+    """(N,2) float64: the image-1 end of each image-0 keypoint's match, NaN where unmatched;
+    ``refined1`` (N,2), the sub-pixel ends of a refined result, wins where given."""
+    matches = np.asarray(matches)
+    if refined1 is not None:
+        return np.asarray(refined1, np.float64).reshape(-1, 2).copy()
+    ends = np.full((len(matches), 2), np.nan)
+    ok = matches >= 0
+    ends[ok] = np.asarray(keypoints1, np.float64).reshape(-1, 2)[matches[ok]]
+    return ends
 
 
 def kept_to_keypoint_matches(m_local: np.ndarray, c_local: np.ndarray, kept0: np.ndarray,

@@ -212,6 +212,9 @@ def test_prediction_key_follows_the_settings_a_method_uses():
     assert key("ssn", opts) != key("ssn", replace(opts, refit_px=1.0))
     with pytest.raises(ValueError, match="refit_px"):
         replace(opts, refit_px=0.0).validate()
+    # the sub-pixel refinement likewise: off keeps the old key, on is a new one
+    assert "refine" not in prediction_settings("gims", opts, "w")["options"]
+    assert key("gims", opts) != key("gims", replace(opts, refine=True))
 
 
 @pytest.fixture

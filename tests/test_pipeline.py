@@ -153,3 +153,37 @@ def test_refit_after_ransac_keeps_the_inliers_and_moves_only_h():
     np.testing.assert_array_equal(plain.inliers, refit.inliers)    # RANSAC's set, unchanged
     assert refit.H is not None and np.isfinite(refit.H).all()
     assert not np.allclose(plain.H, refit.H, rtol=0, atol=1e-12)
+
+
+def test_refine_moves_the_image1_ends_of_matches_and_runs_ransac_again():
+    import cv2
+    from evaluation.metrics import corner_error
+    from evaluation.sets import sample_image
+    img = cv2.resize(sample_image("astronaut"), (320, 240), interpolation=cv2.INTER_AREA)
+    H = np.array([[0.95, 0.08, 12.0], [-0.05, 1.02, 6.0], [1e-4, 0.0, 1.0]])
+    warped = cv2.warpPerspective(img, H, (320, 240))
+    plain = Matcher(MatchOptions(method="ssn", max_keypoints=300)).match(img, warped)
+    refined = Matcher(MatchOptions(method="ssn", max_keypoints=300, refine=True)).match(img, warped)
+    np.testing.assert_array_equal(plain.matches, refined.matches)   # the matcher's output is kept
+    assert plain.refined1 is None and "refined1" not in plain.arrays()
+    ends = refined.endpoints1
+    matched = refined.matches >= 0
+    assert np.isnan(ends[~matched]).all() and np.isfinite(ends[matched]).all()
+    np.testing.assert_array_equal(plain.endpoints1[matched],
+                                  plain.keypoints1[plain.matches[matched]])
+    shift = np.linalg.norm(ends[matched] - plain.endpoints1[matched], axis=1)
+    assert (shift > 0).mean() > 0.5 and shift.max() < 4.5         # +-3 px search, then < 1 px
+    assert "refinement" in refined.timings and "refined1" in refined.arrays()
+    # an exact synthetic warp leaves SIFT little to get wrong: both fits are within a fraction
+    # of a pixel (the gain on imprecise matches is tests/test_refinement.py's)
+    assert max(corner_error(r.H, H, 320, 240) for r in (plain, refined)) < 0.5
+
+
+def test_refine_on_features_without_their_images_is_a_clear_error():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 300, (30, 2))
+    desc = F.normalize(torch.randn(30, 128, generator=torch.Generator().manual_seed(0)), dim=1)
+    f = _features(xy, desc.numpy(), np.arange(30))
+    matcher = Matcher(MatchOptions(method="ssn", refine=True))
+    with pytest.raises(ValueError, match="refine needs the images"):
+        matcher.verify(f, f, np.arange(30), np.ones(30, np.float32))
