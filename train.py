@@ -139,6 +139,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="gims descriptor init: final projection scale s (scores (s^2/8) cos)")
     p.add_argument("--val_keypoints", type=int, default=0,
                    help="gims: keypoints per validation image (default --max_keypoints)")
+    p.add_argument("--val_refine", action="store_true",
+                   help="gims: score validation with the sub-pixel refinement of the matched "
+                        "points (evaluate.py --refine), so best.pt is picked under it")
     p.add_argument("--carhynet_weights", default="weights", help="gims: folder with car_hynet.pt")
     p.add_argument("--no_photometric", action="store_true")
     p.add_argument("--cache_workers", type=int, default=2)

@@ -24,8 +24,9 @@ from features.patches import extract_patches
 from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
 from matching.io import MAX_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
-from matching.ransac import RANSAC_THRESHOLD, ransac_homography, refine_homography
-from matching.refinement import refine_matches, to_gray
+from matching.ransac import (RANSAC_THRESHOLD, RansacResult, ransac_homography,
+                             refine_homography)
+from matching.refinement import REFINE_MIN_VOTES, refine_matches, to_gray
 
 METHODS = ("ssn", "scn", "dgims", "gims")
 GRAPH_METHODS = {"gims": "agc", "dgims": "delaunay"}
@@ -298,10 +299,10 @@ class Matcher:
         if self.opts.refine:
             _add(timings, "ransac", t)
             t = time.perf_counter()
-            pts1, refined1 = self._refine(f0, f1, pts0, pts1, ransac.H, valid, len(k0))
+            pts1, refined1, votes = self._refine(f0, f1, pts0, pts1, ransac.H, valid, len(k0))
             _add(timings, "refinement", t)
             t = time.perf_counter()
-            ransac = ransac_homography(pts0, pts1, self.opts.ransac_threshold)
+            ransac = ransac_on(pts0, pts1, votes, self.opts.ransac_threshold)
         if self.opts.refit_px is not None and ransac.H is not None:
             ransac.H = refine_homography(pts0, pts1, ransac.H, ransac.inliers,
                                          self.opts.refit_px)
@@ -314,17 +315,26 @@ class Matcher:
     @staticmethod
     def _refine(f0: ImageFeatures, f1: ImageFeatures, pts0: np.ndarray, pts1: np.ndarray,
                 H: np.ndarray | None, valid: np.ndarray, n: int
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """The matches' image-1 points after the sub-pixel fit (K,2), and the same as the (n,2)
-        ``refined1`` of the result. Without a first homography nothing moves."""
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The K matches' image-1 points after the sub-pixel fit (K,2), the same as the (n,2)
+        ``refined1`` of the result, and (K,) bool: the matches the second RANSAC may use.
+
+        Only the refined matches vote when there are enough of them: a match whose patch found
+        no fit is wrong or lies where the images say nothing precise, and would pull the fit
+        the refinement is for (measured: weights/README.md, session 25). Without a first
+        homography nothing moves and every match votes."""
         if f0.gray is None or f1.gray is None:
             raise ValueError("refine needs the images: run Matcher.match or features() with "
                              "refine set, not bare features")
+        votes = np.ones(len(pts0), bool)
         if H is not None:
-            pts1 = refine_matches(f0.gray, f1.gray, pts0, pts1, H).points1
+            refinement = refine_matches(f0.gray, f1.gray, pts0, pts1, H)
+            pts1 = refinement.points1
+            if refinement.moved.sum() >= REFINE_MIN_VOTES:
+                votes = refinement.moved
         refined1 = np.full((n, 2), np.nan, np.float32)
         refined1[valid] = pts1
-        return pts1, refined1
+        return pts1, refined1, votes
 
     def with_graph(self, feats: ImageFeatures) -> ImageFeatures:
         """The same features with this matcher's graph built on them (graph methods only)."""
@@ -346,6 +356,15 @@ class Matcher:
         m_local = out["matches0"].cpu().numpy()
         c_local = out["matching_scores0"].float().cpu().numpy()
         return kept_to_keypoint_matches(m_local, c_local, g0.kept, g1.kept, len(f0.kpts))
+
+
+def ransac_on(pts0: np.ndarray, pts1: np.ndarray, votes: np.ndarray,
+              threshold: float) -> RansacResult:
+    """RANSAC on the voting matches only; inliers (K,) over all K matches (False for the rest)."""
+    found = ransac_homography(pts0[votes], pts1[votes], threshold)
+    inliers = np.zeros(len(pts0), bool)
+    inliers[np.flatnonzero(votes)] = found.inliers
+    return RansacResult(found.H, inliers)
 
 
 def match_endpoints(keypoints1: np.ndarray, matches: np.ndarray,

@@ -17,7 +17,9 @@ How, for a match (p0, p1) and RANSAC's homography H (image 0 -> image 1):
      normalised per patch (gain and offset changes between the views cost nothing).
 A match moves only when its peak correlation reaches ``min_ncc``, the peak lies inside the
 search window (not on its rim) and Lucas-Kanade settles within a pixel of it; every other
-match keeps its point. Points are never moved in image 0.
+match keeps its point. Points are never moved in image 0. The pipeline then runs RANSAC again
+on the moved matches only (matching/pipeline.py): one that found no fit is wrong, or lies
+where the images hold nothing precise.
 
 Shapes: pts0, pts1 (K,2) float pixel coordinates (x, y) of K matches; images (H,W) float32.
 """
@@ -29,9 +31,10 @@ import cv2
 import numpy as np
 
 REFINE_RADIUS = 7           # template half-size in px: a 15x15 patch (chosen on validation)
-REFINE_SEARCH = 3           # whole-pixel search within +-3 px: RANSAC's threshold
+REFINE_SEARCH = 5           # whole-pixel search within +-5 px: past RANSAC's 3 px (chosen on validation)
 REFINE_MIN_NCC = 0.5        # weaker peaks (flat or repeated texture) leave the point alone
 REFINE_ITERATIONS = 5       # Gauss-Newton steps
+REFINE_MIN_VOTES = 8        # fewer refined matches than this: every match votes in RANSAC again
 _REMAP_ROWS = 30_000        # cv2.remap maps must stay below 32,767 rows
 
 

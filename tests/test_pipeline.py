@@ -159,6 +159,7 @@ def test_refine_moves_the_image1_ends_of_matches_and_runs_ransac_again():
     import cv2
     from evaluation.metrics import corner_error
     from evaluation.sets import sample_image
+    from matching.refinement import REFINE_SEARCH
     img = cv2.resize(sample_image("astronaut"), (320, 240), interpolation=cv2.INTER_AREA)
     H = np.array([[0.95, 0.08, 12.0], [-0.05, 1.02, 6.0], [1e-4, 0.0, 1.0]])
     warped = cv2.warpPerspective(img, H, (320, 240))
@@ -172,7 +173,10 @@ def test_refine_moves_the_image1_ends_of_matches_and_runs_ransac_again():
     np.testing.assert_array_equal(plain.endpoints1[matched],
                                   plain.keypoints1[plain.matches[matched]])
     shift = np.linalg.norm(ends[matched] - plain.endpoints1[matched], axis=1)
-    assert (shift > 0).mean() > 0.5 and shift.max() < 4.5         # +-3 px search, then < 1 px
+    assert (shift > 0).mean() > 0.5 and shift.max() < REFINE_SEARCH * 2 ** 0.5 + 1.0
+    moved = np.zeros(len(matched), bool)
+    moved[np.flatnonzero(matched)[shift > 0]] = True
+    assert refined.inliers.any() and not (refined.inliers & ~moved).any()   # only they vote
     assert "refinement" in refined.timings and "refined1" in refined.arrays()
     # an exact synthetic warp leaves SIFT little to get wrong: both fits are within a fraction
     # of a pixel (the gain on imprecise matches is tests/test_refinement.py's)
@@ -187,3 +191,17 @@ def test_refine_on_features_without_their_images_is_a_clear_error():
     matcher = Matcher(MatchOptions(method="ssn", refine=True))
     with pytest.raises(ValueError, match="refine needs the images"):
         matcher.verify(f, f, np.arange(30), np.ones(30, np.float32))
+
+
+def test_ransac_on_the_voting_matches_only():
+    from matching.pipeline import ransac_on
+    from matching.ransac import ransac_homography
+    rng = np.random.default_rng(4)
+    p0 = rng.uniform(0, 300, (40, 2))
+    p1 = p0 + np.array([5.0, -3.0])
+    p1[30:] = rng.uniform(0, 300, (10, 2))                          # ten wrong matches
+    votes = np.arange(40) < 30
+    got = ransac_on(p0, p1, votes, 3.0)
+    alone = ransac_homography(p0[:30], p1[:30], 3.0)
+    np.testing.assert_allclose(got.H, alone.H)
+    assert got.inliers[:30].all() and not got.inliers[30:].any()

@@ -78,3 +78,24 @@ def test_gain_and_offset_changes_between_views_cost_nothing(radius):
     r = refine_matches(img0, 0.6 * img1 + 40.0, p0, off, H_est, radius=radius)
     after = np.linalg.norm(r.points1 - true1, axis=1)
     assert r.moved.mean() > 0.8 and np.median(after[r.moved]) < 0.1
+
+
+def test_sweep_benchmark_scores_a_cached_prediction_and_refuses_a_bare_folder(tmp_path):
+    """benchmarks/refinement_sweep.py: a prediction whose image-1 points are up to 2.5 px off
+    and whose H is off too scores better refined; a folder without a cache is exit 2."""
+    import importlib.util
+    from pathlib import Path
+    from evaluation.metrics import corner_error
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "refinement_sweep.py"
+    spec = importlib.util.spec_from_file_location("refinement_sweep", path)
+    sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweep)
+    img0, img1, p0, _, off, H_est = _scene(n=80, seed=7)
+    z = dict(keypoints0=p0.astype(np.float32), keypoints1=off.astype(np.float32),
+             matches=np.arange(80), homography=H_est, H_true=H_TRUE, size0=np.array([320, 240]))
+    (refined, every, refit), = sweep.pair_errors(z, (img0, img1), [dict(radius=7, search=4)])
+    plain = corner_error(H_est, H_TRUE, 320, 240)
+    assert max(refined, every, refit) < 0.1 < 1.0 < plain
+    z["homography"] = np.full((3, 3), np.nan)                     # a failed prediction stays one
+    assert sweep.pair_errors(z, (img0, img1), [dict()]) == [(np.inf,) * 3]
+    assert sweep.main([str(tmp_path)]) == 2

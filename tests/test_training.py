@@ -634,6 +634,30 @@ def test_matcher_validation_over_several_warp_seeds(photo_folder, random_carhyne
     assert exit_.value.code == 2
 
 
+def test_matcher_validation_with_the_refinement_scores_refined_ends(photo_folder,
+                                                                     random_carhynet_dir, tmp_path):
+    """--val_refine: the validation keeps each image in grey and scores the refined matches;
+    a run validated one way cannot be resumed under the other."""
+    from models.gnn_matcher import GNNMatcher
+    from models.matcher_init import descriptor_preserving_init_
+    from models.weights import load_carhynet
+    from training.loop import check_same_validation
+    from training.matcher_validation import MatcherValidation
+    common = dict(count=1, max_keypoints=64, cache_root=tmp_path / "cache", heldout=1, val=1,
+                  thresholds=(0.02,))
+    carhynet = load_carhynet(random_carhynet_dir)
+    plain = MatcherValidation(photo_folder, carhynet, "fp", **common)
+    refined = MatcherValidation(photo_folder, carhynet, "fp", refine=True, **common)
+    assert plain.items[0][1].gray is None and refined.items[0][1].gray is not None
+    net = descriptor_preserving_init_(GNNMatcher())
+    a, b = plain(net)["by_threshold"]["t0.02"], refined(net)["by_threshold"]["t0.02"]
+    assert np.isfinite([a["auc5"], b["auc5"]]).all() and b["correct"] >= 0
+    args = train.parse_args([*GIMS, "--data", str(photo_folder), "--val_refine"])
+    with pytest.raises(ValueError, match="val_refine False -> True"):
+        check_same_validation(args, {})                  # a run from before the flag: unrefined
+    check_same_validation(args, {"val_refine": True})
+
+
 def test_grown_cache_is_the_folder_train_builds_and_resumes(photo_folder, random_carhynet_dir,
                                                             tmp_path):
     """datasets.grow_pair_cache writes train.py's own cache folder (same key, same pairs), each

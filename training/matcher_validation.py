@@ -31,13 +31,16 @@ class MatcherValidation:
     three seeds give 150 pairs: one warp of 50 images is too noisy to pick a checkpoint by (its
     AUC@5 swings by ±4 between checkpoints that differ by chance); max_keypoints: per image;
     graph_method: 'gims' (AGC) or 'dgims' (Delaunay);
-    cache_root: folder for the per-image feature cache (``evaluation.cache.FeatureCache``).
+    cache_root: folder for the per-image feature cache (``evaluation.cache.FeatureCache``);
+    refine: score with the sub-pixel refinement of the matched points (``evaluate.py
+    --refine``; each validation image is then also held in grey, 1.9 MB at 800x600).
     """
 
     def __init__(self, data_root, carhynet, carhynet_fingerprint: str, count: int = 50,
                  max_keypoints: int = 1024, graph_method: str = "gims",
                  cache_root: str | Path = "cache", thresholds=THRESHOLDS, seeds=(0,),
-                 heldout: int = 200, val: int = 50, split_seed: int = 0):
+                 heldout: int = 200, val: int = 50, split_seed: int = 0,
+                 refine: bool = False):
         from evaluation.cache import FeatureCache
         from evaluation.sets import heldout_set
         from matching.pipeline import Matcher, MatchOptions
@@ -49,7 +52,7 @@ class MatcherValidation:
             self.pairs += drawn
             self.names += [f"{seed}/{pair.name}" for pair in drawn]
         self.options = MatchOptions(method=graph_method, max_keypoints=max_keypoints,
-                                    match_threshold=self.thresholds[0])
+                                    match_threshold=self.thresholds[0], refine=refine)
         front = Matcher(replace(self.options, method="scn"), carhynet=carhynet,
                         feature_cache=FeatureCache(cache_root, carhynet_fingerprint))
         self.carhynet = carhynet
@@ -82,8 +85,8 @@ class MatcherValidation:
                 record = evaluate_prediction(z, pair, self.options.method, protocol)
                 errors[t].append(record.corner_error)
                 correct[t].append(record.correct)
-                precise[t].append(int(correct_matches(z["keypoints0"], z["keypoints1"],
-                                                      z["matches"], z["H_true"],
+                precise[t].append(int(correct_matches(z["keypoints0"], result.endpoints1,
+                                                      _own(z["matches"]), z["H_true"],
                                                       PRECISE_PX).sum()))
         out, per_pair = {}, {"names": list(self.names)}
         for t in self.thresholds:
@@ -105,6 +108,11 @@ class MatcherValidation:
                 "correct": chosen["correct"], "precise": chosen["precise"],
                 "match_threshold": best, "by_threshold": out,
                 "per_pair": per_pair}
+
+
+def _own(matches: np.ndarray) -> np.ndarray:
+    """Index pairs (i, i) of each matched keypoint, to score the matches' image-1 ends."""
+    return np.where(matches >= 0, np.arange(len(matches)), -1)
 
 
 def _finite_or_none(error: float) -> float | None:

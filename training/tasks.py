@@ -319,7 +319,8 @@ class MatcherTask:
                 a.data, load_carhynet(a.carhynet_weights), fp, count=a.val_pairs,
                 max_keypoints=a.val_keypoints or a.max_keypoints, graph_method=graph_method,
                 cache_root=a.cache, seeds=tuple(getattr(a, "val_seeds", None) or (0,)),
-                heldout=a.heldout, val=a.val, split_seed=a.split_seed)
+                heldout=a.heldout, val=a.val, split_seed=a.split_seed,
+                refine=getattr(a, "val_refine", False))
         return self._validation
 
     @torch.no_grad()

@@ -1,0 +1,128 @@
+"""Choose the sub-pixel refinement's settings on cached predictions (no matcher is rerun).
+
+    python evaluate.py --set val --data_root ../shared/data/train-photos --max_keypoints 2048 \
+        --methods ssn,dgims,gims --output outputs/val2048_s0          # plain predictions, cached
+    python benchmarks/refinement_sweep.py outputs/val2048_s0 --set val --seed 0 \
+        --methods ssn,dgims,gims --radius 7 11 --search 4 5
+
+For every cached prediction of each method (``evaluate.py``'s cache folder), and every
+(radius, search, iterations) setting, the matches' image-1 points are refined from the cached
+RANSAC homography (``matching/refinement.py``), RANSAC runs again on the refined matches, and
+the corner error is scored; AUC@5 is printed beside the plain prediction's, beside the same
+with every match voting in the second RANSAC (refined or not), and beside the refined one
+with the ``--refit_px 1`` step after it. The first is what ``evaluate.py --refine`` does, with
+the matches read from the cache instead of recomputed, so a grid costs seconds per pair, not
+a matcher run. Pairs are rebuilt from the set (``--set``, ``--seed``, ``--data_root``) to get
+the images.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from datasets.errors import DatasetError  # noqa: E402
+from evaluation.cache import load_npz  # noqa: E402
+from evaluation.harness import MIN_MATCHES  # noqa: E402
+from evaluation.metrics import corner_error, pose_auc  # noqa: E402
+from evaluation.sets import resolve_set  # noqa: E402
+from matching.pipeline import ransac_on  # noqa: E402
+from matching.ransac import RANSAC_THRESHOLD, ransac_homography, refine_homography  # noqa: E402
+from matching.refinement import (REFINE_ITERATIONS, REFINE_MIN_VOTES, REFINE_RADIUS,  # noqa: E402
+                                 REFINE_SEARCH, refine_matches, to_gray)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("folder", help="an evaluate.py output folder (its cache/ holds predictions)")
+    p.add_argument("--set", default="val", help="the set the predictions were made on")
+    p.add_argument("--seed", type=int, default=0, help="its warp seed")
+    p.add_argument("--data_root", default="../shared/data/train-photos")
+    p.add_argument("--methods", default="ssn,dgims,gims")
+    p.add_argument("--radius", type=int, nargs="+", default=[REFINE_RADIUS])
+    p.add_argument("--search", type=int, nargs="+", default=[REFINE_SEARCH])
+    p.add_argument("--iterations", type=int, nargs="+", default=[REFINE_ITERATIONS])
+    return p.parse_args(argv)
+
+
+def pair_errors(z: dict, images: tuple, settings: list[dict]
+                ) -> list[tuple[float, float, float]]:
+    """(refined, refined with every match voting, refined + refit 1 px) corner errors of one
+    cached prediction, per setting."""
+    w, h = (int(v) for v in z["size0"])
+    rows = np.flatnonzero(z["matches"] >= 0)
+    H = z["homography"]
+    if not np.isfinite(H).all() or len(rows) < MIN_MATCHES:
+        return [(np.inf, np.inf, np.inf)] * len(settings)
+    p0 = z["keypoints0"][rows].astype(np.float64)
+    p1 = z["keypoints1"][z["matches"][rows]].astype(np.float64)
+
+    def error(H_est):
+        return np.inf if H_est is None else corner_error(H_est, z["H_true"], w, h)
+
+    out = []
+    for s in settings:
+        refinement = refine_matches(*images, p0, p1, H, **s)
+        q1 = refinement.points1
+        votes = (refinement.moved if refinement.moved.sum() >= REFINE_MIN_VOTES
+                 else np.ones(len(p0), bool))                  # as matching/pipeline.py does
+        r = ransac_on(p0, q1, votes, RANSAC_THRESHOLD)
+        every = ransac_homography(p0, q1)
+        refit = None if r.H is None else refine_homography(p0, q1, r.H, r.inliers, 1.0)
+        out.append((error(r.H), error(every.H), error(refit)))
+    return out
+
+
+def sweep_method(folder: Path, method: str, pairs: dict, settings: list[dict]) -> None:
+    for key_dir in sorted((folder / "cache" / "predictions" / method).iterdir()):
+        plain, errors = [], []
+        for f in sorted(key_dir.glob("*.npz")):
+            pair = pairs.get(f.name.rsplit("-", 1)[0])
+            z = load_npz(f)
+            if pair is None or z is None:
+                continue
+            image0, image1, _ = pair.load()
+            w, h = (int(v) for v in z["size0"])
+            failed = not np.isfinite(z["homography"]).all() or (z["matches"] >= 0).sum() < MIN_MATCHES
+            plain.append(np.inf if failed else corner_error(z["homography"], z["H_true"], w, h))
+            errors.append(pair_errors(z, (to_gray(image0), to_gray(image1)), settings))
+        if not plain:
+            continue
+        e = np.array(errors)                                   # (pairs, settings, 3)
+        print(f"{method} {key_dir.name}: {len(plain)} pairs, plain AUC@5 "
+              f"{pose_auc(plain, [5])[0]:.2f}")
+        for i, s in enumerate(settings):
+            auc = [pose_auc(e[:, i, j], [5])[0] for j in range(3)]
+            print(f"  {s}: refined {auc[0]:.2f} (every match voting {auc[1]:.2f}), "
+                  f"refined + refit 1 px {auc[2]:.2f}", flush=True)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    folder = Path(args.folder)
+    if not (folder / "cache" / "predictions").is_dir():
+        print(f"error: no cache/predictions in {folder} (run evaluate.py with --output there)",
+              file=sys.stderr)
+        return 2
+    try:
+        pairs = {p.file_stem: p for p in resolve_set(args.set, args.data_root, args.seed).pairs}
+    except DatasetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    settings = [dict(radius=r, search=s, iterations=i)
+                for r, s, i in itertools.product(args.radius, args.search, args.iterations)]
+    for method in args.methods.split(","):
+        if not (folder / "cache" / "predictions" / method).is_dir():
+            print(f"error: no cached {method} predictions in {folder}", file=sys.stderr)
+            return 2
+        sweep_method(folder, method, pairs, settings)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
