@@ -21,7 +21,7 @@ import numpy as np
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
-from datasets.ground_truth import correct_matches  # noqa: E402
+from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
@@ -129,8 +129,7 @@ def summary(result: MatchResult, true_H=None, size0=None) -> list[str]:
     lines = [f"method {result.method}: {len(result.keypoints0)} + {len(result.keypoints1)} keypoints, "
              f"{result.num_matches} matches, {result.num_inliers} RANSAC inliers"]
     if true_H is not None:
-        own = np.where(result.matches >= 0, np.arange(len(result.matches)), -1)
-        correct = correct_matches(result.keypoints0, result.endpoints1, own, true_H)
+        correct = correct_ends(result.keypoints0, result.endpoints1, true_H)
         lines.append(f"correct matches under the true homography (<3 px): {int(correct.sum())}")
         if size0 is not None:
             err = corner_error(result.H, true_H, *size0)
@@ -166,7 +165,8 @@ def run(args: argparse.Namespace) -> int:
     opts = MatchOptions(method=method, max_keypoints=args.max_keypoints,
                         resize=tuple(args.resize) if args.resize else None, device=args.device,
                         mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
-                        match_threshold=args.match_threshold, refit_px=args.refit_px, refine=args.refine,
+                        match_threshold=args.match_threshold, refit_px=args.refit_px,
+                        refine=args.refine,
                         size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
         warnings.simplefilter("ignore", PairingWarning)

@@ -115,3 +115,21 @@ def correct_matches(kpts0: np.ndarray, kpts1: np.ndarray, matches0: np.ndarray, 
     i = np.flatnonzero(matches0 >= 0)
     ok[i] = reprojection_error(kpts0[i], kpts1[matches0[i]], H) < thresh
     return ok
+
+
+def correct_ends(kpts0: np.ndarray, ends1: np.ndarray, H: np.ndarray,
+                 thresh: float = 3.0) -> np.ndarray:
+    """Which matches agree with the true homography, judged at their image-1 ends.
+
+    Args:
+        kpts0: (N, 2) keypoints of image 0; ends1: (N, 2) the image-1 end of each one's match
+            (NaN where unmatched; e.g. sub-pixel refined points, matching.pipeline.match_endpoints).
+        H: (3, 3) true homography image 0 → image 1.
+    Returns:
+        (N,) bool, False where unmatched.
+    """
+    ends1 = np.asarray(ends1, dtype=np.float64).reshape(-1, 2)
+    ok = np.zeros(len(ends1), dtype=bool)
+    i = np.flatnonzero(np.isfinite(ends1).all(axis=1))
+    ok[i] = reprojection_error(np.asarray(kpts0, np.float64).reshape(-1, 2)[i], ends1[i], H) < thresh
+    return ok

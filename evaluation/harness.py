@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from datasets.errors import DatasetError
-from datasets.ground_truth import correct_matches
+from datasets.ground_truth import correct_ends
 from evaluation.cache import (FeatureCache, PredictionCache, array_digest, file_sha1, load_npz,
                               prediction_settings, state_fingerprint)
 from evaluation.metrics import (AUC_THRESHOLDS, auc_table, average_match_number, corner_error,
@@ -154,9 +154,8 @@ def evaluate_prediction(z: dict, pair: PairSpec, method: str, protocol: Protocol
     w0, h0 = (int(v) for v in z["size0"])
     err = float("inf") if failed else corner_error(H_est, z["H_true"], w0, h0)
     # GT-correct judges the matches' image-1 ends as output: the sub-pixel ones when refined.
-    ends = match_endpoints(k1, matches, z.get("refined1"))
-    own = np.where(matches >= 0, np.arange(len(matches)), -1)
-    correct = correct_matches(k0, ends, own, z["H_true"], protocol.correct_threshold)
+    correct = correct_ends(k0, match_endpoints(k1, matches, z.get("refined1")), z["H_true"],
+                           protocol.correct_threshold)
     kept0 = len(z["kept0"]) if "kept0" in z else len(k0)
     kept1 = len(z["kept1"]) if "kept1" in z else len(k1)
     return PairRecord(pair.name, method, pair.scene, pair.k, len(k0), len(k1), kept0, kept1,

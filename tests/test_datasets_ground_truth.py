@@ -117,3 +117,19 @@ def test_positive_patch_pairs(to_torch):
     assert sub.shape[0] == 1
     none = positive_patch_pairs(patches0, patches1, gt0 * 0 - 1)
     assert tuple(none.shape) == (0, 2, 3, 32, 32)
+
+
+def test_correct_ends_agrees_with_correct_matches_and_judges_moved_ends():
+    from datasets.ground_truth import correct_ends, correct_matches
+    from matching.pipeline import match_endpoints
+    rng = np.random.default_rng(3)
+    H = np.array([[1.0, 0.0, 4.0], [0.0, 1.0, -2.0], [0.0, 0.0, 1.0]])
+    k0 = rng.uniform(0, 100, (30, 2))
+    k1 = k0 + np.array([4.0, -2.0]) + rng.uniform(-5, 5, (30, 2))
+    matches = np.where(rng.random(30) < 0.7, np.arange(30), -1)
+    ends = match_endpoints(k1, matches)
+    np.testing.assert_array_equal(correct_ends(k0, ends, H), correct_matches(k0, k1, matches, H))
+    assert not correct_ends(k0, ends, H)[matches < 0].any()
+    moved = ends.copy()
+    moved[matches >= 0] = k0[matches >= 0] + np.array([4.0, -2.0])    # refined onto the truth
+    assert correct_ends(k0, moved, H).sum() == (matches >= 0).sum()

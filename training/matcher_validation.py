@@ -65,7 +65,7 @@ class MatcherValidation:
 
     def __call__(self, model) -> dict:
         """Metrics of ``model`` (eval mode inside; the caller restores train mode)."""
-        from datasets.ground_truth import correct_matches
+        from datasets.ground_truth import correct_ends
         from evaluation.harness import Protocol, evaluate_prediction, prediction_arrays
         from evaluation.metrics import pose_auc
         from matching.pipeline import Matcher
@@ -85,9 +85,8 @@ class MatcherValidation:
                 record = evaluate_prediction(z, pair, self.options.method, protocol)
                 errors[t].append(record.corner_error)
                 correct[t].append(record.correct)
-                precise[t].append(int(correct_matches(z["keypoints0"], result.endpoints1,
-                                                      _own(z["matches"]), z["H_true"],
-                                                      PRECISE_PX).sum()))
+                precise[t].append(int(correct_ends(z["keypoints0"], result.endpoints1,
+                                                   z["H_true"], PRECISE_PX).sum()))
         out, per_pair = {}, {"names": list(self.names)}
         for t in self.thresholds:
             auc5, auc10, auc25 = pose_auc(np.array(errors[t]), (5, 10, 25))
@@ -108,11 +107,6 @@ class MatcherValidation:
                 "correct": chosen["correct"], "precise": chosen["precise"],
                 "match_threshold": best, "by_threshold": out,
                 "per_pair": per_pair}
-
-
-def _own(matches: np.ndarray) -> np.ndarray:
-    """Index pairs (i, i) of each matched keypoint, to score the matches' image-1 ends."""
-    return np.where(matches >= 0, np.arange(len(matches)), -1)
 
 
 def _finite_or_none(error: float) -> float | None:
