@@ -33,8 +33,8 @@ from evaluation.metrics import corner_error, pose_auc  # noqa: E402
 from evaluation.sets import resolve_set  # noqa: E402
 from matching.pipeline import ransac_on  # noqa: E402
 from matching.ransac import RANSAC_THRESHOLD, ransac_homography, refine_homography  # noqa: E402
-from matching.refinement import (REFINE_ITERATIONS, REFINE_MIN_VOTES, REFINE_RADIUS,  # noqa: E402
-                                 REFINE_SEARCH, refine_matches, to_gray)
+from matching.refinement import (REFINE_ITERATIONS, REFINE_RADIUS, REFINE_SEARCH,  # noqa: E402
+                                 gray_intensities, refine_matches, voting_matches)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -69,9 +69,7 @@ def pair_errors(z: dict, images: tuple, settings: list[dict]
     for s in settings:
         refinement = refine_matches(*images, p0, p1, H, **s)
         q1 = refinement.points1
-        votes = (refinement.moved if refinement.moved.sum() >= REFINE_MIN_VOTES
-                 else np.ones(len(p0), bool))                  # as matching/pipeline.py does
-        r = ransac_on(p0, q1, votes, RANSAC_THRESHOLD)
+        r = ransac_on(p0, q1, voting_matches(refinement.moved), RANSAC_THRESHOLD)
         every = ransac_homography(p0, q1)
         refit = None if r.H is None else refine_homography(p0, q1, r.H, r.inliers, 1.0)
         out.append((error(r.H), error(every.H), error(refit)))
@@ -90,7 +88,8 @@ def sweep_method(folder: Path, method: str, pairs: dict, settings: list[dict]) -
             w, h = (int(v) for v in z["size0"])
             failed = not np.isfinite(z["homography"]).all() or (z["matches"] >= 0).sum() < MIN_MATCHES
             plain.append(np.inf if failed else corner_error(z["homography"], z["H_true"], w, h))
-            errors.append(pair_errors(z, (to_gray(image0), to_gray(image1)), settings))
+            errors.append(pair_errors(z, (gray_intensities(image0), gray_intensities(image1)),
+                                      settings))
         if not plain:
             continue
         e = np.array(errors)                                   # (pairs, settings, 3)

@@ -26,7 +26,7 @@ from matching.io import MAX_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
 from matching.ransac import (RANSAC_THRESHOLD, RansacResult, ransac_homography,
                              refine_homography)
-from matching.refinement import REFINE_MIN_VOTES, refine_matches, to_gray
+from matching.refinement import gray_intensities, refine_matches, voting_matches
 
 METHODS = ("ssn", "scn", "dgims", "gims")
 GRAPH_METHODS = {"gims": "agc", "dgims": "delaunay"}
@@ -212,7 +212,7 @@ class Matcher:
                 self.feature_cache.save(work, self.descriptor_settings(), kpts, desc)
         feats = ImageFeatures(kpts, desc, (work.shape[1], work.shape[0]), to_input)
         if self.opts.refine:   # refined at the input's resolution, not the working one
-            feats.gray = to_gray(image)
+            feats.gray = gray_intensities(image)
         if self.opts.method in GRAPH_METHODS:
             t = time.perf_counter()
             feats.graph = self._graph(feats)
@@ -329,9 +329,7 @@ class Matcher:
         votes = np.ones(len(pts0), bool)
         if H is not None:
             refinement = refine_matches(f0.gray, f1.gray, pts0, pts1, H)
-            pts1 = refinement.points1
-            if refinement.moved.sum() >= REFINE_MIN_VOTES:
-                votes = refinement.moved
+            pts1, votes = refinement.points1, voting_matches(refinement.moved)
         refined1 = np.full((n, 2), np.nan, np.float32)
         refined1[valid] = pts1
         return pts1, refined1, votes

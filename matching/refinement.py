@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from features.sift import to_gray
+
 REFINE_RADIUS = 7           # template half-size in px: a 15x15 patch (chosen on validation)
 REFINE_SEARCH = 5           # whole-pixel search within +-5 px: past RANSAC's 3 px (chosen on validation)
 REFINE_MIN_NCC = 0.5        # weaker peaks (flat or repeated texture) leave the point alone
@@ -49,11 +51,16 @@ class Refinement:
     ncc: np.ndarray
 
 
-def to_gray(image: np.ndarray) -> np.ndarray:
-    """(H,W,3) BGR or (H,W) uint8 -> (H,W) float32 intensities."""
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    return image.astype(np.float32)
+def gray_intensities(image: np.ndarray) -> np.ndarray:
+    """(H,W,3) BGR or (H,W) uint8 -> (H,W) float32 grey, as SIFT sees the image."""
+    return to_gray(image).astype(np.float32)
+
+
+def voting_matches(moved: np.ndarray) -> np.ndarray:
+    """(K,) bool: the matches that vote in the RANSAC after refinement, the moved ones, or
+    every match when fewer than REFINE_MIN_VOTES moved (too few to fit on alone)."""
+    moved = np.asarray(moved, bool)
+    return moved if moved.sum() >= REFINE_MIN_VOTES else np.ones(len(moved), bool)
 
 
 def homography_jacobian(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -142,7 +149,7 @@ def refine_matches(image0: np.ndarray, image1: np.ndarray, pts0: np.ndarray, pts
                    iterations: int = REFINE_ITERATIONS) -> Refinement:
     """Move each match's image-1 point to where image 0's patch around its image-0 point fits.
 
-    image0, image1: (H,W) float32 grey (``to_gray``); pts0, pts1: (K,2) the matches in those
+    image0, image1: (H,W) float32 grey (``gray_intensities``); pts0, pts1: (K,2) the matches in those
     images' pixels; H: (3,3) image 0 -> image 1 (RANSAC's estimate). Returns a Refinement.
     """
     p0 = np.asarray(pts0, np.float64).reshape(-1, 2)
