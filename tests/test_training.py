@@ -849,3 +849,28 @@ def test_accumulated_matcher_run_resumes_exactly_and_refuses_another_k(
     # more pairs per step than an epoch holds: a clear error, not an endless loop
     assert run([*common, "--output", str(tmp_path / "big"), "--max_steps", "1",
                 "--accumulate", "100"], tmp_path) == 2
+
+
+def test_resume_refuses_another_optimiser_or_loss_but_not_another_precision(
+        photo_folder, random_carhynet_dir, tmp_path, capsys):
+    """A resume restores the optimiser and schedule, so a new --lr would be silently ignored and
+    a new loss flag would mix two objectives in one run: both are refused in one line. --bf16,
+    --threads and --max_steps may change (earlier runs switched to bf16 mid-run)."""
+    from training.loop import check_same_objective
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "100", "--output", str(tmp_path / "r"), *TINY]
+    assert run([*common, "--max_steps", "1"], tmp_path) == 0
+    recorded = checkpoint.load(tmp_path / "r" / "last.pt", "gims")["args"]
+    capsys.readouterr()
+    assert run([*common, "--max_steps", "2", "--resume", "--lr", "1e-3"], tmp_path) == 2
+    err = capsys.readouterr().err
+    assert "--lr" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert checkpoint.load(tmp_path / "r" / "last.pt", "gims")["step"] == 1
+    for flags in (["--near_miss_weight", "0.5", "--near_miss_px", "5"], ["--bn_frozen"],
+                  ["--beta", "30"]):
+        with pytest.raises(ValueError, match="other training settings"):
+            check_same_objective(train.parse_args([*common, *flags]), recorded)
+    check_same_objective(train.parse_args([*common, "--bf16", "--threads", "1"]), recorded)
+    check_same_objective(train.parse_args(common), {})      # a run from before the flags
+    assert run([*common, "--max_steps", "2", "--resume", "--bf16"], tmp_path) == 0
+    assert checkpoint.load(tmp_path / "r" / "last.pt", "gims")["step"] == 2

@@ -103,6 +103,7 @@ def train(rank: int, world: int, device: str, args, task):
         model.load_state_dict(ckpt["model"])
         check_same_validation(args, recorded)
         check_same_accumulation(args, recorded)
+        check_same_objective(args, recorded)
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         step, epoch, best = ckpt["step"], ckpt["epoch"], ckpt["best"]
@@ -249,6 +250,29 @@ def check_same_architecture(args, recorded: dict | None) -> None:
         if before != getattr(args, key):
             raise ValueError(f"--resume with --{key} {getattr(args, key)}, the run used "
                              f"{before}: start a new --output, e.g. with --init <run>/last.pt")
+
+
+# Flags that define what the steps optimise: the optimiser and its schedule (whose state a
+# resume restores, so a new --lr would be silently ignored), the loss and the training pairs.
+# --bf16, --threads, --max_steps and the logging flags may change under --resume.
+OBJECTIVE_ARGS = ("lr", "weight_decay", "optimizer", "group_lr", "schedule", "warmup",
+                  "clip_grad", "batch_size", "pairs_per_batch", "margin", "positive_px",
+                  "near_miss_weight", "near_miss_px", "near_miss_target", "shift_negatives",
+                  "shift_margin", "shift_weight", "bn_frozen", "beta", "alpha", "theta", "size",
+                  "no_photometric")
+
+
+def check_same_objective(args, recorded: dict | None) -> None:
+    """Refuse to resume with another optimiser, schedule, loss or training-pair setting: the
+    run's steps would then optimise two things under one recorded command. A flag the run did
+    not record (it predates the flag) is not checked."""
+    recorded = recorded or {}
+    now = checkpoint.plain_args({k: getattr(args, k, None) for k in OBJECTIVE_ARGS})
+    changed = [k for k in OBJECTIVE_ARGS if k in recorded and recorded[k] != now[k]]
+    if changed:
+        raise ValueError("--resume with other training settings than the run's ("
+                         + ", ".join(f"--{k} {recorded[k]} -> {now[k]}" for k in changed)
+                         + "): start a new --output, e.g. with --init <run>/last.pt")
 
 
 def check_same_accumulation(args, recorded: dict | None) -> None:
