@@ -272,6 +272,8 @@ def _auc(ctx, records) -> None:
     summaries = {m: summarize(recs, ctx["protocol"]) for m, recs in records.items()}
     ctx["tables"]["auc"] = summaries
     differences = paired_differences(records, "ssn", ctx["protocol"].thresholds[0])
+    graphs = {m: records[m] for m in ("dgims", "gims") if m in records}
+    agc = paired_differences(graphs, "dgims", ctx["protocol"].thresholds[0]).get("gims")
     description = ctx["set"].description
     if ctx["options"].refit_px is not None:
         description += (f". Not the paper's protocol: after RANSAC, H refitted twice on its "
@@ -281,7 +283,7 @@ def _auc(ctx, records) -> None:
         description += (". Not the paper's pipeline: matched points refined to sub-pixel fits "
                         "and RANSAC run again (--refine)")
     print(report.auc_report(ctx["set"].name, description, summaries, ctx["skipped"],
-                            ctx["protocol"], ctx["out"], differences))
+                            ctx["protocol"], ctx["out"], differences, agc_difference=agc))
     ctx["outputs"] += ["auc.md", "auc.csv", "auc.json"]
 
 

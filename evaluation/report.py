@@ -72,9 +72,11 @@ def _skipped_lines(skipped: dict) -> list[str]:
 
 # --- Table "Pose Estimation with AUC" ---------------------------------------------------------
 def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, protocol,
-               out_dir: Path, differences: dict | None = None, baseline: str = "ssn") -> str:
+               out_dir: Path, differences: dict | None = None, baseline: str = "ssn",
+               agc_difference=None) -> str:
     """summaries: method -> harness.summarize(...) output; differences: method ->
-    metrics.AUCDifference against ``baseline`` (harness.paired_differences)."""
+    metrics.AUCDifference against ``baseline`` (harness.paired_differences); agc_difference:
+    gims minus dgims on the same pairs, the paper's claim for AGC over a Delaunay graph."""
     th = [f"{t:g}" for t in protocol.thresholds]
     paper = paper_auc(set_name)
     head = ["method", "pairs", "failed", "errors"] + [f"AUC@{t}" for t in th] + \
@@ -110,6 +112,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
           md_table(["method", "pairs used"] + [f"AUC@{t}" for t in th], dropped)]
     if differences:
         md += ["", _differences_block(differences, baseline)]
+    if agc_difference is not None:
+        md += ["", _agc_line(agc_difference)]
     if skipped:
         md += [""] + _skipped_lines(skipped)
     if paper:
@@ -128,7 +132,9 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
                                           skipped=skipped, paper=paper,
                                           differences={m: asdict(d) for m, d in
                                                        (differences or {}).items()},
-                                          baseline=baseline))
+                                          baseline=baseline,
+                                          gims_minus_dgims=None if agc_difference is None
+                                          else asdict(agc_difference)))
     return text
 
 
@@ -147,6 +153,13 @@ def _differences_block(differences: dict, baseline: str) -> str:
         f"paired-bootstrap interval ({first.samples:,} resamples of the pairs): an interval "
         f"that holds 0 means the difference is within chance on this many pairs.", "",
         md_table(["method", f"AUC@{t} − {_label(baseline)}", "95 % interval", "pairs"], rows)])
+
+
+def _agc_line(d) -> str:
+    """The paper's AGC claim (GIMS above D-GIMS), paired over the pairs both methods ran."""
+    return (f"{_label('gims')} minus {_label('dgims')} (the paper's claim for AGC over a "
+            f"Delaunay graph), on the same pairs: AUC@{d.threshold:g} {_signed(d.difference)} "
+            f"[{_signed(d.low)}, {_signed(d.high)}], {d.n_pairs} pairs.")
 
 
 def _paper_cols(p) -> dict:

@@ -304,6 +304,24 @@ def test_heldout_set_is_exactly_the_training_split_heldout(tmp_path):
     assert val.name == "val" and "validation" in val.description
 
 
+def test_auc_table_tests_the_agc_claim_gims_against_dgims(tmp_path, random_weights):
+    """With both graph methods, the report pairs GIMS against D-GIMS (the paper's AGC claim)
+    on the pairs both ran; without both, auc.json says null."""
+    out = tmp_path / "out"
+    assert run("--set", "samples", "--methods", "dgims,gims", "--weights", random_weights,
+               "--limit", 2, "--tables", "auc", "--output", out, *FAST) == 0
+    md = (out / "auc.md").read_text()
+    assert "GIMS minus D-GIMS (the paper's claim for AGC" in md
+    result = json.loads((out / "auc.json").read_text())
+    agc, summary = result["gims_minus_dgims"], result["methods"]
+    assert agc["n_pairs"] == 2 and agc["low"] <= agc["high"]
+    assert agc["difference"] == pytest.approx(summary["gims"]["auc"][0] - summary["dgims"]["auc"][0])
+    assert run("--set", "samples", "--methods", "ssn", "--limit", 1, "--tables", "auc",
+               "--output", tmp_path / "ssn", *FAST) == 0
+    assert json.loads((tmp_path / "ssn" / "auc.json").read_text())["gims_minus_dgims"] is None
+    assert "claim for AGC" not in (tmp_path / "ssn" / "auc.md").read_text()
+
+
 def test_auc_table_says_how_sure_each_difference_against_ssn_is(tmp_path, random_weights):
     out = tmp_path / "out"
     assert run("--set", "samples", "--methods", "ssn,scn", "--weights", random_weights,
