@@ -22,7 +22,7 @@ from .homographies import (TRAIN_PRESET, HomographyPreset, resize_scale, sample_
 from .images import ImageListing, list_images, read_image
 from .photometric import PhotometricConfig, photometric_augment
 
-__all__ = ["ImagePair", "make_pair", "warp_and_resize", "HomographyPairDataset", "list_images"]
+__all__ = ["ImagePair", "make_pair", "warp_and_resize", "resize_short_side", "HomographyPairDataset", "list_images"]
 
 MAX_UNREADABLE_RETRIES = 10  # images tried after an unreadable one before giving up
 
@@ -63,6 +63,21 @@ def warp_and_resize(image: np.ndarray, H: np.ndarray, size: tuple[int, int] | No
     image0 = cv2.resize(image, tuple(size), interpolation=interpolation)
     image1 = cv2.resize(warped, tuple(size), interpolation=interpolation)
     return ImagePair(image0, image1, scale_homography(H, s, s, half_pixel=half_pixel))
+
+
+def resize_short_side(pair: ImagePair, short: int) -> ImagePair:
+    """Resize each image so that its shorter side is ``short`` px (each its own factor: the two
+    views of a real pair may differ in size), with H re-expressed in the resized pixels."""
+    def resized(image):
+        h, w = image.shape[:2]
+        s = short / min(h, w)
+        size = (max(1, round(w * s)), max(1, round(h * s)))
+        # INTER_AREA averages when shrinking (no aliasing); it is bilinear when enlarging.
+        return cv2.resize(image, size, interpolation=cv2.INTER_AREA), resize_scale((w, h), size)
+
+    image0, s0 = resized(pair.image0)
+    image1, s1 = resized(pair.image1)
+    return ImagePair(image0, image1, scale_homography(pair.H, s0, s1))
 
 
 def make_pair(image_bgr: np.ndarray, H_or_rng: np.ndarray | np.random.Generator,

@@ -49,12 +49,28 @@ def _missing(what: str) -> DatasetError:
     return DatasetError(f"Oxford-Affine: missing {what}. {_LAYOUT}")
 
 
-def _find_image(scene_dir: Path, stem: str) -> Path:
-    for suffix in IMAGE_SUFFIXES:
-        path = scene_dir / f"{stem}{suffix}"
+def find_image(folder: Path, stem: str, suffixes: tuple[str, ...], missing) -> Path:
+    """folder/stem with the first of the suffixes that exists; else raises missing(what)."""
+    for suffix in suffixes:
+        path = folder / f"{stem}{suffix}"
         if path.is_file():
             return path
-    raise _missing(f"{scene_dir / stem}{{{','.join(IMAGE_SUFFIXES)}}}")
+    raise missing(f"{folder / stem}{{{','.join(suffixes)}}}")
+
+
+def numbered_pairs(folder: Path, image, h_file, missing) -> list[OxfordPair]:
+    """The 5 pairs (1, k), k = 2..6, of a folder of six numbered views (Oxford-Affine, HPatches).
+
+    image(k) -> Path of view k; h_file(k) -> Path of the H from view 1 to view k; missing(what)
+    -> the DatasetError to raise for an absent H file."""
+    path0 = image(1)
+    pairs = []
+    for k in range(2, 7):
+        h_path = h_file(k)
+        if not h_path.is_file():
+            raise missing(f"homography file {h_path}")
+        pairs.append(OxfordPair(folder.name, k, path0, image(k), read_text_homography(h_path)))
+    return pairs
 
 
 def read_text_homography(path: Path) -> np.ndarray:
@@ -73,15 +89,9 @@ def scene_pairs(root: str | Path, scene: str) -> list[OxfordPair]:
     scene_dir = Path(root) / scene
     if not scene_dir.is_dir():
         raise _missing(f"scene folder {scene_dir}")
-    path0 = _find_image(scene_dir, "img1")
-    pairs = []
-    for k in range(2, 7):
-        h_path = scene_dir / f"H1to{k}p"
-        if not h_path.is_file():
-            raise _missing(f"homography file {h_path}")
-        pairs.append(OxfordPair(scene, k, path0, _find_image(scene_dir, f"img{k}"),
-                                read_text_homography(h_path)))
-    return pairs
+    return numbered_pairs(scene_dir, lambda k: find_image(scene_dir, f"img{k}", IMAGE_SUFFIXES,
+                                                          _missing),
+                          lambda k: scene_dir / f"H1to{k}p", _missing)
 
 
 def oxford_affine_pairs(root: str | Path,

@@ -11,6 +11,7 @@ names (second column) are accepted too:
     <root>/rgbd_outdoor_homo.txt         outdoor_test_images_homo.txt
     <root>/oxford-affine/<scene>/img1.ppm … img6.ppm, H1to2p … H1to6p      (oxford_affine/)
     <root>/graf/graf1.png graf3.png H1to3p.xml    (or <root> itself, or Debian's opencv-doc dir)
+    <root>/hpatches-sequences-release/<seq>/1.ppm … 6.ppm, H_1_2 … H_1_6     (evaluation/hpatches.py)
 
 A pair list has `name h00 … h22` lines (evaluation/pairlists.py). When a set has none (and no
 ``--pairs``), one is drawn reproducibly from the sorted image folder with the seed and the TEST
@@ -18,7 +19,8 @@ homography preset and written to the output folder, so the run can be repeated e
 
 Synthetic-pair sets (samples, coco-test, rgbd-*): image 0 and its warp by H, both resized to
 800×600 with H rescaled (`load_eval_pair`). Oxford-Affine and graf pairs are two real photographs
-at their own resolution with the dataset's H.
+at their own resolution with the dataset's H; HPatches pairs are resized to a short side of
+480 px (glue-factory's protocol), H with them.
 
 `samples` needs no data: scikit-image's shipped photographs, each warped by a seeded
 TEST-preset homography.
@@ -35,14 +37,15 @@ import numpy as np
 from datasets.errors import DatasetError
 from datasets.homographies import TEST_PRESET, sample_homography
 from datasets.images import list_images, read_image
-from datasets.pairs import ImagePair, warp_and_resize
+from datasets.pairs import ImagePair, resize_short_side, warp_and_resize
+from evaluation.hpatches import HPATCHES_SHORT_SIDE, HPATCHES_SKIPPED, hpatches_pairs
 from evaluation.oxford import (OPENCV_SAMPLES_DIR, OXFORD_SCENES, OXFORD_URL, opencv_graf_pair,
                                scene_pairs)
 from evaluation.pairlists import (EVAL_SIZE, PairEntry, generate_pair_list, load_eval_pair,
                                   read_pair_list, write_pair_list)
 
 SET_NAMES = ("samples", "coco-test", "rgbd-indoor", "rgbd-outdoor", "oxford-affine", "graf",
-             "heldout", "val")
+             "hpatches", "heldout", "val")
 DATA_ROOT_ENV = "GIMS_DATA_ROOT"
 
 
@@ -83,7 +86,7 @@ class PairSpec:
     """One evaluation pair, cheap to pickle; ``load()`` builds the images.
 
     source: "list" (path0 warped by H, original px), "sample" (a scikit-image photograph warped
-    by H), or "real" (path0 -> path1, H in their pixels, no resize).
+    by H), or "real" (path0 -> path1, H in their pixels; resized to ``short_side`` when set).
     """
 
     name: str
@@ -95,6 +98,7 @@ class PairSpec:
     eval_size: tuple[int, int] | None = EVAL_SIZE
     scene: str = ""
     k: int = 0
+    short_side: int | None = None          # "real": resize each image to this short side
 
     @property
     def H_matrix(self) -> np.ndarray:
@@ -108,7 +112,8 @@ class PairSpec:
             return warp_and_resize(sample_image(self.sample), self.H_matrix, self.eval_size,
                                    interpolation=cv2.INTER_LINEAR)
         if self.source == "real":
-            return ImagePair(read_image(self.path0), read_image(self.path1), self.H_matrix)
+            pair = ImagePair(read_image(self.path0), read_image(self.path1), self.H_matrix)
+            return pair if self.short_side is None else resize_short_side(pair, self.short_side)
         raise ValueError(f"unknown pair source {self.source!r}")
 
     @property
@@ -223,9 +228,10 @@ def list_set(name: str, data_root: Path | None, seed: int, pairs_file: Path | No
                    f"{_size(eval_size)}", notes)
 
 
-def _real_spec(p) -> PairSpec:
+def _real_spec(p, short_side: int | None = None) -> PairSpec:
     return PairSpec(f"{p.scene}-1to{p.k}", "real", _h_tuple(p.H), path0=str(p.path0),
-                    path1=str(p.path1), eval_size=None, scene=p.scene, k=p.k)
+                    path1=str(p.path1), eval_size=None, scene=p.scene, k=p.k,
+                    short_side=short_side)
 
 
 def oxford_set(data_root: Path | None) -> EvalSet:
@@ -260,6 +266,23 @@ def graf_set(data_root: Path | None) -> EvalSet:
                            f"as --data_root.")
     return EvalSet("graf", [_real_spec(opencv_graf_pair(folder))],
                    f"OpenCV sample pair graf1 -> graf3 from {folder}, native resolution")
+
+
+def hpatches_set(data_root: Path | None) -> EvalSet:
+    """HPatches sequences: image 1 of each against images 2..6, 540 pairs when complete."""
+    from evaluation.hpatches import LAYOUT
+    root = _require_root("hpatches", data_root, LAYOUT + f" or ${DATA_ROOT_ENV}.")
+    found, left_out = hpatches_pairs(root)
+    pairs = [_real_spec(p, HPATCHES_SHORT_SIDE) for p in found]
+    sequences = list(dict.fromkeys(p.scene for p in pairs))
+    views = sum(s.startswith("v_") for s in sequences)
+    notes = [f"left out, as glue-factory does (oversized images): {', '.join(left_out)}"
+             ] if left_out else []
+    return EvalSet("hpatches", pairs, f"HPatches, {len(sequences)} sequences ({views} viewpoint, "
+                   f"{len(sequences) - views} illumination) × 5 pairs (1 vs 2..6), each image "
+                   f"resized to a short side of {HPATCHES_SHORT_SIDE} px, dataset homographies, "
+                   f"without the {len(HPATCHES_SKIPPED)} oversized sequences glue-factory leaves "
+                   f"out", notes)
 
 
 def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
@@ -321,6 +344,8 @@ def resolve_set(name: str, data_root: str | Path | None = None, seed: int = 0,
         return oxford_set(data_root)
     if name == "graf":
         return graf_set(data_root)
+    if name == "hpatches":
+        return hpatches_set(data_root)
     if name in ("heldout", "val"):
         return heldout_set(data_root, seed, count, eval_size, output_dir, part=name)
     raise ValueError(f"unknown set {name!r}; choose one of {', '.join(SET_NAMES)}")
