@@ -283,8 +283,12 @@ def _auc(ctx, records) -> None:
     if ctx["options"].refine:
         description += (". Not the paper's pipeline: matched points refined to sub-pixel fits "
                         "and RANSAC run again (--refine)")
+    groups = {label: {m: summarize([r for r in recs if r.scene.startswith(prefix)],
+                                   ctx["protocol"]) for m, recs in records.items()}
+              for label, prefix in ctx["set"].scene_groups}
     print(report.auc_report(ctx["set"].name, description, summaries, ctx["skipped"],
-                            ctx["protocol"], ctx["out"], differences, agc_difference=agc))
+                            ctx["protocol"], ctx["out"], differences, agc_difference=agc,
+                            groups=groups))
     ctx["outputs"] += ["auc.md", "auc.csv", "auc.json"]
 
 

@@ -73,10 +73,11 @@ def _skipped_lines(skipped: dict) -> list[str]:
 # --- Table "Pose Estimation with AUC" ---------------------------------------------------------
 def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, protocol,
                out_dir: Path, differences: dict | None = None, baseline: str = "ssn",
-               agc_difference=None) -> str:
+               agc_difference=None, groups: dict | None = None) -> str:
     """summaries: method -> harness.summarize(...) output; differences: method ->
     metrics.AUCDifference against ``baseline`` (harness.paired_differences); agc_difference:
-    gims minus dgims on the same pairs, the paper's claim for AGC over a Delaunay graph."""
+    gims minus dgims on the same pairs, the paper's claim for AGC over a Delaunay graph;
+    groups: subset label -> {method -> summary} of the set's scene groups (HPatches' i_ / v_)."""
     th = [f"{t:g}" for t in protocol.thresholds]
     paper = paper_auc(set_name)
     head = ["method", "pairs", "failed", "errors"] + [f"AUC@{t}" for t in th] + \
@@ -114,6 +115,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
         md += ["", _differences_block(differences, baseline)]
     if agc_difference is not None:
         md += ["", _agc_line(agc_difference)]
+    if groups:
+        md += ["", _groups_block(groups, th)]
     if skipped:
         md += [""] + _skipped_lines(skipped)
     if paper:
@@ -134,7 +137,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
                                                        (differences or {}).items()},
                                           baseline=baseline,
                                           gims_minus_dgims=None if agc_difference is None
-                                          else asdict(agc_difference)))
+                                          else asdict(agc_difference),
+                                          groups=groups or {}))
     return text
 
 
@@ -153,6 +157,16 @@ def _differences_block(differences: dict, baseline: str) -> str:
         f"paired-bootstrap interval ({first.samples:,} resamples of the pairs): an interval "
         f"that holds 0 means the difference is within chance on this many pairs.", "",
         md_table(["method", f"AUC@{t} − {_label(baseline)}", "95 % interval", "pairs"], rows)])
+
+
+def _groups_block(groups: dict, th: list[str]) -> str:
+    """The AUC table again for each subset of the set (failures as infinite error)."""
+    rows = [[label, _label(m), s["pairs"], s["failed"]] + [fmt(v) for v in s["auc"]] +
+            [fmt(s["correct"], 1)]
+            for label, by_method in groups.items() for m, s in by_method.items() if s["pairs"]]
+    return "\n".join(["By subset (failures as infinite error):", "",
+                      md_table(["subset", "method", "pairs", "failed"] +
+                               [f"AUC@{t}" for t in th] + ["GT-correct"], rows)])
 
 
 def _agc_line(d) -> str:

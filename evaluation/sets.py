@@ -130,6 +130,8 @@ class EvalSet:
     pairs: list[PairSpec]
     description: str
     notes: list[str] = field(default_factory=list)
+    # (label, scene prefix): subsets the AUC table is also given for, e.g. HPatches' i_ / v_
+    scene_groups: tuple[tuple[str, str], ...] = ()
 
     @property
     def is_oxford(self) -> bool:
@@ -282,7 +284,7 @@ def hpatches_set(data_root: Path | None) -> EvalSet:
                    f"{len(sequences) - views} illumination) × 5 pairs (1 vs 2..6), each image "
                    f"resized to a short side of {HPATCHES_SHORT_SIDE} px, dataset homographies, "
                    f"without the {len(HPATCHES_SKIPPED)} oversized sequences glue-factory leaves "
-                   f"out", notes)
+                   f"out", notes, scene_groups=(("illumination", "i_"), ("viewpoint", "v_")))
 
 
 def heldout_set(data_root: Path | None, seed: int, count: int | None = None,

@@ -1,4 +1,6 @@
 """HPatches loader and its short-side resize, on a tiny fake release folder."""
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -19,14 +21,19 @@ def warp(k: int) -> np.ndarray:
 
 
 def make_sequence(folder, name, size0=(800, 600), size_k=(720, 560)):
-    """Image 1: a photograph at size0; image k: its warp by warp(k), at another size."""
+    """Image 1: a photograph at size0; image k: its warp by warp(k), at another size (v_), or
+    the same view darker (i_, H = identity, as HPatches' illumination sequences)."""
     seq = folder / name
     seq.mkdir(parents=True)
     img = cv2.resize(sample_image("astronaut"), size0, interpolation=cv2.INTER_AREA)
     assert cv2.imwrite(str(seq / "1.ppm"), img)
     for k in range(2, 7):
-        assert cv2.imwrite(str(seq / f"{k}.ppm"), cv2.warpPerspective(img, warp(k), size_k))
-        np.savetxt(seq / f"H_1_{k}", 3.0 * warp(k))            # unnormalised on purpose
+        if name.startswith("i_"):
+            view, H = (img * (1.0 - 0.1 * k)).astype(np.uint8), np.eye(3)
+        else:
+            view, H = cv2.warpPerspective(img, warp(k), size_k), warp(k)
+        assert cv2.imwrite(str(seq / f"{k}.ppm"), view)
+        np.savetxt(seq / f"H_1_{k}", 3.0 * H)                  # unnormalised on purpose
     return seq
 
 
@@ -35,15 +42,17 @@ def fake_hpatches(tmp_path_factory):
     root = tmp_path_factory.mktemp("hp")
     release = root / "hpatches-sequences-release"
     make_sequence(release, "v_fake")
+    make_sequence(release, "i_fake", size0=(640, 480))
     make_sequence(release, "v_talent", size0=(64, 48), size_k=(64, 48))   # one the protocol skips
     return root
 
 
 def test_pairs_of_the_release_folder_skip_the_oversized_sequences(fake_hpatches):
     pairs, left_out = hpatches_pairs(fake_hpatches)
-    assert [(p.scene, p.k) for p in pairs] == [("v_fake", k) for k in range(2, 7)]
+    assert [(p.scene, p.k) for p in pairs] == [(s, k) for s in ("i_fake", "v_fake")
+                                               for k in range(2, 7)]
     assert left_out == ["v_talent"] and "v_talent" in HPATCHES_SKIPPED
-    np.testing.assert_allclose(pairs[0].H, warp(2) / warp(2)[2, 2])
+    np.testing.assert_allclose(pairs[5].H, warp(2) / warp(2)[2, 2])
     same, _ = hpatches_pairs(fake_hpatches / "hpatches-sequences-release")   # the folder itself
     assert [p.path1 for p in same] == [p.path1 for p in pairs]
 
@@ -66,9 +75,9 @@ def test_set_and_evaluation_on_the_fake_release(fake_hpatches, tmp_path):
     """SIFT finds each pair's H to a small corner error after the resize, which a wrong
     rescaling of the true H would not give."""
     s = resolve_set("hpatches", fake_hpatches)
-    assert len(s.pairs) == 5 and "1 sequences (1 viewpoint, 0 illumination)" in s.description
+    assert len(s.pairs) == 10 and "2 sequences (1 viewpoint, 1 illumination)" in s.description
     assert any("v_talent" in n for n in s.notes)
-    image0, image1, _ = s.pairs[0].load()
+    image0, image1, _ = s.pairs[5].load()
     assert min(image0.shape[:2]) == min(image1.shape[:2]) == 480
     out = tmp_path / "out"
     assert evaluate.main(["--set", "hpatches", "--data_root", str(fake_hpatches), "--methods",
@@ -77,7 +86,10 @@ def test_set_and_evaluation_on_the_fake_release(fake_hpatches, tmp_path):
     rows = [line.split(",") for line in (out / "per_pair.csv").read_text().splitlines()]
     head = rows[0]
     errors = [float(r[head.index("corner_error")]) for r in rows[1:]]
-    assert len(errors) == 5 and max(errors) < 1.0, errors
+    assert len(errors) == 10 and max(errors) < 1.0, errors
+    groups = json.loads((out / "auc.json").read_text())["groups"]
+    assert {g: groups[g]["ssn"]["pairs"] for g in groups} == {"illumination": 5, "viewpoint": 5}
+    assert "By subset" in (out / "auc.md").read_text()
 
 
 def test_missing_parts_are_one_line_errors(tmp_path, capsys):
