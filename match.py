@@ -2,11 +2,13 @@
 
     python match.py                                   # demo on a built-in pair
     python match.py --image0 a.jpg --image1 b.jpg --method gims --output out.npz --viz out.png
+    python match.py --pairs pairs.txt --input_dir images/ --output_dir out/ [--pictures]
 
 The npz holds keypoints0 (N,2), keypoints1 (M,2) in the input images' pixels, matches (N,)
 (index into keypoints1 or -1), match_confidence (N,), homography (3,3; NaN if none), inliers (N,)
 and, for gims/dgims, the graphs (edges0/1 in keypoint indices, kept0/1). With --refine it also
 holds refined1 (N,2): each match's image-1 end after the sub-pixel fit (NaN where unmatched).
+With --pairs, every pair of a pairs file is matched into --output_dir (matching/batch.py).
 """
 from __future__ import annotations
 
@@ -41,6 +43,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--image0", help="first image (omit both images for the demo)")
     p.add_argument("--image1", help="second image")
+    p.add_argument("--pairs", help="a pairs file: two image paths per line (matching/batch.py); "
+                   "writes OUTPUT_DIR/<stem0>_<stem1>_matches.npz per pair")
+    p.add_argument("--input_dir", help="--pairs: the folder its paths are relative to "
+                   "(default: the pairs file's folder)")
+    p.add_argument("--output_dir", help="--pairs: where the per-pair outputs go")
+    p.add_argument("--pictures", action="store_true",
+                   help="--pairs: also write <stem0>_<stem1>_matches.png per pair")
+    p.add_argument("--overwrite", action="store_true",
+                   help="--pairs: redo pairs whose .npz exists (default: skip them)")
     p.add_argument("--method", choices=METHODS, default=None,
                    help="matcher (default gims; the demo picks the best one with weights)")
     p.add_argument("--output", help="write matches to this .npz")
@@ -72,6 +83,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--graph_viz", help="gims/dgims: write a picture of image0's graph")
     p.add_argument("--debug", action="store_true", help="show full tracebacks")
     args = p.parse_args(argv)
+    if args.pairs is not None:
+        given = [f"--{f}" for f in ("image0", "image1", "output", "viz", "graph_viz")
+                 if getattr(args, f)]
+        if given:
+            p.error(f"--pairs writes into --output_dir; drop {', '.join(given)}")
+        if not args.output_dir:
+            p.error("--pairs needs --output_dir")
+        if Path(args.output_dir).is_file():
+            p.error(f"--output_dir {args.output_dir} is a file")
+    elif args.input_dir or args.output_dir or args.pictures or args.overwrite:
+        p.error("--input_dir, --output_dir, --pictures and --overwrite go with --pairs")
     if (args.image0 is None) != (args.image1 is None):
         p.error("give both --image0 and --image1, or neither for the demo")
     for flag in ("output", "viz", "graph_viz"):
@@ -145,6 +167,8 @@ def summary(result: MatchResult, true_H=None, size0=None) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     true_H = None
+    if args.pairs is not None:
+        return run_pairs(args)
     if args.image0 is None:
         image0, image1, true_H = demo_pair()
         method, why = (args.method, "as asked") if args.method else demo_method(args.weights)
@@ -160,20 +184,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         image0, image1 = load_image(args.image0), load_image(args.image1)
         method = args.method or "gims"
-    if args.max_keypoints is None:
-        args.max_keypoints = 10_000
-    opts = MatchOptions(method=method, max_keypoints=args.max_keypoints,
-                        resize=tuple(args.resize) if args.resize else None, device=args.device,
-                        mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
-                        match_threshold=args.match_threshold, refit_px=args.refit_px,
-                        refine=args.refine,
-                        size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
-    with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
-        warnings.simplefilter("ignore", PairingWarning)
-        matcher = Matcher(opts, weights_dir=args.weights, trust_checkpoint=args.trust_checkpoint)
-    for line in weights_lines(matcher.carhynet, matcher.gnn, args.match_threshold,
-                              args.beta, args.alpha, args.theta):
-        print(line)
+    matcher = make_matcher(args, method)
     result = matcher.match(image0, image1)
     for note in result.notices:
         print(f"notice: {note}")
@@ -194,6 +205,41 @@ def run(args: argparse.Namespace) -> int:
         draw_graph(image0, result.keypoints0, result.graph0, args.graph_viz,
                    title=f"{method} graph of image0")
         print(f"wrote {args.graph_viz}")
+    return 0
+
+
+def make_matcher(args: argparse.Namespace, method: str) -> Matcher:
+    """The Matcher the flags describe; prints which weight files it loaded."""
+    if args.max_keypoints is None:
+        args.max_keypoints = 10_000
+    opts = MatchOptions(method=method, max_keypoints=args.max_keypoints,
+                        resize=tuple(args.resize) if args.resize else None, device=args.device,
+                        mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
+                        match_threshold=args.match_threshold, refit_px=args.refit_px,
+                        refine=args.refine,
+                        size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
+    with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
+        warnings.simplefilter("ignore", PairingWarning)
+        matcher = Matcher(opts, weights_dir=args.weights, trust_checkpoint=args.trust_checkpoint)
+    for line in weights_lines(matcher.carhynet, matcher.gnn, args.match_threshold,
+                              args.beta, args.alpha, args.theta):
+        print(line)
+    return matcher
+
+
+def run_pairs(args: argparse.Namespace) -> int:
+    """Every pair of --pairs into --output_dir; exit 2 when a pair failed (the others are
+    written), 0 otherwise."""
+    from matching.batch import match_batch, read_pairs_file
+    jobs = read_pairs_file(args.pairs, args.input_dir)
+    matcher = make_matcher(args, args.method or "gims")
+    done = match_batch(matcher, jobs, args.output_dir, args.pictures, args.overwrite)
+    print(f"{len(jobs)} pairs: {done.matched} matched, {done.skipped} skipped (their .npz "
+          f"exists), {done.failed} failed; wrote {Path(args.output_dir) / 'matches.csv'}")
+    if done.failed:
+        print(f"error: {done.failed} of {len(jobs)} pairs failed (listed in "
+              f"{Path(args.output_dir) / 'matches.csv'})", file=sys.stderr)
+        return 2
     return 0
 
 

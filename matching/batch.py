@@ -1,0 +1,147 @@
+"""Match many image pairs listed in a file, one .npz per pair (like SuperGlue's match_pairs.py).
+
+    python match.py --pairs pairs.txt --input_dir images/ --output_dir out/ [--pictures]
+
+A pairs file has one pair per line: two image paths (relative to ``--input_dir``, default the
+pairs file's folder), separated by white space. Further columns (SuperGlue's pair lists carry
+rotations and intrinsics) are ignored, as are blank lines and lines starting with ``#``.
+
+For each pair ``OUT/<stem0>_<stem1>_matches.npz`` holds what ``match.py --output`` writes, and
+with ``--pictures`` ``OUT/<stem0>_<stem1>_matches.png`` shows the matches. A pair whose .npz
+exists is skipped (rerun the same command to finish an interrupted batch; ``--overwrite`` redoes
+it). A pair that fails (an unreadable image, say) is reported in one line and the batch goes on.
+``OUT/matches.csv`` lists every pair with its counts or its error.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from matching.io import ImageError, atomic_write, load_image, save_image, save_npz
+from matching.viz import draw_matches
+
+FEATURE_MEMORY = 8        # images whose features are kept: consecutive pairs often share one
+CSV_FIELDS = ("image0", "image1", "output", "status", "keypoints0", "keypoints1", "matches",
+              "inliers", "time_s", "error")
+
+
+@dataclass(frozen=True)
+class PairJob:
+    image0: Path
+    image1: Path
+    stem: str                 # <stem0>_<stem1>: the output files' common name
+
+
+@dataclass
+class BatchSummary:
+    matched: int = 0
+    skipped: int = 0
+    failed: int = 0
+    rows: list = field(default_factory=list)
+
+
+def read_pairs_file(path: str | Path, input_dir: str | Path | None = None) -> list[PairJob]:
+    """The pairs of a pairs file; raises ValueError (one line) for an absent file, a line with
+    fewer than two columns, no pair at all, or two pairs that would write the same output."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"pairs file not found: {path}")
+    root = Path(input_dir) if input_dir is not None else path.parent
+    jobs, seen = [], {}
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        columns = line.split()
+        if len(columns) < 2:
+            raise ValueError(f"{path}:{number}: expected two image paths, got {line.strip()!r}")
+        image0, image1 = root / columns[0], root / columns[1]
+        stem = f"{image0.stem}_{image1.stem}"
+        if stem in seen:
+            raise ValueError(f"{path}:{number}: this pair writes {stem}_matches.npz, as line "
+                             f"{seen[stem]} does; rename one of the images")
+        seen[stem] = number
+        jobs.append(PairJob(image0, image1, stem))
+    if not jobs:
+        raise ValueError(f"{path} lists no pair")
+    return jobs
+
+
+class _FeatureMemory:
+    """The last FEATURE_MEMORY images' features, by path: an image in many pairs is read and
+    described once while it recurs."""
+
+    def __init__(self, matcher, size: int = FEATURE_MEMORY):
+        self.matcher, self.size, self.kept = matcher, size, OrderedDict()
+
+    def get(self, path: Path, timings: dict, notices: list):
+        key = path.resolve()
+        if key in self.kept:
+            self.kept.move_to_end(key)
+            return self.kept[key]
+        image = load_image(path)
+        entry = (image, self.matcher.features(image, timings, notices, path.name))
+        self.kept[key] = entry
+        if len(self.kept) > self.size:
+            self.kept.popitem(last=False)
+        return entry
+
+
+def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: bool = False,
+                overwrite: bool = False, log=print) -> BatchSummary:
+    """Match every job with ``matcher`` (a matching.pipeline.Matcher), writing the outputs."""
+    out = Path(output_dir)
+    memory = _FeatureMemory(matcher)
+    summary = BatchSummary()
+    for i, job in enumerate(jobs, 1):
+        npz = out / f"{job.stem}_matches.npz"
+        row = dict(image0=str(job.image0), image1=str(job.image1), output=str(npz))
+        if npz.exists() and not overwrite:
+            summary.skipped += 1
+            summary.rows.append(dict(row, status="exists"))
+            continue
+        try:
+            result, image0, image1, seconds = _match_one(matcher, memory, job)
+        except (ImageError, ValueError, RuntimeError, OSError) as exc:
+            summary.failed += 1
+            summary.rows.append(dict(row, status="failed", error=str(exc)))
+            log(f"pair {i}/{len(jobs)} {job.image0.name} {job.image1.name}: error: {exc}")
+            continue
+        save_npz(npz, **result.arrays())
+        if pictures:
+            label = [f"{result.method.upper()}: {result.num_inliers} inliers / "
+                     f"{result.num_matches} matches"]
+            save_image(out / f"{job.stem}_matches.png",
+                       draw_matches(image0, image1, result.keypoints0, result.keypoints1,
+                                    result.matches, result.inliers, label))
+        summary.matched += 1
+        summary.rows.append(dict(row, status="matched", keypoints0=len(result.keypoints0),
+                                 keypoints1=len(result.keypoints1), matches=result.num_matches,
+                                 inliers=result.num_inliers, time_s=f"{seconds:.3f}"))
+        log(f"pair {i}/{len(jobs)} {job.image0.name} {job.image1.name}: "
+            f"{result.num_matches} matches, {result.num_inliers} inliers")
+    _write_csv(out / "matches.csv", summary.rows)
+    return summary
+
+
+def _match_one(matcher, memory: _FeatureMemory, job: PairJob):
+    timings, notices = {}, []
+    t0 = time.perf_counter()
+    image0, f0 = memory.get(job.image0, timings, notices)
+    image1, f1 = memory.get(job.image1, timings, notices)
+    result = matcher.match_features(f0, f1, timings, notices)
+    return result, image0, image1, time.perf_counter() - t0
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=CSV_FIELDS, restval="")
+    writer.writeheader()
+    writer.writerows(rows)
+
+    def write(tmp):
+        Path(tmp).write_text(text.getvalue())
+    atomic_write(path, write)

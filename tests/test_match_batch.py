@@ -1,0 +1,112 @@
+"""match.py --pairs: a pairs file matched into a folder, one .npz per pair."""
+import csv
+
+import cv2
+import numpy as np
+import pytest
+
+import match
+from matching.batch import match_batch, read_pairs_file
+from matching.pipeline import Matcher, MatchOptions
+
+FAST = ["--method", "ssn", "--max_keypoints", "300"]
+
+
+def run_cli(*args):
+    return match.main([str(a) for a in args])
+
+
+@pytest.fixture
+def image_dir(tmp_path, warped_pair):
+    """a.png, b.png (a warped) and c.png (a warped another way) in tmp/images, and a pairs file
+    with a comment, a blank line, SuperGlue-style extra columns and a missing image."""
+    img0, img1, _ = warped_pair
+    folder = tmp_path / "images"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), img0)
+    cv2.imwrite(str(folder / "b.png"), img1)
+    cv2.imwrite(str(folder / "c.png"), cv2.rotate(img0, cv2.ROTATE_90_CLOCKWISE))
+    (folder / "pairs.txt").write_text("# image0 image1 [rot0 rot1 ...]\n\na.png b.png 0 0\n"
+                                      "a.png c.png\nb.png gone.png\n")
+    return folder
+
+
+def read_rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_batch_writes_each_pair_reports_the_failed_one_and_resumes(image_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, "--pictures",
+                   *FAST) == 2                                     # one pair failed
+    captured = capsys.readouterr()
+    assert "gone.png" in captured.out and "3 pairs: 2 matched, 0 skipped" in captured.out
+    assert len(captured.err.strip().splitlines()) == 1 and "Traceback" not in captured.err
+    rows = read_rows(out / "matches.csv")
+    assert [r["status"] for r in rows] == ["matched", "matched", "failed"]
+    assert "image not found" in rows[2]["error"] and int(rows[0]["inliers"]) > 50
+    for stem in ("a_b", "a_c"):
+        z = np.load(out / f"{stem}_matches.npz")
+        assert z["matches"].shape == (len(z["keypoints0"]),)
+        assert cv2.imread(str(out / f"{stem}_matches.png")) is not None
+    assert not (out / "b_gone_matches.npz").exists()
+
+    # the same pair alone gives the same file
+    single = tmp_path / "single.npz"
+    assert run_cli("--image0", image_dir / "a.png", "--image1", image_dir / "b.png",
+                   "--output", single, *FAST) == 0
+    with np.load(single) as a, np.load(out / "a_b_matches.npz") as b:
+        assert set(a.files) == set(b.files)
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key])
+
+    # a rerun skips what exists; --overwrite redoes it
+    stamp = (out / "a_b_matches.npz").stat().st_mtime_ns
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, *FAST) == 2
+    assert "2 skipped" in capsys.readouterr().out
+    assert (out / "a_b_matches.npz").stat().st_mtime_ns == stamp
+    (image_dir / "pairs.txt").write_text("a.png b.png\n")
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, "--overwrite",
+                   *FAST) == 0
+    assert (out / "a_b_matches.npz").stat().st_mtime_ns != stamp
+
+
+def test_an_image_in_several_pairs_is_described_once(image_dir, tmp_path, monkeypatch):
+    matcher = Matcher(MatchOptions(method="ssn", max_keypoints=200))
+    described = []
+    features = matcher.features
+    monkeypatch.setattr(matcher, "features",
+                        lambda image, *a: described.append(a[-1]) or features(image, *a))
+    jobs = read_pairs_file(image_dir / "pairs.txt")[:2]           # a-b, a-c
+    done = match_batch(matcher, jobs, tmp_path / "out", log=lambda line: None)
+    assert done.matched == 2 and sorted(described) == ["a.png", "b.png", "c.png"]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("a.png\n", "expected two image paths"),
+    ("# nothing\n\n", "lists no pair"),
+    ("a.png b.png\nx/a.png y/b.png\n", "writes a_b_matches.npz, as line 1 does"),
+])
+def test_bad_pairs_files_are_one_line_errors(tmp_path, capsys, text, message):
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(text)
+    assert run_cli("--pairs", pairs, "--output_dir", tmp_path / "out", *FAST) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not (tmp_path / "out").exists()
+    assert run_cli("--pairs", tmp_path / "absent.txt", "--output_dir", tmp_path / "out") == 2
+    assert "pairs file not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args", [
+    ["--pairs", "p.txt"],                                          # no --output_dir
+    ["--pairs", "p.txt", "--output_dir", "o", "--image0", "a", "--image1", "b"],
+    ["--pairs", "p.txt", "--output_dir", "o", "--viz", "x.png"],
+    ["--output_dir", "o"],                                         # without --pairs
+    ["--pictures"],
+])
+def test_batch_flags_that_do_not_fit_are_usage_errors(args):
+    with pytest.raises(SystemExit) as exc:
+        match.parse_args(args)
+    assert exc.value.code == 2
