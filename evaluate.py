@@ -8,8 +8,8 @@
 Sets: samples (scikit-image photographs, no data needed), coco-test, rgbd-indoor, rgbd-outdoor,
 oxford-affine, graf, hpatches (glue-factory's 540 pairs at a short side of 480), heldout and
 val (warps of the training folder's held-out / validation images). The data layout under
---data_root ($GIMS_DATA_ROOT) is described in evaluation/sets.py; a missing set stops with a one-line message (exit code 2) that names what
-is missing, where to get it and where to put it.
+--data_root ($GIMS_DATA_ROOT) is described in evaluation/sets.py; a missing set stops with a
+one-line message (exit code 2) that names what is missing, where to get it and where to put it.
 
 Outputs in --output (default outputs/eval/<set>):
   auc.md/.csv/.json       Table "Pose Estimation with AUC" (+ AMN, GT-correct, paper side by side)
