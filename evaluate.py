@@ -44,6 +44,7 @@ from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher  # noqa: E402
+from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
 
@@ -109,6 +110,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--refine", action="store_true",
                    help="after RANSAC, move each match's image-1 point to its sub-pixel fit of "
                         "image 0's patch, then RANSAC again (default: off, the paper's pipeline)")
+    g.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=tuple(ESTIMATORS),
+                   help="robust homography fit (default ransac: OpenCV's RANSAC, the paper's "
+                        "protocol; lo-ransac, gc-ransac, magsac: OpenCV's USAC estimators)")
     g = p.add_argument_group("protocol (changing these reuses the cached predictions)")
     g.add_argument("--thresholds", type=_csv(float), default=[5.0, 10.0, 25.0],
                    help="AUC thresholds in px")
@@ -180,7 +184,7 @@ def _options(args, device: str) -> MatchOptions:
     opts = MatchOptions(method="ssn", max_keypoints=args.max_keypoints, resize=None,
                         device=device, ratio=args.ratio, mutual=args.mutual, beta=args.beta,
                         alpha=args.alpha, theta=args.theta, match_threshold=args.match_threshold,
-                        refit_px=args.refit_px, refine=args.refine,
+                        refit_px=args.refit_px, refine=args.refine, estimator=args.estimator,
                         size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     opts.validate()
     return opts
@@ -283,6 +287,9 @@ def _auc(ctx, records) -> None:
     if ctx["options"].refine:
         description += (". Not the paper's pipeline: matched points refined to sub-pixel fits "
                         "and RANSAC run again (--refine)")
+    if ctx["options"].estimator != DEFAULT_ESTIMATOR:
+        description += (f". Not the paper's protocol: H estimated by OpenCV's "
+                        f"{ctx['options'].estimator} instead of RANSAC (--estimator)")
     groups = {label: {m: summarize([r for r in recs if r.scene.startswith(prefix)],
                                    ctx["protocol"]) for m, recs in records.items()}
               for label, prefix in ctx["set"].scene_groups}

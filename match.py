@@ -27,6 +27,7 @@ from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
+from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
 from matching.viz import draw_matches  # noqa: E402
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import PairingWarning  # noqa: E402
@@ -74,6 +75,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--refine", action="store_true",
                    help="after RANSAC, move each match's image-1 point to its sub-pixel fit of "
                         "image 0's patch, then RANSAC again (default: off)")
+    p.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=tuple(ESTIMATORS),
+                   help="robust homography fit (default ransac, OpenCV's RANSAC as the paper; "
+                        "lo-ransac, gc-ransac, magsac: OpenCV's USAC estimators)")
     p.add_argument("--beta", type=float, default=15.0, help="AGC radius in px (default 15)")
     p.add_argument("--alpha", type=float, default=2.0, help="AGC percentile (default 2)")
     p.add_argument("--theta", type=int, default=7, help="AGC minimum subgraph size (default 7)")
@@ -216,7 +220,7 @@ def make_matcher(args: argparse.Namespace, method: str) -> Matcher:
                         resize=tuple(args.resize) if args.resize else None, device=args.device,
                         mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
                         match_threshold=args.match_threshold, refit_px=args.refit_px,
-                        refine=args.refine,
+                        refine=args.refine, estimator=args.estimator,
                         size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
         warnings.simplefilter("ignore", PairingWarning)

@@ -101,6 +101,8 @@ def prediction_settings(method: str, options, weights_fingerprint: str) -> dict:
         opts.pop("refit_px", None)
     if not opts.get("refine"):
         opts.pop("refine", None)   # off (the paper's pipeline): keys as before the option
+    if opts.get("estimator") == ransac_mod.DEFAULT_ESTIMATOR:
+        opts.pop("estimator", None)   # the protocol's RANSAC: keys as before the option
     if opts.get("size_dustbin") is None:
         # The weights' own (their file's sha1 is in the key), as before the option existed.
         opts.pop("size_dustbin", None)

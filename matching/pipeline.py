@@ -24,8 +24,8 @@ from features.patches import extract_patches
 from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
 from matching.io import MAX_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
-from matching.ransac import (RANSAC_THRESHOLD, RansacResult, ransac_homography,
-                             refine_homography)
+from matching.ransac import (DEFAULT_ESTIMATOR, RANSAC_THRESHOLD, RansacResult, check_estimator,
+                             ransac_homography, refine_homography)
 from matching.refinement import gray_intensities, refine_matches, voting_matches
 
 METHODS = ("ssn", "scn", "dgims", "gims")
@@ -48,6 +48,7 @@ class MatchOptions:
     size_dustbin: tuple[float, float] | None = None  # GNNMatcher (slope, from px); None: weights'
     initial_blur: bool = True                   # SIFT-consistent pyramid (reference: False)
     ransac_threshold: float = RANSAC_THRESHOLD
+    estimator: str = DEFAULT_ESTIMATOR          # robust fit: matching.ransac.ESTIMATORS
     refit_px: float | None = None               # refit H on RANSAC's inliers within this many px
     refine: bool = False                        # sub-pixel fit of matched points, RANSAC again
 
@@ -62,6 +63,7 @@ class MatchOptions:
             raise ValueError("ratio must be in (0, 1]")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError("--device cuda asked for, but this torch build sees no CUDA device")
+        check_estimator(self.estimator)
         if self.refit_px is not None and not self.refit_px > 0:
             raise ValueError("refit_px must be > 0 (or None: OpenCV's fit, the protocol)")
         if self.size_dustbin is not None:
@@ -294,7 +296,8 @@ class Matcher:
         t = time.perf_counter()
         valid = np.flatnonzero(matches >= 0)
         pts0, pts1 = k0[valid], k1[matches[valid]]
-        ransac = ransac_homography(pts0, pts1, self.opts.ransac_threshold)
+        ransac = ransac_homography(pts0, pts1, self.opts.ransac_threshold,
+                                   estimator=self.opts.estimator)
         refined1 = None
         if self.opts.refine:
             _add(timings, "ransac", t)
@@ -302,7 +305,8 @@ class Matcher:
             pts1, refined1, votes = self._refine(f0, f1, pts0, pts1, ransac.H, valid, len(k0))
             _add(timings, "refinement", t)
             t = time.perf_counter()
-            ransac = ransac_on(pts0, pts1, votes, self.opts.ransac_threshold)
+            ransac = ransac_on(pts0, pts1, votes, self.opts.ransac_threshold,
+                               self.opts.estimator)
         if self.opts.refit_px is not None and ransac.H is not None:
             ransac.H = refine_homography(pts0, pts1, ransac.H, ransac.inliers,
                                          self.opts.refit_px)
@@ -356,10 +360,10 @@ class Matcher:
         return kept_to_keypoint_matches(m_local, c_local, g0.kept, g1.kept, len(f0.kpts))
 
 
-def ransac_on(pts0: np.ndarray, pts1: np.ndarray, votes: np.ndarray,
-              threshold: float) -> RansacResult:
+def ransac_on(pts0: np.ndarray, pts1: np.ndarray, votes: np.ndarray, threshold: float,
+              estimator: str = DEFAULT_ESTIMATOR) -> RansacResult:
     """RANSAC on the voting matches only; inliers (K,) over all K matches (False for the rest)."""
-    found = ransac_homography(pts0[votes], pts1[votes], threshold)
+    found = ransac_homography(pts0[votes], pts1[votes], threshold, estimator=estimator)
     inliers = np.zeros(len(pts0), bool)
     inliers[np.flatnonzero(votes)] = found.inliers
     return RansacResult(found.H, inliers)

@@ -1,4 +1,10 @@
-"""RANSAC homography verification (cv2.findHomography), seeded so that results repeat."""
+"""Robust homography verification (cv2.findHomography), seeded so that results repeat.
+
+The protocol's estimator is OpenCV's RANSAC ("ransac"). OpenCV's USAC framework offers better
+ones, selectable as glue-factory's users select theirs: "lo-ransac" (USAC_DEFAULT: RANSAC with
+local optimisation), "gc-ransac" (USAC_ACCURATE: graph-cut RANSAC) and "magsac" (USAC_MAGSAC:
+MAGSAC++, which weighs each inlier by its residual instead of counting the 3 px band alike).
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -11,6 +17,14 @@ RANSAC_ITERATIONS = 3000
 RANSAC_CONFIDENCE = 0.995
 RANSAC_SEED = 0
 MIN_MATCHES = 4  # a homography needs four correspondences
+DEFAULT_ESTIMATOR = "ransac"
+ESTIMATORS = {"ransac": cv2.RANSAC, "lo-ransac": cv2.USAC_DEFAULT,
+              "gc-ransac": cv2.USAC_ACCURATE, "magsac": cv2.USAC_MAGSAC}
+
+
+def check_estimator(name: str) -> None:
+    if name not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {name!r}; choose one of {', '.join(ESTIMATORS)}")
 
 
 @dataclass
@@ -26,14 +40,18 @@ class RansacResult:
 
 
 def ransac_homography(pts0: np.ndarray, pts1: np.ndarray, threshold: float = RANSAC_THRESHOLD,
-                      iterations: int = RANSAC_ITERATIONS, seed: int = RANSAC_SEED) -> RansacResult:
-    """pts0, pts1: (K,2) matched pixel coordinates."""
+                      iterations: int = RANSAC_ITERATIONS, seed: int = RANSAC_SEED,
+                      estimator: str = DEFAULT_ESTIMATOR) -> RansacResult:
+    """pts0, pts1: (K,2) matched pixel coordinates; ``estimator`` one of ESTIMATORS."""
+    check_estimator(estimator)
     k = len(pts0)
     if k < MIN_MATCHES:
         return RansacResult(None, np.zeros(k, bool))
-    # OpenCV's RANSAC draws from cv::theRNG(); seeding it makes every run identical.
+    # OpenCV's RANSAC draws from cv::theRNG(); seeding it makes every run identical. The USAC
+    # estimators draw from a generator of their own with a fixed state, so they repeat too.
     cv2.setRNGSeed(seed)
-    H, mask = cv2.findHomography(pts0.astype(np.float64), pts1.astype(np.float64), cv2.RANSAC,
+    H, mask = cv2.findHomography(pts0.astype(np.float64), pts1.astype(np.float64),
+                                 ESTIMATORS[estimator],
                                  ransacReprojThreshold=threshold, maxIters=iterations,
                                  confidence=RANSAC_CONFIDENCE)
     if H is None or mask is None:
