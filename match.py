@@ -75,6 +75,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--refine", action="store_true",
                    help="after RANSAC, move each match's image-1 point to its sub-pixel fit of "
                         "image 0's patch, then RANSAC again (default: off)")
+    p.add_argument("--onnx", metavar="FILE",
+                   help="gims/dgims: run the GNN matcher of this ONNX file (python "
+                        "export_onnx.py) with onnxruntime instead of PyTorch (CPU)")
     p.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=tuple(ESTIMATORS),
                    help="robust homography fit (default ransac, OpenCV's RANSAC as the paper; "
                         "lo-ransac, gc-ransac, magsac: OpenCV's USAC estimators)")
@@ -224,11 +227,23 @@ def make_matcher(args: argparse.Namespace, method: str) -> Matcher:
                         size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
         warnings.simplefilter("ignore", PairingWarning)
-        matcher = Matcher(opts, weights_dir=args.weights, trust_checkpoint=args.trust_checkpoint)
+        matcher = Matcher(opts, gnn=onnx_matcher(args.onnx, method), weights_dir=args.weights,
+                          trust_checkpoint=args.trust_checkpoint)
     for line in weights_lines(matcher.carhynet, matcher.gnn, args.match_threshold,
                               args.beta, args.alpha, args.theta):
         print(line)
     return matcher
+
+
+def onnx_matcher(path: str | None, method: str):
+    """The --onnx file's matcher (onnxruntime), or None to load gims_matcher.pt."""
+    if path is None:
+        return None
+    if method not in ("gims", "dgims"):
+        raise ValueError(f"--onnx runs the GNN matcher: use it with --method gims or dgims, "
+                         f"not {method}")
+    from models.onnx_export import OnnxGNNMatcher
+    return OnnxGNNMatcher(path)
 
 
 def run_pairs(args: argparse.Namespace) -> int:

@@ -117,8 +117,11 @@ def edges_from_dgl_graph(graph) -> DirectedEdges:
 
 def _neighbour_sum(h: torch.Tensor, graph: DirectedEdges) -> torch.Tensor:
     """Sum of in-neighbour rows: (K, C) -> (K, C); vertices without in-edges get zeros."""
-    out = h.new_zeros(graph.num_nodes, h.shape[1])
-    return out.index_add_(0, graph.dst, h.index_select(0, graph.src))
+    # scatter_add rather than index_add: the same sums, and the op that ONNX export turns into
+    # ScatterElements(reduction='add'); the exporter's index_add loses repeated destinations.
+    index = graph.dst.unsqueeze(1).expand(-1, h.shape[1])
+    return h.new_zeros(graph.num_nodes, h.shape[1]).scatter_add(0, index,
+                                                                h.index_select(0, graph.src))
 
 
 def sage_conv_torch(layer: nn.Module, feat: torch.Tensor, graph: DirectedEdges,
