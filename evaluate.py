@@ -44,7 +44,7 @@ from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher  # noqa: E402
-from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
+from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS  # noqa: E402
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
 
@@ -287,15 +287,16 @@ def _auc(ctx, records) -> None:
     if ctx["options"].refine:
         description += (". Not the paper's pipeline: matched points refined to sub-pixel fits "
                         "and RANSAC run again (--refine)")
+    estimator = ESTIMATOR_LABELS[ctx["options"].estimator]
     if ctx["options"].estimator != DEFAULT_ESTIMATOR:
-        description += (f". Not the paper's protocol: H estimated by OpenCV's "
-                        f"{ctx['options'].estimator} instead of RANSAC (--estimator)")
+        description += (f". Not the paper's protocol: H estimated by {estimator} instead of "
+                        f"RANSAC (--estimator)")
     groups = {label: {m: summarize([r for r in recs if r.scene.startswith(prefix)],
                                    ctx["protocol"]) for m, recs in records.items()}
               for label, prefix in ctx["set"].scene_groups}
     print(report.auc_report(ctx["set"].name, description, summaries, ctx["skipped"],
                             ctx["protocol"], ctx["out"], differences, agc_difference=agc,
-                            groups=groups))
+                            groups=groups, estimator=estimator))
     ctx["outputs"] += ["auc.md", "auc.csv", "auc.json"]
 
 

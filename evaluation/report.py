@@ -73,11 +73,13 @@ def _skipped_lines(skipped: dict) -> list[str]:
 # --- Table "Pose Estimation with AUC" ---------------------------------------------------------
 def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, protocol,
                out_dir: Path, differences: dict | None = None, baseline: str = "ssn",
-               agc_difference=None, groups: dict | None = None) -> str:
+               agc_difference=None, groups: dict | None = None,
+               estimator: str = "RANSAC") -> str:
     """summaries: method -> harness.summarize(...) output; differences: method ->
     metrics.AUCDifference against ``baseline`` (harness.paired_differences); agc_difference:
     gims minus dgims on the same pairs, the paper's claim for AGC over a Delaunay graph;
-    groups: subset label -> {method -> summary} of the set's scene groups (HPatches' i_ / v_)."""
+    groups: subset label -> {method -> summary} of the set's scene groups (HPatches' i_ / v_);
+    estimator: how H was fitted, as the heading names it (matching.ransac.ESTIMATOR_LABELS)."""
     th = [f"{t:g}" for t in protocol.thresholds]
     paper = paper_auc(set_name)
     head = ["method", "pairs", "failed", "errors"] + [f"AUC@{t}" for t in th] + \
@@ -102,7 +104,7 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
     dropped = [[_label(m), s["pairs"] - s["failed"]] + [fmt(v) for v in s["auc_dropped"]]
                for m, s in summaries.items()]
     md = [f"# Pose Estimation with AUC — {set_name}", "", description + ".",
-          f"Homography by RANSAC (3 px); error = mean distance of the 4 corners under the "
+          f"Homography by {estimator} (3 px); error = mean distance of the 4 corners under the "
           f"estimated vs the true H; a pair with no H or fewer than {protocol.min_matches} matches "
           f"fails. AMN = mean RANSAC inliers per pair; GT-correct = matches with reprojection "
           f"< {protocol.correct_threshold:g} px under the true H. errors = pairs whose method "

@@ -21,6 +21,10 @@ DEFAULT_ESTIMATOR = "ransac"
 ESTIMATORS = {"ransac": cv2.RANSAC, "lo-ransac": cv2.USAC_DEFAULT,
               "gc-ransac": cv2.USAC_ACCURATE, "magsac": cv2.USAC_MAGSAC}
 
+ESTIMATOR_LABELS = {"ransac": "RANSAC", "lo-ransac": "LO-RANSAC (OpenCV USAC_DEFAULT)",
+                    "gc-ransac": "GC-RANSAC (OpenCV USAC_ACCURATE)",
+                    "magsac": "MAGSAC++ (OpenCV USAC_MAGSAC)"}
+
 
 def check_estimator(name: str) -> None:
     if name not in ESTIMATORS:

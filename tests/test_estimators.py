@@ -67,3 +67,17 @@ def test_the_pipeline_uses_the_estimator_and_only_it_changes_the_prediction_key(
         replace(opts, estimator="lmeds").validate()
     with pytest.raises(ValueError, match="unknown estimator"):
         ransac_homography(np.zeros((8, 2)), np.zeros((8, 2)), estimator="lmeds")
+
+
+def test_evaluate_names_the_estimator_in_its_table(tmp_path):
+    import evaluate
+    args = ["--set", "samples", "--methods", "ssn", "--limit", "2", "--max_keypoints", "256",
+            "--no_progress", "--pictures", "0", "--cache_dir", str(tmp_path / "cache")]
+    assert evaluate.main([*args, "--output", str(tmp_path / "ransac")]) == 0
+    assert evaluate.main([*args, "--output", str(tmp_path / "magsac"),
+                          "--estimator", "magsac"]) == 0
+    plain = (tmp_path / "ransac" / "auc.md").read_text()
+    magsac = (tmp_path / "magsac" / "auc.md").read_text()
+    assert "Homography by RANSAC (3 px)" in plain and "Not the paper's protocol" not in plain
+    assert "Homography by MAGSAC++ (OpenCV USAC_MAGSAC) (3 px)" in magsac
+    assert "H estimated by MAGSAC++" in magsac
