@@ -2,7 +2,7 @@
 
     python match.py                                   # demo on a built-in pair
     python match.py --image0 a.jpg --image1 b.jpg --method gims --output out.npz --viz out.png
-    python match.py --pairs pairs.txt --input_dir images/ --output_dir out/ [--pictures]
+    python match.py --pairs pairs.txt --input_dir images/ --output_dir out/ [--pictures] [--hloc]
 
 The npz holds keypoints0 (N,2), keypoints1 (M,2) in the input images' pixels, matches (N,)
 (index into keypoints1 or -1), match_confidence (N,), homography (3,3; NaN if none), inliers (N,)
@@ -53,6 +53,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="--pairs: also write <stem0>_<stem1>_matches.png per pair")
     p.add_argument("--overwrite", action="store_true",
                    help="--pairs: redo pairs whose .npz exists (default: skip them)")
+    p.add_argument("--hloc", action="store_true",
+                   help="--pairs: also write OUTPUT_DIR/features.h5 and matches.h5 in hloc's "
+                        "layout, for its COLMAP reconstruction")
     p.add_argument("--method", choices=METHODS, default=None,
                    help="matcher (default gims; the demo picks the best one with weights)")
     p.add_argument("--output", help="write matches to this .npz")
@@ -99,8 +102,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error("--pairs needs --output_dir")
         if Path(args.output_dir).is_file():
             p.error(f"--output_dir {args.output_dir} is a file")
-    elif args.input_dir or args.output_dir or args.pictures or args.overwrite:
-        p.error("--input_dir, --output_dir, --pictures and --overwrite go with --pairs")
+    elif args.input_dir or args.output_dir or args.pictures or args.overwrite or args.hloc:
+        p.error("--input_dir, --output_dir, --pictures, --overwrite and --hloc go with --pairs")
     if (args.image0 is None) != (args.image1 is None):
         p.error("give both --image0 and --image1, or neither for the demo")
     for flag in ("output", "viz", "graph_viz"):
@@ -252,9 +255,13 @@ def run_pairs(args: argparse.Namespace) -> int:
     from matching.batch import match_batch, read_pairs_file
     jobs = read_pairs_file(args.pairs, args.input_dir)
     matcher = make_matcher(args, args.method or "gims")
-    done = match_batch(matcher, jobs, args.output_dir, args.pictures, args.overwrite)
+    done = match_batch(matcher, jobs, args.output_dir, args.pictures, args.overwrite,
+                       hloc=args.hloc)
     print(f"{len(jobs)} pairs: {done.matched} matched, {done.skipped} skipped (their .npz "
           f"exists), {done.failed} failed; wrote {Path(args.output_dir) / 'matches.csv'}")
+    if done.hloc_pairs is not None:
+        print(f"wrote {Path(args.output_dir) / 'features.h5'} and matches.h5 "
+              f"({done.hloc_pairs} pairs, hloc's layout)")
     if done.failed:
         print(f"error: {done.failed} of {len(jobs)} pairs failed (listed in "
               f"{Path(args.output_dir) / 'matches.csv'})", file=sys.stderr)

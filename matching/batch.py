@@ -34,6 +34,12 @@ class PairJob:
     image0: Path
     image1: Path
     stem: str                 # <stem0>_<stem1>: the output files' common name
+    name0: str = ""           # the two paths as the pairs file writes them (hloc's image names)
+    name1: str = ""
+
+    @property
+    def npz_name(self) -> str:
+        return f"{self.stem}_matches.npz"
 
 
 @dataclass
@@ -42,6 +48,8 @@ class BatchSummary:
     skipped: int = 0
     failed: int = 0
     rows: list = field(default_factory=list)
+    image_sizes: dict = field(default_factory=dict)   # pairs-file name -> (W, H) of images read
+    hloc_pairs: int | None = None                     # pairs written to the h5 files (--hloc)
 
 
 def read_pairs_file(path: str | Path, input_dir: str | Path | None = None) -> list[PairJob]:
@@ -64,7 +72,7 @@ def read_pairs_file(path: str | Path, input_dir: str | Path | None = None) -> li
             raise ValueError(f"{path}:{number}: this pair writes {stem}_matches.npz, as line "
                              f"{seen[stem]} does; rename one of the images")
         seen[stem] = number
-        jobs.append(PairJob(image0, image1, stem))
+        jobs.append(PairJob(image0, image1, stem, columns[0], columns[1]))
     if not jobs:
         raise ValueError(f"{path} lists no pair")
     return jobs
@@ -91,13 +99,14 @@ class _FeatureMemory:
 
 
 def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: bool = False,
-                overwrite: bool = False, log=print) -> BatchSummary:
-    """Match every job with ``matcher`` (a matching.pipeline.Matcher), writing the outputs."""
+                overwrite: bool = False, log=print, hloc: bool = False) -> BatchSummary:
+    """Match every job with ``matcher`` (a matching.pipeline.Matcher), writing the outputs;
+    with ``hloc`` also features.h5 and matches.h5 (matching/hloc_export.py)."""
     out = Path(output_dir)
     memory = _FeatureMemory(matcher)
     summary = BatchSummary()
     for i, job in enumerate(jobs, 1):
-        npz = out / f"{job.stem}_matches.npz"
+        npz = out / job.npz_name
         row = dict(image0=str(job.image0), image1=str(job.image1), output=str(npz))
         if npz.exists() and not overwrite:
             summary.skipped += 1
@@ -118,12 +127,17 @@ def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: 
                        draw_matches(image0, image1, result.keypoints0, result.keypoints1,
                                     result.matches, result.inliers, label))
         summary.matched += 1
+        for name, image in ((job.name0, image0), (job.name1, image1)):
+            summary.image_sizes[name] = (image.shape[1], image.shape[0])
         summary.rows.append(dict(row, status="matched", keypoints0=len(result.keypoints0),
                                  keypoints1=len(result.keypoints1), matches=result.num_matches,
                                  inliers=result.num_inliers, time_s=f"{seconds:.3f}"))
         log(f"pair {i}/{len(jobs)} {job.image0.name} {job.image1.name}: "
             f"{result.num_matches} matches, {result.num_inliers} inliers")
     _write_csv(out / "matches.csv", summary.rows)
+    if hloc:
+        from matching.hloc_export import write_hloc
+        summary.hloc_pairs = write_hloc(jobs, out, summary.image_sizes)
     return summary
 
 

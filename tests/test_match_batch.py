@@ -110,3 +110,51 @@ def test_batch_flags_that_do_not_fit_are_usage_errors(args):
     with pytest.raises(SystemExit) as exc:
         match.parse_args(args)
     assert exc.value.code == 2
+
+
+def test_hloc_files_hold_one_keypoint_set_per_image_and_every_pair(image_dir, tmp_path, capsys):
+    h5py = pytest.importorskip("h5py")        # in requirements.txt; CI installs it
+    from matching.hloc_export import pair_key
+    sub = image_dir / "sub"
+    sub.mkdir()
+    cv2.imwrite(str(sub / "d.png"), cv2.imread(str(image_dir / "b.png")))
+    pairs = image_dir / "pairs_hloc.txt"
+    pairs.write_text("a.png b.png\na.png sub/d.png\nb.png gone.png\n")
+    out = tmp_path / "out"
+    assert run_cli("--pairs", pairs, "--output_dir", out, "--hloc", *FAST) == 2  # gone.png
+    assert "hloc's layout" in capsys.readouterr().out
+    assert pair_key("a.png", "sub/d.png") == "a.png/sub-d.png"
+    with h5py.File(out / "features.h5", "r") as f, h5py.File(out / "matches.h5", "r") as m:
+        assert sorted(f.keys()) == ["a.png", "b.png", "sub"] and list(f["sub"]) == ["d.png"]
+        for stem, (name0, name1) in (("a_b", ("a.png", "b.png")),
+                                     ("a_d", ("a.png", "sub/d.png"))):
+            z = np.load(out / f"{stem}_matches.npz")
+            np.testing.assert_array_equal(f[name0]["keypoints"][()], z["keypoints0"])
+            np.testing.assert_array_equal(f[name1]["keypoints"][()], z["keypoints1"])
+            group = m[pair_key(name0, name1)]
+            np.testing.assert_array_equal(group["matches0"][()], z["matches"])
+            np.testing.assert_allclose(group["matching_scores0"][()], z["match_confidence"])
+            assert group["matches0"].dtype == np.int32
+        h, w = cv2.imread(str(image_dir / "a.png")).shape[:2]
+        assert f["a.png"]["image_size"][()].tolist() == [w, h]
+        assert len(m["a.png"]) == 2 and "b.png" not in m     # the failed pair is not there
+    # a rerun skips the matched pairs and still writes both pairs, sizes read from the images
+    (out / "features.h5").unlink()
+    assert run_cli("--pairs", pairs, "--output_dir", out, "--hloc", *FAST) == 2
+    with h5py.File(out / "features.h5", "r") as f:
+        assert f["sub/d.png"]["image_size"][()].tolist() == [w, h]
+    # outputs of other settings mixed in: one line naming the image, and no half-written file
+    z = dict(np.load(out / "a_d_matches.npz"))
+    z["keypoints0"] = z["keypoints0"] + 1.0
+    np.savez(out / "a_d_matches.npz", **z)
+    (out / "matches.h5").unlink()
+    capsys.readouterr()
+    assert run_cli("--pairs", pairs, "--output_dir", out, "--hloc", *FAST) == 2
+    err = capsys.readouterr().err
+    assert "a.png has different keypoints" in err and "Traceback" not in err
+    assert not (out / "matches.h5").exists()
+
+
+def test_hloc_needs_pairs():
+    with pytest.raises(SystemExit):
+        match.parse_args(["--hloc"])
