@@ -289,12 +289,15 @@ def hpatches_set(data_root: Path | None) -> EvalSet:
 
 def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
                 eval_size=EVAL_SIZE, output_dir: Path | None = None, part: str = "heldout",
-                heldout: int = 200, val: int = 50, split_seed: int = 0) -> EvalSet:
+                heldout: int = 200, val: int = 50, split_seed: int = 0,
+                pairs_file: Path | None = None) -> EvalSet:
     """The images train.py's default split keeps out of training (200 of --data_root, split
     seed 0), each warped by a seeded TEST-preset homography: pairs the networks never saw.
 
     part='val' gives the split's 50 validation images instead (what training validates on and
-    what evaluation settings are chosen on, so that the held-out pairs stay unseen)."""
+    what evaluation settings are chosen on, so that the held-out pairs stay unseen).
+    ``pairs_file`` (a `name h00 ... h22` list) gives the pairs instead of the seeded draw; every
+    image it names must be one of the part's, so that a list cannot bring training images in."""
     from datasets.feature_cache import split_images
     if data_root is None or not Path(data_root).is_dir():
         raise DatasetError(f"{part}: give --data_root as the image folder the weights were "
@@ -304,6 +307,9 @@ def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
         raise ValueError(f"part must be 'heldout' or 'val', got {part!r}")
     held = split_images(list_images(data_root).paths, heldout=heldout, val=val,
                         seed=split_seed)[part]
+    kind = "held-out" if part == "heldout" else "validation"
+    if pairs_file is not None:
+        return _listed_split_set(part, kind, held, pairs_file, count, eval_size)
     held = sorted(held)[: count or len(held)]
     rng = np.random.default_rng(seed)
     pairs, entries = [], []
@@ -312,11 +318,26 @@ def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
         H = sample_homography(w, h, TEST_PRESET, rng)
         entries.append(PairEntry(path.name, H))
         pairs.append(PairSpec(path.name, "list", _h_tuple(H), path0=str(path), eval_size=eval_size))
-    kind = "held-out" if part == "heldout" else "validation"
     notes = [f"{len(pairs)} {kind} images of {data_root} (train.py split seed 0), seed {seed}"]
     notes += _save_drawn_list(output_dir, f"pairs_{part}_seed{seed}.txt", entries)
     return EvalSet(part, pairs, f"{len(pairs)} {kind} photographs and their warps, "
                    f"{_size(eval_size)}", notes)
+
+
+def _listed_split_set(part: str, kind: str, images: list, pairs_file: Path,
+                      count: int | None, eval_size) -> EvalSet:
+    """heldout / val pairs from a pair list whose images must all belong to the part."""
+    by_name = {path.name: path for path in images}
+    entries = read_pair_list(pairs_file)[: count or None]
+    pairs = []
+    for entry in entries:
+        if entry.name not in by_name:
+            raise DatasetError(f"{pairs_file}: {entry.name} is not one of the {len(images)} "
+                               f"{kind} images of train.py's split (--set {part})")
+        pairs.append(PairSpec(entry.name, "list", _h_tuple(entry.H),
+                              path0=str(by_name[entry.name]), eval_size=eval_size))
+    return EvalSet(part, pairs, f"{len(pairs)} {kind} photographs and their warps from "
+                   f"{pairs_file}, {_size(eval_size)}", [f"pair list {pairs_file}"])
 
 
 def resolve_set(name: str, data_root: str | Path | None = None, seed: int = 0,
@@ -342,6 +363,9 @@ def resolve_set(name: str, data_root: str | Path | None = None, seed: int = 0,
         return samples_set(seed, eval_size, output_dir)
     if name in LIST_SETS:
         return list_set(name, data_root, seed, pairs_file, count, eval_size, output_dir)
+    if pairs_file is not None and name in ("oxford-affine", "graf", "hpatches"):
+        raise DatasetError(f"--pairs does not apply to --set {name}: its pairs and homographies "
+                           f"are the dataset's own")
     if name == "oxford-affine":
         return oxford_set(data_root)
     if name == "graf":
@@ -349,5 +373,6 @@ def resolve_set(name: str, data_root: str | Path | None = None, seed: int = 0,
     if name == "hpatches":
         return hpatches_set(data_root)
     if name in ("heldout", "val"):
-        return heldout_set(data_root, seed, count, eval_size, output_dir, part=name)
+        return heldout_set(data_root, seed, count, eval_size, output_dir, part=name,
+                           pairs_file=pairs_file)
     raise ValueError(f"unknown set {name!r}; choose one of {', '.join(SET_NAMES)}")

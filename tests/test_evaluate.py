@@ -302,6 +302,18 @@ def test_heldout_set_is_exactly_the_training_split_heldout(tmp_path):
     assert [p.name for p in val.pairs] == sorted(p.name for p in expected)
     assert not {p.name for p in val.pairs} & {p.name for p in held}
     assert val.name == "val" and "validation" in val.description
+    # a pair list chooses the pairs, but only among the part's images
+    from evaluation.pairlists import PairEntry, write_pair_list
+    listed = tmp_path / "list.txt"
+    rotated = np.array([[-1.0, 0, 95], [0, -1.0, 79], [0, 0, 1]])
+    write_pair_list(listed, [PairEntry(a.pairs[4].name, rotated), PairEntry(a.pairs[1].name, rotated)])
+    chosen = resolve_set("heldout", tmp_path, pairs_file=listed)
+    assert [p.name for p in chosen.pairs] == [a.pairs[4].name, a.pairs[1].name]
+    assert all(np.allclose(np.reshape(p.H, (3, 3)), rotated) for p in chosen.pairs)
+    with pytest.raises(DatasetError, match="not one of the 50 validation images"):
+        resolve_set("val", tmp_path, pairs_file=listed)
+    with pytest.raises(DatasetError, match="--pairs does not apply to --set graf"):
+        resolve_set("graf", tmp_path, pairs_file=listed)
 
 
 def test_auc_table_tests_the_agc_claim_gims_against_dgims(tmp_path, random_weights):
