@@ -8,7 +8,9 @@ The npz holds keypoints0 (N,2), keypoints1 (M,2) in the input images' pixels, ma
 (index into keypoints1 or -1), match_confidence (N,), homography (3,3; NaN if none), inliers (N,)
 and, for gims/dgims, the graphs (edges0/1 in keypoint indices, kept0/1). With --refine it also
 holds refined1 (N,2): each match's image-1 end after the sub-pixel fit (NaN where unmatched).
-With --pairs, every pair of a pairs file is matched into --output_dir (matching/batch.py).
+With --pairs, every pair of a pairs file is matched into --output_dir (matching/batch.py);
+--hloc adds features.h5 / matches.h5 in hloc's layout. --onnx FILE runs the GNN matcher that
+export_onnx.py wrote, in onnxruntime.
 """
 from __future__ import annotations
 
