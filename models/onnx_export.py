@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from models.gnn_matcher import GNNMatcher
-from models.sage import DirectedEdges, sage_conv_torch
+from models.sage import directed_edges, sage_conv_torch
 from models.sinkhorn import dustbin_scores, empty_log_assignment, extract_matches
 
 INPUT_NAMES = ("keypoints0", "descriptors0", "edges0", "image_size0",
@@ -63,15 +63,9 @@ class ExportableMatcher(nn.Module):
         """(K,2), (K,128), (E,2), (2,) -> (1, d, K), as GNNMatcher.encode."""
         m = self.matcher
         tiled = descriptors.repeat(1, m.config.descriptor_dim // descriptors.shape[1])
-        src = torch.cat([edges[:, 0], edges[:, 1]])
-        dst = torch.cat([edges[:, 1], edges[:, 0]])
-        in_degree = torch.zeros_like(tiled[:, 0]).scatter_add(0, dst, torch.ones_like(tiled[dst, 0]))
-        graph = DirectedEdges(src, dst, in_degree, tiled.shape[0])
-        h = tiled
-        for index, layer in enumerate(m.sage.layers):
-            h = sage_conv_torch(layer, h, graph, m.sage.aggregator)
-            if index < len(m.sage.layers) - 1:
-                h = torch.relu(h)
+        graph = directed_edges(edges, tiled.shape[0])     # the pure-torch path, never DGL
+        h = m.sage._run(tiled, lambda layer, x: sage_conv_torch(layer, x, graph,
+                                                                m.sage.aggregator))
         xy = (keypoints - image_size / 2) / (0.7 * image_size.max())
         return h.t().unsqueeze(0) + m.kenc(xy.t().unsqueeze(0))
 

@@ -92,8 +92,8 @@ def directed_edges(edges: torch.Tensor, num_nodes: int) -> DirectedEdges:
     edges = check_edges(edges, num_nodes)
     src = torch.cat([edges[:, 0], edges[:, 1]])
     dst = torch.cat([edges[:, 1], edges[:, 0]])
-    in_degree = torch.zeros(num_nodes, device=edges.device)
-    in_degree.index_add_(0, dst, torch.ones_like(dst, dtype=in_degree.dtype))
+    ones = torch.ones(dst.shape[0], device=edges.device)
+    in_degree = torch.zeros(num_nodes, device=edges.device).scatter_add(0, dst, ones)
     return DirectedEdges(src, dst, in_degree, num_nodes)
 
 
