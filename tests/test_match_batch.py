@@ -113,7 +113,7 @@ def test_batch_flags_that_do_not_fit_are_usage_errors(args):
 
 
 def test_hloc_files_hold_one_keypoint_set_per_image_and_every_pair(image_dir, tmp_path, capsys):
-    h5py = pytest.importorskip("h5py")        # in requirements.txt; CI installs it
+    import h5py
     from matching.hloc_export import pair_key
     sub = image_dir / "sub"
     sub.mkdir()

@@ -1,6 +1,7 @@
 """The GNN matcher exported to ONNX (models/onnx_export.py, export_onnx.py, match.py --onnx)."""
 import cv2
 import numpy as np
+import onnxruntime
 import pytest
 import torch
 
@@ -9,8 +10,6 @@ import match
 from models.gnn_matcher import GNNMatcher, load_gnn_matcher
 from models.onnx_export import (META_CARHYNET, META_THRESHOLD, OnnxGNNMatcher, as_model_data,
                                 example_inputs, export_matcher)
-
-onnxruntime = pytest.importorskip("onnxruntime")   # in requirements.txt; CI installs it
 
 
 @pytest.fixture(scope="module")
