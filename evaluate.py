@@ -12,7 +12,9 @@ val (warps of the training folder's held-out / validation images). The data layo
 one-line message (exit code 2) that names what is missing, where to get it and where to put it.
 
 Outputs in --output (default outputs/eval/<set>):
-  auc.md/.csv/.json       Table "Pose Estimation with AUC" (+ AMN, GT-correct, paper side by side)
+  auc.md/.csv/.json       Table "Pose Estimation with AUC" (+ AMN, GT-correct, paper side by side;
+                          precision, matching score, median corner error)
+  corner_error.png        cumulative corner-error curves (the AUC's curve)
   per_pair.csv            every method on every pair
   match_number.png        Fig. "Match Number" (per-pair counts, sorted)
   oxford.md/.csv/.json    Table "Valid Matching in Oxford-Affine" (oxford-affine, graf)
@@ -297,7 +299,10 @@ def _auc(ctx, records) -> None:
     print(report.auc_report(ctx["set"].name, description, summaries, ctx["skipped"],
                             ctx["protocol"], ctx["out"], differences, agc_difference=agc,
                             groups=groups, estimator=estimator))
-    ctx["outputs"] += ["auc.md", "auc.csv", "auc.json"]
+    figures.plot_corner_errors(records, ctx["out"] / "corner_error.png",
+                               f"Corner error — {ctx['set'].name} ({len(ctx['pairs'])} pairs)",
+                               ctx["protocol"].thresholds)
+    ctx["outputs"] += ["auc.md", "auc.csv", "auc.json", "corner_error.png"]
 
 
 def _mn(ctx, records) -> None:

@@ -2,6 +2,8 @@
 
 * ``plot_match_numbers``: Fig. "Match Number" — every method's per-pair match numbers (RANSAC
   inliers), sorted, plus the GT-correct matches;
+* ``plot_corner_errors``: each method's cumulative corner-error curve, the curve whose area up
+  to a threshold is the AUC table's AUC@threshold;
 * ``compare_graphs`` + ``draw_graph_comparison``: Fig. "Comparison of graph construction
   methods" (a)–(h) on one image, with per-panel statistics;
 * ``plot_param_grid``: the β/α/θ parameter analysis (Figs. "parameter1/2");
@@ -63,6 +65,33 @@ def plot_match_numbers(records: dict, path: Path, title: str) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_corner_errors(records: dict, path: Path, title: str,
+                       thresholds=(5.0, 10.0, 25.0)) -> Path:
+    """records: method -> list of PairRecord. The share of pairs (%) whose corner error is at
+    most x px, for x up to the largest threshold; a failed pair never gets below any x, and a
+    pair whose method raised is left out, as in the AUC table."""
+    top = max(thresholds)
+    x = np.linspace(0.0, top, 501)
+    fig = Figure(figsize=(6.4, 4.4))
+    ax = fig.subplots()
+    for method, recs in records.items():
+        errors = np.sort([r.corner_error for r in recs if not r.error])
+        if not len(errors):
+            continue
+        share = 100.0 * np.searchsorted(errors, x, side="right") / len(errors)
+        ax.plot(x, share, label=f"{label(method)} ({len(errors)} pairs)")
+    for t in thresholds:
+        ax.axvline(t, color="0.6", linestyle=":", linewidth=1)
+    ax.set_xlim(0, top)
+    ax.set_ylim(0, 100)
+    ax.set_xlabel("mean corner error (px)")
+    ax.set_ylabel("pairs with at most this error (%)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(title)
     return _save(fig, path)
 
 

@@ -289,6 +289,7 @@ def summarize(records: list[PairRecord], protocol: Protocol = Protocol()) -> dic
         return float(np.mean([getattr(r, key) for r in records])) if records else float("nan")
 
     times = [r.time_total for r in records if np.isfinite(r.time_total)]
+    errors_px = [r.corner_error for r in records]
     return dict(pairs=t.n_pairs, failed=t.n_failed, auc=t.failures_as_inf,
                 auc_dropped=t.failures_dropped,
                 amn=average_match_number([r.inliers for r in records]),
@@ -296,7 +297,19 @@ def summarize(records: list[PairRecord], protocol: Protocol = Protocol()) -> dic
                 keypoints1=mean("keypoints1"),
                 time=float(np.mean(times)) if times else float("nan"),
                 errors=errors,
-                cached=sum(r.cached for r in records))
+                cached=sum(r.cached for r in records),
+                precision=_mean_share(records, "matches"),
+                matching_score=_mean_share(records, "keypoints0"),
+                median_error=float(np.median(errors_px)) if records else float("nan"))
+
+
+def _mean_share(records: list[PairRecord], of: str) -> float:
+    """Mean over the pairs of 100 × GT-correct / ``of`` (matches: SuperGlue's precision;
+    keypoints0: its matching score). A pair with none of ``of`` scores 0, as SuperGlue's."""
+    if not records:
+        return float("nan")
+    return float(np.mean([100.0 * r.correct / getattr(r, of) if getattr(r, of) else 0.0
+                          for r in records]))
 
 
 def paired_differences(records: dict[str, list[PairRecord]], baseline: str,

@@ -95,6 +95,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
                              failed=s["failed"], errors=s["errors"], amn=s["amn"], correct=s["correct"],
                              matches=s["matches"], keypoints0=s["keypoints0"],
                              keypoints1=s["keypoints1"], time_s=s["time"], cached=s["cached"],
+                             precision=s["precision"], matching_score=s["matching_score"],
+                             median_error=s["median_error"],
                              **{f"auc@{t}": v for t, v in zip(th, s["auc"])},
                              **{f"auc_dropped@{t}": v for t, v in zip(th, s["auc_dropped"])},
                              **_paper_cols(p)))
@@ -112,7 +114,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
           f"never counted as failures.", "",
           "Failures counted as infinite error:", "", md_table(head, rows), "",
           "Reference convention (failed pairs dropped):", "",
-          md_table(["method", "pairs used"] + [f"AUC@{t}" for t in th], dropped)]
+          md_table(["method", "pairs used"] + [f"AUC@{t}" for t in th], dropped), "",
+          _precision_block(summaries, protocol)]
     if differences:
         md += ["", _differences_block(differences, baseline)]
     if agc_difference is not None:
@@ -128,7 +131,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
     headers = ["method", "label", "status", "pairs", "failed", "errors"] + \
         [f"auc@{t}" for t in th] + \
         [f"auc_dropped@{t}" for t in th] + ["amn", "correct", "matches", "keypoints0",
-                                            "keypoints1", "time_s", "cached", "paper_auc@5",
+                                            "keypoints1", "time_s", "cached", "precision",
+                                            "matching_score", "median_error", "paper_auc@5",
                                             "paper_auc@10", "paper_auc@25", "paper_amn",
                                             "skip_reason"]
     write_csv(out_dir / "auc.csv", headers, csv_rows)
@@ -142,6 +146,21 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
                                           else asdict(agc_difference),
                                           groups=groups or {}))
     return text
+
+
+def _precision_block(summaries: dict, protocol) -> str:
+    """SuperGlue's per-pair precision and matching score, and the median corner error (the
+    means above hide how a method's pairs spread; glue-factory reports medians)."""
+    rows = [[_label(m), fmt(s["precision"], 1), fmt(s["matching_score"], 1),
+             fmt(s["median_error"])] for m, s in summaries.items()]
+    return "\n".join([
+        f"Per pair, then averaged: precision = GT-correct / matches, matching score = "
+        f"GT-correct / keypoints of image 0 (both %, < {protocol.correct_threshold:g} px; a pair "
+        f"without matches scores 0); median corner error over the pairs (px, a failed pair "
+        f"counts as infinite). corner_error.png plots each method's share of pairs below "
+        f"every error, the curve whose area the AUC is.", "",
+        md_table(["method", "precision %", "matching score %", "median corner error (px)"],
+                 rows)])
 
 
 def _signed(value: float) -> str:

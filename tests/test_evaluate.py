@@ -12,6 +12,7 @@ import torch
 
 import evaluate
 from evaluation.cache import FeatureCache, load_npz, prediction_settings
+from evaluation.harness import PairRecord, summarize
 from evaluation.latency import STAGES
 from evaluation.sets import sample_image
 from matching.pipeline import MatchOptions
@@ -63,10 +64,29 @@ def test_samples_run_writes_auc_table_figure_and_pictures(samples_run):
     summary = json.loads((out / "auc.json").read_text())
     assert len(summary["methods"]["ssn"]["auc"]) == 3
     assert cv2.imread(str(out / "match_number.png")) is not None
+    assert cv2.imread(str(out / "corner_error.png")) is not None
+    assert "| method | precision % | matching score % | median corner error (px) |" in md
+    assert 0 <= float(rows["ssn"]["precision"]) <= 100
     assert cv2.imread(str(out / "pictures" / "astronaut__ssn.png")) is not None
     per_pair = read_csv(out / "per_pair.csv")
     assert [r["pair"] for r in per_pair] == ["astronaut", "brick"]
     assert all(int(r["correct"]) <= int(r["matches"]) for r in per_pair)
+
+
+def test_precision_matching_score_and_median_are_per_pair_as_superglue():
+    """Precision and matching score are averaged over pairs (a pair without matches scores 0);
+    the median error counts a failed pair as infinite; errored pairs are left out."""
+    records = [PairRecord("a", "ssn", keypoints0=100, matches=10, correct=5, corner_error=1.0,
+                          failed=False),
+               PairRecord("b", "ssn", keypoints0=50, matches=0, correct=0),
+               PairRecord("c", "ssn", keypoints0=200, matches=40, correct=40, corner_error=3.0,
+                          failed=False),
+               PairRecord("d", "ssn", keypoints0=10, matches=10, correct=0, error="Boom")]
+    s = summarize(records)
+    assert s["precision"] == pytest.approx((50 + 0 + 100) / 3)
+    assert s["matching_score"] == pytest.approx((5 + 0 + 20) / 3)
+    assert s["median_error"] == 3.0 and s["errors"] == 1
+    assert summarize(records[1:2])["median_error"] == float("inf")
 
 
 def test_method_without_weights_is_reported_as_skipped(samples_run):
