@@ -21,7 +21,8 @@ Outputs in --output (default outputs/eval/<set>):
   latency.md/.csv/.json   Table "Latency" on one pair (each method in its own process)
   cgm.png, cgm.md/.csv    Fig. "Comparison of graph construction methods" (a)-(h)
   params.csv/.md/.png     parameter analysis over β, α, θ (GIMS, one pair)
-  pictures/*.png          match pictures (RANSAC inliers as red lines)
+  pictures/*.png          match pictures (RANSAC inliers as red lines; *__errors.png: every
+                          match coloured by its error under the true H)
   summary.json            settings, methods run and skipped (with reasons), outputs
 Predictions and per-image features are cached (evaluation/cache.py) under --cache_dir: a rerun
 with the same settings only recomputes the metrics; any changed setting computes afresh.

@@ -7,7 +7,8 @@
 * ``compare_graphs`` + ``draw_graph_comparison``: Fig. "Comparison of graph construction
   methods" (a)–(h) on one image, with per-panel statistics;
 * ``plot_param_grid``: the β/α/θ parameter analysis (Figs. "parameter1/2");
-* ``draw_pair_pictures``: match pictures (RANSAC inliers as red lines, matching/viz).
+* ``draw_pair_pictures``: match pictures (RANSAC inliers as red lines, matching/viz), and the
+  same matches coloured by their error under the true H.
 """
 from __future__ import annotations
 
@@ -184,9 +185,13 @@ def plot_param_grid(rows: list[dict], path: Path, defaults=(15.0, 2.0, 7), title
 
 
 def draw_pair_pictures(pair, predictions: dict, folder: Path) -> list[Path]:
-    """predictions: method -> (PairRecord, cached arrays). One PNG per method."""
+    """predictions: method -> (PairRecord, cached arrays). Two PNGs per method: the paper's
+    (RANSAC inliers as red lines) and ``__errors`` (every match coloured by its error under
+    the true H)."""
+    from datasets.ground_truth import reprojection_error
     from matching.io import save_image
-    from matching.viz import draw_matches
+    from matching.pipeline import match_endpoints
+    from matching.viz import draw_match_errors, draw_matches
     image0, image1, _ = pair.load()
     written = []
     for method, (rec, z) in predictions.items():
@@ -194,7 +199,13 @@ def draw_pair_pictures(pair, predictions: dict, folder: Path) -> list[Path]:
                  f"GT-correct {rec.correct}, keypoints {rec.keypoints0}/{rec.keypoints1}"]
         picture = draw_matches(image0, image1, z["keypoints0"], z["keypoints1"], z["matches"],
                                z["inliers"], lines)
-        path = Path(folder) / f"{pair.file_stem}__{method}.png"
-        save_image(path, picture)
-        written.append(path)
+        ends1 = match_endpoints(z["keypoints1"], z["matches"], z.get("refined1"))
+        errors = np.full(len(ends1), np.nan)
+        ok = np.isfinite(ends1).all(axis=1)
+        errors[ok] = reprojection_error(np.asarray(z["keypoints0"])[ok], ends1[ok], z["H_true"])
+        by_error = draw_match_errors(image0, image1, z["keypoints0"], ends1, errors, lines[:1])
+        for suffix, image in (("", picture), ("__errors", by_error)):
+            path = Path(folder) / f"{pair.file_stem}__{method}{suffix}.png"
+            save_image(path, image)
+            written.append(path)
     return written

@@ -1,11 +1,13 @@
 """Match pictures as in the paper's figures: the two images side by side, correct
-(RANSAC-inlier) matches as red lines, and the counts written on the picture."""
+(RANSAC-inlier) matches as red lines, and the counts written on the picture; and, where the
+true homography is known, every match coloured by its error (``draw_match_errors``)."""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
 RED, GREEN, BLUE, BLACK, WHITE = (0, 0, 255), (0, 200, 0), (255, 0, 0), (0, 0, 0), (255, 255, 255)
+ORANGE = (0, 150, 255)
 
 
 def side_by_side(image0: np.ndarray, image1: np.ndarray, gap: int = 10) -> tuple[np.ndarray, int]:
@@ -37,6 +39,35 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kpts
         cv2.circle(canvas, p, 2, GREEN, -1, cv2.LINE_AA)
         cv2.circle(canvas, q, 2, BLUE, -1, cv2.LINE_AA)
     _label(canvas, lines)
+    return canvas
+
+
+def draw_match_errors(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
+                      ends1: np.ndarray, errors: np.ndarray, lines: list[str],
+                      bands: tuple[float, float] = (1.0, 3.0), max_lines: int = 600) -> np.ndarray:
+    """Every match coloured by its error under the true H, as evaluation viewers do: green
+    below bands[0] px, orange up to bands[1], red beyond (wrong).
+
+    kpts0 (N,2) image-0 keypoints; ends1 (N,2) each one's matched image-1 point, NaN where
+    unmatched; errors (N,) px (NaN where unmatched). Wrong matches are drawn first, so the
+    correct ones stay visible on top; at most ``max_lines`` of each colour, evenly spread.
+    """
+    canvas, off = side_by_side(image0, image1)
+    matched = np.isfinite(ends1).all(axis=1) & np.isfinite(errors)
+    groups = ((RED, matched & (errors >= bands[1])),
+              (ORANGE, matched & (errors >= bands[0]) & (errors < bands[1])),
+              (GREEN, matched & (errors < bands[0])))
+    for colour, mask in groups:
+        idx = np.flatnonzero(mask)
+        if len(idx) > max_lines:
+            idx = idx[np.linspace(0, len(idx) - 1, max_lines).astype(int)]
+        for i in idx:
+            p = tuple(int(round(v)) for v in kpts0[i])
+            q = (int(round(ends1[i, 0])) + off, int(round(ends1[i, 1])))
+            cv2.line(canvas, p, q, colour, 1, cv2.LINE_AA)
+    counts = [int(m.sum()) for _, m in groups]
+    _label(canvas, lines + [f"< {bands[0]:g} px {counts[2]}, {bands[0]:g}-{bands[1]:g} px "
+                            f"{counts[1]}, >= {bands[1]:g} px {counts[0]} (green/orange/red)"])
     return canvas
 
 

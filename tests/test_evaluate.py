@@ -68,6 +68,7 @@ def test_samples_run_writes_auc_table_figure_and_pictures(samples_run):
     assert "| method | precision % | matching score % | median corner error (px) |" in md
     assert 0 <= float(rows["ssn"]["precision"]) <= 100
     assert cv2.imread(str(out / "pictures" / "astronaut__ssn.png")) is not None
+    assert cv2.imread(str(out / "pictures" / "astronaut__ssn__errors.png")) is not None
     per_pair = read_csv(out / "per_pair.csv")
     assert [r["pair"] for r in per_pair] == ["astronaut", "brick"]
     assert all(int(r["correct"]) <= int(r["matches"]) for r in per_pair)

@@ -1,0 +1,35 @@
+"""Match pictures: the paper's inlier lines and the error-coloured view."""
+import numpy as np
+
+from matching.viz import GREEN, ORANGE, RED, draw_match_errors, draw_matches
+
+
+def _has_colour(canvas: np.ndarray, colour) -> bool:
+    """Some bright pixel is a shade of ``colour`` (anti-aliased lines on black scale it)."""
+    c = np.array(colour, np.float64)
+    px = canvas.reshape(-1, 3).astype(np.float64)
+    shade = (px @ c) / (c @ c)
+    bright = shade > 0.5
+    return bool((np.abs(px[bright] - shade[bright, None] * c).max(axis=1) < 12).any())
+
+
+def test_error_view_colours_each_match_by_its_band_and_skips_the_unmatched():
+    image = np.zeros((200, 80, 3), np.uint8)      # lines below the label box (top 40 px)
+    kpts0 = np.array([[10.0, 110.0], [20.0, 130.0], [40.0, 150.0], [60.0, 120.0]])
+    ends1 = np.array([[10.0, 112.0], [20.0, 170.0], [50.0, 190.0], [np.nan, np.nan]])
+    for errors, present, absent in (
+            (np.array([0.5, 2.0, 5.0, np.nan]), (GREEN, ORANGE, RED), ()),
+            (np.array([0.5, 0.2, 0.9, np.nan]), (GREEN,), (ORANGE, RED))):
+        canvas = draw_match_errors(image, image, kpts0, ends1, errors, ["test"])
+        assert canvas.shape == (200, 170, 3)
+        assert all(_has_colour(canvas, c) for c in present)
+        assert not any(_has_colour(canvas, c) for c in absent)
+
+
+def test_inlier_view_draws_only_inliers():
+    image = np.zeros((60, 80, 3), np.uint8)
+    kpts = np.array([[10.0, 50.0], [40.0, 40.0]])
+    matches = np.array([1, 0])
+    none = draw_matches(image, image, kpts, kpts, matches, np.array([False, False]), [])
+    one = draw_matches(image, image, kpts, kpts, matches, np.array([True, False]), [])
+    assert not _has_colour(none, RED) and _has_colour(one, RED)
