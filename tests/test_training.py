@@ -80,6 +80,7 @@ def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_
     assert (weights / "gims_matcher.pt").is_file()
     val = [json.loads(line) for line in open(out_g / "log.jsonl") if "validation" in line]
     assert [v["step"] for v in val] == [0, 2]          # the start is validated too
+    assert cv2.imread(str(out_g / "curves.png")) is not None    # redrawn at each validation
     assert {"auc5", "auc10", "correct", "match_threshold", "by_threshold"} <= set(val[-1]["validation"])
     per_pair = val[-1]["validation"]["per_pair"]          # paired comparisons between steps
     assert len(per_pair["names"]) == 1 and per_pair["names"][0].startswith("0/")  # seed/image

@@ -8,6 +8,7 @@ Files in ``args.output``:
                  best score), atomic
     best.pt      the model with the best validation score so far (same format)
     log.jsonl    one JSON line per logged step / validation
+    curves.png   the loss and validation curves, redrawn at each validation (training/curves.py)
     args.json    the arguments of the run
 """
 from __future__ import annotations
@@ -293,6 +294,7 @@ def _validate(model, task, device, main, step, best, log, out, extra, world):
         tqdm.write(f"step {step}: validation " +
                    ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()
                              if isinstance(v, (int, float))))
+        _draw_curves(out)
         if metrics["score"] > best:
             best = metrics["score"]
             state = _state(model, opt, sched, step, total, epoch, best, args, task, drawn)
@@ -301,3 +303,13 @@ def _validate(model, task, device, main, step, best, log, out, extra, world):
     if world > 1:
         dist.barrier()
     return metrics, best
+
+
+def _draw_curves(out: Path) -> None:
+    """Redraw out/curves.png (training.curves). A picture that cannot be drawn is reported and
+    the run goes on: the log it is drawn from is complete either way."""
+    from training.curves import plot_curves
+    try:
+        plot_curves(out / "log.jsonl", out / "curves.png")
+    except (OSError, ValueError, RuntimeError) as exc:
+        tqdm.write(f"warning: curves.png not drawn: {exc}")
