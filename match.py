@@ -30,7 +30,7 @@ from evaluation.metrics import corner_error  # noqa: E402
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
-from matching.viz import draw_matches  # noqa: E402
+from matching.viz import VIZ_STYLES, draw_result  # noqa: E402
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import PairingWarning  # noqa: E402
 
@@ -62,6 +62,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="matcher (default gims; the demo picks the best one with weights)")
     p.add_argument("--output", help="write matches to this .npz")
     p.add_argument("--viz", help="write a picture of the matches (.png/.jpg)")
+    p.add_argument("--viz_by", choices=VIZ_STYLES, default="inliers",
+                   help="--viz and --pictures: inliers (default: RANSAC's inliers as red "
+                        "lines, as the paper's figures) or confidence (every match coloured "
+                        "by its confidence, blue 0 to red 1)")
     p.add_argument("--max_keypoints", type=int, default=None,
                    help="strongest SIFT keypoints kept; 0 keeps all (default 10000; demo 2048)")
     p.add_argument("--resize", type=int, nargs=2, metavar=("W", "H"),
@@ -208,8 +212,7 @@ def run(args: argparse.Namespace) -> int:
     if args.viz:
         label = [f"{method.upper()}: {result.num_inliers} inliers / {result.num_matches} matches",
                  f"keypoints {len(result.keypoints0)} / {len(result.keypoints1)}"]
-        picture = draw_matches(image0, image1, result.keypoints0, result.keypoints1,
-                               result.matches, result.inliers, label)
+        picture = draw_result(result, image0, image1, label, args.viz_by)
         save_image(args.viz, picture)
         print(f"wrote {args.viz}")
     if args.graph_viz and result.graph0 is not None:
@@ -258,7 +261,7 @@ def run_pairs(args: argparse.Namespace) -> int:
     jobs = read_pairs_file(args.pairs, args.input_dir)
     matcher = make_matcher(args, args.method or "gims")
     done = match_batch(matcher, jobs, args.output_dir, args.pictures, args.overwrite,
-                       hloc=args.hloc)
+                       hloc=args.hloc, picture_style=args.viz_by)
     print(f"{len(jobs)} pairs: {done.matched} matched, {done.skipped} skipped (their .npz "
           f"exists), {done.failed} failed; wrote {Path(args.output_dir) / 'matches.csv'}")
     if done.hloc_pairs is not None:

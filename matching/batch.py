@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from matching.io import ImageError, atomic_write, load_image, save_image, save_npz
-from matching.viz import draw_matches
+from matching.viz import draw_result
 
 FEATURE_MEMORY = 8        # images whose features are kept: consecutive pairs often share one
 CSV_FIELDS = ("image0", "image1", "output", "status", "keypoints0", "keypoints1", "matches",
@@ -99,9 +99,11 @@ class _FeatureMemory:
 
 
 def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: bool = False,
-                overwrite: bool = False, log=print, hloc: bool = False) -> BatchSummary:
+                overwrite: bool = False, log=print, hloc: bool = False,
+                picture_style: str = "inliers") -> BatchSummary:
     """Match every job with ``matcher`` (a matching.pipeline.Matcher), writing the outputs;
-    with ``hloc`` also features.h5 and matches.h5 (matching/hloc_export.py)."""
+    with ``hloc`` also features.h5 and matches.h5 (matching/hloc_export.py); ``picture_style``
+    as matching.viz.draw_result's."""
     out = Path(output_dir)
     memory = _FeatureMemory(matcher)
     summary = BatchSummary()
@@ -124,8 +126,7 @@ def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: 
             label = [f"{result.method.upper()}: {result.num_inliers} inliers / "
                      f"{result.num_matches} matches"]
             save_image(out / f"{job.stem}_matches.png",
-                       draw_matches(image0, image1, result.keypoints0, result.keypoints1,
-                                    result.matches, result.inliers, label))
+                       draw_result(result, image0, image1, label, picture_style))
         summary.matched += 1
         for name, image in ((job.name0, image0), (job.name1, image1)):
             summary.image_sizes[name] = (image.shape[1], image.shape[0])

@@ -71,6 +71,44 @@ def draw_match_errors(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
     return canvas
 
 
+def draw_confidence(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
+                    ends1: np.ndarray, confidence: np.ndarray, lines: list[str],
+                    max_lines: int = 600) -> np.ndarray:
+    """Every output match coloured by its confidence on the jet scale (blue 0 to red 1), as
+    SuperGlue's and LightGlue's pictures; the weakest are drawn first, so the strongest stay on
+    top, and at most ``max_lines`` spread evenly over the ranks. kpts0 (N,2); ends1 (N,2), NaN
+    where unmatched; confidence (N,) in [0, 1]."""
+    canvas, off = side_by_side(image0, image1)
+    idx = np.flatnonzero(np.isfinite(ends1).all(axis=1))
+    idx = idx[np.argsort(confidence[idx], kind="stable")]
+    if len(idx) > max_lines:     # evenly by rank, so that every confidence stays in view
+        idx = idx[np.linspace(0, len(idx) - 1, max_lines).astype(int)]
+    levels = np.clip(np.round(255 * confidence[idx]), 0, 255).astype(np.uint8)
+    colours = cv2.applyColorMap(levels.reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
+    for i, colour in zip(idx, colours):
+        p = tuple(int(round(v)) for v in kpts0[i])
+        q = (int(round(ends1[i, 0])) + off, int(round(ends1[i, 1])))
+        cv2.line(canvas, p, q, tuple(int(c) for c in colour), 1, cv2.LINE_AA)
+    _label(canvas, lines + ["colour: confidence, blue 0 to red 1"])
+    return canvas
+
+
+VIZ_STYLES = ("inliers", "confidence")
+
+
+def draw_result(result, image0: np.ndarray, image1: np.ndarray, lines: list[str],
+                style: str = "inliers") -> np.ndarray:
+    """A matching.pipeline.MatchResult as a picture: "inliers", the paper's (RANSAC inliers
+    as red lines), or "confidence" (every match on the jet scale, ``draw_confidence``)."""
+    if style == "inliers":
+        return draw_matches(image0, image1, result.keypoints0, result.keypoints1,
+                            result.matches, result.inliers, lines)
+    if style == "confidence":
+        return draw_confidence(image0, image1, result.keypoints0, result.endpoints1,
+                               np.asarray(result.match_confidence, np.float64), lines)
+    raise ValueError(f"unknown picture style {style!r}; choose one of {', '.join(VIZ_STYLES)}")
+
+
 def _label(canvas: np.ndarray, lines: list[str]) -> None:
     scale = max(0.5, canvas.shape[0] / 900)
     thick = max(1, int(round(scale * 1.5)))

@@ -43,6 +43,10 @@ def test_ssn_end_to_end_writes_npz_and_picture(tmp_path, pair_files):
     err = np.linalg.norm(est[:, :2] / est[:, 2:] - ref[:, :2] / ref[:, 2:], axis=1)
     assert err.mean() < 3.0
     assert cv2.imread(str(viz)) is not None
+    by_confidence = tmp_path / "confidence.png"
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--viz", by_confidence,
+                   "--viz_by", "confidence", "--max_keypoints", 2000) == 0
+    assert cv2.imread(str(by_confidence)).shape == cv2.imread(str(viz)).shape
 
 
 def test_scn_with_explicit_random_carhynet(tmp_path, pair_files, random_carhynet_dir):
@@ -154,6 +158,7 @@ def test_very_large_image_is_downscaled_with_a_notice(tmp_path, photo_bgr, capsy
     ["--viz", "matches.xyz"],                               # no encoder for it
     ["--graph_viz", "graph"],
     ["--size_dustbin", "20"],                               # SLOPE and FROM
+    ["--viz_by", "rainbow"],
 ])
 def test_bad_flags_exit_with_usage_error(args):
     with pytest.raises(SystemExit) as exc:

@@ -1,7 +1,11 @@
 """Match pictures: the paper's inlier lines and the error-coloured view."""
-import numpy as np
+from types import SimpleNamespace
 
-from matching.viz import GREEN, ORANGE, RED, draw_match_errors, draw_matches
+import numpy as np
+import pytest
+
+from matching.viz import (BLUE, GREEN, ORANGE, RED, draw_confidence, draw_match_errors,
+                          draw_matches, draw_result)
 
 
 def _has_colour(canvas: np.ndarray, colour) -> bool:
@@ -9,7 +13,7 @@ def _has_colour(canvas: np.ndarray, colour) -> bool:
     c = np.array(colour, np.float64)
     px = canvas.reshape(-1, 3).astype(np.float64)
     shade = (px @ c) / (c @ c)
-    bright = shade > 0.5
+    bright = shade > 0.3
     return bool((np.abs(px[bright] - shade[bright, None] * c).max(axis=1) < 12).any())
 
 
@@ -33,3 +37,27 @@ def test_inlier_view_draws_only_inliers():
     none = draw_matches(image, image, kpts, kpts, matches, np.array([False, False]), [])
     one = draw_matches(image, image, kpts, kpts, matches, np.array([True, False]), [])
     assert not _has_colour(none, RED) and _has_colour(one, RED)
+
+
+def test_confidence_view_runs_blue_to_red_and_skips_the_unmatched():
+    image = np.zeros((200, 80, 3), np.uint8)
+    kpts0 = np.array([[10.0, 110.0], [40.0, 150.0], [60.0, 120.0]])
+    ends1 = np.array([[10.0, 112.0], [50.0, 190.0], [np.nan, np.nan]])
+    both = draw_confidence(image, image, kpts0, ends1, np.array([0.0, 1.0, 0.5]), [])
+    # jet: 0 is dark blue (128, 0, 0) in BGR, 1 dark red (0, 0, 128)
+    assert _has_colour(both, BLUE) and _has_colour(both, RED)
+    low = draw_confidence(image, image, kpts0, ends1, np.array([0.0, 0.0, 1.0]), [])
+    assert _has_colour(low, BLUE) and not _has_colour(low, RED)   # the 1.0 is unmatched
+
+
+def test_draw_result_picks_the_style_and_refuses_an_unknown_one():
+    image = np.zeros((60, 80, 3), np.uint8)
+    kpts = np.array([[10.0, 50.0], [40.0, 40.0]])
+    result = SimpleNamespace(keypoints0=kpts, keypoints1=kpts, matches=np.array([1, -1]),
+                             inliers=np.array([True, False]),
+                             match_confidence=np.array([0.9, 0.0]),
+                             endpoints1=np.array([[40.0, 40.0], [np.nan, np.nan]]))
+    assert _has_colour(draw_result(result, image, image, [], "inliers"), RED)
+    assert draw_result(result, image, image, [], "confidence").shape == (60, 170, 3)
+    with pytest.raises(ValueError, match="unknown picture style"):
+        draw_result(result, image, image, [], "rainbow")
