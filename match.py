@@ -10,7 +10,8 @@ and, for gims/dgims, the graphs (edges0/1 in keypoint indices, kept0/1). With --
 holds refined1 (N,2): each match's image-1 end after the sub-pixel fit (NaN where unmatched).
 With --pairs, every pair of a pairs file is matched into --output_dir (matching/batch.py);
 --hloc adds features.h5 / matches.h5 in hloc's layout. --onnx FILE runs the GNN matcher that
-export_onnx.py wrote, in onnxruntime.
+export_onnx.py wrote, in onnxruntime. Pictures: --viz (RANSAC inliers, or every match by its
+confidence with --viz_by confidence), --warp_viz (image 0 warped by H onto image 1), --graph_viz.
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ from evaluation.metrics import corner_error  # noqa: E402
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
-from matching.viz import VIZ_STYLES, draw_result  # noqa: E402
+from matching.viz import VIZ_STYLES, draw_result, warp_overlay  # noqa: E402
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import PairingWarning  # noqa: E402
 
@@ -97,10 +98,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--size_dustbin", type=float, nargs=2, metavar=("SLOPE", "FROM"),
                    help="GNN: keypoint i's dustbin score + SLOPE x max(0, log2(size_i / FROM)) for its SIFT size in px (default: the weights' own; 0 8 is the paper's single dustbin score)")
     p.add_argument("--graph_viz", help="gims/dgims: write a picture of image0's graph")
+    p.add_argument("--warp_viz", help="write image 0 warped by the estimated H onto image 1 "
+                                      "(.png/.jpg): a check of H and the fused picture")
     p.add_argument("--debug", action="store_true", help="show full tracebacks")
     args = p.parse_args(argv)
     if args.pairs is not None:
-        given = [f"--{f}" for f in ("image0", "image1", "output", "viz", "graph_viz")
+        given = [f"--{f}" for f in ("image0", "image1", "output", "viz", "graph_viz", "warp_viz")
                  if getattr(args, f)]
         if given:
             p.error(f"--pairs writes into --output_dir; drop {', '.join(given)}")
@@ -112,7 +115,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--input_dir, --output_dir, --pictures, --overwrite and --hloc go with --pairs")
     if (args.image0 is None) != (args.image1 is None):
         p.error("give both --image0 and --image1, or neither for the demo")
-    for flag in ("output", "viz", "graph_viz"):
+    for flag in ("output", "viz", "graph_viz", "warp_viz"):
         path = getattr(args, flag)
         if path and Path(path).is_dir():
             p.error(f"--{flag} {path} is a folder; give a file name")
@@ -122,7 +125,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--output must end in .npz")
     # Checked before any work, so that a bad picture name cannot leave the .npz
     # written and the picture missing.
-    for flag, allowed in (("viz", VIZ_SUFFIXES), ("graph_viz", GRAPH_VIZ_SUFFIXES)):
+    for flag, allowed in (("viz", VIZ_SUFFIXES), ("graph_viz", GRAPH_VIZ_SUFFIXES),
+                          ("warp_viz", VIZ_SUFFIXES)):
         path = getattr(args, flag)
         if path and Path(path).suffix.lower() not in allowed:
             p.error(f"--{flag} must end in one of {', '.join(allowed)}")
@@ -215,6 +219,9 @@ def run(args: argparse.Namespace) -> int:
         picture = draw_result(result, image0, image1, label, args.viz_by)
         save_image(args.viz, picture)
         print(f"wrote {args.viz}")
+    if args.warp_viz:
+        save_image(args.warp_viz, warp_overlay(image0, image1, result.H))
+        print(f"wrote {args.warp_viz}")
     if args.graph_viz and result.graph0 is not None:
         from graph.draw import draw_graph
         draw_graph(image0, result.keypoints0, result.graph0, args.graph_viz,

@@ -93,6 +93,29 @@ def draw_confidence(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
     return canvas
 
 
+def warp_overlay(image0: np.ndarray, image1: np.ndarray, H: np.ndarray | None) -> np.ndarray:
+    """Image 0 warped by H (image0 -> image1 pixels) onto image 1, half and half where it
+    lands, with image 0's border drawn in green: how far to trust H at a glance, and the
+    image fusion users build from it. Without an H, image 1 labelled so."""
+    canvas = image1.copy()
+    if H is None or not np.isfinite(H).all():
+        _label(canvas, ["no homography found"])
+        return canvas
+    h1, w1 = image1.shape[:2]
+    warped = cv2.warpPerspective(image0, H, (w1, h1), flags=cv2.INTER_LINEAR)
+    covered = cv2.warpPerspective(np.full(image0.shape[:2], 255, np.uint8), H, (w1, h1),
+                                  flags=cv2.INTER_NEAREST) > 0
+    canvas[covered] = (0.5 * image1[covered] + 0.5 * warped[covered]).astype(np.uint8)
+    h0, w0 = image0.shape[:2]
+    border = np.array([[0, 0], [w0 - 1, 0], [w0 - 1, h0 - 1], [0, h0 - 1]], np.float64)
+    projected = cv2.perspectiveTransform(border.reshape(-1, 1, 2), H).reshape(-1, 2)
+    if np.isfinite(projected).all() and np.abs(projected).max() < 1e6:
+        cv2.polylines(canvas, [np.round(projected).astype(np.int32).reshape(-1, 1, 2)], True,
+                      GREEN, 2, cv2.LINE_AA)
+    _label(canvas, ["image 0 warped by H onto image 1"])
+    return canvas
+
+
 VIZ_STYLES = ("inliers", "confidence")
 
 

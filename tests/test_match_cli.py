@@ -47,6 +47,10 @@ def test_ssn_end_to_end_writes_npz_and_picture(tmp_path, pair_files):
     assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--viz", by_confidence,
                    "--viz_by", "confidence", "--max_keypoints", 2000) == 0
     assert cv2.imread(str(by_confidence)).shape == cv2.imread(str(viz)).shape
+    warped = tmp_path / "warped.png"
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--warp_viz", warped,
+                   "--max_keypoints", 2000) == 0
+    assert cv2.imread(str(warped)).shape == cv2.imread(str(p1)).shape
 
 
 def test_scn_with_explicit_random_carhynet(tmp_path, pair_files, random_carhynet_dir):
@@ -159,6 +163,8 @@ def test_very_large_image_is_downscaled_with_a_notice(tmp_path, photo_bgr, capsy
     ["--graph_viz", "graph"],
     ["--size_dustbin", "20"],                               # SLOPE and FROM
     ["--viz_by", "rainbow"],
+    ["--warp_viz", "fused.pdf"],                            # OpenCV cannot write it
+    ["--pairs", "p.txt", "--output_dir", "o", "--warp_viz", "w.png"],
 ])
 def test_bad_flags_exit_with_usage_error(args):
     with pytest.raises(SystemExit) as exc:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from matching.viz import (BLUE, GREEN, ORANGE, RED, draw_confidence, draw_match_errors,
-                          draw_matches, draw_result)
+                          draw_matches, draw_result, warp_overlay)
 
 
 def _has_colour(canvas: np.ndarray, colour) -> bool:
@@ -61,3 +61,17 @@ def test_draw_result_picks_the_style_and_refuses_an_unknown_one():
     assert draw_result(result, image, image, [], "confidence").shape == (60, 170, 3)
     with pytest.raises(ValueError, match="unknown picture style"):
         draw_result(result, image, image, [], "rainbow")
+
+
+def test_warp_overlay_blends_where_image0_lands_and_says_when_there_is_no_h():
+    image0 = np.full((100, 120, 3), 200, np.uint8)
+    image1 = np.zeros((100, 120, 3), np.uint8)
+    shift = np.array([[1.0, 0, 60], [0, 1, 0], [0, 0, 1]])     # image 0 lands on the right half
+    overlay = warp_overlay(image0, image1, shift)
+    assert overlay.shape == image1.shape
+    assert overlay[70, 90].tolist() == [100, 100, 100]          # half and half
+    assert overlay[70, 30].tolist() == [0, 0, 0]                # not covered: image 1 as it is
+    assert _has_colour(overlay, GREEN)                          # image 0's border
+    for missing in (None, np.full((3, 3), np.nan)):
+        plain = warp_overlay(image0, image1, missing)
+        assert plain.shape == image1.shape and plain[70:, :].max() == 0
