@@ -144,6 +144,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "points (evaluate.py --refine), so best.pt is picked under it")
     p.add_argument("--carhynet_weights", default="weights", help="gims: folder with car_hynet.pt")
     p.add_argument("--no_photometric", action="store_true")
+    p.add_argument("--perspective", type=float, default=0.0,
+                   help="gims, online pairs: the training homography's perspective term "
+                        "(default 0.0, the reference's training config; 0.0008 is the test "
+                        "preset's, as validation and evaluation pairs have)")
     p.add_argument("--cache_workers", type=int, default=2)
     p.add_argument("--log_every", type=int, default=10)
     p.add_argument("--val_every", type=int, default=200)
@@ -178,6 +182,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--positive_px applies to --model carhynet with --pairs online only")
     if args.near_miss_weight < 0:
         p.error("--near_miss_weight must be >= 0")
+    if not args.perspective >= 0:
+        p.error("--perspective must be >= 0")
+    if args.perspective and (args.model != "gims" or args.pairs != "online" or args.use_cache):
+        # The fixed pair cache was drawn with the training preset when it was built.
+        p.error("--perspective applies to --model gims with --pairs online only")
     if args.keypoint_inputs != "xy" and (args.model != "gims" or args.pairs != "online"):
         # The fixed pair cache stores no keypoint sizes.
         p.error("--keypoint_inputs xy_scale needs --model gims with --pairs online")

@@ -65,17 +65,20 @@ def build_training_pair(record: dict, max_keypoints: int, graph: str, graph_para
 
 
 def make_front_end(paths: Sequence[Path], carhynet_dir, size, photometric: bool, seed: int,
-                   device: str = "cpu"):
-    """(pair maker over ``paths`` with the TRAIN preset, SIFT, CAR-HyNet on ``device``), made
-    in the process that uses them; OpenCV limited to one thread (the pair makers run beside
-    the trainer)."""
+                   device: str = "cpu", perspective: float = 0.0):
+    """(pair maker over ``paths`` with the TRAIN preset, its perspective term set to
+    ``perspective``, SIFT, CAR-HyNet on ``device``), made in the process that uses them; OpenCV
+    limited to one thread (the pair makers run beside the trainer)."""
+    from dataclasses import replace
+
     import cv2
     from datasets.homographies import TRAIN_PRESET
     from datasets.pairs import HomographyPairDataset
     from features.sift import create_sift
     from models.weights import load_carhynet
     cv2.setNumThreads(1)
-    pairs = HomographyPairDataset([Path(p) for p in paths], TRAIN_PRESET, tuple(size),
+    preset = replace(TRAIN_PRESET, perspective=perspective)
+    pairs = HomographyPairDataset([Path(p) for p in paths], preset, tuple(size),
                                   photometric=photometric, seed=seed)
     return pairs, create_sift(), load_carhynet(carhynet_dir, device)
 
@@ -105,15 +108,17 @@ class OnlineMatcherPairs(torch.utils.data.IterableDataset):
 
     paths: training images; carhynet_dir: folder with car_hynet.pt (loaded in the worker);
     graph / graph_params: the training graph (``graph.builders.build_graph`` name and kwargs);
-    positive_px, near_px: the labels' radius and the imprecise partners' (``build_training_pair``).
+    positive_px, near_px: the labels' radius and the imprecise partners' (``build_training_pair``);
+    perspective: the homographies' perspective term (0: the TRAIN preset's, 0.0008: TEST's).
     """
 
     def __init__(self, paths: Sequence[Path], carhynet_dir, *, size=(640, 480),
                  max_keypoints: int = 1024, photometric: bool = True, graph: str = "agc",
                  graph_params: dict | None = None, seed: int = 0, epoch: int = 0,
                  rank: int = 0, world: int = 1, start: int = 0, positive_px: float = 3.0,
-                 near_px: float = 0.0):
+                 near_px: float = 0.0, perspective: float = 0.0):
         super().__init__()
+        self.perspective = perspective
         self.paths = [Path(p) for p in paths]
         self.carhynet_dir = carhynet_dir
         self.size, self.max_keypoints, self.photometric = tuple(size), max_keypoints, photometric
@@ -128,7 +133,8 @@ class OnlineMatcherPairs(torch.utils.data.IterableDataset):
     def _setup(self):
         """Heavy state, made in the process that iterates (the DataLoader worker)."""
         pairs, sift, carhynet = make_front_end(self.paths, self.carhynet_dir, self.size,
-                                               self.photometric, self.seed)
+                                               self.photometric, self.seed,
+                                               perspective=self.perspective)
         pairs.set_epoch(self.epoch)
         self._front_end = (pairs, sift, carhynet)
 

@@ -875,3 +875,27 @@ def test_resume_refuses_another_optimiser_or_loss_but_not_another_precision(
     check_same_objective(train.parse_args(common), {})      # a run from before the flags
     assert run([*common, "--max_steps", "2", "--resume", "--bf16"], tmp_path) == 0
     assert checkpoint.load(tmp_path / "r" / "last.pt", "gims")["step"] == 2
+
+
+def test_perspective_reaches_the_online_pairs_and_is_checked(photo_folder, capsys):
+    """--perspective P: the online matcher pairs' homographies get the TEST preset's kind of
+    perspective term (row 3), 0 keeps them affine; other modes refuse it in one line."""
+    from datasets.online_pairs import OnlineMatcherPairs
+    from models.weights import WEIGHTS_DIR
+    paths = sorted(photo_folder.glob("*.jpg"))
+    rows = {}
+    for perspective in (0.0, 0.0008):
+        pairs = OnlineMatcherPairs(paths, WEIGHTS_DIR, size=(160, 120), perspective=perspective)
+        pairs._setup()
+        rows[perspective] = np.array([pairs._front_end[0][i]["H_0to1"].numpy()[2, :2]
+                                      for i in range(len(paths))])
+    assert np.abs(rows[0.0]).max() < 1e-12
+    assert np.abs(rows[0.0008]).max() > 1e-5
+    args = train.parse_args([*GIMS, "--data", str(photo_folder), "--perspective", "0.0008"])
+    assert args.perspective == 0.0008
+    for flags, message in ((["--perspective", "-1"], "must be >= 0"),
+                           (["--pairs", "cache", "--perspective", "0.0008"], "online only"),
+                           (["--model", "carhynet", "--perspective", "0.0008"], "online only")):
+        with pytest.raises(SystemExit) as exit_:
+            train.parse_args([*GIMS, "--data", str(photo_folder), *flags])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err

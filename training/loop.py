@@ -260,7 +260,7 @@ OBJECTIVE_ARGS = ("lr", "weight_decay", "optimizer", "group_lr", "schedule", "wa
                   "clip_grad", "batch_size", "pairs_per_batch", "margin", "positive_px",
                   "near_miss_weight", "near_miss_px", "near_miss_target", "shift_negatives",
                   "shift_margin", "shift_weight", "bn_frozen", "beta", "alpha", "theta", "size",
-                  "no_photometric")
+                  "no_photometric", "perspective")
 
 
 def check_same_objective(args, recorded: dict | None) -> None:

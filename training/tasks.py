@@ -269,7 +269,8 @@ class MatcherTask:
                 max_keypoints=self.args.max_keypoints, photometric=not self.args.no_photometric,
                 graph=self.args.graph, graph_params=self._graph_params(), seed=self.args.seed,
                 epoch=epoch, rank=rank, world=world, start=start,
-                positive_px=self.args.positive_px, near_px=self._near_px())
+                positive_px=self.args.positive_px, near_px=self._near_px(),
+                perspective=getattr(self.args, "perspective", 0.0))
             yield from online_loader(dataset, self.args.pair_workers)
             return
         # A cache still being filled (datasets.grow_pair_cache) grows between epochs. Resuming
