@@ -3,6 +3,7 @@
     python match.py                                   # demo on a built-in pair
     python match.py --image0 a.jpg --image1 b.jpg --method gims --output out.npz --viz out.png
     python match.py --pairs pairs.txt --input_dir images/ --output_dir out/ [--pictures] [--hloc]
+    python match.py --video clip.mp4 --output_video matches.mp4 [--image0 reference.png]
 
 The npz holds keypoints0 (N,2), keypoints1 (M,2) in the input images' pixels, matches (N,)
 (index into keypoints1 or -1), match_confidence (N,), homography (3,3; NaN if none), inliers (N,)
@@ -10,7 +11,8 @@ and, for gims/dgims, the graphs (edges0/1 in keypoint indices, kept0/1). With --
 holds refined1 (N,2): each match's image-1 end after the sub-pixel fit (NaN where unmatched).
 With --pairs, every pair of a pairs file is matched into --output_dir (matching/batch.py);
 --hloc adds features.h5 / matches.h5 in hloc's layout. --onnx FILE runs the GNN matcher that
-export_onnx.py wrote, in onnxruntime. Pictures: --viz (RANSAC inliers, or every match by its
+export_onnx.py wrote, in onnxruntime. --video FILE_OR_FOLDER --output_video OUT.mp4 matches a
+reference (--image0, or the first frame) against every frame (matching/video.py). Pictures: --viz (RANSAC inliers, or every match by its
 confidence with --viz_by confidence), --warp_viz (image 0 warped by H onto image 1), --graph_viz.
 """
 from __future__ import annotations
@@ -59,12 +61,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--hloc", action="store_true",
                    help="--pairs: also write OUTPUT_DIR/features.h5 and matches.h5 in hloc's "
                         "layout, for its COLMAP reconstruction")
+    p.add_argument("--video", help="a video file or a folder of frames: match the reference "
+                   "(--image0, default the first frame) against every frame (matching/video.py)")
+    p.add_argument("--output_video", help="--video: the video of the matches (.mp4/.avi); "
+                   "<stem>_frames.csv beside it lists each frame's counts")
+    p.add_argument("--every", type=int, default=1, help="--video: match every N-th frame")
+    p.add_argument("--max_frames", type=int, default=0,
+                   help="--video: stop after this many matched frames (default 0: all)")
     p.add_argument("--method", choices=METHODS, default=None,
                    help="matcher (default gims; the demo picks the best one with weights)")
     p.add_argument("--output", help="write matches to this .npz")
     p.add_argument("--viz", help="write a picture of the matches (.png/.jpg)")
     p.add_argument("--viz_by", choices=VIZ_STYLES, default="inliers",
-                   help="--viz and --pictures: inliers (default: RANSAC's inliers as red "
+                   help="--viz, --pictures and --video: inliers (default: RANSAC's inliers as red "
                         "lines, as the paper's figures) or confidence (every match coloured "
                         "by its confidence, blue 0 to red 1)")
     p.add_argument("--max_keypoints", type=int, default=None,
@@ -113,7 +122,11 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error(f"--output_dir {args.output_dir} is a file")
     elif args.input_dir or args.output_dir or args.pictures or args.overwrite or args.hloc:
         p.error("--input_dir, --output_dir, --pictures, --overwrite and --hloc go with --pairs")
-    if (args.image0 is None) != (args.image1 is None):
+    if args.video is not None:
+        _check_video_args(p, args)
+    elif args.output_video or args.every != 1 or args.max_frames:
+        p.error("--output_video, --every and --max_frames go with --video")
+    elif (args.image0 is None) != (args.image1 is None):
         p.error("give both --image0 and --image1, or neither for the demo")
     for flag in ("output", "viz", "graph_viz", "warp_viz"):
         path = getattr(args, flag)
@@ -133,6 +146,25 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.graph_viz and args.method not in ("gims", "dgims", None):
         p.error("--graph_viz needs --method gims or dgims")
     return args
+
+
+def _check_video_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """--video takes a reference (--image0, optional) and writes --output_video only."""
+    from matching.video import check_video_output
+    given = [f"--{f}" for f in ("pairs", "image1", "output", "viz", "graph_viz", "warp_viz")
+             if getattr(args, f)]
+    if given:
+        p.error(f"--video writes --output_video; drop {', '.join(given)}")
+    if not args.output_video:
+        p.error("--video needs --output_video FILE (.mp4 or .avi)")
+    try:
+        check_video_output(args.output_video)
+    except ValueError as exc:
+        p.error(str(exc))
+    if Path(args.output_video).is_dir():
+        p.error(f"--output_video {args.output_video} is a folder; give a file name")
+    if args.every < 1 or args.max_frames < 0:
+        p.error("--every must be >= 1 and --max_frames >= 0")
 
 
 def _nearest_existing(folder: Path) -> Path:
@@ -189,6 +221,8 @@ def run(args: argparse.Namespace) -> int:
     true_H = None
     if args.pairs is not None:
         return run_pairs(args)
+    if args.video is not None:
+        return run_video(args)
     if args.image0 is None:
         image0, image1, true_H = demo_pair()
         method, why = (args.method, "as asked") if args.method else demo_method(args.weights)
@@ -278,6 +312,18 @@ def run_pairs(args: argparse.Namespace) -> int:
         print(f"error: {done.failed} of {len(jobs)} pairs failed (listed in "
               f"{Path(args.output_dir) / 'matches.csv'})", file=sys.stderr)
         return 2
+    return 0
+
+
+def run_video(args: argparse.Namespace) -> int:
+    """The reference against every frame of --video, into --output_video."""
+    from matching.video import match_video
+    reference = load_image(args.image0) if args.image0 else None
+    matcher = make_matcher(args, args.method or "gims")
+    done = match_video(matcher, args.video, args.output_video, reference, args.every,
+                       args.max_frames, args.viz_by)
+    print(f"{done.frames} frames matched, {done.with_homography} with a homography; wrote "
+          f"{args.output_video} and {done.csv_path}")
     return 0
 
 

@@ -14,14 +14,12 @@ it). A pair that fails (an unreadable image, say) is reported in one line and th
 """
 from __future__ import annotations
 
-import csv
-import io
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from matching.io import ImageError, atomic_write, load_image, save_image, save_npz
+from matching.io import ImageError, load_image, save_csv, save_image, save_npz
 from matching.viz import draw_result
 
 FEATURE_MEMORY = 8        # images whose features are kept: consecutive pairs often share one
@@ -135,7 +133,7 @@ def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: 
                                  inliers=result.num_inliers, time_s=f"{seconds:.3f}"))
         log(f"pair {i}/{len(jobs)} {job.image0.name} {job.image1.name}: "
             f"{result.num_matches} matches, {result.num_inliers} inliers")
-    _write_csv(out / "matches.csv", summary.rows)
+    save_csv(out / "matches.csv", CSV_FIELDS, summary.rows)
     if hloc:
         from matching.hloc_export import write_hloc
         summary.hloc_pairs = write_hloc(jobs, out, summary.image_sizes)
@@ -151,12 +149,3 @@ def _match_one(matcher, memory: _FeatureMemory, job: PairJob):
     return result, image0, image1, time.perf_counter() - t0
 
 
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=CSV_FIELDS, restval="")
-    writer.writeheader()
-    writer.writerows(rows)
-
-    def write(tmp):
-        Path(tmp).write_text(text.getvalue())
-    atomic_write(path, write)

@@ -6,6 +6,8 @@ interrupted run never leaves a half-written file.
 """
 from __future__ import annotations
 
+import csv
+import io
 import os
 import tempfile
 from pathlib import Path
@@ -102,3 +104,12 @@ def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
             raise ImageError(f"cannot encode an image as {ext}")
         buf.tofile(tmp)
     atomic_write(path, write)
+
+
+def save_csv(path: str | os.PathLike, fields, rows: list[dict]) -> None:
+    """``rows`` (dicts; missing fields left blank) under a ``fields`` header, written whole."""
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(fields), restval="")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text.getvalue()))

@@ -1,0 +1,174 @@
+"""Match a reference image against every frame of a video or an image sequence, and write the
+matches as a video (SuperGlue's demo_superglue.py, offline: a file in, a file out).
+
+    python match.py --video clip.mp4 --output_video out.mp4 [--image0 ref.png] [--every 2]
+
+The reference is ``--image0``, or else the first frame. It is described once; each frame then
+gets SIFT, descriptors (and a graph), matching against the reference and RANSAC, and its
+picture (``matching.viz.draw_result``) becomes one frame of the output. A folder is read as a
+sequence of its images in name order; a frame of another size than the first is resized to it,
+since a video's frames share one size. ``<output stem>_frames.csv`` lists every frame's counts.
+Both files are written whole or not at all (an error or Ctrl-C leaves neither).
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from matching.io import ImageError, load_image, save_csv, to_bgr_uint8
+from matching.viz import draw_result
+
+# Output containers and the codecs OpenCV's FFmpeg build writes into them.
+VIDEO_CODECS = {".mp4": "mp4v", ".avi": "MJPG"}
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
+FOLDER_FPS = 10.0          # an image sequence has no rate of its own
+CSV_FIELDS = ("frame", "keypoints", "matches", "inliers", "homography", "time_s")
+
+
+@dataclass
+class VideoSummary:
+    frames: int = 0                          # frames matched and written
+    with_homography: int = 0
+    rows: list = field(default_factory=list)
+    csv_path: Path | None = None
+
+
+def check_video_output(path: str | Path) -> None:
+    """A one-line ValueError unless ``path`` names a container VIDEO_CODECS can write."""
+    if Path(path).suffix.lower() not in VIDEO_CODECS:
+        raise ValueError(f"--output_video {path}: must end in one of {', '.join(VIDEO_CODECS)}")
+
+
+def open_frames(source: str | Path, every: int = 1, max_frames: int = 0
+                ) -> tuple[Iterator[tuple[int, np.ndarray]], float]:
+    """(iterator of (frame number, BGR uint8 frame), output frame rate): every ``every``-th
+    frame of a video file or an image folder, at most ``max_frames`` of them (0: all)."""
+    source = Path(source)
+    if every < 1 or max_frames < 0:
+        raise ValueError("--every must be >= 1 and --max_frames >= 0")
+    if source.is_dir():
+        files = sorted(p for p in source.iterdir() if p.suffix.lower() in FRAME_SUFFIXES)
+        if not files:
+            raise ImageError(f"{source}: no images ({', '.join(FRAME_SUFFIXES)}) in the folder")
+        frames = ((n, load_image(p)) for n, p in enumerate(files))
+        fps = FOLDER_FPS
+    elif source.is_file():
+        capture = cv2.VideoCapture(str(source))
+        if not capture.isOpened():
+            raise ImageError(f"cannot open {source} as a video")
+        fps = capture.get(cv2.CAP_PROP_FPS) or FOLDER_FPS
+        frames = _video_frames(capture, source)
+    else:
+        raise ImageError(f"video not found: {source}")
+    return _every(frames, every, max_frames), fps / every
+
+
+def _video_frames(capture, source: Path) -> Iterator[tuple[int, np.ndarray]]:
+    n = 0
+    try:
+        while True:
+            ok, frame = capture.read()
+            if not ok:
+                break
+            yield n, to_bgr_uint8(frame)
+            n += 1
+    finally:
+        capture.release()
+    if n == 0:
+        raise ImageError(f"{source}: no frame could be decoded")
+
+
+def _every(frames, every: int, max_frames: int) -> Iterator[tuple[int, np.ndarray]]:
+    kept = 0
+    for n, frame in frames:
+        if n % every:
+            continue
+        yield n, frame
+        kept += 1
+        if max_frames and kept >= max_frames:
+            return
+
+
+def match_video(matcher, source: str | Path, output: str | Path, reference: np.ndarray | None = None,
+                every: int = 1, max_frames: int = 0, style: str = "inliers",
+                log=print) -> VideoSummary:
+    """Match ``reference`` (BGR, or None: the first frame) against the frames of ``source``
+    with ``matcher`` (a matching.pipeline.Matcher); write the pictures to ``output`` and the
+    counts to ``<output stem>_frames.csv``."""
+    output = Path(output)
+    check_video_output(output)
+    frames, fps = open_frames(source, every, max_frames)
+    summary = VideoSummary()
+    ref_features = None
+    size = None                    # (W, H) of the first frame, which every frame keeps
+    with _VideoFile(output, fps) as video:
+        for n, frame in frames:
+            if size is None:
+                size = (frame.shape[1], frame.shape[0])
+                reference = frame if reference is None else reference
+                ref_features = matcher.features(reference, {}, [], "reference")
+            elif (frame.shape[1], frame.shape[0]) != size:
+                frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+            t0 = time.perf_counter()
+            result = matcher.match_features(ref_features,
+                                            matcher.features(frame, {}, [], f"frame {n}"))
+            seconds = time.perf_counter() - t0
+            label = [f"{result.method.upper()} frame {n}: {result.num_inliers} inliers / "
+                     f"{result.num_matches} matches", f"{1000 * seconds:.0f} ms"]
+            video.write(draw_result(result, reference, frame, label, style))
+            summary.frames += 1
+            summary.with_homography += result.H is not None
+            summary.rows.append(dict(frame=n, keypoints=len(result.keypoints1),
+                                     matches=result.num_matches, inliers=result.num_inliers,
+                                     homography=result.H is not None, time_s=f"{seconds:.3f}"))
+            log(f"frame {n}: {result.num_matches} matches, {result.num_inliers} inliers, "
+                f"{seconds:.2f} s")
+    summary.csv_path = output.with_name(f"{output.stem}_frames.csv")
+    save_csv(summary.csv_path, CSV_FIELDS, summary.rows)
+    return summary
+
+
+class _VideoFile:
+    """cv2.VideoWriter into a temporary file beside ``path``, opened at the first frame (whose
+    size it takes) and renamed into place when the block ends without an exception."""
+
+    def __init__(self, path: Path, fps: float):
+        self.path, self.fps, self.writer, self.tmp = path, fps, None, None
+
+    def __enter__(self):
+        return self
+
+    def write(self, picture: np.ndarray) -> None:
+        if self.writer is None:
+            self._open(picture.shape[1], picture.shape[0])
+        self.writer.write(picture)
+
+    def _open(self, width: int, height: int) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, self.tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.",
+                                        suffix=self.path.suffix)
+        os.close(fd)
+        codec = VIDEO_CODECS[self.path.suffix.lower()]
+        self.writer = cv2.VideoWriter(self.tmp, cv2.VideoWriter_fourcc(*codec), self.fps,
+                                      (width, height))
+        if not self.writer.isOpened():
+            raise OSError(f"cannot write {self.path}: OpenCV has no {codec} encoder here")
+
+    def __exit__(self, kind, exc, tb):
+        if self.writer is not None:
+            self.writer.release()
+        if self.tmp is None:
+            return False
+        if kind is None:
+            os.chmod(self.tmp, 0o644)
+            os.replace(self.tmp, self.path)
+        elif os.path.exists(self.tmp):
+            os.unlink(self.tmp)
+        return False

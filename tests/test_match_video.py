@@ -1,0 +1,109 @@
+"""match.py --video: a reference matched against every frame, written as a video."""
+import csv
+
+import cv2
+import numpy as np
+import pytest
+
+import match
+
+FAST = ["--method", "ssn", "--max_keypoints", "300"]
+
+
+def run_cli(*args):
+    return match.main([str(a) for a in args])
+
+
+def _frames(photo):
+    """Five 256x256 frames of a slow turn of the photo."""
+    h, w = photo.shape[:2]
+    out = []
+    for k in range(5):
+        R = cv2.getRotationMatrix2D((w / 2, h / 2), 4.0 * k, 1.0 + 0.03 * k)
+        out.append(cv2.resize(cv2.warpAffine(photo, R, (w, h)), (256, 256)))
+    return out
+
+
+@pytest.fixture
+def frame_dir(tmp_path, photo_bgr):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, frame in enumerate(_frames(photo_bgr)):
+        cv2.imwrite(str(folder / f"f{k:03d}.png"), frame)
+    return folder
+
+
+def _read_video(path):
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            return frames
+        frames.append(frame)
+
+
+def test_a_frame_folder_becomes_a_video_of_its_matches_and_a_csv(tmp_path, frame_dir, capsys):
+    out = tmp_path / "out" / "matches.mp4"
+    assert run_cli("--video", frame_dir, "--output_video", out, *FAST) == 0
+    frames = _read_video(out)
+    assert len(frames) == 5 and frames[0].shape == (256, 256 + 10 + 256, 3)
+    with open(tmp_path / "out" / "matches_frames.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["frame"]) for r in rows] == [0, 1, 2, 3, 4]
+    assert int(rows[0]["inliers"]) > 100            # the first frame is the reference itself
+    assert all(r["homography"] == "True" for r in rows)
+    assert "5 frames matched, 5 with a homography" in capsys.readouterr().out
+
+
+def test_a_video_file_with_a_reference_every_and_max_frames(tmp_path, photo_bgr):
+    source = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(source), cv2.VideoWriter_fourcc(*"MJPG"), 10, (256, 256))
+    for frame in _frames(photo_bgr):
+        writer.write(frame)
+    writer.release()
+    reference = tmp_path / "ref.png"
+    cv2.imwrite(str(reference), cv2.resize(photo_bgr, (200, 200)))
+    out = tmp_path / "m.avi"
+    assert run_cli("--video", source, "--image0", reference, "--output_video", out,
+                   "--every", 2, "--max_frames", 2, "--viz_by", "confidence", *FAST) == 0
+    frames = _read_video(out)
+    assert len(frames) == 2 and frames[0].shape == (256, 200 + 10 + 256, 3)
+    with open(tmp_path / "m_frames.csv", newline="") as f:
+        assert [int(r["frame"]) for r in csv.DictReader(f)] == [0, 2]
+
+
+def test_a_broken_frame_is_a_one_line_error_and_leaves_no_output(tmp_path, frame_dir, capsys):
+    (frame_dir / "f002.png").write_bytes(b"not a png")
+    out = tmp_path / "m.mp4"
+    assert run_cli("--video", frame_dir, "--output_video", out, *FAST) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "f002.png" in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames"]   # no video, csv or temporary
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda d: d / "absent.mp4", "video not found"),
+    (lambda d: (d / "empty").mkdir() or d / "empty", "no images"),
+    (lambda d: (d / "bad.mp4").write_bytes(b"\0" * 100) and d / "bad.mp4", "bad.mp4"),
+])
+def test_unusable_sources_are_one_line_errors(tmp_path, capsys, make, message):
+    source = make(tmp_path)
+    assert run_cli("--video", source, "--output_video", tmp_path / "o.mp4", *FAST) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+    assert not (tmp_path / "o.mp4").exists()
+
+
+@pytest.mark.parametrize("args", [
+    ["--video", "v.mp4"],                                        # no --output_video
+    ["--video", "v.mp4", "--output_video", "o.gif"],
+    ["--video", "v.mp4", "--output_video", "o.mp4", "--image1", "b.png"],
+    ["--video", "v.mp4", "--output_video", "o.mp4", "--every", "0"],
+    ["--output_video", "o.mp4"],                                 # no --video
+    ["--image0", "a.png", "--image1", "b.png", "--every", "2"],
+])
+def test_bad_video_flags_exit_with_usage_error(args):
+    with pytest.raises(SystemExit) as exc:
+        match.parse_args(args)
+    assert exc.value.code == 2
