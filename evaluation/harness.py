@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from datasets.errors import DatasetError
-from datasets.ground_truth import correct_ends
+from datasets.ground_truth import correct_ends, gt_matches
 from evaluation.cache import (FeatureCache, PredictionCache, array_digest, file_sha1, load_npz,
                               prediction_settings, state_fingerprint)
 from evaluation.metrics import (AUC_THRESHOLDS, auc_table, average_match_number, corner_error,
@@ -122,6 +122,8 @@ class PairRecord:
     matches: int = 0
     inliers: int = 0
     correct: int = 0
+    gt_pairs: int = 0              # image-0 keypoints with a true partner (mutual NN < 3 px)
+    recalled: int = 0              # of them, those given a GT-correct match
     corner_error: float = float("inf")
     failed: bool = True
     timings: dict = field(default_factory=dict)
@@ -156,10 +158,17 @@ def evaluate_prediction(z: dict, pair: PairSpec, method: str, protocol: Protocol
     # GT-correct judges the matches' image-1 ends as output: the sub-pixel ones when refined.
     correct = correct_ends(k0, match_endpoints(k1, matches, z.get("refined1")), z["H_true"],
                            protocol.correct_threshold)
+    # Recall: of the image-0 keypoints that have a true partner, the share given a GT-correct
+    # match (to the partner or to another detection within the radius, e.g. SIFT's duplicate
+    # of the same point at another orientation).
+    gt0, _ = gt_matches(k0, k1, z["H_true"], tuple(int(v) for v in z["size1"]), (w0, h0),
+                        protocol.correct_threshold)
+    has_partner = gt0 >= 0
     kept0 = len(z["kept0"]) if "kept0" in z else len(k0)
     kept1 = len(z["kept1"]) if "kept1" in z else len(k1)
     return PairRecord(pair.name, method, pair.scene, pair.k, len(k0), len(k1), kept0, kept1,
-                      n_matches, int(z["inliers"].sum()), int(correct.sum()), err,
+                      n_matches, int(z["inliers"].sum()), int(correct.sum()),
+                      int(has_partner.sum()), int((correct & has_partner).sum()), err,
                       failed or not np.isfinite(err), json.loads(str(z["timings"])))
 
 
@@ -299,16 +308,18 @@ def summarize(records: list[PairRecord], protocol: Protocol = Protocol()) -> dic
                 errors=errors,
                 cached=sum(r.cached for r in records),
                 precision=_mean_share(records, "matches"),
+                recall=_mean_share([r for r in records if r.gt_pairs], "gt_pairs", "recalled"),
                 matching_score=_mean_share(records, "keypoints0"),
                 median_error=float(np.median(errors_px)) if records else float("nan"))
 
 
-def _mean_share(records: list[PairRecord], of: str) -> float:
-    """Mean over the pairs of 100 × GT-correct / ``of`` (matches: SuperGlue's precision;
-    keypoints0: its matching score). A pair with none of ``of`` scores 0, as SuperGlue's."""
+def _mean_share(records: list[PairRecord], of: str, part: str = "correct") -> float:
+    """Mean over the pairs of 100 × ``part`` / ``of`` (GT-correct / matches: SuperGlue's
+    precision; / keypoints0: its matching score; recalled / gt_pairs: recall). A pair with none
+    of ``of`` scores 0, as SuperGlue's."""
     if not records:
         return float("nan")
-    return float(np.mean([100.0 * r.correct / getattr(r, of) if getattr(r, of) else 0.0
+    return float(np.mean([100.0 * getattr(r, part) / getattr(r, of) if getattr(r, of) else 0.0
                           for r in records]))
 
 

@@ -95,7 +95,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
                              failed=s["failed"], errors=s["errors"], amn=s["amn"], correct=s["correct"],
                              matches=s["matches"], keypoints0=s["keypoints0"],
                              keypoints1=s["keypoints1"], time_s=s["time"], cached=s["cached"],
-                             precision=s["precision"], matching_score=s["matching_score"],
+                             precision=s["precision"], recall=s["recall"],
+                             matching_score=s["matching_score"],
                              median_error=s["median_error"],
                              **{f"auc@{t}": v for t, v in zip(th, s["auc"])},
                              **{f"auc_dropped@{t}": v for t, v in zip(th, s["auc_dropped"])},
@@ -132,7 +133,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
         [f"auc@{t}" for t in th] + \
         [f"auc_dropped@{t}" for t in th] + ["amn", "correct", "matches", "keypoints0",
                                             "keypoints1", "time_s", "cached", "precision",
-                                            "matching_score", "median_error", "paper_auc@5",
+                                            "recall", "matching_score", "median_error",
+                                            "paper_auc@5",
                                             "paper_auc@10", "paper_auc@25", "paper_amn",
                                             "skip_reason"]
     write_csv(out_dir / "auc.csv", headers, csv_rows)
@@ -151,16 +153,18 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
 def _precision_block(summaries: dict, protocol) -> str:
     """SuperGlue's per-pair precision and matching score, and the median corner error (the
     means above hide how a method's pairs spread; glue-factory reports medians)."""
-    rows = [[_label(m), fmt(s["precision"], 1), fmt(s["matching_score"], 1),
-             fmt(s["median_error"])] for m, s in summaries.items()]
+    rows = [[_label(m), fmt(s["precision"], 1), fmt(s["recall"], 1),
+             fmt(s["matching_score"], 1), fmt(s["median_error"])] for m, s in summaries.items()]
     return "\n".join([
-        f"Per pair, then averaged: precision = GT-correct / matches, matching score = "
-        f"GT-correct / keypoints of image 0 (both %, < {protocol.correct_threshold:g} px; a pair "
-        f"without matches scores 0); median corner error over the pairs (px, a failed pair "
-        f"counts as infinite). corner_error.png plots each method's share of pairs below "
-        f"every error, the curve whose area the AUC is.", "",
-        md_table(["method", "precision %", "matching score %", "median corner error (px)"],
-                 rows)])
+        f"Per pair, then averaged (%, GT-correct = < {protocol.correct_threshold:g} px): "
+        f"precision = GT-correct / matches (a pair without matches scores 0); recall = share of "
+        f"the image-0 keypoints with a true partner (mutual nearest neighbour under the true "
+        f"H) that get a GT-correct match; matching score = GT-correct / keypoints of image 0. "
+        f"Median corner error over the pairs (px, a failed pair counts as infinite). "
+        f"corner_error.png plots each method's share of pairs below every error, the curve "
+        f"whose area the AUC is.", "",
+        md_table(["method", "precision %", "recall %", "matching score %",
+                  "median corner error (px)"], rows)])
 
 
 def _signed(value: float) -> str:
@@ -227,8 +231,8 @@ def _paper_auc_block(set_name, summaries, paper, th) -> str:
 
 def per_pair_csv(records: dict, path: Path) -> None:
     headers = ["method", "pair", "scene", "k", "keypoints0", "keypoints1", "kept0", "kept1",
-               "matches", "inliers", "correct", "corner_error", "failed", "time_s", "cached",
-               "error"]
+               "matches", "inliers", "correct", "gt_pairs", "recalled", "corner_error", "failed",
+               "time_s", "cached", "error"]
     rows = [dict(vars(r), time_s=r.time_total) for recs in records.values() for r in recs]
     write_csv(path, headers, rows)
 

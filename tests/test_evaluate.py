@@ -65,28 +65,32 @@ def test_samples_run_writes_auc_table_figure_and_pictures(samples_run):
     assert len(summary["methods"]["ssn"]["auc"]) == 3
     assert cv2.imread(str(out / "match_number.png")) is not None
     assert cv2.imread(str(out / "corner_error.png")) is not None
-    assert "| method | precision % | matching score % | median corner error (px) |" in md
+    assert "| method | precision % | recall % | matching score % | median corner error (px) |" in md
     assert 0 <= float(rows["ssn"]["precision"]) <= 100
+    assert 0 < float(rows["ssn"]["recall"]) <= 100
     assert cv2.imread(str(out / "pictures" / "astronaut__ssn.png")) is not None
     assert cv2.imread(str(out / "pictures" / "astronaut__ssn__errors.png")) is not None
     per_pair = read_csv(out / "per_pair.csv")
     assert [r["pair"] for r in per_pair] == ["astronaut", "brick"]
     assert all(int(r["correct"]) <= int(r["matches"]) for r in per_pair)
+    assert all(int(r["recalled"]) <= min(int(r["gt_pairs"]), int(r["correct"])) for r in per_pair)
 
 
-def test_precision_matching_score_and_median_are_per_pair_as_superglue():
-    """Precision and matching score are averaged over pairs (a pair without matches scores 0);
+def test_precision_recall_matching_score_and_median_are_per_pair():
+    """Precision and matching score are averaged over pairs as SuperGlue's (a pair without
+    matches scores 0), recall over the pairs with a true partner;
     the median error counts a failed pair as infinite; errored pairs are left out."""
     records = [PairRecord("a", "ssn", keypoints0=100, matches=10, correct=5, corner_error=1.0,
-                          failed=False),
+                          failed=False, gt_pairs=10, recalled=4),
                PairRecord("b", "ssn", keypoints0=50, matches=0, correct=0),
                PairRecord("c", "ssn", keypoints0=200, matches=40, correct=40, corner_error=3.0,
-                          failed=False),
+                          failed=False, gt_pairs=50, recalled=40),
                PairRecord("d", "ssn", keypoints0=10, matches=10, correct=0, error="Boom")]
     s = summarize(records)
     assert s["precision"] == pytest.approx((50 + 0 + 100) / 3)
     assert s["matching_score"] == pytest.approx((5 + 0 + 20) / 3)
     assert s["median_error"] == 3.0 and s["errors"] == 1
+    assert s["recall"] == pytest.approx((40 + 80) / 2)      # b has no true partner: left out
     assert summarize(records[1:2])["median_error"] == float("inf")
 
 
