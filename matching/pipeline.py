@@ -199,7 +199,13 @@ class Matcher:
                 else self.opts.size_dustbin))
 
     # --- per image -------------------------------------------------------------------------
-    def features(self, image: np.ndarray, timings: dict, notices: list, name: str) -> ImageFeatures:
+    def features(self, image: np.ndarray, timings: dict | None = None,
+                 notices: list | None = None, name: str = "image") -> ImageFeatures:
+        """One image's keypoints, descriptors (and graph), to match against many others with
+        ``match_features``; ``timings`` and ``notices`` collect the stages' seconds and any
+        notice (a downscaled image, say)."""
+        timings = {} if timings is None else timings
+        notices = [] if notices is None else notices
         image = to_bgr_uint8(image)
         check_size(image, name)
         work, to_input = _working_image(image, self.opts, notices, name)

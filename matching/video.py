@@ -113,12 +113,12 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
             if size is None:
                 size = (frame.shape[1], frame.shape[0])
                 reference = frame if reference is None else reference
-                ref_features = matcher.features(reference, {}, [], "reference")
+                ref_features = matcher.features(reference, name="reference")
             elif (frame.shape[1], frame.shape[0]) != size:
                 frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
             t0 = time.perf_counter()
             result = matcher.match_features(ref_features,
-                                            matcher.features(frame, {}, [], f"frame {n}"))
+                                            matcher.features(frame, name=f"frame {n}"))
             seconds = time.perf_counter() - t0
             label = [f"{result.method.upper()} frame {n}: {result.num_inliers} inliers / "
                      f"{result.num_matches} matches", f"{1000 * seconds:.0f} ms"]

@@ -205,3 +205,16 @@ def test_ransac_on_the_voting_matches_only():
     alone = ransac_homography(p0[:30], p1[:30], 3.0)
     np.testing.assert_allclose(got.H, alone.H)
     assert got.inliers[:30].all() and not got.inliers[30:].any()
+
+
+def test_features_described_once_match_as_a_pair_does(warped_pair):
+    """The Python API's reuse of one image's features (features() with its defaults, then
+    match_features) gives what match() gives for the pair."""
+    image0, image1, _ = warped_pair
+    matcher = Matcher(MatchOptions(method="ssn", max_keypoints=300))
+    reference = matcher.features(image0)
+    reused = matcher.match_features(reference, matcher.features(image1))
+    whole = matcher.match(image0, image1)
+    assert reused.num_matches > 50
+    assert np.array_equal(reused.matches, whole.matches)
+    assert np.allclose(reused.H, whole.H)
