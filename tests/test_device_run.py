@@ -59,7 +59,7 @@ def test_dry_run_on_cpu_trains_probes_and_joins(photos, random_carhynet_dir, tmp
                           "--carhynet_weights", str(random_carhynet_dir), "--size", "160", "120",
                           "--max_keypoints", "64", "--max_steps", "4", "--pairs_per_step", "2",
                           "--probe_pairs", "1", "--probe_every", "2", "--log_every", "1",
-                          "--lr", "1e-3", "--minutes", "5"])
+                          "--lr", "1e-3", "--minutes", "30"])   # stops at --max_steps
     assert rc == 0
     records = [json.loads(line) for line in open(out / "log.jsonl")]
     probes = [r for r in records if r.get("event") == "probe"]
