@@ -296,6 +296,7 @@ def main(argv=None) -> int:
     from datasets.errors import DatasetError
     from training.checkpoint import CheckpointError
     from training.distributed import DeviceError, bf16_warning, launch, parse_devices
+    from training.loop import NonFiniteError
     from models.weights import WeightsNotFoundError
     try:
         if args.export_only:
@@ -327,7 +328,8 @@ def main(argv=None) -> int:
         (Path(args.output) / "args.json").write_text(json.dumps(
             {k: str(v) for k, v in vars(args).items()}, indent=1))
         launch(worker, devices, args)
-    except (DatasetError, CheckpointError, DeviceError, WeightsNotFoundError, ValueError) as exc:
+    except (DatasetError, CheckpointError, DeviceError, WeightsNotFoundError, ValueError,
+            NonFiniteError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

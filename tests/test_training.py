@@ -899,3 +899,35 @@ def test_perspective_reaches_the_online_pairs_and_is_checked(photo_folder, capsy
         with pytest.raises(SystemExit) as exit_:
             train.parse_args([*GIMS, "--data", str(photo_folder), *flags])
         assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+class _NaNTask(_GrowingTask):
+    """The toy task whose batches ``bad`` (by index in the epoch) give a NaN loss."""
+
+    def __init__(self, size: int, bad: set):
+        super().__init__(size)
+        self.bad = bad
+
+    def batches(self, epoch: int, rank: int, world: int, start: int = 0):
+        for i in range(start, self.size):
+            yield torch.full((2, 3), float("nan") if i in self.bad else 0.1 + 0.01 * i)
+
+
+def test_a_nonfinite_step_is_skipped_and_too_many_in_a_row_stop_the_run(tmp_path, capsys):
+    """A NaN loss must not reach the weights: that step is skipped (and logged); ten in a row
+    stop the run with a one-line reason instead of training on garbage."""
+    from training.loop import MAX_NONFINITE_STEPS, NonFiniteError
+    from training.loop import train as train_loop
+    out = tmp_path / "run"
+    out.mkdir()
+    model, _ = train_loop(0, 1, "cpu", _toy_args(out, epochs=1), _NaNTask(4, {1}))
+    assert torch.isfinite(model.weight).all()
+    logged = [json.loads(line) for line in open(out / "log.jsonl")]
+    assert [r.get("skipped_nonfinite", 0) for r in logged] == [0, 1, 0, 0]
+    assert "step 2 skipped: non-finite loss or gradient" in capsys.readouterr().out
+    out2 = tmp_path / "run2"
+    out2.mkdir()
+    with pytest.raises(NonFiniteError, match=f"{MAX_NONFINITE_STEPS} steps in a row"):
+        train_loop(0, 1, "cpu", _toy_args(out2, epochs=1),
+                   _NaNTask(12, set(range(1, 1 + MAX_NONFINITE_STEPS))))
+    assert torch.isfinite(checkpoint.load(out2 / "last.pt", "toy")["model"]["weight"]).all()

@@ -123,6 +123,7 @@ def train(rank: int, world: int, device: str, args, task):
                dynamic_ncols=True)
     metrics: dict = {}
     k = accumulation(args)
+    nonfinite = 0       # consecutive steps skipped for a non-finite loss or gradient
     t_last = time.perf_counter()
     if step == 0 and args.val_every:
         # The starting point is a candidate too: training never ships worse than its start.
@@ -137,6 +138,9 @@ def train(rank: int, world: int, device: str, args, task):
                 _note_growth(task, world, k, total, epoch)   # the epoch's listing is made now
             loss_value, scalars = _accumulated_step(ddp, model, opt, task, group, device,
                                                     args, world)
+            nonfinite = nonfinite + 1 if scalars.get("skipped_nonfinite") else 0
+            if nonfinite:
+                _check_nonfinite(nonfinite, step + 1, main)
             sched.step()
             step += 1
             drawn += k
@@ -167,6 +171,26 @@ def train(rank: int, world: int, device: str, args, task):
         break
     bar.close()
     return model, metrics
+
+
+MAX_NONFINITE_STEPS = 10
+
+
+class NonFiniteError(RuntimeError):
+    """Too many steps in a row had a non-finite loss or gradient."""
+
+
+def _check_nonfinite(count: int, step: int, main: bool) -> None:
+    """Report a step skipped for a non-finite loss or gradient; stop the run after
+    MAX_NONFINITE_STEPS in a row, which no single bad pair explains (the model or the rate is
+    broken), with last.pt left at the last good save."""
+    if main:
+        tqdm.write(f"warning: step {step} skipped: non-finite loss or gradient "
+                   f"({count} in a row)")
+    if count >= MAX_NONFINITE_STEPS:
+        raise NonFiniteError(f"{count} steps in a row had a non-finite loss or gradient (up to "
+                           f"step {step}); the weights were not updated by them. Lower --lr "
+                           "or look at the data, then --resume")
 
 
 def _note_growth(task, world: int, k: int, total: int, epoch: int) -> None:
@@ -207,10 +231,22 @@ def _accumulated_step(ddp, model, opt, task, group, device, args, world):
         losses.append(float(loss.detach()))
         for name, value in scalars.items():
             sums[name] = sums.get(name, 0.0) + float(value)
-    torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
-    opt.step()
+    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
+    # A non-finite loss or gradient (a degenerate pair, an overflow) would write NaN into every
+    # weight it reaches: skip the update instead, on every process alike (glue-factory's users
+    # report what training on after a NaN does to a run).
+    finite = math.isfinite(float(norm)) and all(math.isfinite(v) for v in losses)
+    if all_reduce_mean(float(finite), world, device) == 1.0:
+        opt.step()
+        skipped = 0.0
+    else:
+        opt.zero_grad(set_to_none=True)
+        skipped = 1.0
     mean = all_reduce_mean(sum(losses) / len(losses), world, device)
-    return mean, {name: value / len(group) for name, value in sums.items()}
+    scalars = {name: value / len(group) for name, value in sums.items()}
+    if skipped:
+        scalars["skipped_nonfinite"] = skipped
+    return mean, scalars
 
 
 def sum_steps_before(epoch: int, task, world: int) -> int:
