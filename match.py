@@ -323,7 +323,7 @@ def run_video(args: argparse.Namespace) -> int:
     done = match_video(matcher, args.video, args.output_video, reference, args.every,
                        args.max_frames, args.viz_by)
     print(f"{done.frames} frames matched, {done.with_homography} with a homography; wrote "
-          f"{args.output_video} and {done.csv_path}")
+          f"{args.output_video}, {done.csv_path} and {done.npz_path}")
     return 0
 
 

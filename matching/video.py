@@ -7,8 +7,10 @@ The reference is ``--image0``, or else the first frame. It is described once; ea
 gets SIFT, descriptors (and a graph), matching against the reference and RANSAC, and its
 picture (``matching.viz.draw_result``) becomes one frame of the output. A folder is read as a
 sequence of its images in name order; a frame of another size than the first is resized to it,
-since a video's frames share one size. ``<output stem>_frames.csv`` lists every frame's counts.
-Both files are written whole or not at all (an error or Ctrl-C leaves neither).
+since a video's frames share one size. ``<output stem>_frames.csv`` lists every frame's counts,
+and ``<output stem>_frames.npz`` holds ``frames`` (F,), ``homographies`` (F,3,3; reference ->
+frame in their pixels, NaN where RANSAC found none) and ``inliers`` (F,), for stabilising or
+fusing. The files are written whole or not at all (an error or Ctrl-C leaves none).
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from matching.io import ImageError, load_image, save_csv, to_bgr_uint8
+from matching.io import ImageError, load_image, save_csv, save_npz, to_bgr_uint8
 from matching.viz import draw_result
 
 # Output containers and the codecs OpenCV's FFmpeg build writes into them.
@@ -37,7 +39,9 @@ class VideoSummary:
     frames: int = 0                          # frames matched and written
     with_homography: int = 0
     rows: list = field(default_factory=list)
+    homographies: list = field(default_factory=list)   # (3,3) reference -> frame, NaN if none
     csv_path: Path | None = None
+    npz_path: Path | None = None
 
 
 def check_video_output(path: str | Path) -> None:
@@ -101,7 +105,7 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
                 log=print) -> VideoSummary:
     """Match ``reference`` (BGR, or None: the first frame) against the frames of ``source``
     with ``matcher`` (a matching.pipeline.Matcher); write the pictures to ``output`` and the
-    counts to ``<output stem>_frames.csv``."""
+    counts and homographies to ``<output stem>_frames.csv`` / ``.npz``."""
     output = Path(output)
     check_video_output(output)
     frames, fps = open_frames(source, every, max_frames)
@@ -125,6 +129,8 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
             video.write(draw_result(result, reference, frame, label, style))
             summary.frames += 1
             summary.with_homography += result.H is not None
+            summary.homographies.append(np.full((3, 3), np.nan) if result.H is None
+                                        else np.asarray(result.H, np.float64))
             summary.rows.append(dict(frame=n, keypoints=len(result.keypoints1),
                                      matches=result.num_matches, inliers=result.num_inliers,
                                      homography=result.H is not None, time_s=f"{seconds:.3f}"))
@@ -132,6 +138,10 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
                 f"{seconds:.2f} s")
     summary.csv_path = output.with_name(f"{output.stem}_frames.csv")
     save_csv(summary.csv_path, CSV_FIELDS, summary.rows)
+    summary.npz_path = output.with_name(f"{output.stem}_frames.npz")
+    save_npz(summary.npz_path, frames=np.array([r["frame"] for r in summary.rows], np.int64),
+             homographies=np.array(summary.homographies, np.float64).reshape(-1, 3, 3),
+             inliers=np.array([r["inliers"] for r in summary.rows], np.int64))
     return summary
 
 

@@ -2,6 +2,7 @@
 import csv
 
 import cv2
+import numpy as np
 import pytest
 
 import match
@@ -52,6 +53,10 @@ def test_a_frame_folder_becomes_a_video_of_its_matches_and_a_csv(tmp_path, frame
     assert [int(r["frame"]) for r in rows] == [0, 1, 2, 3, 4]
     assert int(rows[0]["inliers"]) > 100            # the first frame is the reference itself
     assert all(r["homography"] == "True" for r in rows)
+    z = np.load(tmp_path / "out" / "matches_frames.npz")
+    assert z["frames"].tolist() == [0, 1, 2, 3, 4] and z["homographies"].shape == (5, 3, 3)
+    assert np.allclose(z["homographies"][0] / z["homographies"][0][2, 2], np.eye(3), atol=1e-2)
+    assert z["inliers"].tolist() == [int(r["inliers"]) for r in rows]
     assert "5 frames matched, 5 with a homography" in capsys.readouterr().out
 
 
