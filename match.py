@@ -112,10 +112,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--debug", action="store_true", help="show full tracebacks")
     args = p.parse_args(argv)
     if args.pairs is not None:
-        given = [f"--{f}" for f in ("image0", "image1", "output", "viz", "graph_viz", "warp_viz")
-                 if getattr(args, f)]
-        if given:
-            p.error(f"--pairs writes into --output_dir; drop {', '.join(given)}")
+        _refuse(p, args, ("image0", "image1", "output", "viz", "graph_viz", "warp_viz"),
+                "--pairs writes into --output_dir")
         if not args.output_dir:
             p.error("--pairs needs --output_dir")
         if Path(args.output_dir).is_file():
@@ -148,13 +146,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def _refuse(p: argparse.ArgumentParser, args: argparse.Namespace, flags, why: str) -> None:
+    """A usage error naming those of ``flags`` that were given, which the mode ignores."""
+    given = [f"--{f}" for f in flags if getattr(args, f)]
+    if given:
+        p.error(f"{why}; drop {', '.join(given)}")
+
+
 def _check_video_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """--video takes a reference (--image0, optional) and writes --output_video only."""
     from matching.video import check_video_output
-    given = [f"--{f}" for f in ("pairs", "image1", "output", "viz", "graph_viz", "warp_viz")
-             if getattr(args, f)]
-    if given:
-        p.error(f"--video writes --output_video; drop {', '.join(given)}")
+    _refuse(p, args, ("pairs", "image1", "output", "viz", "graph_viz", "warp_viz"),
+            "--video writes --output_video")
     if not args.output_video:
         p.error("--video needs --output_video FILE (.mp4 or .avi)")
     try:
