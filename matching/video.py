@@ -9,8 +9,9 @@ picture (``matching.viz.draw_result``) becomes one frame of the output. A folder
 sequence of its images in name order; a frame of another size than the first is resized to it,
 since a video's frames share one size. ``<output stem>_frames.csv`` lists every frame's counts,
 and ``<output stem>_frames.npz`` holds ``frames`` (F,), ``homographies`` (F,3,3; reference ->
-frame in their pixels, NaN where RANSAC found none) and ``inliers`` (F,), for stabilising or
-fusing. The files are written whole or not at all (an error or Ctrl-C leaves none).
+frame in their pixels, a resized frame's after resizing; NaN where RANSAC found none) and
+``inliers`` (F,), for stabilising or fusing. The files are written whole or not at all (an
+error or Ctrl-C leaves none).
 """
 from __future__ import annotations
 
@@ -120,22 +121,14 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
                 ref_features = matcher.features(reference, name="reference")
             elif (frame.shape[1], frame.shape[0]) != size:
                 frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
-            t0 = time.perf_counter()
-            result = matcher.match_features(ref_features,
-                                            matcher.features(frame, name=f"frame {n}"))
-            seconds = time.perf_counter() - t0
-            label = [f"{result.method.upper()} frame {n}: {result.num_inliers} inliers / "
-                     f"{result.num_matches} matches", f"{1000 * seconds:.0f} ms"]
-            video.write(draw_result(result, reference, frame, label, style))
+            picture, row, H = _match_frame(matcher, ref_features, reference, frame, n, style)
+            video.write(picture)
             summary.frames += 1
-            summary.with_homography += result.H is not None
-            summary.homographies.append(np.full((3, 3), np.nan) if result.H is None
-                                        else np.asarray(result.H, np.float64))
-            summary.rows.append(dict(frame=n, keypoints=len(result.keypoints1),
-                                     matches=result.num_matches, inliers=result.num_inliers,
-                                     homography=result.H is not None, time_s=f"{seconds:.3f}"))
-            log(f"frame {n}: {result.num_matches} matches, {result.num_inliers} inliers, "
-                f"{seconds:.2f} s")
+            summary.with_homography += row["homography"]
+            summary.homographies.append(H)
+            summary.rows.append(row)
+            log(f"frame {n}: {row['matches']} matches, {row['inliers']} inliers, "
+                f"{row['time_s']} s")
     summary.csv_path = output.with_name(f"{output.stem}_frames.csv")
     save_csv(summary.csv_path, CSV_FIELDS, summary.rows)
     summary.npz_path = output.with_name(f"{output.stem}_frames.npz")
@@ -143,6 +136,21 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
              homographies=np.array(summary.homographies, np.float64).reshape(-1, 3, 3),
              inliers=np.array([r["inliers"] for r in summary.rows], np.int64))
     return summary
+
+
+def _match_frame(matcher, ref_features, reference: np.ndarray, frame: np.ndarray, n: int,
+                 style: str) -> tuple[np.ndarray, dict, np.ndarray]:
+    """(picture, csv row, (3,3) H reference -> frame or NaN) of frame ``n``."""
+    t0 = time.perf_counter()
+    result = matcher.match_features(ref_features, matcher.features(frame, name=f"frame {n}"))
+    seconds = time.perf_counter() - t0
+    label = [f"{result.method.upper()} frame {n}: {result.num_inliers} inliers / "
+             f"{result.num_matches} matches", f"{1000 * seconds:.0f} ms"]
+    row = dict(frame=n, keypoints=len(result.keypoints1), matches=result.num_matches,
+               inliers=result.num_inliers, homography=result.H is not None,
+               time_s=f"{seconds:.3f}")
+    H = np.full((3, 3), np.nan) if result.H is None else np.asarray(result.H, np.float64)
+    return draw_result(result, reference, frame, label, style), row, H
 
 
 class _VideoFile:
