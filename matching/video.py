@@ -15,8 +15,6 @@ error or Ctrl-C leaves none).
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +23,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from matching.io import ImageError, load_image, save_csv, save_npz, to_bgr_uint8
+from matching.io import ImageError, atomic_write, load_image, save_csv, save_npz, to_bgr_uint8
 from matching.viz import draw_result
 
 # Output containers and the codecs OpenCV's FFmpeg build writes into them.
@@ -111,24 +109,33 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
     check_video_output(output)
     frames, fps = open_frames(source, every, max_frames)
     summary = VideoSummary()
-    ref_features = None
-    size = None                    # (W, H) of the first frame, which every frame keeps
-    with _VideoFile(output, fps) as video:
-        for n, frame in frames:
-            if size is None:
-                size = (frame.shape[1], frame.shape[0])
-                reference = frame if reference is None else reference
-                ref_features = matcher.features(reference, name="reference")
-            elif (frame.shape[1], frame.shape[0]) != size:
-                frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
-            picture, row, H = _match_frame(matcher, ref_features, reference, frame, n, style)
-            video.write(picture)
-            summary.frames += 1
-            summary.with_homography += row["homography"]
-            summary.homographies.append(H)
-            summary.rows.append(row)
-            log(f"frame {n}: {row['matches']} matches, {row['inliers']} inliers, "
-                f"{row['time_s']} s")
+
+    def write_video(tmp: str) -> None:
+        nonlocal reference
+        writer, ref_features, size = None, None, None   # size: (W, H) of the first frame
+        try:
+            for n, frame in frames:
+                if size is None:
+                    size = (frame.shape[1], frame.shape[0])
+                    reference = frame if reference is None else reference
+                    ref_features = matcher.features(reference, name="reference")
+                elif (frame.shape[1], frame.shape[0]) != size:
+                    frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+                picture, row, H = _match_frame(matcher, ref_features, reference, frame, n, style)
+                if writer is None:
+                    writer = _open_writer(tmp, output, fps, picture)
+                writer.write(picture)
+                summary.frames += 1
+                summary.with_homography += row["homography"]
+                summary.homographies.append(H)
+                summary.rows.append(row)
+                log(f"frame {n}: {row['matches']} matches, {row['inliers']} inliers, "
+                    f"{row['time_s']} s")
+        finally:
+            if writer is not None:
+                writer.release()
+
+    atomic_write(output, write_video)       # the video whole, or no file at all
     summary.csv_path = output.with_name(f"{output.stem}_frames.csv")
     save_csv(summary.csv_path, CSV_FIELDS, summary.rows)
     summary.npz_path = output.with_name(f"{output.stem}_frames.npz")
@@ -153,40 +160,11 @@ def _match_frame(matcher, ref_features, reference: np.ndarray, frame: np.ndarray
     return draw_result(result, reference, frame, label, style), row, H
 
 
-class _VideoFile:
-    """cv2.VideoWriter into a temporary file beside ``path``, opened at the first frame (whose
-    size it takes) and renamed into place when the block ends without an exception."""
-
-    def __init__(self, path: Path, fps: float):
-        self.path, self.fps, self.writer, self.tmp = path, fps, None, None
-
-    def __enter__(self):
-        return self
-
-    def write(self, picture: np.ndarray) -> None:
-        if self.writer is None:
-            self._open(picture.shape[1], picture.shape[0])
-        self.writer.write(picture)
-
-    def _open(self, width: int, height: int) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self.tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.",
-                                        suffix=self.path.suffix)
-        os.close(fd)
-        codec = VIDEO_CODECS[self.path.suffix.lower()]
-        self.writer = cv2.VideoWriter(self.tmp, cv2.VideoWriter_fourcc(*codec), self.fps,
-                                      (width, height))
-        if not self.writer.isOpened():
-            raise OSError(f"cannot write {self.path}: OpenCV has no {codec} encoder here")
-
-    def __exit__(self, kind, exc, tb):
-        if self.writer is not None:
-            self.writer.release()
-        if self.tmp is None:
-            return False
-        if kind is None:
-            os.chmod(self.tmp, 0o644)
-            os.replace(self.tmp, self.path)
-        elif os.path.exists(self.tmp):
-            os.unlink(self.tmp)
-        return False
+def _open_writer(tmp: str, output: Path, fps: float, picture: np.ndarray):
+    """cv2.VideoWriter into ``tmp`` at the first picture's size, with ``output``'s codec."""
+    codec = VIDEO_CODECS[output.suffix.lower()]
+    writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*codec), fps,
+                             (picture.shape[1], picture.shape[0]))
+    if not writer.isOpened():
+        raise OSError(f"cannot write {output}: OpenCV has no {codec} encoder here")
+    return writer

@@ -20,6 +20,20 @@ def side_by_side(image0: np.ndarray, image1: np.ndarray, gap: int = 10) -> tuple
     return canvas, off
 
 
+def _spread(idx: np.ndarray, max_lines: int) -> np.ndarray:
+    """At most ``max_lines`` of ``idx``, evenly spread over it: the picture stays readable and
+    its label gives the counts."""
+    if len(idx) > max_lines:
+        idx = idx[np.linspace(0, len(idx) - 1, max_lines).astype(int)]
+    return idx
+
+
+def _ends(p0, p1, off: int) -> tuple[tuple[int, int], tuple[int, int]]:
+    """A match's two ends in canvas pixels: image 0's point, image 1's shifted by ``off``."""
+    return ((int(round(p0[0])), int(round(p0[1]))),
+            (int(round(p1[0])) + off, int(round(p1[1]))))
+
+
 def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray,
                  matches: np.ndarray, inliers: np.ndarray, lines: list[str],
                  max_lines: int = 400) -> np.ndarray:
@@ -28,13 +42,8 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kpts
     kpts0 (N,2), kpts1 (M,2) in the images' pixels; lines: text rows for the label box.
     """
     canvas, off = side_by_side(image0, image1)
-    idx = np.flatnonzero(inliers & (matches >= 0))
-    if len(idx) > max_lines:  # keep the picture readable; the counts say how many there are
-        idx = idx[np.linspace(0, len(idx) - 1, max_lines).astype(int)]
-    for i in idx:
-        p = tuple(int(round(v)) for v in kpts0[i])
-        q = kpts1[matches[i]]
-        q = (int(round(q[0])) + off, int(round(q[1])))
+    for i in _spread(np.flatnonzero(inliers & (matches >= 0)), max_lines):
+        p, q = _ends(kpts0[i], kpts1[matches[i]], off)
         cv2.line(canvas, p, q, RED, 1, cv2.LINE_AA)
         cv2.circle(canvas, p, 2, GREEN, -1, cv2.LINE_AA)
         cv2.circle(canvas, q, 2, BLUE, -1, cv2.LINE_AA)
@@ -58,13 +67,8 @@ def draw_match_errors(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
               (ORANGE, matched & (errors >= bands[0]) & (errors < bands[1])),
               (GREEN, matched & (errors < bands[0])))
     for colour, mask in groups:
-        idx = np.flatnonzero(mask)
-        if len(idx) > max_lines:
-            idx = idx[np.linspace(0, len(idx) - 1, max_lines).astype(int)]
-        for i in idx:
-            p = tuple(int(round(v)) for v in kpts0[i])
-            q = (int(round(ends1[i, 0])) + off, int(round(ends1[i, 1])))
-            cv2.line(canvas, p, q, colour, 1, cv2.LINE_AA)
+        for i in _spread(np.flatnonzero(mask), max_lines):
+            cv2.line(canvas, *_ends(kpts0[i], ends1[i], off), colour, 1, cv2.LINE_AA)
     counts = [int(m.sum()) for _, m in groups]
     _label(canvas, lines + [f"< {bands[0]:g} px {counts[2]}, {bands[0]:g}-{bands[1]:g} px "
                             f"{counts[1]}, >= {bands[1]:g} px {counts[0]} (green/orange/red)"])
@@ -80,15 +84,13 @@ def draw_confidence(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
     where unmatched; confidence (N,) in [0, 1]."""
     canvas, off = side_by_side(image0, image1)
     idx = np.flatnonzero(np.isfinite(ends1).all(axis=1))
-    idx = idx[np.argsort(confidence[idx], kind="stable")]
-    if len(idx) > max_lines:     # evenly by rank, so that every confidence stays in view
-        idx = idx[np.linspace(0, len(idx) - 1, max_lines).astype(int)]
+    # evenly by rank, so that every confidence stays in view
+    idx = _spread(idx[np.argsort(confidence[idx], kind="stable")], max_lines)
     levels = np.clip(np.round(255 * confidence[idx]), 0, 255).astype(np.uint8)
     colours = cv2.applyColorMap(levels.reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
     for i, colour in zip(idx, colours):
-        p = tuple(int(round(v)) for v in kpts0[i])
-        q = (int(round(ends1[i, 0])) + off, int(round(ends1[i, 1])))
-        cv2.line(canvas, p, q, tuple(int(c) for c in colour), 1, cv2.LINE_AA)
+        cv2.line(canvas, *_ends(kpts0[i], ends1[i], off), tuple(int(c) for c in colour), 1,
+                 cv2.LINE_AA)
     _label(canvas, lines + ["colour: confidence, blue 0 to red 1"])
     return canvas
 
