@@ -90,6 +90,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--bn_frozen", action="store_true",
                    help="BatchNorm layers in eval mode while training: they normalise with their "
                         "running statistics, not the batch's, and keep them (fine-tuning a start)")
+    p.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                   help="keep an exponential moving average of the weights (e.g. 0.998; 0: off, "
+                        "the reference's default) and validate, keep and export it in their "
+                        "place (training/ema.py)")
+    p.add_argument("--ema_tau", type=float, default=0.0, metavar="STEPS",
+                   help="--ema's warm-up ramp, decay*(1-exp(-updates/STEPS)) (yolov5's, the "
+                        "reference's 4000); 0: none, the average begins at the start")
     p.add_argument("--margin", type=float, default=1.2, help="carhynet: HyNet margin")
     p.add_argument("--positive_px", type=float, default=3.0,
                    help="radius (px) of a true correspondence in training: carhynet's positive "
@@ -174,6 +181,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--accumulate must be >= 1")
     if args.warmup < 0:
         p.error("--warmup must be >= 0")
+    if not 0 <= args.ema < 1:
+        p.error("--ema DECAY must be in [0, 1) (0 turns the average off)")
+    if not args.ema_tau >= 0 or (args.ema_tau and not args.ema):
+        p.error("--ema_tau must be >= 0 and needs --ema DECAY")
     if not args.positive_px > 0:
         p.error("--positive_px must be > 0")
     if (args.positive_px != p.get_default("positive_px") and args.model == "carhynet"
@@ -270,12 +281,14 @@ def export_best(args, task, metrics=None) -> None:
     from training.checkpoint import load as load_checkpoint, plain_args
     ckpt = load_checkpoint(Path(args.output) / args.export_checkpoint, args.model)
     model = task.build_model()
-    model.load_state_dict(ckpt["model"])
+    # With --ema the average is what validation scored (training/ema.py).
+    model.load_state_dict(ckpt.get("ema") or ckpt["model"])
     apply_keypoint_normalization(model, args, ckpt.get("args"))   # e.g. the authors' convention
     name = CARHYNET_FILE if args.model == "carhynet" else GNN_MATCHER_FILE
     run_args = plain_args({k: v for k, v in ckpt.get("args", {}).items() if k != "train_paths"})
     meta = {"command": " ".join(sys.argv), "run_args": run_args, "step": ckpt["step"],
-            "best_val_score": ckpt["best"]}
+            "best_val_score": ckpt["best"],
+            "checkpoint_entry": "ema" if ckpt.get("ema") is not None else "model"}
     validation = ckpt.get("validation") or {}
     if validation:
         meta["validation"] = {k: v for k, v in validation.items()

@@ -931,3 +931,108 @@ def test_a_nonfinite_step_is_skipped_and_too_many_in_a_row_stop_the_run(tmp_path
         train_loop(0, 1, "cpu", _toy_args(out2, epochs=1),
                    _NaNTask(12, set(range(1, 1 + MAX_NONFINITE_STEPS))))
     assert torch.isfinite(checkpoint.load(out2 / "last.pt", "toy")["model"]["weight"]).all()
+
+
+class _ValidatedToyTask(_GrowingTask):
+    """The toy task with a validation that records the weights it is given."""
+
+    def __init__(self, size: int):
+        super().__init__(size)
+        self.seen = []
+
+    def validate(self, model, device) -> dict:
+        self.seen.append(model.weight.detach().clone())
+        return {"score": -float(model.weight.abs().sum())}
+
+
+def _toy_weights(tmp_path, steps: int, **overrides) -> torch.Tensor:
+    from training.loop import train as train_loop
+    out = tmp_path / f"raw{steps}"
+    out.mkdir()
+    train_loop(0, 1, "cpu", _toy_args(out, epochs=1, max_steps=steps, **overrides),
+               _GrowingTask(3))
+    return checkpoint.load(out / "last.pt", "toy")["model"]["weight"]
+
+
+def test_the_weight_average_is_what_validation_scores_resumes_and_ships(tmp_path):
+    """--ema 0.5: after each step the average is 0.5 * average + 0.5 * weights, from the start;
+    validation sees the average, last.pt keeps both, a resumed run continues the average."""
+    from training.loop import train as train_loop
+    raw = [_toy_weights(tmp_path, s, lr=0.1) for s in (1, 2, 3)]
+    task = _ValidatedToyTask(3)
+    out = tmp_path / "ema"
+    out.mkdir()
+    train_loop(0, 1, "cpu", _toy_args(out, epochs=1, lr=0.1, ema=0.5, val_every=1), task)
+    start = task.seen[0]
+    expected = [start]
+    for w in raw:
+        expected.append(0.5 * expected[-1] + 0.5 * w)
+    assert len(task.seen) == 4
+    for got, want in zip(task.seen, expected):
+        torch.testing.assert_close(got, want)
+    assert not torch.allclose(expected[-1], raw[-1])         # the average is not the weights
+    last = checkpoint.load(out / "last.pt", "toy")
+    torch.testing.assert_close(last["model"]["weight"], raw[-1])
+    torch.testing.assert_close(last["ema"]["weight"], expected[-1])
+    assert last["ema_updates"] == 3
+    best = checkpoint.load(out / "best.pt", "toy")
+    assert best["ema"] is not None and best["validation"]["score"] == pytest.approx(
+        -float(best["ema"]["weight"].abs().sum()))
+    # cut after two steps, then resumed: the same average as the uninterrupted run
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    train_loop(0, 1, "cpu", _toy_args(cut, epochs=1, lr=0.1, ema=0.5, max_steps=2),
+               _GrowingTask(3))
+    train_loop(0, 1, "cpu", _toy_args(cut, epochs=1, lr=0.1, ema=0.5, max_steps=3, resume=True),
+               _GrowingTask(3))
+    resumed = checkpoint.load(cut / "last.pt", "toy")
+    torch.testing.assert_close(resumed["ema"]["weight"], expected[-1])
+    assert resumed["ema_updates"] == 3
+
+
+def test_the_weight_average_factor_and_what_it_averages():
+    from training.ema import WeightAverage
+    model = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.BatchNorm1d(2))
+    plain = WeightAverage(model, 0.9)
+    assert plain.factor() == pytest.approx(0.9)
+    ramp = WeightAverage(model, 0.9999, tau=4000)               # the reference's (yolov5's)
+    assert ramp.factor() == pytest.approx(0.9999 * (1 - np.exp(-1 / 4000)))
+    with torch.no_grad():
+        model[0].weight.add_(1.0)
+        model[1].running_mean.fill_(2.0)
+        model[1].num_batches_tracked.fill_(7)
+    before = plain.model[0].weight.clone()
+    plain.update(model)
+    torch.testing.assert_close(plain.model[0].weight, 0.9 * before + 0.1 * model[0].weight)
+    torch.testing.assert_close(plain.model[1].running_mean, torch.full((2,), 0.2))
+    assert int(plain.model[1].num_batches_tracked) == 7          # integers are copied
+    assert not any(p.requires_grad for p in plain.model.parameters())
+    with pytest.raises(ValueError, match="decay"):
+        WeightAverage(model, 1.0)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--ema", "1"], "--ema DECAY must be in [0, 1)"),
+    (["--ema_tau", "100"], "--ema_tau must be >= 0 and needs --ema DECAY"),
+])
+def test_weight_average_flags_are_checked(photo_folder, flags, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        train.parse_args([*GIMS, "--data", str(photo_folder), *flags])
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_a_matcher_run_with_the_weight_average_exports_the_average(photo_folder,
+                                                                   random_carhynet_dir, tmp_path):
+    from models.gnn_matcher import load_gnn_matcher
+    out, weights = tmp_path / "run", tmp_path / "w"
+    assert run([*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+                "--output", str(out), "--max_steps", "2", "--val_every", "1", "--warmup", "0",
+                "--lr", "1e-3", "--ema", "0.9", "--export", str(weights),
+                "--export_checkpoint", "last.pt", *TINY], tmp_path) == 0
+    last = checkpoint.load(out / "last.pt", "gims")
+    exported = load_gnn_matcher(weights / "gims_matcher.pt")
+    assert exported.meta["checkpoint_entry"] == "ema"
+    name = "final_proj.weight"
+    assert not torch.equal(last["ema"][name], last["model"][name])
+    torch.testing.assert_close(exported.state_dict()[name], last["ema"][name].half().float())

@@ -7,6 +7,8 @@ Files in ``args.output``:
     last.pt      full state (model, optimiser, schedule, step, epoch, position in the epoch, RNG,
                  best score), atomic
     best.pt      the model with the best validation score so far (same format)
+                 With ``--ema``, both also hold the weight average under 'ema' (training/ema.py):
+                 it is what validation scores and what export, --init and the loaders take.
     log.jsonl    one JSON line per logged step / validation
     curves.png   the loss and validation curves, redrawn at each validation (training/curves.py)
     args.json    the arguments of the run
@@ -25,17 +27,33 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
 from training import checkpoint
+from training.ema import WeightAverage
 from training.distributed import all_reduce_mean, is_main
 from training.optim import freeze_batchnorm, make_optimizer, make_scheduler, parse_group_lrs
 
 
-def _state(model, opt, sched, step, total, epoch, best, args, task, drawn: int) -> dict:
+def _state(model, opt, sched, step, total, epoch, best, args, task, drawn: int,
+           average: WeightAverage | None = None) -> dict:
     """``drawn``: batches of ``epoch`` already trained on, where a resumed run continues;
     ``total``: the run's length in steps, which a resume keeps (see ``total_steps``)."""
-    return {"model_name": task.model_name, "model": model.state_dict(),
-            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
-            "total_steps": total, "epoch": epoch, "batch_in_epoch": drawn, "best": best,
-            "rng": checkpoint.rng_state(), "args": checkpoint.plain_args(vars(args))}
+    state = {"model_name": task.model_name, "model": model.state_dict(),
+             "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
+             "total_steps": total, "epoch": epoch, "batch_in_epoch": drawn, "best": best,
+             "rng": checkpoint.rng_state(), "args": checkpoint.plain_args(vars(args))}
+    if average is not None:
+        state.update(average.state())
+    return state
+
+
+def make_average(args, model, ckpt: dict) -> WeightAverage | None:
+    """The weight average of ``--ema DECAY`` (none at 0), resumed from ``ckpt`` when it has one."""
+    decay = float(getattr(args, "ema", 0.0) or 0.0)
+    if decay <= 0:
+        return None
+    average = WeightAverage(model, decay, float(getattr(args, "ema_tau", 0.0) or 0.0))
+    if args.resume:
+        average.load(ckpt, model)
+    return average
 
 
 class Logger:
@@ -116,6 +134,7 @@ def train(rank: int, world: int, device: str, args, task):
     # (the authors': 'reference') or the resumed run used; it is recorded with the run's args.
     from models.reference_checkpoints import apply_keypoint_normalization
     apply_keypoint_normalization(model, args, recorded)
+    average = make_average(args, model, ckpt)
     model.train()
     ddp = DDP(model) if world > 1 else model
     log = Logger(out / "log.jsonl", main)
@@ -128,7 +147,7 @@ def train(rank: int, world: int, device: str, args, task):
     if step == 0 and args.val_every:
         # The starting point is a candidate too: training never ships worse than its start.
         metrics, best = _validate(model, task, device, main, step, best, log, out,
-                                  (opt, sched, total, epoch, args, drawn), world)
+                                  (opt, sched, total, epoch, args, drawn, average), world)
     while step < total:
         # Every rank gets as many batches as the others (the task's shards), so the ranks step
         # together; an epoch's last batches that do not fill a step are skipped.
@@ -139,6 +158,8 @@ def train(rank: int, world: int, device: str, args, task):
             loss_value, scalars = _accumulated_step(ddp, model, opt, task, group, device,
                                                     args, world)
             nonfinite = nonfinite + 1 if scalars.get("skipped_nonfinite") else 0
+            if average is not None and not nonfinite:
+                average.update(model)
             if nonfinite:
                 _check_nonfinite(nonfinite, step + 1, main)
             sched.step()
@@ -154,10 +175,11 @@ def train(rank: int, world: int, device: str, args, task):
                               lr=sched.get_last_lr()[0], **scalars)
             if args.val_every and (step % args.val_every == 0 or step == total):
                 metrics, best = _validate(model, task, device, main, step, best, log, out,
-                                          (opt, sched, total, epoch, args, drawn), world)
+                                          (opt, sched, total, epoch, args, drawn, average), world)
             if main and (step % args.save_every == 0 or step == total):
                 checkpoint.atomic_save(
-                    _state(model, opt, sched, step, total, epoch, best, args, task, drawn),
+                    _state(model, opt, sched, step, total, epoch, best, args, task, drawn,
+                           average),
                     out / "last.pt")
             if step >= total:
                 break
@@ -296,7 +318,7 @@ OBJECTIVE_ARGS = ("lr", "weight_decay", "optimizer", "group_lr", "schedule", "wa
                   "clip_grad", "batch_size", "pairs_per_batch", "margin", "positive_px",
                   "near_miss_weight", "near_miss_px", "near_miss_target", "shift_negatives",
                   "shift_margin", "shift_weight", "bn_frozen", "beta", "alpha", "theta", "size",
-                  "no_photometric", "perspective")
+                  "no_photometric", "perspective", "ema", "ema_tau")
 
 
 def check_same_objective(args, recorded: dict | None) -> None:
@@ -322,10 +344,11 @@ def check_same_accumulation(args, recorded: dict | None) -> None:
 
 
 def _validate(model, task, device, main, step, best, log, out, extra, world):
-    opt, sched, total, epoch, args, drawn = extra
+    opt, sched, total, epoch, args, drawn, average = extra
     metrics = {}
     if main:
-        metrics = task.validate(model, device)
+        # With --ema the average is the candidate: it is what best.pt ships.
+        metrics = task.validate(model if average is None else average.model, device)
         log.write(step=step, validation=metrics)
         tqdm.write(f"step {step}: validation " +
                    ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()
@@ -333,7 +356,8 @@ def _validate(model, task, device, main, step, best, log, out, extra, world):
         _draw_curves(out)
         if metrics["score"] > best:
             best = metrics["score"]
-            state = _state(model, opt, sched, step, total, epoch, best, args, task, drawn)
+            state = _state(model, opt, sched, step, total, epoch, best, args, task, drawn,
+                           average)
             state["validation"] = metrics
             checkpoint.atomic_save(state, out / "best.pt")
     if world > 1:
