@@ -304,13 +304,22 @@ def export_best(args, task, metrics=None) -> None:
           f"{ckpt['step']}, the run's best val score {ckpt['best']:.4f})")
 
 
+def _one_line_errors() -> tuple[type[BaseException], ...]:
+    """The errors train.py reports in one line (also when a DDP process raises them)."""
+    from datasets.errors import DatasetError
+    from models.weights import WeightsNotFoundError
+    from training.checkpoint import CheckpointError
+    from training.distributed import DeviceError
+    from training.loop import NonFiniteError
+    return (DatasetError, CheckpointError, DeviceError, WeightsNotFoundError, ValueError,
+            NonFiniteError)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from datasets.errors import DatasetError
+    one_line_errors = _one_line_errors()
     from training.checkpoint import CheckpointError
-    from training.distributed import DeviceError, bf16_warning, launch, parse_devices
-    from training.loop import NonFiniteError
-    from models.weights import WeightsNotFoundError
+    from training.distributed import bf16_warning, launch, parse_devices
     try:
         if args.export_only:
             from training.tasks import TASKS
@@ -340,9 +349,8 @@ def main(argv=None) -> int:
         Path(args.output).mkdir(parents=True, exist_ok=True)
         (Path(args.output) / "args.json").write_text(json.dumps(
             {k: str(v) for k, v in vars(args).items()}, indent=1))
-        launch(worker, devices, args)
-    except (DatasetError, CheckpointError, DeviceError, WeightsNotFoundError, ValueError,
-            NonFiniteError) as exc:
+        launch(worker, devices, args, expected=one_line_errors)
+    except one_line_errors as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1036,3 +1036,15 @@ def test_a_matcher_run_with_the_weight_average_exports_the_average(photo_folder,
     name = "final_proj.weight"
     assert not torch.equal(last["ema"][name], last["model"][name])
     torch.testing.assert_close(exported.state_dict()[name], last["ema"][name].half().float())
+
+
+def test_an_error_in_a_ddp_process_is_one_line_and_a_nonzero_exit(photo_folder, tmp_path, capfd):
+    """The one-line errors of a single-process run also come out of `--procs 2` (or --gpus)
+    runs as one line, not as the child's traceback inside spawn's."""
+    code = run([*CARHYNET, "--pairs", "cache", "--data", str(photo_folder), "--output",
+                str(tmp_path / "run"), "--max_steps", "2", "--procs", "2", "--accumulate", "50",
+                "--pairs_per_batch", "1", *TINY], tmp_path)
+    err = capfd.readouterr().err
+    assert code == 2
+    assert "error: an epoch holds fewer than --accumulate 50 batches per process" in err
+    assert "Traceback" not in err and "ProcessRaisedException" not in err

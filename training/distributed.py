@@ -82,7 +82,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _entry(local_rank: int, fn, devices: list[str], args, port: int) -> None:
+class WorkerError(ValueError):
+    """A DDP process stopped on one of the errors ``launch`` was told to expect; its message is
+    that error's (the one-line errors a single-process run gives)."""
+
+
+def _entry(local_rank: int, fn, devices: list[str], args, port: int, expected=(),
+           errors=None) -> None:
     nodes = int(os.environ.get("NNODES", "1"))
     node_rank = int(os.environ.get("NODE_RANK", "0"))
     world = len(devices) * nodes
@@ -98,17 +104,32 @@ def _entry(local_rank: int, fn, devices: list[str], args, port: int) -> None:
     dist.init_process_group(backend, rank=rank, world_size=world)
     try:
         fn(rank, world, device, args)
+    except expected as exc:
+        # Hand the message to the parent (which prints one line) instead of a traceback;
+        # the non-zero exit makes spawn stop the other processes.
+        errors.put(f"{exc} (process {rank})")
+        raise SystemExit(2) from None
     finally:
         dist.destroy_process_group()
 
 
-def launch(fn, devices: list[str], args) -> None:
+def launch(fn, devices: list[str], args, expected: tuple[type[BaseException], ...] = ()) -> None:
+    """Run ``fn`` on every device. An error of the ``expected`` types in any process is raised
+    here as a WorkerError with that error's message (the first process's to fail, where several
+    did); a single process raises it itself."""
     nodes = int(os.environ.get("NNODES", "1"))
     if len(devices) == 1 and nodes == 1:
         fn(0, 1, devices[0], args)
         return
     port = int(os.environ.get("MASTER_PORT", 0)) or _free_port()
-    mp.spawn(_entry, args=(fn, devices, args, port), nprocs=len(devices), join=True)
+    errors = mp.get_context("spawn").SimpleQueue()
+    try:
+        mp.spawn(_entry, args=(fn, devices, args, port, tuple(expected), errors),
+                 nprocs=len(devices), join=True)
+    except mp.ProcessExitedException:
+        if errors.empty():
+            raise
+        raise WorkerError(errors.get()) from None
 
 
 def is_main(rank: int) -> bool:
