@@ -223,3 +223,28 @@ def test_encoder_size_response_benchmark(tmp_path, capsys):
     save_gnn_matcher(GNNMatcher(), tmp_path / "xy.pt")
     assert bench.main([str(tmp_path / "xy.pt")]) == 2
     assert "reads no size" in capsys.readouterr().err
+
+
+def test_weight_interpolation_benchmark(tmp_path, capsys):
+    """benchmarks/weight_interpolation.py: alpha 0 / 1 give the two ends exactly, 0.5 their
+    mean; integer tensors come from the start; another architecture is a one-line error."""
+    from models.gnn_matcher import save_gnn_matcher
+    from test_evaluation_metrics import _benchmark
+    bench = _benchmark("weight_interpolation")
+    torch.manual_seed(0)
+    start = descriptor_preserving_init_(GNNMatcher())
+    save_gnn_matcher(start, tmp_path / "start.pt")
+    end = {k: v + 1.0 if v.is_floating_point() else v + 3 for k, v in start.state_dict().items()}
+    torch.save({"model_name": "gims", "model": end}, tmp_path / "end.pt")
+    a, b = bench.load_state(tmp_path / "start.pt"), bench.load_state(tmp_path / "end.pt")
+    for alpha in (0.0, 0.5, 1.0):
+        mixed = bench.interpolate(a, b, alpha)
+        for k, v in a.items():
+            if v.is_floating_point():
+                torch.testing.assert_close(mixed[k], v + alpha)
+            else:
+                assert torch.equal(mixed[k], v)
+    save_gnn_matcher(GNNMatcher({"keypoint_inputs": "xy_scale"}), tmp_path / "other.pt")
+    assert bench.main(["--start", str(tmp_path / "start.pt"), "--end", str(tmp_path / "other.pt"),
+                       "--output", str(tmp_path / "out.jsonl")]) == 2
+    assert "different tensors" in capsys.readouterr().err

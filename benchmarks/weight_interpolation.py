@@ -1,0 +1,103 @@
+"""Does the straight line from the start to a trained checkpoint pass above both ends?
+
+    python benchmarks/weight_interpolation.py --start weights/gims_matcher.pt \
+        --end runs/s28_persp/last.pt --alphas 0 0.25 0.5 0.75 1 --output outputs/interp.jsonl
+    python benchmarks/compare_evaluations.py outputs/interp.jsonl:0 outputs/interp.jsonl:50 \
+        --methods gims --threshold 0.02
+
+Every matcher run since session 12 validated a little below the descriptor-preserving start,
+while its training loss fell. If the steps are mostly pair-specific noise around a direction
+the pairs agree on (their gradients are nearly orthogonal; weights/README.md), a point part of
+the way along start -> trained, where the noise is scaled down by the same factor as the
+direction, could validate above both ends: that is what a weight average (``train.py --ema``)
+would find. If no point does, the run's direction itself does not serve validation.
+
+Each weight set start + alpha * (end - start) (every floating-point tensor of the state,
+BatchNorm statistics included; alpha 0 is the start, 1 the end) is scored by the training
+validation (``training.matcher_validation.MatcherValidation``, the settings of train.py's
+defaults and of the runs in weights/README.md: 50 validation images under ``--val_seeds``, 1,024
+keypoints, AGC, ``--refine``). Each goes to ``--output`` as one line, {"step": round(100 *
+alpha), "alpha": alpha, "validation": ...}, in the format of a run's log.jsonl, so
+``compare_evaluations.py FILE:0 FILE:50`` gives paired intervals between alpha 0 and 0.5.
+``--end`` is a training checkpoint (its 'ema' when it has one, else 'model') or a weight file.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def load_state(path: Path) -> dict:
+    """The matcher state of a weight file or a training checkpoint (float32)."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ckpt, dict) or "model" not in ckpt:
+        raise ValueError(f"{path}: neither a matcher weight file nor a training checkpoint")
+    state = ckpt.get("ema") or ckpt["model"]
+    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+
+
+def interpolate(start: dict, end: dict, alpha: float) -> dict:
+    """start + alpha * (end - start) for floating-point tensors; the others from the start."""
+    if start.keys() != end.keys() or any(v.shape != end[k].shape for k, v in start.items()):
+        raise ValueError("the two weight sets hold different tensors (another architecture)")
+    return {k: v + alpha * (end[k] - v) if v.is_floating_point() else v
+            for k, v in start.items()}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--start", type=Path, default=Path("weights/gims_matcher.pt"))
+    p.add_argument("--end", type=Path, required=True)
+    p.add_argument("--alphas", type=float, nargs="+", default=[0.0, 0.5, 1.0])
+    p.add_argument("--output", type=Path, required=True, help="a .jsonl file (appended to)")
+    p.add_argument("--data", default="../shared/data/train-photos")
+    p.add_argument("--carhynet_weights", default="weights")
+    p.add_argument("--val_pairs", type=int, default=50)
+    p.add_argument("--val_seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--val_keypoints", type=int, default=1024)
+    p.add_argument("--graph", choices=["agc", "delaunay"], default="agc")
+    p.add_argument("--no_refine", action="store_true", help="score the unrefined matches")
+    p.add_argument("--cache", default="cache", help="the per-image feature cache")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    from datasets.feature_cache import carhynet_fingerprint
+    from models.gnn_matcher import load_gnn_matcher
+    from models.weights import load_carhynet
+    from training.matcher_validation import MatcherValidation
+    try:
+        model = load_gnn_matcher(args.start)
+        start, end = load_state(args.start), load_state(args.end)
+        interpolate(start, end, 0.0)                    # same tensors? (one line if not)
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    validation = MatcherValidation(
+        args.data, load_carhynet(args.carhynet_weights),
+        carhynet_fingerprint(args.carhynet_weights), count=args.val_pairs,
+        max_keypoints=args.val_keypoints, graph_method="gims" if args.graph == "agc" else "dgims",
+        cache_root=args.cache, seeds=tuple(args.val_seeds), refine=not args.no_refine)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    for alpha in args.alphas:
+        model.load_state_dict(interpolate(start, end, alpha))
+        with torch.no_grad():
+            metrics = validation(model)
+        with open(args.output, "a") as f:
+            f.write(json.dumps({"step": round(100 * alpha), "alpha": alpha,
+                                "start": str(args.start), "end": str(args.end),
+                                "validation": metrics}) + "\n")
+        t002 = metrics["by_threshold"]["t0.02"]
+        print(f"alpha {alpha:g}: score {metrics['score']:.2f} (threshold "
+              f"{metrics['match_threshold']:g}); at 0.02: AUC@5 {t002['auc5']:.2f}, GT-correct "
+              f"{t002['correct']:.1f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
