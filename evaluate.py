@@ -47,7 +47,8 @@ from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher  # noqa: E402
-from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS  # noqa: E402
+from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
+                             RANSAC_SEED)
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
 
@@ -116,6 +117,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=tuple(ESTIMATORS),
                    help="robust homography fit (default ransac: OpenCV's RANSAC, the paper's "
                         "protocol; lo-ransac, gc-ransac, magsac: OpenCV's USAC estimators)")
+    g.add_argument("--ransac_seed", type=int, default=RANSAC_SEED,
+                   help="seed of OpenCV's RANSAC draws (default 0, the protocol's); another seed "
+                        "shows how much of a difference between methods is RANSAC's luck "
+                        "(the USAC estimators keep their own fixed generator)")
     g = p.add_argument_group("protocol (changing these reuses the cached predictions)")
     g.add_argument("--thresholds", type=_csv(float), default=[5.0, 10.0, 25.0],
                    help="AUC thresholds in px")
@@ -188,6 +193,7 @@ def _options(args, device: str) -> MatchOptions:
                         device=device, ratio=args.ratio, mutual=args.mutual, beta=args.beta,
                         alpha=args.alpha, theta=args.theta, match_threshold=args.match_threshold,
                         refit_px=args.refit_px, refine=args.refine, estimator=args.estimator,
+                        ransac_seed=args.ransac_seed,
                         size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     opts.validate()
     return opts
@@ -294,6 +300,9 @@ def _auc(ctx, records) -> None:
     if ctx["options"].estimator != DEFAULT_ESTIMATOR:
         description += (f". Not the paper's protocol: H estimated by {estimator} instead of "
                         f"RANSAC (--estimator)")
+    if ctx["options"].ransac_seed != RANSAC_SEED:
+        description += (f". RANSAC seeded with {ctx['options'].ransac_seed} instead of the "
+                        f"protocol's {RANSAC_SEED} (--ransac_seed)")
     groups = {label: {m: summarize([r for r in recs if r.scene.startswith(prefix)],
                                    ctx["protocol"]) for m, recs in records.items()}
               for label, prefix in ctx["set"].scene_groups}

@@ -103,13 +103,15 @@ def prediction_settings(method: str, options, weights_fingerprint: str) -> dict:
         opts.pop("refine", None)   # off (the paper's pipeline): keys as before the option
     if opts.get("estimator") == ransac_mod.DEFAULT_ESTIMATOR:
         opts.pop("estimator", None)   # the protocol's RANSAC: keys as before the option
+    # The seed goes where the key has always held it (ransac.seed), not among the options.
+    seed = opts.pop("ransac_seed", ransac_mod.RANSAC_SEED)
     if opts.get("size_dustbin") is None:
         # The weights' own (their file's sha1 is in the key), as before the option existed.
         opts.pop("size_dustbin", None)
     return dict(version=PREDICTION_VERSION, method=method, weights=weights_fingerprint,
                 options=opts, sift=sift_settings(),
                 ransac=dict(iterations=ransac_mod.RANSAC_ITERATIONS,
-                            confidence=ransac_mod.RANSAC_CONFIDENCE, seed=ransac_mod.RANSAC_SEED))
+                            confidence=ransac_mod.RANSAC_CONFIDENCE, seed=seed))
 
 
 class PredictionCache:

@@ -24,7 +24,7 @@ from features.patches import extract_patches
 from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
 from matching.io import MAX_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
-from matching.ransac import (DEFAULT_ESTIMATOR, RANSAC_THRESHOLD, RansacResult, check_estimator,
+from matching.ransac import (DEFAULT_ESTIMATOR, RANSAC_SEED, RANSAC_THRESHOLD, RansacResult, check_estimator,
                              ransac_homography, refine_homography)
 from matching.refinement import gray_intensities, refine_matches, voting_matches
 
@@ -49,6 +49,7 @@ class MatchOptions:
     initial_blur: bool = True                   # SIFT-consistent pyramid (reference: False)
     ransac_threshold: float = RANSAC_THRESHOLD
     estimator: str = DEFAULT_ESTIMATOR          # robust fit: matching.ransac.ESTIMATORS
+    ransac_seed: int = RANSAC_SEED              # OpenCV's RNG seed for RANSAC (the protocol's: 0)
     refit_px: float | None = None               # refit H on RANSAC's inliers within this many px
     refine: bool = False                        # sub-pixel fit of matched points, RANSAC again
 
@@ -303,7 +304,7 @@ class Matcher:
         valid = np.flatnonzero(matches >= 0)
         pts0, pts1 = k0[valid], k1[matches[valid]]
         ransac = ransac_homography(pts0, pts1, self.opts.ransac_threshold,
-                                   estimator=self.opts.estimator)
+                                   seed=self.opts.ransac_seed, estimator=self.opts.estimator)
         refined1 = None
         if self.opts.refine:
             _add(timings, "ransac", t)
@@ -312,7 +313,7 @@ class Matcher:
             _add(timings, "refinement", t)
             t = time.perf_counter()
             ransac = ransac_on(pts0, pts1, votes, self.opts.ransac_threshold,
-                               self.opts.estimator)
+                               self.opts.estimator, self.opts.ransac_seed)
         if self.opts.refit_px is not None and ransac.H is not None:
             ransac.H = refine_homography(pts0, pts1, ransac.H, ransac.inliers,
                                          self.opts.refit_px)
@@ -367,9 +368,10 @@ class Matcher:
 
 
 def ransac_on(pts0: np.ndarray, pts1: np.ndarray, votes: np.ndarray, threshold: float,
-              estimator: str = DEFAULT_ESTIMATOR) -> RansacResult:
+              estimator: str = DEFAULT_ESTIMATOR, seed: int = RANSAC_SEED) -> RansacResult:
     """RANSAC on the voting matches only; inliers (K,) over all K matches (False for the rest)."""
-    found = ransac_homography(pts0[votes], pts1[votes], threshold, estimator=estimator)
+    found = ransac_homography(pts0[votes], pts1[votes], threshold, seed=seed,
+                              estimator=estimator)
     inliers = np.zeros(len(pts0), bool)
     inliers[np.flatnonzero(votes)] = found.inliers
     return RansacResult(found.H, inliers)

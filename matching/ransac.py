@@ -46,21 +46,29 @@ class RansacResult:
 def ransac_homography(pts0: np.ndarray, pts1: np.ndarray, threshold: float = RANSAC_THRESHOLD,
                       iterations: int = RANSAC_ITERATIONS, seed: int = RANSAC_SEED,
                       estimator: str = DEFAULT_ESTIMATOR) -> RansacResult:
-    """pts0, pts1: (K,2) matched pixel coordinates; ``estimator`` one of ESTIMATORS."""
+    """pts0, pts1: (K,2) matched pixel coordinates; ``estimator`` one of ESTIMATORS.
+
+    ``seed``: findHomography draws its samples from a generator of its own with a fixed state
+    (cv2.setRNGSeed does not reach it: measured on OpenCV 4.11, every seed gives the same fit),
+    so its draws depend only on the order of the matches. Seed 0 (the protocol's) keeps the
+    given order; another seed fits the matches in an order shuffled with that seed, which is
+    how much of a result is RANSAC's luck shows (``evaluate.py --ransac_seed``).
+    """
     check_estimator(estimator)
     k = len(pts0)
     if k < MIN_MATCHES:
         return RansacResult(None, np.zeros(k, bool))
-    # OpenCV's RANSAC draws from cv::theRNG(); seeding it makes every run identical. The USAC
-    # estimators draw from a generator of their own with a fixed state, so they repeat too.
-    cv2.setRNGSeed(seed)
-    H, mask = cv2.findHomography(pts0.astype(np.float64), pts1.astype(np.float64),
-                                 ESTIMATORS[estimator],
+    order = np.arange(k) if seed == RANSAC_SEED else np.random.default_rng(seed).permutation(k)
+    cv2.setRNGSeed(RANSAC_SEED)     # for any OpenCV path that does draw from cv::theRNG()
+    H, mask = cv2.findHomography(np.asarray(pts0, np.float64)[order],
+                                 np.asarray(pts1, np.float64)[order], ESTIMATORS[estimator],
                                  ransacReprojThreshold=threshold, maxIters=iterations,
                                  confidence=RANSAC_CONFIDENCE)
     if H is None or mask is None:
         return RansacResult(None, np.zeros(k, bool))
-    return RansacResult(H, mask.ravel().astype(bool))
+    inliers = np.zeros(k, bool)
+    inliers[order] = mask.ravel().astype(bool)
+    return RansacResult(H, inliers)
 
 
 def refine_homography(pts0: np.ndarray, pts1: np.ndarray, H: np.ndarray, inliers: np.ndarray,

@@ -81,3 +81,41 @@ def test_evaluate_names_the_estimator_in_its_table(tmp_path):
     assert "Homography by RANSAC (3 px)" in plain and "Not the paper's protocol" not in plain
     assert "Homography by MAGSAC++ (OpenCV USAC_MAGSAC) (3 px)" in magsac
     assert "H estimated by MAGSAC++" in magsac
+
+
+def test_the_ransac_seed_reaches_opencv_and_the_prediction_key():
+    """--ransac_seed: seed 0 is OpenCV's fit of the matches as given; another seed fits them
+    in a shuffled order (OpenCV's own generator has a fixed state), which moves the result
+    where RANSAC's draws matter (here: few iterations, two thirds outliers); inliers come back
+    in the given order; the same seed repeats. The seed is the key's ransac.seed, so the
+    protocol's seed 0 keeps the keys predictions were cached under."""
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0, 300, (120, 2))
+    q = _project(p, H_TRUE) + rng.normal(0, 1.2, (120, 2))      # noisy inliers
+    q[:80] = rng.uniform(0, 300, (80, 2))                          # and outliers
+    plain = cv2.findHomography(p, q, cv2.RANSAC, 3.0, maxIters=20, confidence=0.995)
+    zero = ransac_homography(p, q, seed=0, iterations=20)
+    np.testing.assert_array_equal(zero.H, plain[0])
+    np.testing.assert_array_equal(zero.inliers, plain[1].ravel().astype(bool))
+    fits = [ransac_homography(p, q, seed=s, iterations=20) for s in range(1, 6)]
+    assert any(f.num_inliers != zero.num_inliers for f in fits)
+    again = ransac_homography(p, q, seed=3, iterations=20)
+    np.testing.assert_array_equal(again.H, fits[2].H)
+    np.testing.assert_array_equal(again.inliers, fits[2].inliers)
+    for f in fits:        # the inlier mask is over the matches in their given order
+        assert f.num_inliers and (np.linalg.norm(_project(p[f.inliers], f.H) - q[f.inliers],
+                                                 axis=1) < 3.0).all()
+    opts = MatchOptions(method="ssn", max_keypoints=300)
+    settings = prediction_settings("ssn", opts, "w")
+    assert "ransac_seed" not in settings["options"] and settings["ransac"]["seed"] == 0
+    assert prediction_settings("ssn", replace(opts, ransac_seed=4), "w")["ransac"]["seed"] == 4
+
+
+def test_evaluate_names_another_ransac_seed(tmp_path):
+    import evaluate
+    args = ["--set", "samples", "--methods", "ssn", "--limit", "1", "--max_keypoints", "256",
+            "--no_progress", "--pictures", "0", "--cache_dir", str(tmp_path / "cache"),
+            "--output", str(tmp_path / "seed1"), "--ransac_seed", "1"]
+    assert evaluate.main(args) == 0
+    assert "RANSAC seeded with 1 instead of the protocol's 0" in (
+        tmp_path / "seed1" / "auc.md").read_text()
