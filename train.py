@@ -146,6 +146,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="gims descriptor init: final projection scale s (scores (s^2/8) cos)")
     p.add_argument("--val_keypoints", type=int, default=0,
                    help="gims: keypoints per validation image (default --max_keypoints)")
+    p.add_argument("--val_ransac_seeds", type=int, nargs="+", default=[0], metavar="SEED",
+                   help="gims: verify each validation pair under these RANSAC seeds and score "
+                        "the mean (default 0, the protocol's; the seed alone moves the start's "
+                        "AUC@5 by 2 points: training/matcher_validation.py)")
     p.add_argument("--val_refine", action="store_true",
                    help="gims: score validation with the sub-pixel refinement of the matched "
                         "points (evaluate.py --refine), so best.pt is picked under it")
@@ -226,6 +230,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         parse_group_lrs(args.group_lr)
     except ValueError as exc:
         p.error(str(exc))
+    if len(set(args.val_ransac_seeds)) != len(args.val_ransac_seeds):
+        p.error("--val_ransac_seeds must not repeat a seed")
     if len(set(args.val_seeds)) != len(args.val_seeds):
         p.error("--val_seeds must not repeat a seed (a repeated warp is the same pairs again)")
     if args.export_only and not args.export:

@@ -8,7 +8,8 @@ weight folders; a comma list of folders pools them, e.g. three warp seeds, match
 folders to B's by position), or the per-pair records of a training validation (``RUN/log.jsonl:STEP``, the
 matcher's; at that validation's chosen match threshold unless ``--threshold T``, under the
 run's method: gims for AGC, dgims for Delaunay), keeps the pairs both scored for a method, and
-prints B minus A for AUC@5/10/25
+prints B minus A for AUC@5/10/25 (the mean over the RANSAC seeds of a validation run with
+several ``--val_ransac_seeds``, the pairs resampled alike under every seed)
 (failures = infinite error, as the report) and for the mean GT-correct matches, each with a 95 %
 paired-bootstrap interval over the pairs (``evaluation.metrics.paired_auc_difference``; the
 GT-correct interval resamples the per-pair differences the same way). An interval that holds 0
@@ -66,13 +67,29 @@ def read_validation(source: str, threshold: float | None = None) -> tuple[str, d
         raise ValueError(f"{log} step {step}: no threshold {t:g} (has "
                          + ", ".join(k[1:] for k in val["per_pair"] if k != "names") + ")")
     rows = val["per_pair"][key]
-    pairs = {name: (float("inf") if e is None else float(e), float(c))
-             for name, e, c in zip(val["per_pair"]["names"], rows["corner_error"],
-                                   rows["correct"])}
+    names = val["per_pair"]["names"]
+    if "corner_error_by_seed" in rows:
+        # Validated under several RANSAC seeds (--val_ransac_seeds): each pair's errors under
+        # every seed, and its mean GT-correct over them.
+        errors = [tuple(_error(e) for e in per_seed) for per_seed in zip(
+            *rows["corner_error_by_seed"])]
+        correct = [float(np.mean(c)) for c in zip(*rows["correct_by_seed"])]
+        return _method(log), dict(zip(names, zip(errors, correct)))
+    pairs = {name: (_error(e), float(c))
+             for name, e, c in zip(names, rows["corner_error"], rows["correct"])}
+    return _method(log), pairs
+
+
+def _error(e) -> float:
+    return float("inf") if e is None else float(e)
+
+
+def _method(log: Path) -> str:
+    """The matcher a run validated: gims for AGC, dgims for Delaunay (its args.json)."""
     args_file = log.parent / "args.json"
     graph = json.loads(args_file.read_text()).get("graph", "agc") if args_file.is_file() \
         else "agc"
-    return ("dgims" if graph == "delaunay" else "gims"), pairs
+    return "dgims" if graph == "delaunay" else "gims"
 
 
 def load_source(source: str, method: str, threshold: float | None) -> dict:
@@ -101,8 +118,12 @@ def compare(a: dict, b: dict, samples: int = 2000, seed: int = 0) -> dict:
     """B minus A on the pairs both hold: {'pairs', 'auc': [AUCDifference...], 'correct':
     (difference, low, high)}."""
     pairs = sorted(set(a) & set(b))
-    err_a = [a[p][0] for p in pairs]
-    err_b = [b[p][0] for p in pairs]
+    # (n,) errors, or (S, n) where the pairs were verified under S RANSAC seeds
+    err_a = np.array([a[p][0] for p in pairs], dtype=np.float64).T
+    err_b = np.array([b[p][0] for p in pairs], dtype=np.float64).T
+    if err_a.shape != err_b.shape:
+        raise ValueError("A and B were verified under different numbers of RANSAC seeds "
+                         f"({err_a.shape} against {err_b.shape} errors)")
     aucs = [paired_auc_difference(err_a, err_b, t, samples, seed) for t in THRESHOLDS]
     diff = np.array([b[p][1] - a[p][1] for p in pairs], dtype=np.float64)
     if diff.size == 0:
@@ -141,11 +162,17 @@ def main(argv=None) -> int:
         if not (a and b):
             print(f"{method}: not in both runs")
             continue
-        out = compare(a, b, args.samples)
+        try:
+            out = compare(a, b, args.samples)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        seeds = "" if np.ndim(next(iter(a.values()))[0]) == 0 else \
+            f", mean over {len(next(iter(a.values()))[0])} RANSAC seeds"
         cells = [f"AUC@{d.threshold:g} {d.difference:+.2f} [{d.low:+.2f}, {d.high:+.2f}]"
                  for d in out["auc"]]
         c = out["correct"]
-        print(f"{method} ({out['pairs']} pairs): " + "  ".join(cells) +
+        print(f"{method} ({out['pairs']} pairs{seeds}): " + "  ".join(cells) +
               f"  GT-correct {c[0]:+.1f} [{c[1]:+.1f}, {c[2]:+.1f}]")
     return 0
 

@@ -124,25 +124,31 @@ def paired_auc_difference(errors_a: Sequence[float], errors_b: Sequence[float], 
 
     Args:
         errors_a, errors_b: (n,) per-pair errors of two methods on the same n pairs, in the
-            same order (inf/nan = failure, counted as infinite error).
+            same order (inf/nan = failure, counted as infinite error); or (S, n), the same
+            pairs' errors under S RANSAC seeds, whose AUC is the mean of the S rows' AUCs.
         samples: bootstrap resamples; each draws n pair indices with replacement and scores
             both methods on the same draw, so what the pairs share (their difficulty) cancels.
     """
-    a = np.asarray(errors_a, dtype=np.float64).reshape(-1)
-    b = np.asarray(errors_b, dtype=np.float64).reshape(-1)
+    a = np.atleast_2d(np.asarray(errors_a, dtype=np.float64))
+    b = np.atleast_2d(np.asarray(errors_b, dtype=np.float64))
     if a.shape != b.shape:
-        raise ValueError(f"paired errors need the same pairs: {a.size} vs {b.size}")
-    if a.size == 0:
+        raise ValueError(f"paired errors need the same pairs: {a.shape} vs {b.shape}")
+    n = a.shape[1]
+    if n == 0:
         nan = float("nan")
         return AUCDifference(threshold, nan, nan, nan, 0, 0)
-    diff = pose_auc(b, (threshold,))[0] - pose_auc(a, (threshold,))[0]
+
+    def auc(errors: np.ndarray) -> float:
+        return float(np.mean([pose_auc(row, (threshold,))[0] for row in errors]))
+
+    diff = auc(b) - auc(a)
     rng = np.random.default_rng(seed)
     draws = np.empty(samples)
     for k in range(samples):
-        i = rng.integers(0, a.size, a.size)
-        draws[k] = pose_auc(b[i], (threshold,))[0] - pose_auc(a[i], (threshold,))[0]
+        i = rng.integers(0, n, n)
+        draws[k] = auc(b[:, i]) - auc(a[:, i])
     low, high = np.percentile(draws, [2.5, 97.5])
-    return AUCDifference(threshold, float(diff), float(low), float(high), int(a.size), samples)
+    return AUCDifference(threshold, float(diff), float(low), float(high), int(n), samples)
 
 
 def average_match_number(counts: Sequence[int]) -> float:

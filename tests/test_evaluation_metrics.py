@@ -102,6 +102,23 @@ def test_paired_auc_difference_and_its_bootstrap_interval():
         paired_auc_difference(a, a[:10], 5.0)
 
 
+def test_paired_auc_difference_over_several_ransac_seeds():
+    """(S, n) errors: the AUC is the mean of the S seeds' AUCs, the bootstrap resamples the
+    pairs alike under every seed, and one seed's row is the (n,) case."""
+    from evaluation.metrics import paired_auc_difference, pose_auc
+    rng = np.random.default_rng(2)
+    a = rng.uniform(0, 8, (3, 100))
+    b = a * np.array([[0.5], [1.0], [1.0]])              # better under the first seed only
+    out = paired_auc_difference(a, b, 5.0, samples=300)
+    want = np.mean([pose_auc(b[s], (5,))[0] - pose_auc(a[s], (5,))[0] for s in range(3)])
+    assert out.difference == pytest.approx(want) and out.n_pairs == 100
+    assert 0 < out.low <= out.difference <= out.high
+    one = paired_auc_difference(a[0], b[0], 5.0, samples=300)
+    assert paired_auc_difference(a[:1], b[:1], 5.0, samples=300) == one
+    with pytest.raises(ValueError, match="same pairs"):
+        paired_auc_difference(a, b[:2], 5.0)
+
+
 def _compare_evaluations_module():
     return _benchmark("compare_evaluations")
 
@@ -171,6 +188,30 @@ def test_compare_evaluations_reads_a_training_runs_validations(tmp_path, capsys)
     err = capsys.readouterr().err
     assert "no validation at step 7" in err and "no per-pair records" in err
     assert "no threshold 0.1" in err and "Traceback" not in err
+
+
+def test_compare_evaluations_reads_validations_under_several_ransac_seeds(tmp_path, capsys):
+    """--val_ransac_seeds 0 1: each pair's errors under both seeds, GT-correct their mean; A
+    and B under different numbers of seeds is a one-line error."""
+    import json
+    cmp = _compare_evaluations_module()
+    names = ["0/x.jpg", "0/y.jpg"]
+    one = {"corner_error": [1.0, 2.0], "correct": [10, 5]}
+    two = {"corner_error": [1.0, 2.0], "correct": [10, 5],
+           "corner_error_by_seed": [[1.0, 2.0], [3.0, None]],
+           "correct_by_seed": [[10, 5], [12, 5]]}
+    lines = [{"step": s, "validation": {"match_threshold": 0.02,
+                                        "per_pair": {"names": names, "t0.02": rows}}}
+             for s, rows in ((0, two), (10, two), (20, one))]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "log.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    _, pairs = cmp.read_validation(f"{run}/log.jsonl:0")
+    assert pairs == {"0/x.jpg": ((1.0, 3.0), 11.0), "0/y.jpg": ((2.0, float("inf")), 5.0)}
+    assert cmp.main([f"{run}/log.jsonl:0", f"{run}/log.jsonl:10", "--methods", "gims"]) == 0
+    assert "gims (2 pairs, mean over 2 RANSAC seeds): AUC@5 +0.00" in capsys.readouterr().out
+    assert cmp.main([f"{run}/log.jsonl:0", f"{run}/log.jsonl:20", "--methods", "gims"]) == 2
+    assert "different numbers of RANSAC seeds" in capsys.readouterr().err
 
 
 def test_match_offsets_buckets_matches_by_their_true_offset(tmp_path, capsys):

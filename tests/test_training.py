@@ -1048,3 +1048,43 @@ def test_an_error_in_a_ddp_process_is_one_line_and_a_nonzero_exit(photo_folder, 
     assert code == 2
     assert "error: an epoch holds fewer than --accumulate 50 batches per process" in err
     assert "Traceback" not in err and "ProcessRaisedException" not in err
+
+
+def test_matcher_validation_under_several_ransac_seeds(photo_folder, random_carhynet_dir,
+                                                       tmp_path, monkeypatch):
+    """--val_ransac_seeds 0 3: every pair is verified under both seeds; each figure is the mean
+    over them, the seed-0 records are those of a single-seed validation, and a run validated
+    under one seed set cannot be resumed under another."""
+    from evaluation.metrics import pose_auc
+    from models.gnn_matcher import GNNMatcher
+    from models.matcher_init import descriptor_preserving_init_
+    from models.weights import load_carhynet
+    from training.loop import check_same_validation
+    import matching.pipeline as pipeline
+    from training.matcher_validation import MatcherValidation
+    common = dict(count=2, max_keypoints=96, cache_root=tmp_path / "cache", heldout=1, val=2,
+                  thresholds=(0.02,))
+    carhynet = load_carhynet(random_carhynet_dir)
+    net = descriptor_preserving_init_(GNNMatcher())
+    single = MatcherValidation(photo_folder, carhynet, "fp", **common)(net)
+    seeds_seen = []
+    verify = pipeline.Matcher.verify
+
+    def spy(self, *a, **kw):
+        seeds_seen.append(self.opts.ransac_seed)
+        return verify(self, *a, **kw)
+
+    monkeypatch.setattr(pipeline.Matcher, "verify", spy)
+    both = MatcherValidation(photo_folder, carhynet, "fp", ransac_seeds=(0, 3), **common)(net)
+    assert seeds_seen == [0, 3, 0, 3]                           # two pairs, both seeds each
+    rows = both["per_pair"]["t0.02"]
+    assert both["per_pair"]["ransac_seeds"] == [0, 3]
+    assert rows["corner_error"] == single["per_pair"]["t0.02"]["corner_error"]
+    assert rows["corner_error_by_seed"][0] == rows["corner_error"]
+    per_seed = [pose_auc(np.array([np.inf if e is None else e for e in errs]), (5,))[0]
+                for errs in rows["corner_error_by_seed"]]
+    assert both["by_threshold"]["t0.02"]["auc5"] == pytest.approx(np.mean(per_seed))
+    args = train.parse_args([*GIMS, "--data", str(photo_folder), "--val_ransac_seeds", "0", "3"])
+    with pytest.raises(ValueError, match="val_ransac_seeds"):
+        check_same_validation(args, {})                  # a run from before the flag: seed 0
+    check_same_validation(args, {"val_ransac_seeds": ["0", "3"]})

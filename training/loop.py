@@ -276,14 +276,15 @@ def sum_steps_before(epoch: int, task, world: int) -> int:
 
 
 VALIDATION_ARGS = ("val_pairs", "val_seeds", "val_keypoints", "max_keypoints", "graph", "val",
-                   "heldout", "split_seed", "val_refine")
+                   "heldout", "split_seed", "val_refine", "val_ransac_seeds")
 
 
 def check_same_validation(args, recorded: dict | None) -> None:
     """Refuse to resume under another validation: the run's best score (which decides best.pt)
     would then compare figures measured on different pairs."""
-    # Runs from before --val_seeds validated seed 0, those from before --val_refine unrefined.
-    defaults = {"val_seeds": ["0"], "val_refine": False}
+    # Runs from before --val_seeds validated seed 0, those from before --val_refine unrefined,
+    # those from before --val_ransac_seeds under RANSAC seed 0.
+    defaults = {"val_seeds": ["0"], "val_refine": False, "val_ransac_seeds": ["0"]}
     recorded = {**defaults, **(recorded or {})}
     now = checkpoint.plain_args({k: getattr(args, k, defaults.get(k)) for k in VALIDATION_ARGS})
     changed = [k for k in VALIDATION_ARGS if k in recorded and recorded[k] != now[k]]

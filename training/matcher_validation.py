@@ -10,6 +10,12 @@ The frozen front end (SIFT + CAR-HyNet) runs once; each validation runs graphs, 
 RANSAC. The matcher runs once per pair at the lowest candidate threshold; the matches at a higher
 threshold t are exactly those with confidence > t (``extract_matches`` keeps mutual pairs above
 the threshold), so every candidate threshold is scored from one forward pass.
+
+``ransac_seeds`` (train.py --val_ransac_seeds): RANSAC on the same matches differs with the
+order it fits them in (``matching.ransac.ransac_homography``), and on these 150 pairs the
+start's AUC@5 was 82.02, 79.95 and 80.93 under seeds 0, 1 and 2 (weights/README.md, session
+29): more than the differences between checkpoints that validation had to tell apart. With
+several seeds each figure is the mean over them, and the per-pair records keep every seed's.
 """
 from __future__ import annotations
 
@@ -33,18 +39,20 @@ class MatcherValidation:
     graph_method: 'gims' (AGC) or 'dgims' (Delaunay);
     cache_root: folder for the per-image feature cache (``evaluation.cache.FeatureCache``);
     refine: score with the sub-pixel refinement of the matched points (``evaluate.py
-    --refine``; each validation image is then also held in grey, 1.9 MB at 800x600).
+    --refine``; each validation image is then also held in grey, 1.9 MB at 800x600);
+    ransac_seeds: RANSAC seeds each pair's matches are verified under (see above).
     """
 
     def __init__(self, data_root, carhynet, carhynet_fingerprint: str, count: int = 50,
                  max_keypoints: int = 1024, graph_method: str = "gims",
                  cache_root: str | Path = "cache", thresholds=THRESHOLDS, seeds=(0,),
                  heldout: int = 200, val: int = 50, split_seed: int = 0,
-                 refine: bool = False):
+                 refine: bool = False, ransac_seeds=(0,)):
         from evaluation.cache import FeatureCache
         from evaluation.sets import heldout_set
         from matching.pipeline import Matcher, MatchOptions
         self.thresholds = tuple(sorted(thresholds))
+        self.ransac_seeds = tuple(ransac_seeds)
         self.pairs, self.names = [], []      # names: 'seed/image', unique across seeds
         for seed in seeds:
             drawn = heldout_set(data_root, seed, count, part="val", heldout=heldout, val=val,
@@ -69,35 +77,46 @@ class MatcherValidation:
         from evaluation.harness import Protocol, evaluate_prediction, prediction_arrays
         from evaluation.metrics import pose_auc
         from matching.pipeline import Matcher
-        matcher = Matcher(self.options, carhynet=self.carhynet, gnn=model)
+        matchers = [Matcher(replace(self.options, ransac_seed=r), carhynet=self.carhynet,
+                            gnn=model) for r in self.ransac_seeds]
         model.eval()
         protocol = Protocol()
-        errors = {t: [] for t in self.thresholds}
-        correct = {t: [] for t in self.thresholds}
-        precise = {t: [] for t in self.thresholds}
+        # [threshold][ransac seed] -> one value per pair
+        errors = {t: [[] for _ in matchers] for t in self.thresholds}
+        correct = {t: [[] for _ in matchers] for t in self.thresholds}
+        precise = {t: [[] for _ in matchers] for t in self.thresholds}
         for pair, f0, f1, H, shape0, shape1 in self.items:
-            f0, f1 = matcher.with_graph(f0), matcher.with_graph(f1)
-            matches, conf = matcher.raw_matches(f0, f1)
+            f0, f1 = matchers[0].with_graph(f0), matchers[0].with_graph(f1)
+            matches, conf = matchers[0].raw_matches(f0, f1)
             for t in self.thresholds:
                 kept = np.where(conf > t, matches, -1)
-                result = matcher.verify(f0, f1, kept, np.where(kept >= 0, conf, 0.0))
-                z = prediction_arrays(result, H, shape0, shape1)
-                record = evaluate_prediction(z, pair, self.options.method, protocol)
-                errors[t].append(record.corner_error)
-                correct[t].append(record.correct)
-                precise[t].append(int(correct_ends(z["keypoints0"], result.endpoints1,
-                                                   z["H_true"], PRECISE_PX).sum()))
+                for i, matcher in enumerate(matchers):
+                    result = matcher.verify(f0, f1, kept, np.where(kept >= 0, conf, 0.0))
+                    z = prediction_arrays(result, H, shape0, shape1)
+                    record = evaluate_prediction(z, pair, self.options.method, protocol)
+                    errors[t][i].append(record.corner_error)
+                    correct[t][i].append(record.correct)
+                    precise[t][i].append(int(correct_ends(z["keypoints0"], result.endpoints1,
+                                                          z["H_true"], PRECISE_PX).sum()))
         out, per_pair = {}, {"names": list(self.names)}
         for t in self.thresholds:
-            auc5, auc10, auc25 = pose_auc(np.array(errors[t]), (5, 10, 25))
-            out[f"t{t:g}"] = {"auc5": auc5, "auc10": auc10, "auc25": auc25,
-                              "correct": float(np.mean(correct[t])),
+            aucs = np.mean([pose_auc(np.array(e), (5, 10, 25)) for e in errors[t]], axis=0)
+            out[f"t{t:g}"] = {"auc5": float(aucs[0]), "auc10": float(aucs[1]),
+                              "auc25": float(aucs[2]), "correct": float(np.mean(correct[t])),
                               "precise": float(np.mean(precise[t]))}
             # Per pair (inf: failed), so two checkpoints compare with paired intervals
-            # (benchmarks/compare_evaluations.py RUN/log.jsonl:STEP) without a rerun.
-            per_pair[f"t{t:g}"] = {"corner_error": [_finite_or_none(e) for e in errors[t]],
-                                   "correct": [int(c) for c in correct[t]],
-                                   "precise": precise[t]}
+            # (benchmarks/compare_evaluations.py RUN/log.jsonl:STEP) without a rerun: the
+            # first RANSAC seed's, and with several seeds every seed's.
+            per_pair[f"t{t:g}"] = {"corner_error": [_finite_or_none(e) for e in errors[t][0]],
+                                   "correct": [int(c) for c in correct[t][0]],
+                                   "precise": precise[t][0]}
+            if len(matchers) > 1:
+                per_pair[f"t{t:g}"]["corner_error_by_seed"] = [
+                    [_finite_or_none(e) for e in seed_errors] for seed_errors in errors[t]]
+                per_pair[f"t{t:g}"]["correct_by_seed"] = [
+                    [int(c) for c in seed_correct] for seed_correct in correct[t]]
+        if len(matchers) > 1:
+            per_pair["ransac_seeds"] = list(self.ransac_seeds)
         best = max(self.thresholds, key=lambda t: (out[f"t{t:g}"]["auc5"],
                                                     out[f"t{t:g}"]["correct"]))
         chosen = out[f"t{best:g}"]

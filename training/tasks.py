@@ -321,7 +321,8 @@ class MatcherTask:
                 max_keypoints=a.val_keypoints or a.max_keypoints, graph_method=graph_method,
                 cache_root=a.cache, seeds=tuple(getattr(a, "val_seeds", None) or (0,)),
                 heldout=a.heldout, val=a.val, split_seed=a.split_seed,
-                refine=getattr(a, "val_refine", False))
+                refine=getattr(a, "val_refine", False),
+                ransac_seeds=tuple(getattr(a, "val_ransac_seeds", None) or (0,)))
         return self._validation
 
     @torch.no_grad()
