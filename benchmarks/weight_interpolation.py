@@ -20,6 +20,9 @@ keypoints, AGC, ``--refine``). Each goes to ``--output`` as one line, {"step": r
 alpha), "alpha": alpha, "validation": ...}, in the format of a run's log.jsonl, so
 ``compare_evaluations.py FILE:0 FILE:50`` gives paired intervals between alpha 0 and 0.5.
 ``--end`` is a training checkpoint (its 'ema' when it has one, else 'model') or a weight file.
+``--ransac_seeds 0 1 2 3`` scores each point as the mean over those RANSAC seeds: under one seed,
+points that differ by a point or two of AUC@5 differ by that seed's luck (weights/README.md,
+session 29).
 """
 from __future__ import annotations
 
@@ -63,6 +66,7 @@ def main(argv=None) -> int:
     p.add_argument("--val_keypoints", type=int, default=1024)
     p.add_argument("--graph", choices=["agc", "delaunay"], default="agc")
     p.add_argument("--no_refine", action="store_true", help="score the unrefined matches")
+    p.add_argument("--ransac_seeds", type=int, nargs="+", default=[0])
     p.add_argument("--cache", default="cache", help="the per-image feature cache")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
@@ -82,7 +86,8 @@ def main(argv=None) -> int:
         args.data, load_carhynet(args.carhynet_weights),
         carhynet_fingerprint(args.carhynet_weights), count=args.val_pairs,
         max_keypoints=args.val_keypoints, graph_method="gims" if args.graph == "agc" else "dgims",
-        cache_root=args.cache, seeds=tuple(args.val_seeds), refine=not args.no_refine)
+        cache_root=args.cache, seeds=tuple(args.val_seeds), refine=not args.no_refine,
+        ransac_seeds=tuple(args.ransac_seeds))
     args.output.parent.mkdir(parents=True, exist_ok=True)
     for alpha in args.alphas:
         model.load_state_dict(interpolate(start, end, alpha))
