@@ -495,3 +495,28 @@ def test_memorisation_probe_scores_pairs_under_the_protocol(tmp_path, capsys):
     assert "not described by" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         mod.main([*common, "--epochs", "0"])
+
+
+def test_ransac_seed_spread_averages_the_seeds_of_the_same_pairs(tmp_path, capsys):
+    from pathlib import Path
+    spread = _benchmark("ransac_seed_spread")
+    header = "method,pair,corner_error,failed,correct,error\n"
+    runs = {"s0": {"ssn": (1.0, 6.0), "gims": (1.0, 1.0)},      # (pair p error, pair q error)
+            "s1": {"ssn": (1.0, 6.0), "gims": (1.0, 9.0)}}
+    folders = []
+    for name, methods in runs.items():
+        folder = tmp_path / name
+        folder.mkdir()
+        rows = [f"{m},{pair},{e},False,7,\n" for m, errs in methods.items()
+                for pair, e in zip("pq", errs)]
+        (folder / "per_pair.csv").write_text(header + "".join(rows))
+        folders.append(str(folder))
+    pairs, errors, correct = spread.seed_errors([Path(f) for f in folders], "gims")
+    assert pairs == ["p", "q"] and errors.tolist() == [[1.0, 1.0], [1.0, 9.0]]
+    assert correct.tolist() == [7.0, 7.0]
+    assert spread.main([*folders, "--methods", "ssn", "gims", "--samples", "50"]) == 0
+    out = capsys.readouterr().out
+    # AUC@5 of gims: 80 under seed 0 (both pairs 1 px), 40 under seed 1; ssn 40 under both
+    assert "gims − ssn, AUC@5 by seed: +40.00 / +0.00; mean +20.00" in out
+    assert spread.main([folders[0], str(tmp_path / "missing")]) == 2
+    assert "no per_pair.csv" in capsys.readouterr().err
