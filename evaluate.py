@@ -118,9 +118,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="robust homography fit (default ransac: OpenCV's RANSAC, the paper's "
                         "protocol; lo-ransac, gc-ransac, magsac: OpenCV's USAC estimators)")
     g.add_argument("--ransac_seed", type=int, default=RANSAC_SEED,
-                   help="seed of OpenCV's RANSAC draws (default 0, the protocol's); another seed "
-                        "shows how much of a difference between methods is RANSAC's luck "
-                        "(the USAC estimators keep their own fixed generator)")
+                   help="0 (the protocol's): RANSAC fits the matches in their given order; S: "
+                        "in an order shuffled with S (OpenCV's own generator has a fixed state), "
+                        "which shows how much of a figure is RANSAC's luck")
     g = p.add_argument_group("protocol (changing these reuses the cached predictions)")
     g.add_argument("--thresholds", type=_csv(float), default=[5.0, 10.0, 25.0],
                    help="AUC thresholds in px")

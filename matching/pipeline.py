@@ -24,8 +24,8 @@ from features.patches import extract_patches
 from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
 from matching.io import MAX_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
-from matching.ransac import (DEFAULT_ESTIMATOR, RANSAC_SEED, RANSAC_THRESHOLD, RansacResult, check_estimator,
-                             ransac_homography, refine_homography)
+from matching.ransac import (DEFAULT_ESTIMATOR, RANSAC_SEED, RANSAC_THRESHOLD, RansacResult,
+                             check_estimator, ransac_homography, refine_homography)
 from matching.refinement import gray_intensities, refine_matches, voting_matches
 
 METHODS = ("ssn", "scn", "dgims", "gims")
@@ -49,7 +49,7 @@ class MatchOptions:
     initial_blur: bool = True                   # SIFT-consistent pyramid (reference: False)
     ransac_threshold: float = RANSAC_THRESHOLD
     estimator: str = DEFAULT_ESTIMATOR          # robust fit: matching.ransac.ESTIMATORS
-    ransac_seed: int = RANSAC_SEED              # OpenCV's RNG seed for RANSAC (the protocol's: 0)
+    ransac_seed: int = RANSAC_SEED              # 0: RANSAC fits the matches as given (protocol)
     refit_px: float | None = None               # refit H on RANSAC's inliers within this many px
     refine: bool = False                        # sub-pixel fit of matched points, RANSAC again
 
