@@ -1,6 +1,7 @@
 """Match two images with GIMS or a baseline, print a summary, save the matches.
 
     python match.py                                   # demo on a built-in pair
+    python match.py a.jpg b.jpg                       # the same as --image0 a.jpg --image1 b.jpg
     python match.py --image0 a.jpg --image1 b.jpg --method gims --output out.npz --viz out.png
     python match.py --pairs pairs.txt --input_dir images/ --output_dir out/ [--pictures] [--hloc]
     python match.py --video clip.mp4 --output_video matches.mp4 [--image0 reference.png]
@@ -47,6 +48,8 @@ DEMO_H = np.array([[1.05, -0.38, 140.0], [0.33, 1.02, -90.0], [2.0e-4, -1.5e-4, 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("images", nargs="*", metavar="IMAGE",
+                   help="the two images to match (short for --image0 A --image1 B)")
     p.add_argument("--image0", help="first image (omit both images for the demo)")
     p.add_argument("--image1", help="second image")
     p.add_argument("--pairs", help="a pairs file: two image paths per line (matching/batch.py); "
@@ -111,6 +114,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                                       "(.png/.jpg): a check of H and the fused picture")
     p.add_argument("--debug", action="store_true", help="show full tracebacks")
     args = p.parse_args(argv)
+    _take_positional_images(p, args)
     if args.pairs is not None:
         _refuse(p, args, ("image0", "image1", "output", "viz", "graph_viz", "warp_viz"),
                 "--pairs writes into --output_dir")
@@ -144,6 +148,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.graph_viz and args.method not in ("gims", "dgims", None):
         p.error("--graph_viz needs --method gims or dgims")
     return args
+
+
+def _take_positional_images(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """``match.py A B`` is ``--image0 A --image1 B``; any other count is a usage error."""
+    if not args.images:
+        return
+    if len(args.images) != 2:
+        p.error(f"give two images to match, not {len(args.images)}: match.py A.jpg B.jpg")
+    if args.pairs is not None or args.video is not None:
+        p.error("two image arguments match one pair; drop them with --pairs or --video")
+    if args.image0 is not None or args.image1 is not None:
+        p.error("give the images either as two arguments or as --image0/--image1, not both")
+    args.image0, args.image1 = args.images
 
 
 def _refuse(p: argparse.ArgumentParser, args: argparse.Namespace, flags, why: str) -> None:

@@ -56,12 +56,23 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     if not path.is_file():
         raise ImageError(f"not a file: {path}")
     data = np.fromfile(str(path), dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    image = _quiet_imdecode(data) if data.size else None
     if image is None:
         raise ImageError(f"cannot decode {path} as an image")
     image = to_bgr_uint8(image)
     check_size(image, str(path))
     return image
+
+
+def _quiet_imdecode(data: np.ndarray) -> np.ndarray | None:
+    """cv2.imdecode without OpenCV's own log line for a truncated file: the caller's
+    one-line error says the same."""
+    level = cv2.getLogLevel()
+    cv2.setLogLevel(2)   # errors only (OpenCV's LOG_LEVEL_ERROR)
+    try:
+        return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    finally:
+        cv2.setLogLevel(level)
 
 
 def atomic_write(path: str | os.PathLike, write) -> None:

@@ -120,6 +120,24 @@ def test_unusable_files_give_one_line_errors(tmp_path, pair_files, capsys, case,
     assert not out.exists()
 
 
+def test_two_positional_images_are_image0_and_image1(tmp_path, pair_files):
+    p0, p1, _ = pair_files
+    args = match.parse_args([str(p0), str(p1)])
+    assert (args.image0, args.image1) == (str(p0), str(p1))
+    out = tmp_path / "positional.npz"
+    assert run_cli(p0, p1, "--method", "ssn", "--output", out, "--max_keypoints", 500) == 0
+    assert (np.load(out)["matches"] >= 0).sum() > 50
+
+
+def test_a_truncated_png_is_one_line_without_opencvs_warning(tmp_path, pair_files, capfd):
+    p0, _, _ = pair_files
+    bad = tmp_path / "truncated.png"
+    bad.write_bytes(p0.read_bytes()[:40])   # a PNG signature and header, then nothing
+    assert run_cli(p0, bad, "--method", "ssn") == 2
+    err = capfd.readouterr().err.strip()
+    assert err == f"error: cannot decode {bad} as an image"
+
+
 def test_blank_image_gives_a_valid_empty_result(tmp_path, pair_files):
     p0, _, _ = pair_files
     blank = tmp_path / "blank.png"
@@ -165,6 +183,10 @@ def test_very_large_image_is_downscaled_with_a_notice(tmp_path, photo_bgr, capsy
     ["--viz_by", "rainbow"],
     ["--warp_viz", "fused.pdf"],                            # OpenCV cannot write it
     ["--pairs", "p.txt", "--output_dir", "o", "--warp_viz", "w.png"],
+    ["a.png"],                                              # one positional image
+    ["a.png", "b.png", "c.png"],
+    ["a.png", "b.png", "--image0", "c.png"],                # both ways at once
+    ["a.png", "b.png", "--pairs", "p.txt", "--output_dir", "o"],
 ])
 def test_bad_flags_exit_with_usage_error(args):
     with pytest.raises(SystemExit) as exc:
