@@ -66,7 +66,8 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
 
 def _quiet_imdecode(data: np.ndarray) -> np.ndarray | None:
     """cv2.imdecode without OpenCV's own log line for a truncated file: the caller's
-    one-line error says the same."""
+    one-line error says the same. The level is process-wide, so two threads decoding at once
+    could leave it lowered; every caller in this project reads its images on one thread."""
     level = cv2.getLogLevel()
     cv2.setLogLevel(2)   # errors only (OpenCV's LOG_LEVEL_ERROR)
     try:
