@@ -101,6 +101,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--positive_px", type=float, default=3.0,
                    help="radius (px) of a true correspondence in training: carhynet's positive "
                         "patch pairs (online pairs only), gims' matches (validation keeps 3 px)")
+    p.add_argument("--pos_weight", type=float, metavar="W",
+                   help="gims: weight of the loss's mean NLL over true matches (the "
+                        "reference's train_params value, models/losses.py)")
+    p.add_argument("--neg_weight", type=float, metavar="W",
+                   help="gims: weight of the mean dustbin NLL over unmatched keypoints (the "
+                        "reference's value; glue-factory's balance 0.5 is equal weights)")
     p.add_argument("--near_miss_weight", type=float, default=0.0, metavar="W",
                    help="gims: add W x the mean -log(1 - P_ij) over the partners between "
                         "--positive_px and --near_miss_px off, the imprecise matches "
@@ -181,6 +187,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.init_scale is None:
         from models.matcher_init import DEFAULT_SCALE
         args.init_scale = DEFAULT_SCALE
+    from models.losses import NEG_WEIGHT, POS_WEIGHT
+    loss_tuned = (args.pos_weight, args.neg_weight) != (None, None)
+    if loss_tuned and args.model != "gims":
+        p.error("--pos_weight and --neg_weight apply to --model gims only")
+    args.pos_weight = POS_WEIGHT if args.pos_weight is None else args.pos_weight
+    args.neg_weight = NEG_WEIGHT if args.neg_weight is None else args.neg_weight
     if args.accumulate < 1:
         p.error("--accumulate must be >= 1")
     if args.warmup < 0:
@@ -197,6 +209,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--positive_px applies to --model carhynet with --pairs online only")
     if args.near_miss_weight < 0:
         p.error("--near_miss_weight must be >= 0")
+    if not (args.pos_weight >= 0 and args.neg_weight >= 0 and args.pos_weight + args.neg_weight > 0):
+        p.error("--pos_weight and --neg_weight must be >= 0, not both 0")
     if not args.perspective >= 0:
         p.error("--perspective must be >= 0")
     if args.perspective and (args.model != "gims" or args.pairs != "online" or args.use_cache):

@@ -404,6 +404,37 @@ def test_a_run_with_the_near_miss_term(photo_folder, random_carhynet_dir, tmp_pa
         assert exit_.value.code == 2 and message in capsys.readouterr().err
 
 
+def test_the_loss_weights_reach_the_loss_and_are_checked(photo_folder, random_carhynet_dir,
+                                                         tmp_path, capsys):
+    """--pos_weight / --neg_weight weight the NLL's two terms of every logged step (one term
+    alone: the step's loss is that term), default to the reference's values, and are checked."""
+    from models.losses import NEG_WEIGHT, POS_WEIGHT
+    from training.loop import check_same_objective
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "100", *TINY, "--max_steps", "2"]
+    for weights, term in ((["--pos_weight", "1", "--neg_weight", "0"], "pos"),
+                          (["--pos_weight", "0", "--neg_weight", "2"], "neg")):
+        out = tmp_path / term
+        assert run([*common, "--output", str(out), *weights], tmp_path) == 0
+        steps = [r for r in map(json.loads, (out / "log.jsonl").read_text().splitlines())
+                 if "pos" in r]
+        assert steps
+        factor = float(weights[3]) if term == "neg" else 1.0
+        for r in steps:
+            assert r["loss"] == pytest.approx(factor * r[term], rel=1e-5)
+    args = train.parse_args([*GIMS, "--data", str(photo_folder)])
+    assert (args.pos_weight, args.neg_weight) == (POS_WEIGHT, NEG_WEIGHT)
+    recorded = checkpoint.load(tmp_path / "pos" / "last.pt", "gims")["args"]
+    with pytest.raises(ValueError, match="other training settings"):
+        check_same_objective(train.parse_args([*common, "--pos_weight", "1"]), recorded)
+    for flags, message in ((["--pos_weight", "-1"], "must be >= 0"),
+                           (["--pos_weight", "0", "--neg_weight", "0"], "not both 0"),
+                           (["--model", "carhynet", "--neg_weight", "1"], "--model gims only")):
+        with pytest.raises(SystemExit) as exit_:
+            train.parse_args([*GIMS, "--data", str(photo_folder), *flags])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
 def test_a_run_with_the_scale_input_from_an_xy_start(photo_folder, random_carhynet_dir,
                                                      tmp_path, capsys):
     """--keypoint_inputs xy_scale: an (x, y) matcher's checkpoint is a valid --init (widened);

@@ -317,9 +317,10 @@ def check_same_architecture(args, recorded: dict | None) -> None:
 # --bf16, --threads, --max_steps and the logging flags may change under --resume.
 OBJECTIVE_ARGS = ("lr", "weight_decay", "optimizer", "group_lr", "schedule", "warmup",
                   "clip_grad", "batch_size", "pairs_per_batch", "margin", "positive_px",
-                  "near_miss_weight", "near_miss_px", "near_miss_target", "shift_negatives",
-                  "shift_margin", "shift_weight", "bn_frozen", "beta", "alpha", "theta", "size",
-                  "no_photometric", "perspective", "ema", "ema_tau")
+                  "pos_weight", "neg_weight", "near_miss_weight", "near_miss_px",
+                  "near_miss_target", "shift_negatives", "shift_margin", "shift_weight",
+                  "bn_frozen", "beta", "alpha", "theta", "size", "no_photometric", "perspective",
+                  "ema", "ema_tau")
 
 
 def check_same_objective(args, recorded: dict | None) -> None:

@@ -177,8 +177,10 @@ def matcher_inputs(pair: dict, device: str) -> dict:
 
 
 def matcher_pair_loss(model, pair: dict, device: str, near_miss_weight: float = 0.0,
-                      near_miss_target: str = "pair"):
-    """(assignment NLL of one training pair, its scalars for the log). With
+                      near_miss_target: str = "pair", pos_weight: float | None = None,
+                      neg_weight: float | None = None):
+    """(assignment NLL of one training pair, its scalars for the log), its two terms weighted
+    by ``pos_weight`` and ``neg_weight`` (None: ``losses``' defaults). With
     ``near_miss_weight`` > 0 the pair's imprecise partners (``pair['near0']``,
     ``build_training_pair(near_px=...)``) add that weight x ``losses.near_miss_nll`` (towards
     ``near_miss_target``)."""
@@ -193,7 +195,9 @@ def matcher_pair_loss(model, pair: dict, device: str, near_miss_weight: float = 
         return zero, {"skipped": 1.0}
     gt0 = torch.from_numpy(pair["gt0"]).to(device)
     gt1 = torch.from_numpy(pair["gt1"]).to(device)
-    result = assignment_nll(la, gt0, gt1)
+    weights = {k: v for k, v in (("pos_weight", pos_weight), ("neg_weight", neg_weight))
+               if v is not None}
+    result = assignment_nll(la, gt0, gt1, **weights)
     scalars = {k: float(v) for k, v in result.items() if k != "total"}
     scalars["gt_matches"] = float((gt0 >= 0).sum())
     total = result["total"]
@@ -305,8 +309,10 @@ class MatcherTask:
         return {}
 
     def loss(self, model, pair, device):
-        return matcher_pair_loss(model, pair, device, getattr(self.args, "near_miss_weight", 0.0),
-                                 getattr(self.args, "near_miss_target", "pair"))
+        a = self.args
+        return matcher_pair_loss(model, pair, device, getattr(a, "near_miss_weight", 0.0),
+                                 getattr(a, "near_miss_target", "pair"),
+                                 getattr(a, "pos_weight", None), getattr(a, "neg_weight", None))
 
     def validation(self):
         """The validation pairs with their frozen features (built on first use)."""
