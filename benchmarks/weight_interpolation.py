@@ -19,7 +19,8 @@ defaults and of the runs in weights/README.md: 50 validation images under ``--va
 keypoints, AGC, ``--refine``). Each goes to ``--output`` as one line, {"step": round(100 *
 alpha), "alpha": alpha, "validation": ...}, in the format of a run's log.jsonl, so
 ``compare_evaluations.py FILE:0 FILE:50`` gives paired intervals between alpha 0 and 0.5.
-``--end`` is a training checkpoint (its 'ema' when it has one, else 'model') or a weight file.
+``--end`` is a training checkpoint (its 'ema' when it has one, else 'model'; ``--end_state
+model`` takes a ``train.py --ema`` run's raw weights instead of their average) or a weight file.
 ``--ransac_seeds 0 1 2 3`` scores each point as the mean over those RANSAC seeds: under one seed,
 points that differ by a point or two of AUC@5 differ by that seed's luck (weights/README.md,
 session 29).
@@ -36,12 +37,18 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-def load_state(path: Path) -> dict:
-    """The matcher state of a weight file or a training checkpoint (float32)."""
+END_STATES = ("auto", "model", "ema")
+
+
+def load_state(path: Path, which: str = "auto") -> dict:
+    """The matcher state of a weight file or a training checkpoint (float32): its weight
+    average ('ema') when it holds one and ``which`` is 'auto', else the one ``which`` names."""
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     if not isinstance(ckpt, dict) or "model" not in ckpt:
         raise ValueError(f"{path}: neither a matcher weight file nor a training checkpoint")
-    state = ckpt.get("ema") or ckpt["model"]
+    if which == "ema" and not ckpt.get("ema"):
+        raise ValueError(f"{path} holds no weight average (a run without train.py --ema)")
+    state = ckpt["model"] if which == "model" else ckpt.get("ema") or ckpt["model"]
     return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
 
 
@@ -57,6 +64,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--start", type=Path, default=Path("weights/gims_matcher.pt"))
     p.add_argument("--end", type=Path, required=True)
+    p.add_argument("--end_state", choices=END_STATES, default="auto",
+                   help="which weights of an --end checkpoint: its average when it has one "
+                        "(auto), its raw weights (model) or the average, required (ema)")
     p.add_argument("--alphas", type=float, nargs="+", default=[0.0, 0.5, 1.0])
     p.add_argument("--output", type=Path, required=True, help="a .jsonl file (appended to)")
     p.add_argument("--data", default="../shared/data/train-photos")
@@ -77,7 +87,7 @@ def main(argv=None) -> int:
     from training.matcher_validation import MatcherValidation
     try:
         model = load_gnn_matcher(args.start)
-        start, end = load_state(args.start), load_state(args.end)
+        start, end = load_state(args.start), load_state(args.end, args.end_state)
         interpolate(start, end, 0.0)                    # same tensors? (one line if not)
     except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -96,6 +106,7 @@ def main(argv=None) -> int:
         with open(args.output, "a") as f:
             f.write(json.dumps({"step": round(100 * alpha), "alpha": alpha,
                                 "start": str(args.start), "end": str(args.end),
+                                "end_state": args.end_state,
                                 "validation": metrics}) + "\n")
         t002 = metrics["by_threshold"]["t0.02"]
         print(f"alpha {alpha:g}: score {metrics['score']:.2f} (threshold "

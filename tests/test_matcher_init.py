@@ -244,6 +244,15 @@ def test_weight_interpolation_benchmark(tmp_path, capsys):
                 torch.testing.assert_close(mixed[k], v + alpha)
             else:
                 assert torch.equal(mixed[k], v)
+    # A checkpoint of an --ema run: its average by default, its raw weights on request.
+    average = {k: v + 2.0 if v.is_floating_point() else v for k, v in end.items()}
+    torch.save({"model_name": "gims", "model": end, "ema": average}, tmp_path / "ema.pt")
+    name = "kenc.0.weight"
+    for which, shift in (("auto", 2.0), ("ema", 2.0), ("model", 0.0)):
+        torch.testing.assert_close(bench.load_state(tmp_path / "ema.pt", which)[name],
+                                   end[name] + shift)
+    with pytest.raises(ValueError, match="no weight average"):
+        bench.load_state(tmp_path / "end.pt", "ema")
     save_gnn_matcher(GNNMatcher({"keypoint_inputs": "xy_scale"}), tmp_path / "other.pt")
     assert bench.main(["--start", str(tmp_path / "start.pt"), "--end", str(tmp_path / "other.pt"),
                        "--output", str(tmp_path / "out.jsonl")]) == 2
