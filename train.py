@@ -209,7 +209,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--positive_px applies to --model carhynet with --pairs online only")
     if args.near_miss_weight < 0:
         p.error("--near_miss_weight must be >= 0")
-    if not (args.pos_weight >= 0 and args.neg_weight >= 0 and args.pos_weight + args.neg_weight > 0):
+    weights = (args.pos_weight, args.neg_weight)
+    if not (min(weights) >= 0 and sum(weights) > 0):
         p.error("--pos_weight and --neg_weight must be >= 0, not both 0")
     if not args.perspective >= 0:
         p.error("--perspective must be >= 0")
