@@ -39,6 +39,14 @@ def run(args, tmp_path, *extra):
     return train.main([*args, "--cache", str(tmp_path / "cache"), *extra])
 
 
+def assert_refused(argv, message, capsys):
+    """train.py's flag check refuses ``argv`` with exit status 2 and ``message`` on stderr."""
+    with pytest.raises(SystemExit) as exit_:
+        train.parse_args(argv)
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
+
+
 def test_hynet_loss_decreases_when_overfitting_one_batch():
     torch.manual_seed(0)
     net = CARHyNet()
@@ -315,9 +323,7 @@ def test_carhynet_trains_with_shifted_negatives(photo_folder, tmp_path):
     (["--shift_margin", "0.2"], "need --shift_negatives"),
 ])
 def test_shifted_negative_flags_are_checked(photo_folder, flags, message, capsys):
-    with pytest.raises(SystemExit) as exit_:
-        train.parse_args([*CARHYNET, "--data", str(photo_folder), *flags])
-    assert exit_.value.code == 2 and message in capsys.readouterr().err
+    assert_refused([*CARHYNET, "--data", str(photo_folder), *flags], message, capsys)
 
 
 # --- the matcher's fresh pairs, resume and best-checkpoint guarantees ---------------------------
@@ -399,9 +405,7 @@ def test_a_run_with_the_near_miss_term(photo_folder, random_carhynet_dir, tmp_pa
                            (["--near_miss_weight", "-1"], "must be >= 0"),
                            (["--model", "carhynet", "--near_miss_weight", "1",
                              "--near_miss_px", "4"], "--model gims only")):
-        with pytest.raises(SystemExit) as exit_:
-            train.parse_args([*GIMS, "--data", str(photo_folder), *flags])
-        assert exit_.value.code == 2 and message in capsys.readouterr().err
+        assert_refused([*GIMS, "--data", str(photo_folder), *flags], message, capsys)
 
 
 def test_the_loss_weights_reach_the_loss_and_are_checked(photo_folder, random_carhynet_dir,
@@ -430,9 +434,7 @@ def test_the_loss_weights_reach_the_loss_and_are_checked(photo_folder, random_ca
     for flags, message in ((["--pos_weight", "-1"], "must be >= 0"),
                            (["--pos_weight", "0", "--neg_weight", "0"], "not both 0"),
                            (["--model", "carhynet", "--neg_weight", "1"], "--model gims only")):
-        with pytest.raises(SystemExit) as exit_:
-            train.parse_args([*GIMS, "--data", str(photo_folder), *flags])
-        assert exit_.value.code == 2 and message in capsys.readouterr().err
+        assert_refused([*GIMS, "--data", str(photo_folder), *flags], message, capsys)
 
 
 def test_a_run_with_the_scale_input_from_an_xy_start(photo_folder, random_carhynet_dir,
@@ -453,11 +455,8 @@ def test_a_run_with_the_scale_input_from_an_xy_start(photo_folder, random_carhyn
     assert run([*common, "--output", str(out), "--resume", "--max_steps", "3"], tmp_path) == 2
     assert "--resume with --keypoint_inputs xy, the run used xy_scale" in capsys.readouterr().err
     for flags in (["--pairs", "cache"], ["--model", "carhynet"]):
-        with pytest.raises(SystemExit) as exit_:
-            train.parse_args([*GIMS, "--data", str(photo_folder), "--keypoint_inputs",
-                              "xy_scale", *flags])
-        assert exit_.value.code == 2
-        assert "--keypoint_inputs xy_scale needs --model gims" in capsys.readouterr().err
+        assert_refused([*GIMS, "--data", str(photo_folder), "--keypoint_inputs", "xy_scale",
+                        *flags], "--keypoint_inputs xy_scale needs --model gims", capsys)
 
 
 def test_cached_carhynet_batches_resume_at_the_same_batch(photo_folder, tmp_path):
@@ -650,7 +649,8 @@ def test_bn_frozen_keeps_the_batchnorm_statistics(photo_folder, random_carhynet_
         assert fresh is bool(flag)
 
 
-def test_matcher_validation_over_several_warp_seeds(photo_folder, random_carhynet_dir, tmp_path):
+def test_matcher_validation_over_several_warp_seeds(photo_folder, random_carhynet_dir, tmp_path,
+                                                    capsys):
     """--val_seeds 0 1: the validation images under both seeds' warps, seed 0's pairs first."""
     from models.weights import load_carhynet
     from training.matcher_validation import MatcherValidation
@@ -661,9 +661,8 @@ def test_matcher_validation_over_several_warp_seeds(photo_folder, random_carhyne
     assert len(one.pairs) == 1 and len(two.pairs) == 2
     assert two.pairs[0] == one.pairs[0] and two.pairs[0].name == two.pairs[1].name
     assert not np.allclose(two.items[0][3], two.items[1][3])      # another homography
-    with pytest.raises(SystemExit) as exit_:
-        train.parse_args([*GIMS, "--data", str(photo_folder), "--val_seeds", "1", "1"])
-    assert exit_.value.code == 2
+    assert_refused([*GIMS, "--data", str(photo_folder), "--val_seeds", "1", "1"],
+                   "--val_seeds must not repeat a seed", capsys)
 
 
 def test_matcher_validation_with_the_refinement_scores_refined_ends(photo_folder,
@@ -927,9 +926,7 @@ def test_perspective_reaches_the_online_pairs_and_is_checked(photo_folder, capsy
     for flags, message in ((["--perspective", "-1"], "must be >= 0"),
                            (["--pairs", "cache", "--perspective", "0.0008"], "online only"),
                            (["--model", "carhynet", "--perspective", "0.0008"], "online only")):
-        with pytest.raises(SystemExit) as exit_:
-            train.parse_args([*GIMS, "--data", str(photo_folder), *flags])
-        assert exit_.value.code == 2 and message in capsys.readouterr().err
+        assert_refused([*GIMS, "--data", str(photo_folder), *flags], message, capsys)
 
 
 class _NaNTask(_GrowingTask):
@@ -1047,10 +1044,7 @@ def test_the_weight_average_factor_and_what_it_averages():
     (["--ema_tau", "100"], "--ema_tau must be >= 0 and needs --ema DECAY"),
 ])
 def test_weight_average_flags_are_checked(photo_folder, flags, message, capsys):
-    with pytest.raises(SystemExit) as exit_:
-        train.parse_args([*GIMS, "--data", str(photo_folder), *flags])
-    assert exit_.value.code == 2
-    assert message in capsys.readouterr().err
+    assert_refused([*GIMS, "--data", str(photo_folder), *flags], message, capsys)
 
 
 def test_a_matcher_run_with_the_weight_average_exports_the_average(photo_folder,
