@@ -45,6 +45,7 @@ from evaluation.harness import (Protocol, check_weights, find_pair,  # noqa: E40
                                 summarize)
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
+from matching.cli import OneLineErrorParser  # noqa: E402
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher  # noqa: E402
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
@@ -71,7 +72,7 @@ def _csv(kind):
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+    p = OneLineErrorParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--set", required=True, choices=SET_NAMES, help="evaluation set")
     p.add_argument("--data_root", default=os.environ.get(DATA_ROOT_ENV),

@@ -18,11 +18,13 @@ from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+from matching.cli import OneLineErrorParser  # noqa: E402
+
 CHECK_SIZES = (300, 260)   # keypoints of the check pair; the trace used 40 and 36
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = OneLineErrorParser(description=__doc__.splitlines()[0])
     p.add_argument("--weights", help="folder with gims_matcher.pt (or the authors' "
                    "gims_minloss_L.pt), or a matcher file (default: weights/)")
     p.add_argument("--output", help="ONNX file to write (default: weights/gims_matcher.onnx)")

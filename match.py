@@ -31,6 +31,7 @@ os.environ.setdefault("DGLBACKEND", "pytorch")
 
 from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
+from matching.cli import OneLineErrorParser  # noqa: E402
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
@@ -47,7 +48,7 @@ DEMO_H = np.array([[1.05, -0.38, 140.0], [0.33, 1.02, -90.0], [2.0e-4, -1.5e-4, 
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("images", nargs="*", metavar="IMAGE",
                    help="the two images to match (short for --image0 A --image1 B)")
     p.add_argument("--image0", help="first image (omit both images for the demo)")

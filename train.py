@@ -16,6 +16,8 @@ import os
 import sys
 from pathlib import Path
 
+from matching.cli import OneLineErrorParser
+
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
 DEFAULTS = {  # per model: the reference's optimiser for the matcher, HyNet-like for CAR-HyNet
@@ -30,7 +32,7 @@ DESCRIPTOR_INIT_DEFAULTS = dict(lr=1e-5, weight_decay=0.0, warmup=100)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", choices=sorted(DEFAULTS), required=True)
     p.add_argument("--data", help="image folder, COCO root or list file (required to train)")
     p.add_argument("--output", help="run folder (default runs/<model>)")

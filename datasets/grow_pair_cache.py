@@ -31,10 +31,11 @@ from datasets.errors import DatasetError  # noqa: E402
 from datasets.feature_cache import (pair_record, cache_key, carhynet_fingerprint,  # noqa: E402
                                     describe_record, has_descriptors, save_record,
                                     split_images, write_settings)
+from matching.cli import OneLineErrorParser  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineErrorParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="image folder, COCO root or list file")
     p.add_argument("--cache", default="cache", help="cache root (train.py --cache)")
     p.add_argument("--carhynet_weights", default="weights", help="folder with car_hynet.pt")

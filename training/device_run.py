@@ -42,6 +42,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from matching.cli import OneLineErrorParser
+
 PART_BYTES = 15 * 2 ** 20          # the device tool returns files of at most 16 MiB
 PACK_SIZE = (640, 480)             # the matcher's training size (train.py --size)
 
@@ -378,7 +380,8 @@ def join(parts_dir: Path, tag: str, output: Path, carhynet_weights: str | None) 
 # --------------------------------------------------------------------------- command line
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = OneLineErrorParser(prog="python -m training.device_run",
+                           description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="verb", required=True)
     a = sub.add_parser("pack", help="training images for the device (here)")
     a.add_argument("--data", required=True)
