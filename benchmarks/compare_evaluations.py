@@ -5,7 +5,9 @@
 
 Reads ``per_pair.csv`` of two ``evaluate.py`` output folders (e.g. the same set scored with two
 weight folders; a comma list of folders pools them, e.g. three warp seeds, matching A's
-folders to B's by position), or the per-pair records of a training validation (``RUN/log.jsonl:STEP``, the
+folders to B's by position), or the per-pair records of a training validation (``RUN/log.jsonl:STEP``, or a comma list of
+them on different pairs, pooled: e.g. a run's warp seeds 0-2 and the same checkpoint scored
+on seeds 3-5 by ``weight_interpolation.py``; the
 matcher's; at that validation's chosen match threshold unless ``--threshold T``, under the
 run's method: gims for AGC, dgims for Delaunay), keeps the pairs both scored for a method, and
 prints B minus A for AUC@5/10/25 (the mean over the RANSAC seeds of a validation run with
@@ -102,14 +104,29 @@ def load_source(source: str, method: str, threshold: float | None) -> dict:
             return read_pairs(Path(source), method)
         return {f"{i}/{pair}": row for i, folder in enumerate(folders)
                 for pair, row in read_pairs(Path(folder), method).items()}
-    logged_method, pairs = read_validation(source, threshold)
-    return pairs if logged_method == method else {}
+    pooled = {}
+    for part in folders:     # one log.jsonl:STEP, or several (e.g. other warp seeds) pooled
+        logged_method, pairs = read_validation(part, threshold)
+        if logged_method != method:
+            continue
+        # Validation pair names carry their warp seed ('3/<image>'), so the logs of other
+        # seeds pool as they are; the same pair twice would be counted twice.
+        twice = set(pooled) & set(pairs)
+        if twice:
+            raise ValueError(f"{part} repeats {len(twice)} pairs of the sources before it "
+                             f"(e.g. {min(twice)}): pool validations of different pairs")
+        pooled.update(pairs)
+    return pooled
 
 
 def is_source(source: str) -> bool:
     folders = source.split(",")
     if all(Path(f).is_dir() for f in folders):
         return all((Path(f) / "per_pair.csv").is_file() for f in folders)
+    return all(_is_log_step(part) for part in folders)
+
+
+def _is_log_step(source: str) -> bool:
     path, _, step = source.rpartition(":")
     return bool(path) and step.isdigit() and Path(path).is_file()
 
@@ -137,7 +154,8 @@ def compare(a: dict, b: dict, samples: int = 2000, seed: int = 0) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("a", help="A (the baseline): an evaluate.py output folder, a comma list of "
-                   "them (pooled, matched to B's by position) or RUN/log.jsonl:STEP")
+                   "them (pooled, matched to B's by position) or RUN/log.jsonl:STEP (a comma "
+                   "list of them on different pairs pools them)")
     p.add_argument("b", help="B: the same")
     p.add_argument("--methods", nargs="+", default=["ssn", "scn", "dgims", "gims"])
     p.add_argument("--threshold", type=float,

@@ -214,6 +214,33 @@ def test_compare_evaluations_reads_validations_under_several_ransac_seeds(tmp_pa
     assert "different numbers of RANSAC seeds" in capsys.readouterr().err
 
 
+def test_compare_evaluations_pools_validations_of_other_warp_seeds(tmp_path, capsys):
+    """'A0,A1 B0,B1' of log.jsonl:STEP sources: the union of their pairs (their names carry
+    the warp seed); the same pair in two sources is a one-line error, not a double count."""
+    import json
+    cmp = _compare_evaluations_module()
+
+    def write_log(folder, names, errors):
+        folder.mkdir()
+        lines = [{"step": s, "validation": {"match_threshold": 0.02, "per_pair": {
+            "names": names, "t0.02": {"corner_error": errs, "correct": [10] * len(names)}}}}
+            for s, errs in errors.items()]
+        (folder / "log.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+        return folder / "log.jsonl"
+
+    seeds_012 = write_log(tmp_path / "run", ["0/x.jpg", "1/x.jpg"],
+                          {0: [1.0, 1.0], 10: [0.5, 0.5]})
+    seeds_345 = write_log(tmp_path / "more", ["3/x.jpg"], {0: [1.0], 100: [0.5]})
+    a, b = f"{seeds_012}:0,{seeds_345}:0", f"{seeds_012}:10,{seeds_345}:100"
+    pooled = cmp.load_source(b, "gims", None)
+    assert pooled == {"0/x.jpg": (0.5, 10.0), "1/x.jpg": (0.5, 10.0), "3/x.jpg": (0.5, 10.0)}
+    assert cmp.main([a, b, "--methods", "gims"]) == 0
+    assert "gims (3 pairs):" in capsys.readouterr().out
+    assert cmp.main([a, f"{seeds_012}:10,{seeds_012}:0", "--methods", "gims"]) == 2
+    err = capsys.readouterr().err
+    assert "repeats 2 pairs" in err and err.count("\n") == 1
+
+
 def test_match_offsets_buckets_matches_by_their_true_offset(tmp_path, capsys):
     offsets = _benchmark("match_offsets")
     H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])          # shift right by 10 px
