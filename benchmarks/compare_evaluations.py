@@ -8,7 +8,8 @@ weight folders; a comma list of folders pools them, e.g. three warp seeds, match
 folders to B's by position), or the per-pair records of a training validation (``RUN/log.jsonl:STEP``, or a comma list of
 them on different pairs, pooled: e.g. a run's warp seeds 0-2 and the same checkpoint scored
 on seeds 3-5 by ``weight_interpolation.py``; the
-matcher's; at that validation's chosen match threshold unless ``--threshold T``, under the
+matcher's; at that validation's chosen match threshold unless ``--threshold T``, or
+``--threshold TA TB`` for A's and B's own, e.g. each at the threshold picked on other pairs; under the
 run's method: gims for AGC, dgims for Delaunay), keeps the pairs both scored for a method, and
 prints B minus A for AUC@5/10/25 (the mean over the RANSAC seeds of a validation run with
 several ``--val_ransac_seeds``, the pairs resampled alike under every seed)
@@ -158,18 +159,22 @@ def main(argv=None) -> int:
                    "list of them on different pairs pools them)")
     p.add_argument("b", help="B: the same")
     p.add_argument("--methods", nargs="+", default=["ssn", "scn", "dgims", "gims"])
-    p.add_argument("--threshold", type=float,
-                   help="match threshold of a log.jsonl:STEP source (default: its chosen one)")
+    p.add_argument("--threshold", type=float, nargs="+", metavar="T",
+                   help="match threshold of the log.jsonl:STEP sources, or two: A's and B's "
+                        "(default: each validation's chosen one)")
     p.add_argument("--samples", type=int, default=2000)
     args = p.parse_args(argv)
+    if args.threshold and len(args.threshold) > 2:
+        p.error("--threshold takes one value (both sources) or two (A's, then B's)")
+    t_a, t_b = (args.threshold * 2)[:2] if args.threshold else (None, None)
     for source in (args.a, args.b):
         if not is_source(source):
             print(f"error: {source} is neither a folder with per_pair.csv nor a "
                   "RUN/log.jsonl:STEP", file=sys.stderr)
             return 2
     try:
-        sources = {m: (load_source(args.a, m, args.threshold),
-                       load_source(args.b, m, args.threshold)) for m in args.methods}
+        sources = {m: (load_source(args.a, m, t_a), load_source(args.b, m, t_b))
+                   for m in args.methods}
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

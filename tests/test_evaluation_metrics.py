@@ -182,6 +182,12 @@ def test_compare_evaluations_reads_a_training_runs_validations(tmp_path, capsys)
     assert cmp.main([f"{run}/log.jsonl:0", f"{run}/log.jsonl:10", "--methods", "dgims",
                      "--threshold", "0.02"]) == 0
     assert "dgims (2 pairs):" in capsys.readouterr().out
+    # two thresholds, A's then B's: here the ones each validation chose, so the default's line
+    assert cmp.main([f"{run}/log.jsonl:0", f"{run}/log.jsonl:10", "--methods", "dgims"]) == 0
+    chosen = capsys.readouterr().out.splitlines()[-1]
+    assert cmp.main([f"{run}/log.jsonl:0", f"{run}/log.jsonl:10", "--methods", "dgims",
+                     "--threshold", "0.2", "0.02"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == chosen
     for bad in (f"{run}/log.jsonl:7", f"{run}/log.jsonl:20"):
         assert cmp.main([f"{run}/log.jsonl:0", bad]) == 2
     assert cmp.main([f"{run}/log.jsonl:0", f"{run}/log.jsonl:10", "--threshold", "0.1"]) == 2
