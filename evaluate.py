@@ -73,7 +73,7 @@ def _csv(kind):
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = OneLineErrorParser(description=__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--set", required=True, choices=SET_NAMES, help="evaluation set")
     p.add_argument("--data_root", default=os.environ.get(DATA_ROOT_ENV),
                    help=f"folder holding the data sets (default ${DATA_ROOT_ENV})")
