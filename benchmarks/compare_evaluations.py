@@ -3,17 +3,18 @@
     python benchmarks/compare_evaluations.py outputs/val_start outputs/val_bin --methods dgims gims
     python benchmarks/compare_evaluations.py runs/gims_gnn2/log.jsonl:0 runs/gims_gnn2/log.jsonl:300
 
-Reads ``per_pair.csv`` of two ``evaluate.py`` output folders (e.g. the same set scored with two
-weight folders; a comma list of folders pools them, e.g. three warp seeds, matching A's
-folders to B's by position), or the per-pair records of a training validation (``RUN/log.jsonl:STEP``, or a comma list of
-them on different pairs, pooled: e.g. a run's warp seeds 0-2 and the same checkpoint scored
-on seeds 3-5 by ``weight_interpolation.py``; the
-matcher's; at that validation's chosen match threshold unless ``--threshold T``, or
-``--threshold TA TB`` for A's and B's own, e.g. each at the threshold picked on other pairs; under the
-run's method: gims for AGC, dgims for Delaunay), keeps the pairs both scored for a method, and
-prints B minus A for AUC@5/10/25 (the mean over the RANSAC seeds of a validation run with
-several ``--val_ransac_seeds``, the pairs resampled alike under every seed)
-(failures = infinite error, as the report) and for the mean GT-correct matches, each with a 95 %
+Each of A and B is one of:
+- an ``evaluate.py`` output folder (its ``per_pair.csv``), or a comma list of them, pooled and
+  matched to the other side's folders by position (e.g. three warp seeds);
+- a training validation's per-pair records, ``RUN/log.jsonl:STEP``, or a comma list of them on
+  different pairs, pooled (e.g. a run's warp seeds 0-2 and the same checkpoint scored on seeds
+  3-5 by ``weight_interpolation.py``). Scored under the run's method (gims for AGC, dgims for
+  Delaunay) at each validation's chosen match threshold, unless ``--threshold T`` (both) or
+  ``--threshold TA TB`` (A's, then B's: e.g. each at the threshold it picked on other pairs).
+
+For the pairs both sides scored, it prints B minus A for AUC@5/10/25 (failures = infinite
+error, as the report; under several ``--val_ransac_seeds`` the mean over those seeds, the pairs
+resampled alike under every seed) and for the mean GT-correct matches, each with a 95 %
 paired-bootstrap interval over the pairs (``evaluation.metrics.paired_auc_difference``; the
 GT-correct interval resamples the per-pair differences the same way). An interval that holds 0
 means the two runs cannot be told apart on these pairs.
@@ -98,15 +99,15 @@ def _method(log: Path) -> str:
 def load_source(source: str, method: str, threshold: float | None) -> dict:
     """{pair: (error, correct)} of one method from a folder, a comma list of folders (pairs
     named '<position in the list>/<pair>', so that e.g. three warp seeds pool) or a
-    ``log.jsonl:STEP``."""
-    folders = source.split(",")
-    if all(Path(f).is_dir() for f in folders):
-        if len(folders) == 1:
+    ``log.jsonl:STEP``, or a comma list of those on different pairs (pooled as they are)."""
+    parts = source.split(",")
+    if all(Path(f).is_dir() for f in parts):
+        if len(parts) == 1:
             return read_pairs(Path(source), method)
-        return {f"{i}/{pair}": row for i, folder in enumerate(folders)
+        return {f"{i}/{pair}": row for i, folder in enumerate(parts)
                 for pair, row in read_pairs(Path(folder), method).items()}
     pooled = {}
-    for part in folders:     # one log.jsonl:STEP, or several (e.g. other warp seeds) pooled
+    for part in parts:
         logged_method, pairs = read_validation(part, threshold)
         if logged_method != method:
             continue
@@ -121,10 +122,10 @@ def load_source(source: str, method: str, threshold: float | None) -> dict:
 
 
 def is_source(source: str) -> bool:
-    folders = source.split(",")
-    if all(Path(f).is_dir() for f in folders):
-        return all((Path(f) / "per_pair.csv").is_file() for f in folders)
-    return all(_is_log_step(part) for part in folders)
+    parts = source.split(",")
+    if all(Path(f).is_dir() for f in parts):
+        return all((Path(f) / "per_pair.csv").is_file() for f in parts)
+    return all(_is_log_step(part) for part in parts)
 
 
 def _is_log_step(source: str) -> bool:
@@ -166,7 +167,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.threshold and len(args.threshold) > 2:
         p.error("--threshold takes one value (both sources) or two (A's, then B's)")
-    t_a, t_b = (args.threshold * 2)[:2] if args.threshold else (None, None)
+    t_a, t_b = (None, None) if not args.threshold else \
+        (args.threshold[0], args.threshold[-1])            # one value serves both sides
     for source in (args.a, args.b):
         if not is_source(source):
             print(f"error: {source} is neither a folder with per_pair.csv nor a "
