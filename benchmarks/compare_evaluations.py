@@ -8,8 +8,9 @@ Each of A and B is one of:
   matched to the other side's folders by position (e.g. three warp seeds);
 - a training validation's per-pair records, ``RUN/log.jsonl:STEP``, or a comma list of them on
   different pairs, pooled (e.g. a run's warp seeds 0-2 and the same checkpoint scored on seeds
-  3-5 by ``weight_interpolation.py``). Scored under the run's method (gims for AGC, dgims for
-  Delaunay) at each validation's chosen match threshold, unless ``--threshold T`` (both) or
+  3-5 by ``weight_interpolation.py``). Scored under the method it validated (gims for AGC,
+  dgims for Delaunay: the record's "graph", else the run's args.json) at each validation's
+  chosen match threshold, unless ``--threshold T`` (both) or
   ``--threshold TA TB`` (A's, then B's: e.g. each at the threshold it picked on other pairs).
 
 For the pairs both sides scored, it prints B minus A for AUC@5/10/25 (failures = infinite
@@ -57,11 +58,11 @@ def read_validation(source: str, threshold: float | None = None) -> tuple[str, d
     path, _, step = source.rpartition(":")
     log = Path(path)
     records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-    found = [r["validation"] for r in records
-             if r.get("step") == int(step) and "validation" in r]
+    found = [r for r in records if r.get("step") == int(step) and "validation" in r]
     if not found:
         raise ValueError(f"{log} has no validation at step {step}")
-    val = found[-1]                       # a resumed run may have validated a step twice
+    record = found[-1]                    # a resumed run may have validated a step twice
+    val, method = record["validation"], _method(log, record)
     if "per_pair" not in val:
         raise ValueError(f"{log} step {step}: no per-pair records (a run from before they "
                          "were logged); evaluate its checkpoint with evaluate.py instead")
@@ -78,21 +79,23 @@ def read_validation(source: str, threshold: float | None = None) -> tuple[str, d
         errors = [tuple(_error(e) for e in per_seed) for per_seed in zip(
             *rows["corner_error_by_seed"])]
         correct = [float(np.mean(c)) for c in zip(*rows["correct_by_seed"])]
-        return _method(log), dict(zip(names, zip(errors, correct)))
+        return method, dict(zip(names, zip(errors, correct)))
     pairs = {name: (_error(e), float(c))
              for name, e, c in zip(names, rows["corner_error"], rows["correct"])}
-    return _method(log), pairs
+    return method, pairs
 
 
 def _error(e) -> float:
     return float("inf") if e is None else float(e)
 
 
-def _method(log: Path) -> str:
-    """The matcher a run validated: gims for AGC, dgims for Delaunay (its args.json)."""
+def _method(log: Path, record: dict) -> str:
+    """The matcher a validation scored: gims for AGC, dgims for Delaunay. The record's own
+    "graph" (weight_interpolation.py writes one) comes first, else the run's args.json."""
+    graph = record.get("graph")
     args_file = log.parent / "args.json"
-    graph = json.loads(args_file.read_text()).get("graph", "agc") if args_file.is_file() \
-        else "agc"
+    if graph is None and args_file.is_file():
+        graph = json.loads(args_file.read_text()).get("graph")
     return "dgims" if graph == "delaunay" else "gims"
 
 

@@ -17,7 +17,7 @@ BatchNorm statistics included; alpha 0 is the start, 1 the end) is scored by the
 validation (``training.matcher_validation.MatcherValidation``, the settings of train.py's
 defaults and of the runs in weights/README.md: 50 validation images under ``--val_seeds``, 1,024
 keypoints, AGC, ``--refine``). Each goes to ``--output`` as one line, {"step": round(100 *
-alpha), "alpha": alpha, "validation": ...}, in the format of a run's log.jsonl, so
+alpha), "alpha": alpha, "graph": ..., "validation": ...}, in the format of a run's log.jsonl, so
 ``compare_evaluations.py FILE:0 FILE:50`` gives paired intervals between alpha 0 and 0.5.
 ``--end`` is a training checkpoint (its 'ema' when it has one, else 'model'; ``--end_state
 model`` takes a ``train.py --ema`` run's raw weights instead of their average) or a weight file.
@@ -106,7 +106,7 @@ def main(argv=None) -> int:
         with open(args.output, "a") as f:
             f.write(json.dumps({"step": round(100 * alpha), "alpha": alpha,
                                 "start": str(args.start), "end": str(args.end),
-                                "end_state": args.end_state,
+                                "end_state": args.end_state, "graph": args.graph,
                                 "validation": metrics}) + "\n")
         t002 = metrics["by_threshold"]["t0.02"]
         print(f"alpha {alpha:g}: score {metrics['score']:.2f} (threshold "

@@ -220,6 +220,29 @@ def test_compare_evaluations_reads_validations_under_several_ransac_seeds(tmp_pa
     assert "different numbers of RANSAC seeds" in capsys.readouterr().err
 
 
+def test_compare_evaluations_takes_a_records_own_graph_before_the_runs(tmp_path):
+    """A weight_interpolation.py record names its graph; a run's log falls back to args.json,
+    and a folder with neither is AGC (gims)."""
+    import json
+    cmp = _compare_evaluations_module()
+    val = {"match_threshold": 0.02, "per_pair": {
+        "names": ["0/x.jpg"], "t0.02": {"corner_error": [1.0], "correct": [10]}}}
+    lines = [{"step": 0, "validation": val},
+             {"step": 100, "graph": "delaunay", "validation": val},
+             {"step": 50, "graph": "agc", "validation": val}]
+    for folder, args in (("plain", None), ("delaunay_run", {"graph": "delaunay"})):
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "log.jsonl").write_text(
+            "".join(json.dumps(line) + "\n" for line in lines))
+        if args:
+            (tmp_path / folder / "args.json").write_text(json.dumps(args))
+    methods = {(folder, step): cmp.read_validation(f"{tmp_path / folder}/log.jsonl:{step}")[0]
+               for folder in ("plain", "delaunay_run") for step in (0, 50, 100)}
+    assert methods == {("plain", 0): "gims", ("plain", 50): "gims", ("plain", 100): "dgims",
+                       ("delaunay_run", 0): "dgims", ("delaunay_run", 50): "gims",
+                       ("delaunay_run", 100): "dgims"}
+
+
 def test_compare_evaluations_pools_validations_of_other_warp_seeds(tmp_path, capsys):
     """'A0,A1 B0,B1' of log.jsonl:STEP sources: the union of their pairs (their names carry
     the warp seed); the same pair in two sources is a one-line error, not a double count."""
