@@ -59,7 +59,8 @@ def test_dry_run_on_cpu_trains_probes_and_joins(photos, random_carhynet_dir, tmp
                           "--carhynet_weights", str(random_carhynet_dir), "--size", "160", "120",
                           "--max_keypoints", "64", "--max_steps", "4", "--pairs_per_step", "2",
                           "--probe_pairs", "1", "--probe_every", "2", "--log_every", "1",
-                          "--lr", "1e-3", "--minutes", "30"])   # stops at --max_steps
+                          "--lr", "1e-3", "--pos_weight", "1", "--neg_weight", "0.45",
+                          "--minutes", "30"])   # stops at --max_steps
     assert rc == 0
     records = [json.loads(line) for line in open(out / "log.jsonl")]
     probes = [r for r in records if r.get("event") == "probe"]
@@ -96,6 +97,11 @@ def test_bad_flags_are_one_line_errors(tmp_path, capsys):
         device_run.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path),
                                "--device", "cpu", "--pairs_per_step", "0"])
     assert exc.value.code == 2
+    for weights in (["--neg_weight", "-1"], ["--pos_weight", "0", "--neg_weight", "0"]):
+        with pytest.raises(SystemExit) as exc:
+            device_run.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path),
+                                   "--device", "cpu", *weights])
+        assert exc.value.code == 2
     assert device_run.main(["pack", "--data", str(tmp_path / "missing"),
                             "--out", str(tmp_path / "p")]) == 2
     assert device_run.main(["join", str(tmp_path), "--output", str(tmp_path / "j")]) == 2
@@ -157,7 +163,29 @@ def test_probing_leaves_the_model_as_it_was(photos, random_carhynet_dir):
     torch.manual_seed(0)
     model = GNNMatcher({"sage_backend": "torch"}).train()
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    first = device_run.probe_loss(model, pairs, "cpu")
-    assert first > 0 and device_run.probe_loss(model, pairs, "cpu") == first
+    defaults = {"pos_weight": None, "neg_weight": None}
+    first = device_run.probe_loss(model, pairs, "cpu", defaults)
+    assert first > 0 and device_run.probe_loss(model, pairs, "cpu", defaults) == first
     for k, v in model.state_dict().items():
         assert torch.equal(v, before[k]), k
+
+
+def test_probe_loss_weighs_its_terms_as_training_does(photos, random_carhynet_dir):
+    """--pos_weight / --neg_weight reach the loss: the total is linear in the two weights,
+    and the defaults are models.losses' POS_WEIGHT and NEG_WEIGHT."""
+    from datasets.online_pairs import OnlineMatcherPairs
+    from models.gnn_matcher import GNNMatcher
+    from models.losses import NEG_WEIGHT, POS_WEIGHT
+    pairs = list(OnlineMatcherPairs(sorted(photos.glob("*.png"))[:2], random_carhynet_dir,
+                                    size=(160, 120), max_keypoints=64,
+                                    graph_params=dict(beta=25.0, alpha=7.0, theta=8)))
+    torch.manual_seed(0)
+    model = GNNMatcher({"sage_backend": "torch"}).train()
+
+    def probe(pos, neg):
+        return device_run.probe_loss(model, pairs, "cpu", {"pos_weight": pos, "neg_weight": neg})
+
+    pos, neg = probe(1.0, 0.0), probe(0.0, 1.0)
+    assert pos > 0 and neg > 0
+    assert probe(None, None) == pytest.approx(POS_WEIGHT * pos + NEG_WEIGHT * neg, rel=1e-5)
+    assert probe(1.0, 0.45) == pytest.approx(pos + 0.45 * neg, rel=1e-5)

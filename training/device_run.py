@@ -183,13 +183,20 @@ def build_matcher(init: str | None, device: str):
     return model.to(device)
 
 
-def probe_loss(model, pairs: list[dict], device: str) -> float:
-    """Mean training loss (train mode, 100 Sinkhorn iterations, no update) over ``pairs``.
-    BatchNorm's running statistics are put back afterwards: probing must not change the model."""
+def loss_weights(args) -> dict:
+    """matcher_pair_loss' term weights from --pos_weight / --neg_weight (None: the defaults)."""
+    return {"pos_weight": args.pos_weight, "neg_weight": args.neg_weight}
+
+
+def probe_loss(model, pairs: list[dict], device: str, weights: dict) -> float:
+    """Mean training loss (train mode, 100 Sinkhorn iterations, no update) over ``pairs``,
+    its terms weighted as in training (``weights``, ``loss_weights``). BatchNorm's running
+    statistics are put back afterwards: probing must not change the model."""
     from training.tasks import matcher_pair_loss
     saved = {name: b.clone() for name, b in model.named_buffers()}
     with torch.no_grad():
-        loss = float(np.mean([float(matcher_pair_loss(model, p, device)[0]) for p in pairs]))
+        loss = float(np.mean([float(matcher_pair_loss(model, p, device, **weights)[0])
+                              for p in pairs]))
         for name, b in model.named_buffers():
             b.copy_(saved[name])
     return loss
@@ -252,7 +259,7 @@ def train_steps(model, opt, sched, pipe, probe, args, log: RunLog, save_mid,
     ``counts`` (steps, fresh_pairs, skipped_pairs: kept if a step raises). A pair whose loss
     is not finite is left out of its step (counted), so one bad pair cannot end the run."""
     from training.tasks import matcher_pair_loss
-    device = args.device
+    device, weights = args.device, loss_weights(args)
     fresh, buffer = collections.deque(), collections.deque(maxlen=args.buffer)
     losses, mid_at = [], log.start + (until - log.start) / 2
     while counts["steps"] < args.max_steps and time.perf_counter() < until:
@@ -261,7 +268,7 @@ def train_steps(model, opt, sched, pipe, probe, args, log: RunLog, save_mid,
             pair, is_fresh = next_pair(pipe, fresh, buffer, workers)
             counts["fresh_pairs"] += is_fresh
             with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=args.bf16):
-                loss, _ = matcher_pair_loss(model, pair, device)
+                loss, _ = matcher_pair_loss(model, pair, device, **weights)
             if not torch.isfinite(loss):
                 counts["skipped_pairs"] += 1
                 continue
@@ -278,7 +285,8 @@ def train_steps(model, opt, sched, pipe, probe, args, log: RunLog, save_mid,
                       bin_score=float(model.bin_score), **counts)
             losses = []
         if step % args.probe_every == 0:
-            log.write(event="probe", step=step, probe_loss=probe_loss(model, probe, device))
+            log.write(event="probe", step=step,
+                      probe_loss=probe_loss(model, probe, device, weights))
         if save_mid is not None and time.perf_counter() > mid_at:
             save_mid(step)
             save_mid = None
@@ -301,6 +309,7 @@ def train(args) -> dict:
     paths = [str(p) for p in list_images(args.data).paths]
     model = build_matcher(args.init, args.device)
     model.train()
+    weights = loss_weights(args)
     opt = make_optimizer(model, args.lr, args.weight_decay, args.optimizer,
                          parse_group_lrs(args.group_lr))
     sched = make_scheduler(opt, args.warmup, args.max_steps, "constant")
@@ -324,7 +333,8 @@ def train(args) -> dict:
         while len(probe) < args.probe_pairs:
             probe += pipe.ready(block=True)
         probe = probe[:args.probe_pairs]      # never trained on
-        log.write(event="probe", step=0, probe_loss=probe_loss(model, probe, args.device))
+        log.write(event="probe", step=0,
+                  probe_loss=probe_loss(model, probe, args.device, weights))
         counts, error = {"steps": 0, "fresh_pairs": 0, "skipped_pairs": 0}, None
         try:
             train_steps(model, opt, sched, pipe, probe, args, log,
@@ -334,7 +344,7 @@ def train(args) -> dict:
             log.write(event="error", error=error)
         pool.terminate()
     summary = {**counts, "pairs_made": pipe.made, "pairs_failed": pipe.failed,
-               "error": error, "probe_loss_final": probe_loss(model, probe, args.device)}
+               "error": error, "probe_loss_final": probe_loss(model, probe, args.device, weights)}
     save("final", counts["steps"])
     summary["seconds"] = round(time.perf_counter() - log.start, 1)
     log.write(event="end", **summary)
@@ -413,6 +423,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--warmup", type=int, default=20)
     t.add_argument("--max_steps", type=int, default=10 ** 6)
     t.add_argument("--clip_grad", type=float, default=1.0)
+    t.add_argument("--pos_weight", type=float, metavar="W",
+                   help="weight of the loss' matched-pair term (default: train.py's, "
+                        "models.losses.POS_WEIGHT)")
+    t.add_argument("--neg_weight", type=float, metavar="W",
+                   help="weight of its unmatched (dustbin) term (default: NEG_WEIGHT)")
     t.add_argument("--bf16", action="store_true")
     t.add_argument("--max_keypoints", type=int, default=1024)
     t.add_argument("--size", type=int, nargs=2, default=list(PACK_SIZE), metavar=("W", "H"))
@@ -440,6 +455,9 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error("--device cuda: no CUDA device here (use --device cpu for a dry run)")
         if args.pairs_per_step < 1 or args.probe_pairs < 1 or args.minutes <= 0:
             p.error("--pairs_per_step and --probe_pairs must be >= 1, --minutes > 0")
+        weights = [w for w in (args.pos_weight, args.neg_weight) if w is not None]
+        if any(w < 0 for w in weights) or (len(weights) == 2 and not any(weights)):
+            p.error("--pos_weight and --neg_weight must be >= 0, not both 0")
     return args
 
 
