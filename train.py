@@ -189,12 +189,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.init_scale is None:
         from models.matcher_init import DEFAULT_SCALE
         args.init_scale = DEFAULT_SCALE
-    from models.losses import NEG_WEIGHT, POS_WEIGHT
+    from models.losses import resolve_loss_weights
     loss_tuned = (args.pos_weight, args.neg_weight) != (None, None)
     if loss_tuned and args.model != "gims":
         p.error("--pos_weight and --neg_weight apply to --model gims only")
-    args.pos_weight = POS_WEIGHT if args.pos_weight is None else args.pos_weight
-    args.neg_weight = NEG_WEIGHT if args.neg_weight is None else args.neg_weight
+    try:
+        args.pos_weight, args.neg_weight = resolve_loss_weights(args.pos_weight, args.neg_weight)
+    except ValueError as exc:
+        p.error(str(exc))
     if args.accumulate < 1:
         p.error("--accumulate must be >= 1")
     if args.warmup < 0:
@@ -211,9 +213,6 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--positive_px applies to --model carhynet with --pairs online only")
     if args.near_miss_weight < 0:
         p.error("--near_miss_weight must be >= 0")
-    weights = (args.pos_weight, args.neg_weight)
-    if not (min(weights) >= 0 and sum(weights) > 0):
-        p.error("--pos_weight and --neg_weight must be >= 0, not both 0")
     if not args.perspective >= 0:
         p.error("--perspective must be >= 0")
     if args.perspective and (args.model != "gims" or args.pairs != "online" or args.use_cache):

@@ -10,8 +10,8 @@ Each of A and B is one of:
   different pairs, pooled (e.g. a run's warp seeds 0-2 and the same checkpoint scored on seeds
   3-5 by ``weight_interpolation.py``). Scored under the method it validated (gims for AGC,
   dgims for Delaunay: the record's "graph", else the run's args.json) at each validation's
-  chosen match threshold, unless ``--threshold T`` (both) or
-  ``--threshold TA TB`` (A's, then B's: e.g. each at the threshold it picked on other pairs).
+  chosen match threshold, unless ``--threshold T`` (both) or ``--threshold TA TB`` (A's,
+  then B's: e.g. each at the threshold it picked on other pairs).
 
 For the pairs both sides scored, it prints B minus A for AUC@5/10/25 (failures = infinite
 error, as the report; under several ``--val_ransac_seeds`` the mean over those seeds, the pairs

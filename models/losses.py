@@ -28,6 +28,17 @@ NEG_WEIGHT = 1.0
 MIN_LOG_PROB = -100.0
 
 
+def resolve_loss_weights(pos_weight: float | None, neg_weight: float | None
+                         ) -> tuple[float, float]:
+    """(pos_weight, neg_weight) of ``assignment_nll`` from command-line values, None taking
+    POS_WEIGHT / NEG_WEIGHT; raises ValueError (one line) unless both are >= 0, not both 0."""
+    pos = POS_WEIGHT if pos_weight is None else pos_weight
+    neg = NEG_WEIGHT if neg_weight is None else neg_weight
+    if not (min(pos, neg) >= 0 and pos + neg > 0):       # also refuses NaN
+        raise ValueError("--pos_weight and --neg_weight must be >= 0, not both 0")
+    return pos, neg
+
+
 def check_labels(gt_matches0: torch.Tensor, gt_matches1: torch.Tensor) -> None:
     """Raise ValueError unless the two label vectors are in range and their positives mutual."""
     n, m = gt_matches0.shape[0], gt_matches1.shape[0]

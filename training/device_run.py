@@ -184,7 +184,7 @@ def build_matcher(init: str | None, device: str):
 
 
 def loss_weights(args) -> dict:
-    """matcher_pair_loss' term weights from --pos_weight / --neg_weight (None: the defaults)."""
+    """matcher_pair_loss' term weights, --pos_weight / --neg_weight (defaults filled in)."""
     return {"pos_weight": args.pos_weight, "neg_weight": args.neg_weight}
 
 
@@ -254,12 +254,13 @@ def next_pair(pipe: PairPipeline, fresh: collections.deque, buffer: collections.
 
 
 def train_steps(model, opt, sched, pipe, probe, args, log: RunLog, save_mid,
-                counts: dict, until: float, workers: int) -> None:
-    """Optimiser steps until --max_steps or ``until`` (perf_counter), counted in
-    ``counts`` (steps, fresh_pairs, skipped_pairs: kept if a step raises). A pair whose loss
-    is not finite is left out of its step (counted), so one bad pair cannot end the run."""
+                counts: dict, until: float, workers: int, weights: dict) -> None:
+    """Optimiser steps until --max_steps or ``until`` (perf_counter), the loss' terms weighted
+    by ``weights`` (``loss_weights``), counted in ``counts`` (steps, fresh_pairs,
+    skipped_pairs: kept if a step raises). A pair whose loss is not finite is left out of
+    its step (counted), so one bad pair cannot end the run."""
     from training.tasks import matcher_pair_loss
-    device, weights = args.device, loss_weights(args)
+    device = args.device
     fresh, buffer = collections.deque(), collections.deque(maxlen=args.buffer)
     losses, mid_at = [], log.start + (until - log.start) / 2
     while counts["steps"] < args.max_steps and time.perf_counter() < until:
@@ -338,7 +339,7 @@ def train(args) -> dict:
         counts, error = {"steps": 0, "fresh_pairs": 0, "skipped_pairs": 0}, None
         try:
             train_steps(model, opt, sched, pipe, probe, args, log,
-                        lambda step: save("mid", step), counts, until, workers)
+                        lambda step: save("mid", step), counts, until, workers, weights)
         except Exception as exc:          # keep what was trained: see the docstring
             error = repr(exc)
             log.write(event="error", error=error)
@@ -455,9 +456,12 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error("--device cuda: no CUDA device here (use --device cpu for a dry run)")
         if args.pairs_per_step < 1 or args.probe_pairs < 1 or args.minutes <= 0:
             p.error("--pairs_per_step and --probe_pairs must be >= 1, --minutes > 0")
-        weights = [w for w in (args.pos_weight, args.neg_weight) if w is not None]
-        if any(w < 0 for w in weights) or (len(weights) == 2 and not any(weights)):
-            p.error("--pos_weight and --neg_weight must be >= 0, not both 0")
+        from models.losses import resolve_loss_weights
+        try:
+            args.pos_weight, args.neg_weight = resolve_loss_weights(args.pos_weight,
+                                                                    args.neg_weight)
+        except ValueError as exc:
+            p.error(str(exc))
     return args
 
 
