@@ -7,7 +7,7 @@
 
 Every matcher run since session 12 validated a little below the descriptor-preserving start,
 while its training loss fell. If the steps are mostly pair-specific noise around a direction
-the pairs agree on (their gradients are nearly orthogonal; weights/README.md), a point part of
+the pairs agree on (their gradients are nearly orthogonal; weights/EXPERIMENTS.md), a point part of
 the way along start -> trained, where the noise is scaled down by the same factor as the
 direction, could validate above both ends: that is what a weight average (``train.py --ema``)
 would find. If no point does, the run's direction itself does not serve validation.
@@ -15,14 +15,15 @@ would find. If no point does, the run's direction itself does not serve validati
 Each weight set start + alpha * (end - start) (every floating-point tensor of the state,
 BatchNorm statistics included; alpha 0 is the start, 1 the end) is scored by the training
 validation (``training.matcher_validation.MatcherValidation``, the settings of train.py's
-defaults and of the runs in weights/README.md: 50 validation images under ``--val_seeds``, 1,024
-keypoints, AGC, ``--refine``). Each goes to ``--output`` as one line, {"step": round(100 *
-alpha), "alpha": alpha, "graph": ..., "validation": ...}, in the format of a run's log.jsonl, so
-``compare_evaluations.py FILE:0 FILE:50`` gives paired intervals between alpha 0 and 0.5.
+defaults and of the runs in weights/EXPERIMENTS.md: 50 validation images under
+``--val_seeds``, 1,024 keypoints, AGC, ``--refine``). Each goes to ``--output`` as one line,
+{"step": round(100 * alpha), "alpha": alpha, "graph": ..., "validation": ...}, in the format
+of a run's log.jsonl, so ``compare_evaluations.py FILE:0 FILE:50`` gives paired intervals
+between alpha 0 and 0.5.
 ``--end`` is a training checkpoint (its 'ema' when it has one, else 'model'; ``--end_state
 model`` takes a ``train.py --ema`` run's raw weights instead of their average) or a weight file.
 ``--ransac_seeds 0 1 2 3`` scores each point as the mean over those RANSAC seeds: under one seed,
-points that differ by a point or two of AUC@5 differ by that seed's luck (weights/README.md,
+points that differ by a point or two of AUC@5 differ by that seed's luck (weights/EXPERIMENTS.md,
 session 29).
 """
 from __future__ import annotations

@@ -332,7 +332,7 @@ class Matcher:
 
         Only the refined matches vote when there are enough of them: a match whose patch found
         no fit is wrong or lies where the images say nothing precise, and would pull the fit
-        the refinement is for (measured: weights/README.md, session 25). Without a first
+        the refinement is for (measured: weights/EXPERIMENTS.md, session 25). Without a first
         homography nothing moves and every match votes."""
         if f0.gray is None or f1.gray is None:
             raise ValueError("refine needs the images: run Matcher.match or features() with "

@@ -4,7 +4,7 @@ weights/README.md's tables are true only while SIFT, CAR-HyNet, the graphs, the 
 RANSAC compute what they computed when the tables were written. This runs the protocol on
 the first offline sample pair (astronaut) at 1,024 keypoints with the shipped files and compares each
 method's GT-correct matches and corner error with the figures measured on this commit. The
-margins allow for other CPUs' floating point (a few matches flip; weights/README.md, session
+margins allow for other CPUs' floating point (a few matches flip; weights/EXPERIMENTS.md, session
 27), not for a change of behaviour: a change that moves these is a change to re-measure.
 """
 import csv

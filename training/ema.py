@@ -11,7 +11,7 @@ slowly, over about 1 / (1 − decay) steps; the ramp (their tau is 4,000) makes 
 follow the weights instead.
 
 Why it is here: on this machine one step is one pair, and the per-pair gradients at the
-descriptor-preserving start are nearly orthogonal (weights/README.md), so each step is mostly
+descriptor-preserving start are nearly orthogonal (weights/EXPERIMENTS.md), so each step is mostly
 pair-specific noise. Averaging the weights along the run averages that noise out of the
 validated model, where a smaller learning rate would also slow the part the pairs agree on.
 

@@ -13,7 +13,7 @@ the threshold), so every candidate threshold is scored from one forward pass.
 
 ``ransac_seeds`` (train.py --val_ransac_seeds): RANSAC on the same matches differs with the
 order it fits them in (``matching.ransac.ransac_homography``), and on these 150 pairs the
-start's AUC@5 was 82.02, 79.95, 80.93 and 81.35 under seeds 0-3 (weights/README.md, session
+start's AUC@5 was 82.02, 79.95, 80.93 and 81.35 under seeds 0-3 (weights/EXPERIMENTS.md, session
 29): more than the differences between checkpoints that validation had to tell apart. With
 several seeds each figure is the mean over them, and the per-pair records keep every seed's.
 """
