@@ -576,3 +576,42 @@ def test_ransac_seed_spread_averages_the_seeds_of_the_same_pairs(tmp_path, capsy
     assert "gims − ssn, AUC@5 by seed: +40.00 / +0.00; mean +20.00" in out
     assert spread.main([folders[0], str(tmp_path / "missing")]) == 2
     assert "no per_pair.csv" in capsys.readouterr().err
+
+
+def test_confidence_precision_ranks_and_refits_on_the_confident_inliers(tmp_path, capsys):
+    conf = _benchmark("confidence_precision")
+    assert conf.separation(np.array([3.0, 4.0]), np.array([1.0, 2.0])) == 1.0
+    assert conf.separation(np.array([1.0, 2.0]), np.array([3.0, 4.0])) == 0.0
+    assert conf.separation(np.array([1.0, 1.0]), np.array([1.0])) == 0.5     # ties count half
+    assert np.isnan(conf.separation(np.array([1.0]), np.array([])))
+    # 20 exact matches of a shift, confident, and 4 inliers 2 px off, unsure: refitting on
+    # the confident 5/6 drops the four, refitting on all of them keeps OpenCV's bias
+    H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])
+    g0 = np.array([[x, y] for x in range(10, 90, 16) for y in range(10, 90, 20)], float)
+    k0 = np.vstack([g0, g0[:4]])
+    k1 = np.vstack([g0 + [10, 0], g0[:4] + [10, 2]])
+    z = dict(keypoints0=k0, keypoints1=k1, matches=np.arange(24), inliers=np.ones(24, bool),
+             match_confidence=np.r_[np.full(20, 0.9), np.full(4, 0.2)].astype(np.float32),
+             H_true=H, homography=H + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]],
+             size0=np.array([100, 100]))
+    a = conf.inlier_arrays(z)
+    np.testing.assert_allclose(a["offset"], np.r_[np.zeros(20), np.full(4, 2.0)], atol=1e-9)
+    assert conf.confident_refit_error(z, 20 / 24) < 1e-6 < conf.confident_refit_error(z, 1.0)
+    failed = dict(z, homography=np.full((3, 3), np.nan))
+    assert conf.confident_refit_error(failed, 0.5) == float("inf")
+    # RANSAC sees the matches in confidence order, whatever the keypoints' order
+    ranked = dict(z, match_confidence=np.linspace(1, 0.1, 24).astype(np.float32))
+    flip = np.arange(24)[::-1]
+    flipped = dict(ranked, keypoints0=k0[flip], keypoints1=k1[flip], matches=np.arange(24),
+                   match_confidence=ranked["match_confidence"][flip])
+    error = conf.sorted_ransac_error(ranked)
+    assert error < 2.0 and conf.sorted_ransac_error(flipped) == error
+    assert conf.sorted_ransac_error(dict(z, matches=np.r_[np.arange(8), np.full(16, -1)])) \
+        == float("inf")                                      # 8 matches < 12: a failure
+    np.savez(tmp_path / "p.npz", **z)
+    assert conf.main([f"x={tmp_path}", "--keep", "1", "0.8"]) == 0
+    out = capsys.readouterr().out
+    assert "x: 1 pairs; inliers < 1 px 20, 1-3 px 4; separation by confidence 1.000" in out
+    assert "keep 0.8 +7.07 [+7.07, +7.07]" in out          # exact fit against H off by 0.7 px
+    assert conf.main([str(tmp_path / "missing")]) == 2
+    assert "no readable predictions" in capsys.readouterr().err
