@@ -72,6 +72,9 @@ class MatchOptions:
             check_size_dustbin(self.size_dustbin)
         if self.beta <= 0 or not 0 <= self.alpha <= 100 or self.theta < 0:
             raise ValueError("AGC needs beta > 0, 0 <= alpha <= 100 and theta >= 0")
+        if self.match_threshold is not None and not 0 <= self.match_threshold < 1:
+            # a threshold of 1 or more keeps no match at all (the probabilities are below 1)
+            raise ValueError("match_threshold must be in [0, 1)")
 
 
 @dataclass

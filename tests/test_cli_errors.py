@@ -39,3 +39,26 @@ def test_help_still_prints_the_usage(capsys):
     assert exit_.value.code == 0
     out = capsys.readouterr().out
     assert out.startswith("usage: ") and "--image0" in out
+
+
+def test_train_refuses_every_numeric_flag_out_of_range(capsys):
+    """Each flag of train.py's range tables, one value outside its range (NaN too), is
+    refused by the parser itself: before any data work or run folder."""
+    train = importlib.import_module("train")
+    assert set(train.RANGES) | set(train.LIST_RANGES) >= {"lr", "weight_decay", "batch_size",
+                                                          "match_threshold", "size"}
+    bad = {"alpha": "101", "match_threshold": "1", "pair_workers": "2"}
+    for name in train.RANGES:
+        value = bad.get(name, "-1")
+        err = refusal("train", ["--model", "gims", "--data", "x", f"--{name}", value], capsys)
+        assert err.startswith(f"error: --{name} must be ") and err.count("\n") == 1, err
+    err = refusal("train", ["--model", "gims", "--data", "x", "--lr", "nan"], capsys)
+    assert "--lr must be >= 0, got nan" in err
+    for name, argv in (("size", ["32", "480"]), ("val_seeds", ["0", "-1"]),
+                       ("val_ransac_seeds", ["-2"])):
+        err = refusal("train", ["--model", "gims", "--data", "x", f"--{name}", *argv], capsys)
+        assert err.startswith(f"error: --{name}: each value must be ") and err.count("\n") == 1
+    # the edges of the ranges still parse: lr 0 validates the start, val_every 0 never
+    args = train.parse_args(["--model", "gims", "--data", "x", "--lr", "0", "--val_every", "0",
+                             "--alpha", "100", "--match_threshold", "0", "--pair_workers", "0"])
+    assert args.lr == 0 and args.val_every == 0

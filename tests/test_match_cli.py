@@ -200,8 +200,11 @@ def test_bad_flag_values_are_one_line_errors(tmp_path, pair_files, capsys):
     assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--max_keypoints", -3) == 2
     assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn",
                    "--size_dustbin", -1, 8) == 2
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn",
+                   "--match_threshold", 1) == 2       # no probability reaches 1: no match ever
     err = capsys.readouterr().err
-    assert err.count("error:") == 3 and "Traceback" not in err
+    assert err.count("error:") == 4 and "Traceback" not in err
+    assert "match_threshold must be in [0, 1)" in err
     with pytest.raises(SystemExit):                   # an output path that is a folder
         match.parse_args(["--image0", str(p0), "--image1", str(p1), "--output", str(tmp_path)])
 
