@@ -180,6 +180,15 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         p.error("--max_keypoints, --pictures and --latency_warmup cannot be negative")
     if not args.thresholds or min(args.thresholds) <= 0:
         p.error("--thresholds must be positive")
+    if args.seed < 0 or args.ransac_seed < 0 or args.min_matches < 0:
+        p.error("--seed, --ransac_seed and --min_matches cannot be negative")
+    if not args.correct_threshold > 0:
+        p.error("--correct_threshold must be positive (px)")
+    if min(args.eval_size) < 64:
+        p.error("--eval_size needs W and H of at least 64 px")
+    if any(not b > 0 for b in args.grid_beta or []) or any(
+            not 0 <= a <= 100 for a in args.grid_alpha or []) or min(args.grid_theta or [0]) < 0:
+        p.error("--grid_beta values must be > 0, --grid_alpha in [0, 100], --grid_theta >= 0")
 
 
 def _device(name: str) -> str:

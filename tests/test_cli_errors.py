@@ -62,3 +62,13 @@ def test_train_refuses_every_numeric_flag_out_of_range(capsys):
     args = train.parse_args(["--model", "gims", "--data", "x", "--lr", "0", "--val_every", "0",
                              "--alpha", "100", "--match_threshold", "0", "--pair_workers", "0"])
     assert args.lr == 0 and args.val_every == 0
+
+
+@pytest.mark.parametrize("argv", [
+    ["--seed", "-1"], ["--ransac_seed", "-1"], ["--min_matches", "-1"],
+    ["--correct_threshold", "0"], ["--eval_size", "0", "0"], ["--grid_beta", "10,-1"],
+    ["--grid_alpha", "200"], ["--grid_theta", "-1"],
+])
+def test_evaluate_refuses_protocol_values_out_of_range(argv, capsys):
+    err = refusal("evaluate", ["--set", "samples", *argv], capsys)
+    assert err.startswith("error: --") and err.count("\n") == 1, err
