@@ -27,7 +27,9 @@ Printed per folder:
   (``matching.ransac.ransac_homography``), so this shows whether the confidence is a better
   order than the matcher's own (keypoint order), as PROSAC assumes;
 - each fit's AUC@5 minus OpenCV's on the same pairs, and each folder's minus the first
-  folder's under the same fit, with 95 % paired-bootstrap intervals (2,000 resamples).
+  folder's under the same fit, with 95 % paired-bootstrap intervals (2,000 resamples); and
+  each folder's separation minus the first folder's, its interval from 500 resamples of the
+  pairs (e.g. a trained matcher against its start).
 """
 from __future__ import annotations
 
@@ -130,24 +132,49 @@ def fit_errors(preds: list[dict], keeps: list[float]) -> dict[str, np.ndarray]:
     return columns
 
 
-def report(label: str, preds: list[dict], keeps: list[float]) -> dict[str, np.ndarray]:
-    """Print one folder's line and the paired difference of each fit against OpenCV's;
-    returns the per-pair errors of each fit."""
-    precise, imprecise = [], []
+def confidence_by_precision(preds: list[dict]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per pair: the confidences of its RANSAC inliers < 1 px and 1-3 px off the truth."""
+    out = []
     for z in preds:
         a = inlier_arrays(z)
-        precise.append(a["conf"][a["offset"] < 1.0])
-        imprecise.append(a["conf"][(a["offset"] >= 1.0) & (a["offset"] < 3.0)])
-    precise, imprecise = np.concatenate(precise), np.concatenate(imprecise)
+        out.append((a["conf"][a["offset"] < 1.0],
+                    a["conf"][(a["offset"] >= 1.0) & (a["offset"] < 3.0)]))
+    return out
+
+
+def pooled_separation(parts: list[tuple[np.ndarray, np.ndarray]], pairs=None) -> float:
+    """separation() over the inliers of the given pairs (all when None), pooled."""
+    pairs = range(len(parts)) if pairs is None else pairs
+    return separation(np.concatenate([parts[i][0] for i in pairs]),
+                      np.concatenate([parts[i][1] for i in pairs]))
+
+
+def separation_difference(parts_a, parts_b, samples: int = 500, seed: int = 0) -> str:
+    """Separation of b minus a on the same pairs, with a 95 % interval from resampling the
+    pairs (the inliers of one pair are not independent of each other)."""
+    rng = np.random.default_rng(seed)
+    n = len(parts_a)
+    draws = [rng.integers(0, n, n) for _ in range(samples)]
+    diffs = [pooled_separation(parts_b, d) - pooled_separation(parts_a, d) for d in draws]
+    low, high = np.percentile(diffs, [2.5, 97.5])
+    full = pooled_separation(parts_b) - pooled_separation(parts_a)
+    return f"{full:+.3f} [{low:+.3f}, {high:+.3f}]"
+
+
+def report(label: str, preds: list[dict], keeps: list[float]):
+    """Print one folder's line and the paired difference of each fit against OpenCV's;
+    returns the per-pair errors of each fit and the per-pair confidences by precision."""
+    parts = confidence_by_precision(preds)
+    n_precise = sum(len(p) for p, _ in parts)
+    n_imprecise = sum(len(q) for _, q in parts)
     columns = fit_errors(preds, keeps)
     aucs = ", ".join(f"{name} {pose_auc(e, [5])[0]:.2f}" for name, e in columns.items())
-    print(f"{label}: {len(preds)} pairs; inliers < 1 px {len(precise)}, 1-3 px "
-          f"{len(imprecise)}; separation by confidence "
-          f"{separation(precise, imprecise):.3f}; AUC@5: {aucs}")
+    print(f"{label}: {len(preds)} pairs; inliers < 1 px {n_precise}, 1-3 px {n_imprecise}; "
+          f"separation by confidence {pooled_separation(parts):.3f}; AUC@5: {aucs}")
     diffs = [f"{name} {_difference(columns['OpenCV'], e)}"
              for name, e in columns.items() if name != "OpenCV"]
     print(f"  minus OpenCV's fit: {'; '.join(diffs)}")
-    return columns
+    return columns, parts
 
 
 def _difference(errors_a: np.ndarray, errors_b: np.ndarray) -> str:
@@ -183,14 +210,15 @@ def main(argv=None) -> int:
             print(f"error: no readable predictions in {folder}", file=sys.stderr)
             return 2
         label = label or folder.name
-        columns = report(label, preds, args.keep)
+        columns, parts = report(label, preds, args.keep)
         if first is None:
-            first = (label, names, columns)
+            first = (label, names, columns, parts)
         elif names != first[1]:
             print(f"  (not the pairs of {first[0]}: no paired difference)")
         else:
             diffs = [f"{name} {_difference(first[2][name], e)}" for name, e in columns.items()]
-            print(f"  minus {first[0]}, same fit: {'; '.join(diffs)}")
+            print(f"  minus {first[0]}: separation {separation_difference(first[3], parts)}; "
+                  f"AUC@5 under the same fit: {'; '.join(diffs)}")
     return 0
 
 

@@ -613,5 +613,13 @@ def test_confidence_precision_ranks_and_refits_on_the_confident_inliers(tmp_path
     out = capsys.readouterr().out
     assert "x: 1 pairs; inliers < 1 px 20, 1-3 px 4; separation by confidence 1.000" in out
     assert "keep 0.8 +7.07 [+7.07, +7.07]" in out          # exact fit against H off by 0.7 px
+    # a second folder on the same pairs whose confidence ranks the imprecise four first
+    (tmp_path / "b").mkdir()
+    unsure = np.r_[np.full(20, 0.2), np.full(4, 0.9)].astype(np.float32)
+    np.savez(tmp_path / "b" / "p.npz", **dict(z, match_confidence=unsure))
+    assert conf.main([f"x={tmp_path}", f"y={tmp_path / 'b'}", "--keep", "1"]) == 0
+    assert "minus x: separation -1.000 [-1.000, -1.000]" in capsys.readouterr().out
+    parts = conf.confidence_by_precision([z])
+    assert [len(p) for p in parts[0]] == [20, 4] and conf.pooled_separation(parts) == 1.0
     assert conf.main([str(tmp_path / "missing")]) == 2
     assert "no readable predictions" in capsys.readouterr().err
