@@ -39,6 +39,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.stats import rankdata
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -58,23 +59,10 @@ def separation(positive: np.ndarray, negative: np.ndarray) -> float:
     if len(positive) == 0 or len(negative) == 0:
         return float("nan")
     scores = np.concatenate([positive, negative])
-    ranks = _average_ranks(scores)
+    ranks = rankdata(scores)                    # ties get their mean rank
     rank_sum = ranks[:len(positive)].sum()
     n_pos, n_neg = len(positive), len(negative)
     return float((rank_sum - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
-
-
-def _average_ranks(values: np.ndarray) -> np.ndarray:
-    """1-based ranks of ``values``, ties given their mean rank."""
-    order = np.argsort(values, kind="mergesort")
-    ranks = np.empty(len(values), np.float64)
-    sorted_values = values[order]
-    start = 0
-    for end in range(1, len(values) + 1):
-        if end == len(values) or sorted_values[end] != sorted_values[start]:
-            ranks[order[start:end]] = (start + end + 1) / 2.0
-            start = end
-    return ranks
 
 
 def inlier_arrays(z: dict) -> dict:
