@@ -33,6 +33,7 @@ import argparse
 import os
 import sys
 from dataclasses import asdict
+from itertools import product
 from pathlib import Path
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
@@ -47,7 +48,7 @@ from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
 from matching.cli import OneLineErrorParser  # noqa: E402
 from matching.io import ImageError  # noqa: E402
-from matching.pipeline import METHODS, MatchOptions, Matcher  # noqa: E402
+from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings  # noqa: E402
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
                              RANSAC_SEED)
 from models.reference_checkpoints import weights_lines  # noqa: E402
@@ -186,9 +187,12 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         p.error("--correct_threshold must be positive (px)")
     if min(args.eval_size) < 64:
         p.error("--eval_size needs W and H of at least 64 px")
-    if any(not b > 0 for b in args.grid_beta or []) or any(
-            not 0 <= a <= 100 for a in args.grid_alpha or []) or min(args.grid_theta or [0]) < 0:
-        p.error("--grid_beta values must be > 0, --grid_alpha in [0, 100], --grid_theta >= 0")
+    grid = parse_grid(args.grid, args.grid_beta, args.grid_alpha, args.grid_theta)
+    try:        # every grid point must be settings a Matcher accepts
+        for beta, alpha, theta in product(grid["beta"], grid["alpha"], grid["theta"]):
+            check_agc_settings(beta, alpha, theta)
+    except ValueError as exc:
+        p.error(f"--grid_beta/--grid_alpha/--grid_theta: {exc}")
 
 
 def _device(name: str) -> str:

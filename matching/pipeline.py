@@ -70,11 +70,17 @@ class MatchOptions:
         if self.size_dustbin is not None:
             from models.gnn_matcher import check_size_dustbin
             check_size_dustbin(self.size_dustbin)
-        if self.beta <= 0 or not 0 <= self.alpha <= 100 or self.theta < 0:
-            raise ValueError("AGC needs beta > 0, 0 <= alpha <= 100 and theta >= 0")
+        check_agc_settings(self.beta, self.alpha, self.theta)
         if self.match_threshold is not None and not 0 <= self.match_threshold < 1:
             # a threshold of 1 or more keeps no match at all (the probabilities are below 1)
             raise ValueError("match_threshold must be in [0, 1)")
+
+
+def check_agc_settings(beta: float, alpha: float, theta: int) -> None:
+    """The AGC settings a Matcher accepts (ValueError otherwise); evaluate.py holds its
+    parameter grid to the same rule before it runs."""
+    if beta <= 0 or not 0 <= alpha <= 100 or theta < 0:
+        raise ValueError("AGC needs beta > 0, 0 <= alpha <= 100 and theta >= 0")
 
 
 @dataclass
