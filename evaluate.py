@@ -237,6 +237,7 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
     eval_set = resolve_set(args.set, args.data_root, args.seed, args.pairs, args.num_pairs,
                            tuple(args.eval_size), out)
     pairs = eval_set.pairs[:args.limit] if args.limit else eval_set.pairs
+    _check_named_pairs(args, pairs)
     explicit = args.methods is not None
     specs, skipped = resolve_methods(args.methods or list(METHODS), args.weights, nets,
                                      args.trust_checkpoint)
@@ -277,6 +278,15 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
     _write_summary(ctx, records)
     print(f"wrote {len(ctx['outputs'])} outputs to {out}")
     return 0
+
+
+def _check_named_pairs(args: argparse.Namespace, pairs: list) -> None:
+    """Look up every pair a single-pair table names now: a typo would otherwise surface only
+    after every method has run on every pair."""
+    names = list(args.picture_pairs or [])
+    names += [n for n in (args.latency_pair, args.cgm_pair, args.params_pair) if n]
+    for name in names:
+        find_pair(pairs, name)
 
 
 def _predict(ctx) -> dict:

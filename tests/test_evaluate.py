@@ -165,6 +165,16 @@ def test_absent_set_is_one_line_and_exit_2(tmp_path, capsys, name, words):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("flag", ["--latency_pair", "--cgm_pair", "--params_pair",
+                                  "--picture_pairs"])
+def test_a_misnamed_pair_is_refused_before_any_method_runs(tmp_path, capsys, flag):
+    assert run("--set", "samples", "--methods", "ssn", flag, "-1",
+               "--output", tmp_path / "out", *FAST) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: no pair named '-1'")
+    assert not (tmp_path / "out" / "per_pair.csv").exists()     # no method ran
+
+
 def test_absent_set_from_the_command_line_has_no_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "evaluate.py", "--set", "coco-test", "--data_root",
                            str(tmp_path)], capture_output=True, text=True,
