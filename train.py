@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from matching.cli import OneLineErrorParser
+from matching.cli import OneLineErrorParser, above, at_least, check_ranges
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
@@ -197,7 +197,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.pos_weight, args.neg_weight = resolve_loss_weights(args.pos_weight, args.neg_weight)
     except ValueError as exc:
         p.error(str(exc))
-    check_ranges(p, args)
+    check_ranges(p, args, RANGES, LIST_RANGES)
     if args.accumulate < 1:
         p.error("--accumulate must be >= 1")
     if args.warmup < 0:
@@ -260,47 +260,25 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def _at_least(low):
-    """(test, its wording) of a range: value >= low."""
-    return lambda v: v >= low, f">= {low}"
-
-
-def _above(low):
-    """(test, its wording) of a range: value > low."""
-    return lambda v: v > low, f"> {low}"
-
-
 # Every numeric flag's valid range, checked before any data work or output folder is made:
 # a value out of range stops with one line here, not with a traceback (or a running job)
 # minutes later. Each test is a comparison that NaN fails, so NaN is refused too.
 RANGES = {
-    "procs": _at_least(1), "threads": _at_least(0), "epochs": _at_least(0),
-    "max_steps": _at_least(0), "limit": _at_least(0), "heldout": _at_least(0),
-    "val": _at_least(1), "val_pairs": _at_least(1), "split_seed": _at_least(0),
-    "seed": _at_least(0), "lr": _at_least(0), "weight_decay": _at_least(0),
-    "batch_size": _at_least(1), "pairs_per_batch": _at_least(1), "clip_grad": _above(0),
-    "margin": _above(0), "shift_margin": _at_least(0), "shift_weight": _at_least(0),
-    "max_keypoints": _at_least(0), "val_keypoints": _at_least(0), "beta": _above(0),
-    "alpha": (lambda v: 0 <= v <= 100, "in [0, 100]"), "theta": _at_least(0),
+    "procs": at_least(1), "threads": at_least(0), "epochs": at_least(0),
+    "max_steps": at_least(0), "limit": at_least(0), "heldout": at_least(0),
+    "val": at_least(1), "val_pairs": at_least(1), "split_seed": at_least(0),
+    "seed": at_least(0), "lr": at_least(0), "weight_decay": at_least(0),
+    "batch_size": at_least(1), "pairs_per_batch": at_least(1), "clip_grad": above(0),
+    "margin": above(0), "shift_margin": at_least(0), "shift_weight": at_least(0),
+    "max_keypoints": at_least(0), "val_keypoints": at_least(0), "beta": above(0),
+    "alpha": (lambda v: 0 <= v <= 100, "in [0, 100]"), "theta": at_least(0),
     "match_threshold": (lambda v: 0 <= v < 1, "in [0, 1)"),
-    "pair_workers": (lambda v: v in (0, 1), "0 or 1"), "init_scale": _above(0),
-    "cache_workers": _at_least(1), "log_every": _at_least(1), "val_every": _at_least(0),
-    "save_every": _at_least(1),
+    "pair_workers": (lambda v: v in (0, 1), "0 or 1"), "init_scale": above(0),
+    "cache_workers": at_least(1), "log_every": at_least(1), "val_every": at_least(0),
+    "save_every": at_least(1),
 }
-LIST_RANGES = {"val_seeds": _at_least(0), "val_ransac_seeds": _at_least(0),
-               "size": _at_least(64)}
-
-
-def check_ranges(p: argparse.ArgumentParser, args) -> None:
-    """p.error (one line, exit 2) on the first numeric flag outside its range."""
-    for name, (ok, what) in RANGES.items():
-        value = getattr(args, name)
-        if value is not None and not ok(value):
-            p.error(f"--{name} must be {what}, got {value:g}")
-    for name, (ok, what) in LIST_RANGES.items():
-        bad = [v for v in getattr(args, name) if not ok(v)]
-        if bad:
-            p.error(f"--{name}: each value must be {what}, got {bad[0]:g}")
+LIST_RANGES = {"val_seeds": at_least(0), "val_ransac_seeds": at_least(0),
+               "size": at_least(64)}
 
 
 def prepare_data(args) -> tuple[Path, Path]:

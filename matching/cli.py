@@ -17,3 +17,31 @@ class OneLineErrorParser(argparse.ArgumentParser):
 
     def error(self, message: str):  # argparse calls this for every parsing and p.error() failure
         self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
+def at_least(low):
+    """(test, its wording) of a range: value >= low."""
+    return lambda v: v >= low, f">= {low}"
+
+
+def above(low):
+    """(test, its wording) of a range: value > low."""
+    return lambda v: v > low, f"> {low}"
+
+
+def check_ranges(p: argparse.ArgumentParser, args: argparse.Namespace, ranges: dict,
+                 list_ranges: dict | None = None) -> None:
+    """p.error (one line, exit 2) on the first flag outside its range.
+
+    ``ranges`` maps a flag's dest to ``(test, wording)`` (``at_least``, ``above``, or a pair of
+    one's own); ``list_ranges`` does the same for flags that hold a list, value by value. Each
+    test is a comparison that NaN fails, so NaN is refused too; a flag left at None is skipped.
+    """
+    for name, (ok, what) in ranges.items():
+        value = getattr(args, name)
+        if value is not None and not ok(value):
+            p.error(f"--{name} must be {what}, got {value:g}")
+    for name, (ok, what) in (list_ranges or {}).items():
+        bad = [v for v in getattr(args, name) if not ok(v)]
+        if bad:
+            p.error(f"--{name}: each value must be {what}, got {bad[0]:g}")

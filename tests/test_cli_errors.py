@@ -72,3 +72,23 @@ def test_train_refuses_every_numeric_flag_out_of_range(capsys):
 def test_evaluate_refuses_protocol_values_out_of_range(argv, capsys):
     err = refusal("evaluate", ["--set", "samples", *argv], capsys)
     assert err.startswith("error: --") and err.count("\n") == 1, err
+
+
+def test_device_run_refuses_every_numeric_flag_out_of_range(capsys):
+    """The same for the prepared GPU run's verbs: a bad value costs a line here, not a device
+    start and a failed worker there."""
+    device_run = importlib.import_module("training.device_run")
+    bad = {"alpha": "101", "quality": "101"}
+    verbs = (("train", device_run.TRAIN_RANGES, ["--data", "x", "--out", "y", "--device", "cpu"]),
+             ("pack", device_run.PACK_RANGES, ["--data", "x"]))
+    for verb, ranges, required in verbs:
+        for name in ranges:
+            err = refusal("training.device_run",
+                          [verb, *required, f"--{name}", bad.get(name, "-1")], capsys)
+            assert err.startswith(f"error: --{name} must be ") and err.count("\n") == 1, err
+    err = refusal("training.device_run", ["train", "--data", "x", "--out", "y", "--device",
+                                          "cpu", "--size", "640", "32"], capsys)
+    assert err.startswith("error: --size: each value must be >= 64")
+    args = device_run.parse_args(["train", "--data", "x", "--out", "y", "--device", "cpu",
+                                  "--workers", "0", "--reserve_s", "0", "--alpha", "0"])
+    assert args.workers == 0 and args.alpha == 0         # the edges still parse

@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from matching.cli import OneLineErrorParser
+from matching.cli import OneLineErrorParser, above, at_least, check_ranges
 
 PART_BYTES = 15 * 2 ** 20          # the device tool returns files of at most 16 MiB
 PACK_SIZE = (640, 480)             # the matcher's training size (train.py --size)
@@ -390,6 +390,20 @@ def join(parts_dir: Path, tag: str, output: Path, carhynet_weights: str | None) 
 
 # --------------------------------------------------------------------------- command line
 
+# `train`'s numeric flags, checked before a worker starts: on the device a bad value would
+# otherwise cost a start (minutes of the lent time) and fail in a worker or mid-run.
+TRAIN_RANGES = {
+    "minutes": above(0), "reserve_s": at_least(0), "workers": at_least(0), "lr": at_least(0),
+    "weight_decay": at_least(0), "warmup": at_least(0), "max_steps": at_least(1),
+    "clip_grad": above(0), "max_keypoints": at_least(0), "pairs_per_step": at_least(1),
+    "beta": above(0), "alpha": (lambda v: 0 <= v <= 100, "in [0, 100]"), "theta": at_least(0),
+    "buffer": at_least(1), "probe_pairs": at_least(1), "probe_every": at_least(1),
+    "log_every": at_least(1), "seed": at_least(0),
+}
+PACK_RANGES = {"max_mib": above(0), "seed": at_least(0), "heldout": at_least(0),
+               "val": at_least(0), "split_seed": at_least(0),
+               "quality": (lambda v: 0 <= v <= 100, "in [0, 100]")}
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = OneLineErrorParser(prog="python -m training.device_run",
                            description=__doc__.splitlines()[0])
@@ -450,12 +464,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     j.add_argument("--carhynet_weights", default="weights",
                    help="folder whose car_hynet.pt is copied beside it ('' to skip)")
     args = p.parse_args(argv)
+    if args.verb == "pack":
+        check_ranges(p, args, PACK_RANGES)
     if args.verb == "train":
         args.pair_device = args.pair_device or args.device
         if args.device.startswith("cuda") and not torch.cuda.is_available():
             p.error("--device cuda: no CUDA device here (use --device cpu for a dry run)")
-        if args.pairs_per_step < 1 or args.probe_pairs < 1 or args.minutes <= 0:
-            p.error("--pairs_per_step and --probe_pairs must be >= 1, --minutes > 0")
+        check_ranges(p, args, TRAIN_RANGES, {"size": at_least(64)})
         from models.losses import resolve_loss_weights
         try:
             args.pos_weight, args.neg_weight = resolve_loss_weights(args.pos_weight,
