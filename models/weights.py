@@ -101,17 +101,22 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu",
     try:
         return torch.load(path, map_location=device, weights_only=True)
     except pickle.UnpicklingError as exc:
+        reason = " ".join(str(exc).rsplit("error:", 1)[-1].split())[:120]
         if not _REFUSED_OBJECT.search(str(exc)):   # e.g. "Unsupported operand": not a pickle
-            raise ValueError(f"cannot read weight file {path}: {_one_line(exc)}") from None
+            # torch's message opens with advice on weights_only=False, which is neither the
+            # cause nor this CLI's flag: keep the cause it ends with.
+            raise ValueError(f"cannot read weight file {path}: not a PyTorch weight file "
+                             f"({reason})") from None
         if not trust_checkpoint:
-            reason = str(exc).rsplit("error:", 1)[-1].strip() or "objects beyond tensors"
-            reason = " ".join(reason.split())[:120]
+            reason = reason or "objects beyond tensors"
             raise UntrustedCheckpointError(
                 f"{path} holds Python objects beyond tensors ({reason}), which the safe loader "
                 f"refuses; if you trust this file, pass {TRUST_FLAG} (Python: "
                 f"trust_checkpoint=True) to unpickle it fully") from None
     except Exception as exc:  # corrupt, truncated, or not a torch file
-        raise ValueError(f"cannot read weight file {path}: {_one_line(exc)}") from None
+        # torch's own words for a cut-off file are bare ("EOFError", "Invalid argument").
+        raise ValueError(f"cannot read weight file {path}: truncated, corrupt or not a "
+                         f"PyTorch weight file ({_one_line(exc).rstrip(': ')})") from None
     try:  # reached only for a refused file the user trusts
         return torch.load(path, map_location=device, weights_only=False)
     except Exception as exc:

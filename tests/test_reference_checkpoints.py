@@ -26,7 +26,7 @@ from models.carhynet import CARHyNet
 from models.gnn_matcher import GNNMatcher, load_gnn_matcher, load_gnn_matcher_dir, save_gnn_matcher
 from models.reference_checkpoints import load_reference_matcher, weights_lines
 from models.weights import (CheckpointFormatError, UntrustedCheckpointError, load_carhynet,
-                            resolve_weight_file, save_carhynet)
+                            load_checkpoint, resolve_weight_file, save_carhynet)
 
 MATCHER, CARHYNET = "gims_minloss_L.pt", "car_hynet.pth"
 BUFFERS = ("running_mean", "running_var", "num_batches_tracked")
@@ -479,6 +479,19 @@ def test_truncated_file_is_a_clear_error(tmp_path, authors_dir, capsys):
     assert match.main(["--method", "scn", "--weights", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "cannot read weight file" in err and CARHYNET in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("data, words", [
+    (bytes(range(30, 230)), "not a PyTorch weight file (Unsupported operand"),
+    (b"", "truncated, corrupt or not a PyTorch weight file (EOFError)"),
+])
+def test_garbage_and_empty_files_say_what_they_are(tmp_path, data, words):
+    """Not torch's advice on weights_only=False, cut at 200 characters: the cause, whole."""
+    (tmp_path / "bad.pt").write_bytes(data)
+    with pytest.raises(ValueError) as info:
+        load_checkpoint(tmp_path / "bad.pt")
+    message = str(info.value)
+    assert words in message and "weights_only" not in message and message.endswith(")")
 
 
 def test_untrusted_checkpoint_needs_the_explicit_flag(tmp_path, authors_dir, capsys):

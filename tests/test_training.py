@@ -472,6 +472,22 @@ def test_cached_carhynet_batches_resume_at_the_same_batch(photo_folder, tmp_path
         assert torch.equal(a, a2) and torch.equal(p, p2)
 
 
+def test_a_carhynet_batch_without_two_positives_is_a_zero_step_not_a_crash():
+    """Blank or tiny images give batches of 0 or 1 true correspondences, where HyNet's loss
+    has no in-batch negative: a zero loss that still reaches every parameter (DDP)."""
+    from types import SimpleNamespace
+    from models.carhynet import CARHyNet
+    from training.tasks import CARHyNetTask
+    task = CARHyNetTask(SimpleNamespace(pairs_per_batch=1, margin=1.2))
+    model = CARHyNet()
+    for n in (0, 1):
+        patches = torch.zeros(n, 3, 32, 32, dtype=torch.uint8)
+        loss, scalars = task.loss(model, (patches, patches), "cpu")
+        loss.backward()
+        assert float(loss) == 0.0 and scalars == {"skipped": 1.0}
+        assert all(p.grad is not None and not p.grad.any() for p in model.parameters())
+
+
 def test_resumed_matcher_run_equals_an_uninterrupted_one(photo_folder, random_carhynet_dir, tmp_path):
     """Model, optimiser, schedule, data position and RNG all come back from last.pt."""
     common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),

@@ -105,6 +105,12 @@ class CARHyNetTask:
         """HyNet's loss of (anchors, positives[, shifted]) uint8 (B,3,32,32) patches; with the
         shifted patches (``--shift_negatives``) plus ``shift_weight`` x ``shift_loss``."""
         from models.hynet_loss import hynet_loss, shift_loss
+        if len(batch[0]) < 2:
+            # Its images gave fewer than 2 true correspondences (blank or tiny images): no
+            # in-batch negative exists. As matcher_pair_loss does: a zero loss that touches
+            # every parameter, so DDP's gradient exchange stays in step across processes.
+            zero = sum(p.sum() * 0.0 for p in model.parameters())
+            return zero, {"skipped": 1.0}
         parts = [b.to(device).float() / 255.0 for b in batch]
         raw = model(torch.cat(parts), raw=True)      # through DDP, so gradients are shared
         raw = raw.split(len(parts[0]))
