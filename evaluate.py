@@ -234,10 +234,6 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
     out = Path(args.output or Path("outputs/eval") / args.set)
     cache = Path(args.cache_dir or (out / "cache" if args.output else "outputs/eval/cache"))
     options = _options(args, device)
-    eval_set = resolve_set(args.set, args.data_root, args.seed, args.pairs, args.num_pairs,
-                           tuple(args.eval_size), out)
-    pairs = eval_set.pairs[:args.limit] if args.limit else eval_set.pairs
-    _check_named_pairs(args, pairs)
     explicit = args.methods is not None
     specs, skipped = resolve_methods(args.methods or list(METHODS), args.weights, nets,
                                      args.trust_checkpoint)
@@ -250,6 +246,12 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
     # Each weight file is read once here: a bad one (or one that needs --trust_checkpoint)
     # stops the run with its one-line error before any pair, not as an error on every pair.
     loaded = check_weights(specs)
+    # After the weights: a set that draws its pairs writes their list into `out`, which a
+    # weight error would otherwise leave behind on its own.
+    eval_set = resolve_set(args.set, args.data_root, args.seed, args.pairs, args.num_pairs,
+                           tuple(args.eval_size), out)
+    pairs = eval_set.pairs[:args.limit] if args.limit else eval_set.pairs
+    _check_named_pairs(args, pairs)
     out.mkdir(parents=True, exist_ok=True)
     protocol = Protocol(tuple(args.thresholds), args.min_matches, args.correct_threshold)
     print(f"{args.set}: {eval_set.description}; {len(pairs)} pairs evaluated")
@@ -267,11 +269,11 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
         records = _predict(ctx)
     errored = [r for recs in records.values() for r in recs if r.error]
     if errored and not args.keep_going:
-        for r in errored:
-            print(f"error: {r.method} on {r.pair}: {r.error}", file=sys.stderr)
-        print(f"error: {len(errored)} pair(s) raised an exception (listed above and in "
-              f"{out / 'per_pair.csv'}); no table written. Fix the cause, or pass --keep_going "
-              f"to tabulate the other pairs", file=sys.stderr)
+        first = errored[0]
+        print(f"error: {len(errored)} pair(s) raised an exception (first: {first.method} on "
+              f"{first.pair}: {first.error}; every one is in {out / 'per_pair.csv'}); no table "
+              f"written. Fix the cause, or pass --keep_going to tabulate the other pairs",
+              file=sys.stderr)
         return 1
     for table in args.tables:
         TABLE_WRITERS[table](ctx, records)

@@ -198,6 +198,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     except ValueError as exc:
         p.error(str(exc))
     check_ranges(p, args, RANGES, LIST_RANGES)
+    for flag in ("output", "cache", "export"):
+        # A file where a folder goes would fail at its mkdir, after the data work.
+        value = getattr(args, flag)
+        if value and Path(value).exists() and not Path(value).is_dir():
+            p.error(f"--{flag} {value} is a file, not a folder")
     if args.accumulate < 1:
         p.error("--accumulate must be >= 1")
     if args.warmup < 0:
@@ -355,8 +360,9 @@ def _one_line_errors() -> tuple[type[BaseException], ...]:
     from training.checkpoint import CheckpointError
     from training.distributed import DeviceError
     from training.loop import NonFiniteError
+    # OSError: a path that cannot be written or read (its message names it).
     return (DatasetError, CheckpointError, DeviceError, WeightsNotFoundError, ValueError,
-            NonFiniteError)
+            NonFiniteError, OSError)
 
 
 def main(argv=None) -> int:
@@ -382,14 +388,22 @@ def main(argv=None) -> int:
             from training.tasks import TASKS
             print(load_init_weights(TASKS[args.model](args).build_model(), args.init,
                                     args.model, args))
+        if args.resume:
+            # Read last.pt now: a broken one stops here, before args.json is rewritten.
+            from training.checkpoint import load as load_checkpoint
+            load_checkpoint(Path(args.output) / "last.pt", args.model)
+        if args.model == "gims":
+            from datasets.feature_cache import carhynet_fingerprint
+            carhynet_fingerprint(args.carhynet_weights)     # a missing file stops here
         if args.use_cache:
             args.train_dir, args.val_dir = (Path(d) for d in args.use_cache)
             args.pairs = "cache"
         else:
             args.train_dir, args.val_dir = prepare_data(args)
+        from training.tasks import TASKS
+        task = TASKS[args.model](args, args.train_dir, args.val_dir)  # a cache without pairs stops here
         if args.model == "gims":
-            from training.tasks import MatcherTask
-            MatcherTask(args, args.train_dir, args.val_dir).prepare(devices[0])
+            task.prepare(devices[0])
         Path(args.output).mkdir(parents=True, exist_ok=True)
         (Path(args.output) / "args.json").write_text(json.dumps(
             {k: str(v) for k, v in vars(args).items()}, indent=1))

@@ -48,7 +48,13 @@ def _candidates(root: Path) -> list[Path]:
     """Image-like paths under root (folder, COCO root or list file), sorted."""
     if root.is_file():
         base = root.parent
-        lines = (ln.strip() for ln in root.read_text().splitlines())
+        try:
+            text = root.read_text()
+        except UnicodeDecodeError:       # an image or other binary file given as the source
+            raise DatasetError(f"{root} is not a text file of image paths (expected a folder "
+                               f"of images, a COCO root with {COCO_SUBFOLDER}/, or a text file "
+                               "listing image paths, one per line)") from None
+        lines = (ln.strip() for ln in text.splitlines())
         return [p if p.is_absolute() else base / p
                 for p in (Path(ln) for ln in lines if ln and not ln.startswith("#"))]
     if (root / COCO_SUBFOLDER).is_dir():
@@ -62,7 +68,7 @@ def is_readable(path: Path, verify: bool = False) -> bool:
         if not path.is_file() or path.stat().st_size == 0:
             return False
         if verify:
-            return cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is not None
+            return _decode(path, cv2.IMREAD_UNCHANGED) is not None
         return bool(cv2.haveImageReader(str(path)))
     except (OSError, cv2.error):
         return False
@@ -99,7 +105,17 @@ def read_image(path: str | Path) -> np.ndarray:
     Raises:
         DatasetError: the file is missing or cannot be decoded.
     """
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    image = _decode(Path(path), cv2.IMREAD_COLOR)
     if image is None:
         raise DatasetError(f"cannot read image {path}")
     return image
+
+
+def _decode(path: Path, flags: int) -> np.ndarray | None:
+    """The file decoded as match.py decodes it (``matching.io.quiet_imdecode``): a truncated
+    JPEG is None, without libjpeg's line on stderr (cv2.imread prints it and returns the part
+    it read); None for a missing or empty file too."""
+    from matching.io import quiet_imdecode
+    if not path.is_file() or path.stat().st_size == 0:
+        return None
+    return quiet_imdecode(np.fromfile(str(path), dtype=np.uint8), flags)

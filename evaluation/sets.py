@@ -36,7 +36,7 @@ import numpy as np
 
 from datasets.errors import DatasetError
 from datasets.homographies import TEST_PRESET, sample_homography
-from datasets.images import list_images, read_image
+from datasets.images import is_readable, list_images, read_image
 from datasets.pairs import ImagePair, resize_short_side, warp_and_resize
 from evaluation.hpatches import HPATCHES_SHORT_SIDE, HPATCHES_SKIPPED, hpatches_pairs
 from evaluation.oxford import (OPENCV_SAMPLES_DIR, OXFORD_SCENES, OXFORD_URL, opencv_graf_pair,
@@ -340,6 +340,17 @@ def _listed_split_set(part: str, kind: str, images: list, pairs_file: Path,
                    f"{pairs_file}, {_size(eval_size)}", [f"pair list {pairs_file}"])
 
 
+def _check_real_images(eval_set: EvalSet) -> EvalSet:
+    """A dataset's own pairs: every image file must have a readable header, checked before any
+    method runs (one line for the first bad file, not one error per pair and method)."""
+    for pair in eval_set.pairs:
+        for path in (pair.path0, pair.path1):
+            if path and not is_readable(Path(path)):
+                raise DatasetError(f"{eval_set.name}: cannot read image {path} (missing, empty "
+                                   "or not an image); fix or replace the file")
+    return eval_set
+
+
 def resolve_set(name: str, data_root: str | Path | None = None, seed: int = 0,
                 pairs_file: str | Path | None = None, count: int | None = None,
                 eval_size=EVAL_SIZE, output_dir: str | Path | None = None) -> EvalSet:
@@ -366,12 +377,9 @@ def resolve_set(name: str, data_root: str | Path | None = None, seed: int = 0,
     if pairs_file is not None and name in ("oxford-affine", "graf", "hpatches"):
         raise DatasetError(f"--pairs does not apply to --set {name}: its pairs and homographies "
                            f"are the dataset's own")
-    if name == "oxford-affine":
-        return oxford_set(data_root)
-    if name == "graf":
-        return graf_set(data_root)
-    if name == "hpatches":
-        return hpatches_set(data_root)
+    if name in ("oxford-affine", "graf", "hpatches"):
+        build = {"oxford-affine": oxford_set, "graf": graf_set, "hpatches": hpatches_set}[name]
+        return _check_real_images(build(data_root))
     if name in ("heldout", "val"):
         return heldout_set(data_root, seed, count, eval_size, output_dir, part=name,
                            pairs_file=pairs_file)

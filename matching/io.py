@@ -56,7 +56,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     if not path.is_file():
         raise ImageError(f"not a file: {path}")
     data = np.fromfile(str(path), dtype=np.uint8)
-    image = _quiet_imdecode(data) if data.size else None
+    image = quiet_imdecode(data) if data.size else None
     if image is None:
         raise ImageError(f"cannot decode {path} as an image")
     image = to_bgr_uint8(image)
@@ -64,14 +64,14 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     return image
 
 
-def _quiet_imdecode(data: np.ndarray) -> np.ndarray | None:
+def quiet_imdecode(data: np.ndarray, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray | None:
     """cv2.imdecode without OpenCV's own log line for a truncated file: the caller's
     one-line error says the same. The level is process-wide, so two threads decoding at once
     could leave it lowered; every caller in this project reads its images on one thread."""
     level = cv2.getLogLevel()
     cv2.setLogLevel(2)   # errors only (OpenCV's LOG_LEVEL_ERROR)
     try:
-        return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        return cv2.imdecode(data, flags)
     finally:
         cv2.setLogLevel(level)
 

@@ -15,6 +15,7 @@ error or Ctrl-C leaves none).
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,6 +64,10 @@ def open_frames(source: str | Path, every: int = 1, max_frames: int = 0
         frames = ((n, load_image(p)) for n, p in enumerate(files))
         fps = FOLDER_FPS
     elif source.is_file():
+        # FFmpeg prints its own line ("moov atom not found") before the one-line error below
+        # says the same. OpenCV reads this once, at its first use of FFmpeg; a user's own
+        # setting wins.
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")    # AV_LOG_QUIET
         capture = cv2.VideoCapture(str(source))
         if not capture.isOpened():
             raise ImageError(f"cannot open {source} as a video")

@@ -131,6 +131,7 @@ def test_a_crash_is_an_error_not_a_failed_pair(tmp_path, capsys, random_weights)
     assert evaluate.main([str(a) for a in [*args, "--output", tmp_path / "a"]], nets) == 1
     err = capsys.readouterr().err
     assert "dgims on astronaut: IndexError: index 7" in err and "--keep_going" in err
+    assert err.count("\n") == 1 and err.startswith("error: 2 pair(s) raised an exception")
     assert not (tmp_path / "a" / "auc.md").exists()
     per_pair = read_csv(tmp_path / "a" / "per_pair.csv")
     assert {r["error"] for r in per_pair if r["method"] == "dgims"} == {
@@ -278,6 +279,17 @@ def test_oxford_set_on_a_fake_layout(fake_oxford, tmp_path):
     assert [int(r["k"]) for r in rows] == [2, 3, 4, 5, 6]
     assert int(rows[0]["correct"]) > 20 and int(rows[0]["inliers"]) > 20
     assert rows[0]["paper"] == "1069"
+
+
+def test_an_unreadable_dataset_image_is_one_line_before_any_method(fake_oxford, tmp_path,
+                                                                     capsys):
+    (fake_oxford / "oxford-affine" / "graf" / "img4.png").write_bytes(b"")
+    out = tmp_path / "out"
+    assert run("--set", "oxford-affine", "--data_root", fake_oxford, "--methods", "ssn",
+               "--output", out, *FAST) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot read image" in err and "img4.png" in err
+    assert not (out / "per_pair.csv").exists()
 
 
 def test_latency_table_has_every_stage_column(tmp_path):

@@ -1129,3 +1129,35 @@ def test_matcher_validation_under_several_ransac_seeds(photo_folder, random_carh
     with pytest.raises(ValueError, match="val_ransac_seeds"):
         check_same_validation(args, {})                  # a run from before the flag: seed 0
     check_same_validation(args, {"val_ransac_seeds": ["0", "3"]})
+
+
+def test_paths_that_cannot_work_stop_before_any_file_is_written(photo_folder, tmp_path, capsys):
+    """A file where a folder goes, a missing CAR-HyNet, a binary --data, an empty --use_cache
+    and a broken last.pt: one line each, exit 2, and no run folder or args.json left behind
+    (or, for --resume, the run's own args.json untouched)."""
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    for flag in ("--output", "--cache", "--export"):
+        assert_refused([*CARHYNET, "--data", str(photo_folder), flag, str(a_file)],
+                       f"{flag} {a_file} is a file, not a folder", capsys)
+    out = tmp_path / "run"
+    cases = [
+        ([*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(tmp_path / "none")],
+         "car_hynet.pt not found"),
+        ([*CARHYNET, "--data", str(photo_folder / "img0.jpg")],
+         "is not a text file of image paths"),
+        ([*CARHYNET, "--data", str(photo_folder), "--use_cache", str(tmp_path), str(tmp_path)],
+         "no cached pairs in"),
+    ]
+    for argv, message in cases:
+        assert run([*argv, *TINY, "--output", str(out), "--max_steps", "1"], tmp_path) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and "Traceback" not in err, err
+        assert not out.exists()
+    out.mkdir()
+    (out / "args.json").write_text("the run's own")
+    (out / "last.pt").write_bytes(b"not a checkpoint")
+    assert run([*CARHYNET, "--data", str(photo_folder), *TINY, "--output", str(out),
+                "--resume"], tmp_path) == 2
+    assert "is unreadable" in capsys.readouterr().err
+    assert (out / "args.json").read_text() == "the run's own"

@@ -51,6 +51,8 @@ class CARHyNetTask:
         self.train_paths = list(getattr(args, "train_paths", []))
         # No folders: a task that only builds and exports models (train.py --export_only).
         self.files = cached_pairs(self.train_dir) if train_dir is not None else []
+        if val_dir is not None:
+            cached_pairs(val_dir)            # an empty validation cache stops before training
         self.pairs_per_batch = args.pairs_per_batch
         self._sift_top1 = None
 
