@@ -135,3 +135,17 @@ def test_dataset_falls_through_unreadable_file(tmp_path):
     with pytest.warns(RuntimeWarning, match="bad.png"):
         item = ds[0]
     assert item["path"].endswith("good.png")
+
+
+def test_read_image_refuses_a_truncated_jpeg_without_libjpegs_own_line(tmp_path, capfd):
+    """As match.py reads images: a cut-off JPEG is an error (cv2.imread would print
+    'Premature end of JPEG file' on stderr and return the part it read)."""
+    from datasets.images import read_image
+    ok, jpeg = cv2.imencode(".jpg", (np.random.default_rng(0).random((120, 160, 3)) * 255)
+                            .astype(np.uint8))
+    (tmp_path / "cut.jpg").write_bytes(jpeg.tobytes()[:-2])      # only the end marker missing
+    (tmp_path / "whole.jpg").write_bytes(jpeg.tobytes())
+    assert read_image(tmp_path / "whole.jpg").shape == (120, 160, 3)
+    with pytest.raises(DatasetError, match="cannot read image .*cut.jpg"):
+        read_image(tmp_path / "cut.jpg")
+    assert capfd.readouterr().err == ""

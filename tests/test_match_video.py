@@ -111,3 +111,16 @@ def test_bad_video_flags_exit_with_usage_error(args):
     with pytest.raises(SystemExit) as exc:
         match.parse_args(args)
     assert exc.value.code == 2
+
+
+def test_an_empty_video_file_is_one_line_without_ffmpegs_own(tmp_path):
+    """In a fresh process (FFmpeg's log level is read at its first use): not FFmpeg's
+    'moov atom not found' line before this project's one."""
+    import subprocess
+    import sys
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    proc = subprocess.run([sys.executable, "match.py", "--video", str(tmp_path / "empty.mp4"),
+                           "--output_video", str(tmp_path / "o.mp4"), *FAST],
+                          capture_output=True, text=True, cwd=match.__file__.rsplit("/", 1)[0])
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "cannot open" in proc.stderr, proc.stderr
