@@ -341,13 +341,13 @@ def _listed_split_set(part: str, kind: str, images: list, pairs_file: Path,
 
 
 def _check_real_images(eval_set: EvalSet) -> EvalSet:
-    """A dataset's own pairs: every image file must have a readable header, checked before any
-    method runs (one line for the first bad file, not one error per pair and method)."""
-    for pair in eval_set.pairs:
-        for path in (pair.path0, pair.path1):
-            if path and not is_readable(Path(path)):
-                raise DatasetError(f"{eval_set.name}: cannot read image {path} (missing, empty "
-                                   "or not an image); fix or replace the file")
+    """A dataset's own pairs: every image file must decode, checked before any method runs
+    (one line for the first bad file, not one error per pair and method). A full decode, as a
+    cut-off file can have a valid header: about 1.2 s for HPatches' 696 images here."""
+    for path in dict.fromkeys(p for pair in eval_set.pairs for p in (pair.path0, pair.path1)):
+        if path and not is_readable(Path(path), verify=True):
+            raise DatasetError(f"{eval_set.name}: cannot read image {path} (missing, empty, "
+                               "cut off or not an image); fix or replace the file")
     return eval_set
 
 

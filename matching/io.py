@@ -69,7 +69,7 @@ def quiet_imdecode(data: np.ndarray, flags: int = cv2.IMREAD_UNCHANGED) -> np.nd
     one-line error says the same. The level is process-wide, so two threads decoding at once
     could leave it lowered; every caller in this project reads its images on one thread."""
     level = cv2.getLogLevel()
-    cv2.setLogLevel(2)   # errors only (OpenCV's LOG_LEVEL_ERROR)
+    cv2.setLogLevel(1)   # fatal only: OpenCV 4.11 logs a cut-off file as an ERROR line
     try:
         return cv2.imdecode(data, flags)
     finally:

@@ -148,4 +148,8 @@ def test_read_image_refuses_a_truncated_jpeg_without_libjpegs_own_line(tmp_path,
     assert read_image(tmp_path / "whole.jpg").shape == (120, 160, 3)
     with pytest.raises(DatasetError, match="cannot read image .*cut.jpg"):
         read_image(tmp_path / "cut.jpg")
+    ok, ppm = cv2.imencode(".ppm", np.zeros((120, 160, 3), np.uint8))
+    (tmp_path / "cut.ppm").write_bytes(ppm.tobytes()[:200])       # OpenCV 4.11 logs an ERROR
+    with pytest.raises(DatasetError, match="cannot read image .*cut.ppm"):
+        read_image(tmp_path / "cut.ppm")
     assert capfd.readouterr().err == ""

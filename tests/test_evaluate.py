@@ -283,13 +283,17 @@ def test_oxford_set_on_a_fake_layout(fake_oxford, tmp_path):
 
 def test_an_unreadable_dataset_image_is_one_line_before_any_method(fake_oxford, tmp_path,
                                                                      capsys):
-    (fake_oxford / "oxford-affine" / "graf" / "img4.png").write_bytes(b"")
+    scene = fake_oxford / "oxford-affine" / "graf"
     out = tmp_path / "out"
-    assert run("--set", "oxford-affine", "--data_root", fake_oxford, "--methods", "ssn",
-               "--output", out, *FAST) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "cannot read image" in err and "img4.png" in err
-    assert not (out / "per_pair.csv").exists()
+    for name, cut in (("img4.png", 0), ("img5.png", 200)):   # empty; cut off after its header
+        data = (scene / name).read_bytes()
+        (scene / name).write_bytes(data[:cut])
+        assert run("--set", "oxford-affine", "--data_root", fake_oxford, "--methods", "ssn",
+                   "--output", out, *FAST) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "cannot read image" in err and name in err, err
+        assert not (out / "per_pair.csv").exists()
+        (scene / name).write_bytes(data)
 
 
 def test_latency_table_has_every_stage_column(tmp_path):
