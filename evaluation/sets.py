@@ -36,13 +36,14 @@ import numpy as np
 
 from datasets.errors import DatasetError
 from datasets.homographies import TEST_PRESET, sample_homography
-from datasets.images import is_readable, list_images, read_image
+from datasets.images import list_images, read_image
 from datasets.pairs import ImagePair, resize_short_side, warp_and_resize
 from evaluation.hpatches import HPATCHES_SHORT_SIDE, HPATCHES_SKIPPED, hpatches_pairs
 from evaluation.oxford import (OPENCV_SAMPLES_DIR, OXFORD_SCENES, OXFORD_URL, opencv_graf_pair,
                                scene_pairs)
 from evaluation.pairlists import (EVAL_SIZE, PairEntry, generate_pair_list, load_eval_pair,
                                   read_pair_list, write_pair_list)
+from matching.io import MIN_SIDE
 
 SET_NAMES = ("samples", "coco-test", "rgbd-indoor", "rgbd-outdoor", "oxford-affine", "graf",
              "hpatches", "heldout", "val")
@@ -345,9 +346,16 @@ def _check_real_images(eval_set: EvalSet) -> EvalSet:
     (one line for the first bad file, not one error per pair and method). A full decode, as a
     cut-off file can have a valid header: about 1.2 s for HPatches' 696 images here."""
     for path in dict.fromkeys(p for pair in eval_set.pairs for p in (pair.path0, pair.path1)):
-        if path and not is_readable(Path(path), verify=True):
+        if not path:
+            continue
+        try:
+            h, w = read_image(path).shape[:2]
+        except DatasetError:
             raise DatasetError(f"{eval_set.name}: cannot read image {path} (missing, empty, "
-                               "cut off or not an image); fix or replace the file")
+                               "cut off or not an image); fix or replace the file") from None
+        if min(h, w) < MIN_SIDE:
+            raise DatasetError(f"{eval_set.name}: image {path} is {w}x{h} px; every method "
+                               f"needs at least {MIN_SIDE} px per side")
     return eval_set
 
 

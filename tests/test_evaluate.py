@@ -285,13 +285,16 @@ def test_an_unreadable_dataset_image_is_one_line_before_any_method(fake_oxford, 
                                                                      capsys):
     scene = fake_oxford / "oxford-affine" / "graf"
     out = tmp_path / "out"
-    for name, cut in (("img4.png", 0), ("img5.png", 200)):   # empty; cut off after its header
+    _, tiny = cv2.imencode(".png", np.zeros((3, 3, 3), np.uint8))
+    for name, bad, words in (("img4.png", b"", "cannot read image"),      # empty
+                             ("img5.png", 200, "cannot read image"),      # cut after its header
+                             ("img6.png", tiny.tobytes(), "is 3x3 px")):
         data = (scene / name).read_bytes()
-        (scene / name).write_bytes(data[:cut])
+        (scene / name).write_bytes(data[:bad] if isinstance(bad, int) else bad)
         assert run("--set", "oxford-affine", "--data_root", fake_oxford, "--methods", "ssn",
                    "--output", out, *FAST) == 2
         err = capsys.readouterr().err
-        assert err.count("\n") == 1 and "cannot read image" in err and name in err, err
+        assert err.count("\n") == 1 and words in err and name in err, err
         assert not (out / "per_pair.csv").exists()
         (scene / name).write_bytes(data)
 
