@@ -31,7 +31,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--trust_checkpoint", action="store_true",
                    help="allow a full unpickle of a weight file the safe loader refuses")
     p.add_argument("--debug", action="store_true", help="show full tracebacks")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.output is not None and (not args.output.strip() or Path(args.output).is_dir()):
+        p.error(f"--output {args.output!r}: give the path of the .onnx file to write")
+    return args
 
 
 def load_matcher(weights: str | None, trust: bool):
@@ -84,6 +87,9 @@ def main(argv=None) -> int:
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:       # export_matcher writes through a temporary file
+        print("interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -272,6 +272,12 @@ def save_gnn_matcher(model: GNNMatcher, path: Union[str, os.PathLike],
     atomic_torch_save({"config": model.config.to_dict(), "model": state, "meta": meta}, path)
 
 
+def _key_mismatch(model: nn.Module, state: dict) -> tuple[list[str], list[str]]:
+    """(keys the model has and ``state`` lacks, keys ``state`` has and the model lacks)."""
+    want, have = set(model.state_dict()), set(state)
+    return sorted(want - have), sorted(have - want)
+
+
 def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.device] = "cpu",
                      trust_checkpoint: bool = False) -> GNNMatcher:
     """Rebuild a matcher from ``save_gnn_matcher`` output, in eval mode on ``device``.
@@ -293,7 +299,21 @@ def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.dev
         from models.reference_checkpoints import load_reference_matcher
         return load_reference_matcher(ckpt, path).to(device).eval()
     model = GNNMatcher(ckpt["config"])
-    model.load_state_dict(ckpt.get("ema") or ckpt["model"])
+    state = ckpt.get("ema") or ckpt.get("model")
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: not a GNN matcher weight file (no 'model' state_dict)")
+    # Torch lists every missing key on lines of their own (3 kB for a part of a file): say
+    # how many and the first of each instead, on one line.
+    missing, unexpected = _key_mismatch(model, state)
+    if missing or unexpected:
+        raise ValueError(f"{path}: not a complete GNN matcher for its config ({len(missing)} "
+                         f"missing keys, first {missing[:1]}; {len(unexpected)} unexpected, "
+                         f"first {unexpected[:1]})")
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:         # a size mismatch: the same multi-line report
+        detail = " ".join(str(exc).split("\n", 2)[1].split())[:160]
+        raise ValueError(f"{path}: weights do not fit its config ({detail})") from None
     model.meta = dict(ckpt.get("meta", {}))
     model.meta.update(source=path, weights=f"GNN matcher {path} (this project's format)")
     return model.to(device).eval()

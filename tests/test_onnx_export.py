@@ -7,7 +7,7 @@ import torch
 
 import export_onnx
 import match
-from models.gnn_matcher import GNNMatcher, load_gnn_matcher
+from models.gnn_matcher import GNNMatcher, load_gnn_matcher, save_gnn_matcher
 from models.onnx_export import (META_CARHYNET, META_THRESHOLD, OnnxGNNMatcher, as_model_data,
                                 example_inputs, export_matcher)
 
@@ -104,6 +104,26 @@ def test_export_cli_writes_and_checks_the_file_and_fails_in_one_line(tmp_path, c
     err = capsys.readouterr().err
     assert err.count("error:") == 2 and "Traceback" not in err
     assert not (tmp_path / "x.onnx").exists()
+    for output in ("", str(tmp_path)):          # no file name: never the default path
+        with pytest.raises(SystemExit):
+            export_onnx.parse_args(["--output", output])
+        assert "give the path of the .onnx file" in capsys.readouterr().err
+
+
+def test_a_matcher_file_with_missing_or_misshapen_weights_is_one_line(tmp_path):
+    """Not torch's key-by-key report (3 kB on its own lines for a part of a file)."""
+    matcher = GNNMatcher(dict(attention_layers=["self", "cross"]))
+    save_gnn_matcher(matcher, tmp_path / "m.pt", {})
+    ckpt = torch.load(tmp_path / "m.pt")
+    for name, change in (("missing", lambda m: m.pop("final_proj.bias")),
+                         ("misshapen", lambda m: m.update({"final_proj.bias": torch.zeros(3)}))):
+        broken = {**ckpt, "model": dict(ckpt["model"])}
+        change(broken["model"])
+        torch.save(broken, tmp_path / f"{name}.pt")
+        with pytest.raises(ValueError) as info:
+            load_gnn_matcher(tmp_path / f"{name}.pt")
+        assert "\n" not in str(info.value) and f"{name}.pt" in str(info.value)
+        assert "final_proj.bias" in str(info.value)
 
 
 def test_match_cli_refuses_onnx_for_descriptor_methods_and_bad_files(tmp_path, capsys):
