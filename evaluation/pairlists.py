@@ -23,6 +23,9 @@ from datasets.images import list_images, read_image
 from datasets.pairs import ImagePair, warp_and_resize
 
 EVAL_SIZE = (800, 600)
+# A homography of image pixels whose condition number is above this is taken as singular
+# (a translation of a few thousand pixels with perspective terms is about 1e7).
+MAX_CONDITION = 1e12
 
 
 @dataclass
@@ -50,6 +53,9 @@ def parse_pair_line(line: str, where: str = "") -> PairEntry:
         H = np.array([float(v) for v in fields[1:]], dtype=np.float64).reshape(3, 3)
     except ValueError as err:
         raise DatasetError(f"{where}: bad number in pair line ({err})") from None
+    # A NaN, infinite or singular H would score as a failure of every method, not as an error.
+    if not np.isfinite(H).all() or not np.linalg.cond(H) < MAX_CONDITION:
+        raise DatasetError(f"{where}: the homography is not finite and invertible")
     return PairEntry(fields[0], H)
 
 
@@ -59,11 +65,22 @@ def read_pair_list(path: str | Path) -> list[PairEntry]:
     if not path.is_file():
         raise DatasetError(f"pair list not found: {path} (generate one with "
                            f"evaluation.pairlists.generate_pair_list)")
-    entries = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise DatasetError(f"{path} is not a text pair list ('name h00 ... h22' lines)") from None
+    entries, lines = [], {}
+    for number, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if line and not line.startswith("#"):
-            entries.append(parse_pair_line(line, f"{path}:{number}"))
+            entry = parse_pair_line(line, f"{path}:{number}")
+            if entry.name in lines:      # results are keyed by the image name
+                raise DatasetError(f"{path}:{number}: {entry.name} is listed twice (also on "
+                                   f"line {lines[entry.name]})")
+            lines[entry.name] = number
+            entries.append(entry)
+    if not entries:
+        raise DatasetError(f"{path}: no pairs in it (only blank or # lines)")
     return entries
 
 

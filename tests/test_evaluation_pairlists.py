@@ -48,6 +48,28 @@ def test_bad_lists_fail_clearly(tmp_path):
         write_pair_list(path, [PairEntry("a b.png", np.eye(3))])
 
 
+@pytest.mark.parametrize("text, words", [
+    ("a.png 0 0 0 0 0 0 0 0 0\n", "not finite and invertible"),         # would score as a failure
+    ("a.png 1 0 nan 0 1 0 0 0 1\n", "not finite and invertible"),
+    ("a.png 1e30 0 0 0 1 0 0 0 1\n", "not finite and invertible"),
+    ("a.png 1 0 0 0 1 0 0 0 1\nb.png 1 0 0 0 1 0 0 0 1\na.png 1 0 5 0 1 0 0 0 1\n",
+     "a.png is listed twice"),
+    ("# only a comment\n\n", "no pairs in it"),
+])
+def test_lists_that_would_mislead_the_tables_are_refused(tmp_path, text, words):
+    path = tmp_path / "pairs.txt"
+    path.write_text(text)
+    with pytest.raises(DatasetError, match=words):
+        read_pair_list(path)
+
+
+def test_a_binary_file_is_named_not_a_codec_error(tmp_path):
+    path = tmp_path / "pairs.txt"
+    path.write_bytes(bytes(range(128, 256)))
+    with pytest.raises(DatasetError, match="pairs.txt is not a text pair list"):
+        read_pair_list(path)
+
+
 def test_generation_is_reproducible(image_dir, tmp_path):
     a = generate_pair_list(image_dir, 3, seed=5)
     b = generate_pair_list(image_dir, 3, seed=5)
