@@ -119,12 +119,14 @@ def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: 
             summary.rows.append(dict(row, status="failed", error=str(exc)))
             log(f"pair {i}/{len(jobs)} {job.image0.name} {job.image1.name}: error: {exc}")
             continue
-        save_npz(npz, **result.arrays())
         if pictures:
             label = [f"{result.method.upper()}: {result.num_inliers} inliers / "
                      f"{result.num_matches} matches"]
             save_image(out / f"{job.stem}_matches.png",
                        draw_result(result, image0, image1, label, picture_style))
+        # The .npz last: a rerun skips a pair whose .npz exists, so it must mean "done" (an
+        # interrupt between the two writes would otherwise leave a pair without its picture).
+        save_npz(npz, **result.arrays())
         summary.matched += 1
         for name, image in ((job.name0, image0), (job.name1, image1)):
             summary.image_sizes[name] = (image.shape[1], image.shape[0])

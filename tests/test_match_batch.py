@@ -72,6 +72,22 @@ def test_batch_writes_each_pair_reports_the_failed_one_and_resumes(image_dir, tm
     assert (out / "a_b_matches.npz").stat().st_mtime_ns != stamp
 
 
+def test_an_interrupt_while_drawing_leaves_the_pair_to_be_redone(image_dir, tmp_path,
+                                                                   monkeypatch):
+    """The .npz, which makes a rerun skip the pair, is written only after its picture."""
+    import matching.batch as batch
+    out = tmp_path / "out"
+    (image_dir / "pairs.txt").write_text("a.png b.png\n")
+
+    def interrupted(path, image):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(batch, "save_image", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        match_batch(Matcher(MatchOptions(method="ssn", max_keypoints=300)),
+                    read_pairs_file(image_dir / "pairs.txt"), out, pictures=True)
+    assert not (out / "a_b_matches.npz").exists()
+
+
 def test_an_image_in_several_pairs_is_described_once(image_dir, tmp_path, monkeypatch):
     matcher = Matcher(MatchOptions(method="ssn", max_keypoints=200))
     described = []
