@@ -166,8 +166,12 @@ def has_descriptors(path: Path, fingerprint: str, max_keypoints: int, tag: str =
 def save_record(record: dict, target: Path) -> None:
     """Write a pair record atomically (a reader never sees half a file)."""
     tmp = Path(target).with_suffix(".tmp.npz")
-    np.savez(tmp, **record)
-    os.replace(tmp, target)
+    try:
+        np.savez(tmp, **record)
+        os.replace(tmp, target)
+    except BaseException:            # Ctrl-C or a full disk: no half-written .tmp.npz stays
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _describe_files(job) -> int:

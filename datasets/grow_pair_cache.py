@@ -31,7 +31,7 @@ from datasets.errors import DatasetError  # noqa: E402
 from datasets.feature_cache import (pair_record, cache_key, carhynet_fingerprint,  # noqa: E402
                                     describe_record, has_descriptors, save_record,
                                     split_images, write_settings)
-from matching.cli import OneLineErrorParser  # noqa: E402
+from matching.cli import OneLineErrorParser, at_least, check_ranges  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -51,7 +51,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads")
     p.add_argument("--hours", type=float, default=0.0, help="stop after this long (0: never)")
     p.add_argument("--limit", type=int, default=0, help="only the first N training images")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    check_ranges(p, args, RANGES, {"size": at_least(64)})
+    if Path(args.cache).exists() and not Path(args.cache).is_dir():
+        p.error(f"--cache {args.cache} is a file, not a folder")
+    return args
+
+
+# As train.py's ranges for the same flags (0 keypoints: all of them).
+RANGES = {"seed": at_least(0), "split_seed": at_least(0), "heldout": at_least(0),
+          "val": at_least(0), "max_keypoints": at_least(0), "threads": at_least(1),
+          "hours": at_least(0), "limit": at_least(0)}
 
 
 def training_paths(args) -> list[Path]:
@@ -108,7 +118,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         folder, written, complete = grow(args)
-    except (DatasetError, FileNotFoundError, ValueError) as exc:
+    except (DatasetError, OSError, ValueError) as exc:   # OSError: a path it cannot write
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -775,6 +775,27 @@ def test_grow_pair_cache_bad_input(tmp_path, capsys):
                                  "--carhynet_weights", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1
+    (tmp_path / "a_file").write_text("x")
+    for flags in (["--max_keypoints", "-5"], ["--limit", "-8"], ["--threads", "0"],
+                  ["--size", "0", "0"], ["--heldout", "-3"],
+                  ["--cache", str(tmp_path / "a_file")]):
+        with pytest.raises(SystemExit) as exit_:
+            grow_pair_cache.parse_args(["--data", str(tmp_path / "photos"), *flags])
+        assert exit_.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {flags[0]}") and err.count("\n") == 1, err
+
+
+def test_an_interrupted_record_write_leaves_no_temporary_file(tmp_path, monkeypatch):
+    from datasets import feature_cache
+
+    def interrupted(path, **arrays):
+        open(path, "wb").write(b"half")
+        raise KeyboardInterrupt
+    monkeypatch.setattr(feature_cache.np, "savez", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        feature_cache.save_record({"a": np.zeros(3)}, tmp_path / "000000.npz")
+    assert list(tmp_path.iterdir()) == []
 
 
 # --- gradient accumulation (--accumulate K) ---------------------------------------------------
