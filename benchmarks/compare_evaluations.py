@@ -18,11 +18,12 @@ error, as the report; under several ``--val_ransac_seeds`` the mean over those s
 resampled alike under every seed) and for the mean GT-correct matches, each with a 95 %
 paired-bootstrap interval over the pairs (``evaluation.metrics.paired_auc_difference``; the
 GT-correct interval resamples the per-pair differences the same way). An interval that holds 0
-means the two runs cannot be told apart on these pairs.
+means the two runs cannot be told apart on these pairs. Two folders whose drawn pair lists
+(``pairs_<set>_seed<N>.txt``) warp a pair of the same name differently (another ``--seed``)
+are refused: their rows are not the same pairs.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import functools
 import json
@@ -34,21 +35,120 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from evaluation.metrics import paired_auc_difference  # noqa: E402
+from matching.cli import OneLineErrorParser, at_least, check_ranges  # noqa: E402
 
 THRESHOLDS = (5.0, 10.0, 25.0)
+# matching.pipeline.METHODS, written out: importing it loads torch, seconds for four names
+METHODS = ("ssn", "scn", "dgims", "gims")
+COLUMNS = ("method", "pair", "corner_error", "failed", "correct", "error")  # of per_pair.csv
 
 
 def read_pairs(folder: Path, method: str) -> dict[str, tuple[float, float]]:
-    """{pair: (corner error or inf when failed, GT-correct)} of one method; error rows skipped."""
+    """{pair: (corner error or inf when failed, GT-correct)} of one method; error rows skipped.
+    ValueError (one line naming the file) for a file that is not a whole per_pair.csv."""
+    path = folder / "per_pair.csv"
+    try:
+        with open(path, newline="") as f:
+            return _method_rows(csv.reader(f), path, method)
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"{path}: unreadable ({exc})") from None
+
+
+def _method_rows(reader, path: Path, method: str) -> dict[str, tuple[float, float]]:
+    header = next(reader, [])
+    missing = [c for c in COLUMNS if c not in header]
+    if missing:
+        raise ValueError(f"{path}: not an evaluate.py per_pair.csv (no {', '.join(missing)} "
+                         "column)")
     rows = {}
-    with open(folder / "per_pair.csv", newline="") as f:
-        for row in csv.DictReader(f):
-            if row["method"] != method or row["error"]:
-                continue
-            failed = row["failed"] == "True" or row["corner_error"] in ("", "nan", "inf")
-            error = float("inf") if failed else float(row["corner_error"])
-            rows[row["pair"]] = (error, float(row["correct"]))
+    for fields in reader:
+        where = f"{path}:{reader.line_num}"
+        if not fields:
+            continue                                   # a blank line, as csv.DictReader
+        if len(fields) != len(header):                 # e.g. a file cut in the middle of a row
+            raise ValueError(f"{where}: {len(fields)} fields where the header has "
+                             f"{len(header)} (a cut or garbled row)")
+        row = dict(zip(header, fields))
+        if row["method"] != method or row["error"]:
+            continue
+        if row["pair"] in rows:                        # which of the two would be scored?
+            raise ValueError(f"{where}: {method} on {row['pair']} a second time")
+        rows[row["pair"]] = _scores(row, where)
     return rows
+
+
+def _scores(row: dict, where: str) -> tuple[float, float]:
+    """(corner error or inf when failed, GT-correct) of one per_pair.csv row."""
+    failed = row["failed"] == "True" or row["corner_error"] in ("", "nan", "inf")
+    try:
+        return float("inf") if failed else float(row["corner_error"]), float(row["correct"])
+    except ValueError:
+        raise ValueError(f"{where}: corner_error {row['corner_error']!r} or correct "
+                         f"{row['correct']!r} is not a number") from None
+
+
+def run_pair_list(folder: Path) -> Path | None:
+    """The pair list an evaluate.py run drew and wrote into its folder (pairs_<set>_seed<N>.txt),
+    or None: a set with a list or homographies of its own writes none. Of several (reruns
+    into one folder under other seeds) it is the one summary.json names, else None."""
+    found = sorted(folder.glob("pairs_*_seed*.txt"))
+    if len(found) > 1:
+        written = [Path(note.rpartition(" ")[2]).name for note in _summary_notes(folder)]
+        found = [f for f in found if f.name in written]
+    return found[0] if len(found) == 1 else None
+
+
+def _summary_notes(folder: Path) -> list[str]:
+    try:
+        return [str(note) for note in json.loads((folder / "summary.json").read_text())["notes"]]
+    except (OSError, ValueError, KeyError, TypeError):    # no summary, or not evaluate.py's
+        return []
+
+
+def pair_homographies(folder: Path) -> dict[str, np.ndarray] | None:
+    """{pair: its (9,) H} from the pair list a run wrote (run_pair_list), None without one.
+    It is read here rather than with evaluation.pairlists, which loads torch and OpenCV."""
+    path = run_pair_list(folder)
+    if path is None:
+        return None
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: unreadable ({exc})") from None
+    out = {}
+    for number, line in enumerate(lines, start=1):
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        try:
+            out[fields[0]] = np.array([float(v) for v in fields[1:]]).reshape(9)
+        except ValueError:
+            raise ValueError(f"{path}:{number}: not a 'name h00 ... h22' line") from None
+    return out
+
+
+def check_same_warps(folder_a: Path, folder_b: Path) -> None:
+    """ValueError (one line) when two runs' pair lists warp a pair of the same name differently
+    (drawn under another --seed): pairing their rows by name would pair different pairs. Runs
+    without a pair list of their own are left to their names."""
+    ha, hb = pair_homographies(folder_a), pair_homographies(folder_b)
+    if ha is None or hb is None:
+        return
+    other = sorted(name for name in set(ha) & set(hb)
+                   if not np.allclose(ha[name], hb[name], rtol=1e-9, atol=0))
+    if other:
+        raise ValueError(f"{folder_a} and {folder_b} are not the same pairs: {len(other)} of "
+                         f"their names are warped by other homographies (e.g. {other[0]}; "
+                         "pair lists drawn under another --seed?)")
+
+
+def check_same_pairs(source_a: str, source_b: str) -> None:
+    """check_same_warps on the folders of A and B that load_source pairs, position by position
+    (validation logs name their pairs with the warp seed, so names suffice there)."""
+    parts_a, parts_b = source_a.split(","), source_b.split(",")
+    if all(Path(f).is_dir() for f in parts_a + parts_b):
+        for folder_a, folder_b in zip(parts_a, parts_b):
+            check_same_warps(Path(folder_a), Path(folder_b))
 
 
 @functools.lru_cache(maxsize=None)    # main() asks once per method: parse each log once
@@ -57,7 +157,10 @@ def read_validation(source: str, threshold: float | None = None) -> tuple[str, d
     validation; raises ValueError (one line) for a missing step or a log without records."""
     path, _, step = source.rpartition(":")
     log = Path(path)
-    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    try:
+        records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    except ValueError as exc:                      # bad JSON or bytes that are not text
+        raise ValueError(f"{log}: not a log of JSON lines ({exc})") from None
     found = [r for r in records if r.get("step") == int(step) and "validation" in r]
     if not found:
         raise ValueError(f"{log} has no validation at step {step}")
@@ -156,13 +259,13 @@ def compare(a: dict, b: dict, samples: int = 2000, seed: int = 0) -> dict:
     return {"pairs": len(pairs), "auc": aucs, "correct": (float(diff.mean()), low, high)}
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parse_args(argv=None):
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("a", help="A (the baseline): an evaluate.py output folder, a comma list of "
                    "them (pooled, matched to B's by position) or RUN/log.jsonl:STEP (a comma "
                    "list of them on different pairs pools them)")
     p.add_argument("b", help="B: the same")
-    p.add_argument("--methods", nargs="+", default=["ssn", "scn", "dgims", "gims"])
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--threshold", type=float, nargs="+", metavar="T",
                    help="match threshold of the log.jsonl:STEP sources, or two: A's and B's "
                         "(default: each validation's chosen one)")
@@ -170,16 +273,33 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.threshold and len(args.threshold) > 2:
         p.error("--threshold takes one value (both sources) or two (A's, then B's)")
+    check_ranges(p, args, {"samples": at_least(1)})   # 0 resamples leave no interval
+    return args
+
+
+def load_sources(args) -> dict[str, tuple[dict, dict]]:
+    """{method: (A's rows, B's rows)}; ValueError (one line) for a source that is not one, or
+    two that are not the same pairs."""
     t_a, t_b = (None, None) if not args.threshold else \
         (args.threshold[0], args.threshold[-1])            # one value serves both sides
     for source in (args.a, args.b):
         if not is_source(source):
-            print(f"error: {source} is neither a folder with per_pair.csv nor a "
-                  "RUN/log.jsonl:STEP", file=sys.stderr)
-            return 2
+            raise ValueError(f"{source} is neither a folder with per_pair.csv nor a "
+                             "RUN/log.jsonl:STEP")
+    check_same_pairs(args.a, args.b)
+    sources = {m: (load_source(args.a, m, t_a), load_source(args.b, m, t_b))
+               for m in args.methods}
+    for method, (a, b) in sources.items():
+        if a and b and not set(a) & set(b):
+            raise ValueError(f"{method}: A and B share no pair (A has e.g. {min(a)}, B "
+                             f"{min(b)}): nothing to pair")
+    return sources
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     try:
-        sources = {m: (load_source(args.a, m, t_a), load_source(args.b, m, t_b))
-                   for m in args.methods}
+        sources = load_sources(args)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -33,7 +33,6 @@ Printed per folder:
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -43,14 +42,16 @@ from scipy.stats import rankdata
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.match_offsets import matched_points, pair_error  # noqa: E402
+from benchmarks.match_offsets import (PREDICTION_KEYS, load_prediction,  # noqa: E402
+                                      matched_points, pair_error)
 from datasets.homographies import warp_points  # noqa: E402
-from evaluation.cache import load_npz  # noqa: E402
 from evaluation.harness import MIN_MATCHES  # noqa: E402
 from evaluation.metrics import corner_error, paired_auc_difference, pose_auc  # noqa: E402
+from matching.cli import OneLineErrorParser, check_ranges  # noqa: E402
 from matching.ransac import ransac_homography  # noqa: E402
 
 MIN_REFIT = 8          # inliers a refit needs, as matching.ransac.refine_homography
+KEYS = PREDICTION_KEYS + ("match_confidence",)     # the arrays of a prediction read here
 
 
 def separation(positive: np.ndarray, negative: np.ndarray) -> float:
@@ -171,33 +172,41 @@ def _difference(errors_a: np.ndarray, errors_b: np.ndarray) -> str:
 
 
 def load_folder(folder: Path) -> tuple[list[str], list[dict]]:
-    """Pair file names and predictions of one folder, in name order."""
-    names, preds = [], []
-    for f in sorted(folder.glob("*.npz")):
-        z = load_npz(f)
-        if z is not None:
-            names.append(f.name)
-            preds.append(z)
-    return names, preds
+    """Pair file names and predictions of one folder, in name order; ValueError (one line
+    naming the file) for a file that is not a readable prediction, rather than leaving its
+    pair out of a paired comparison."""
+    files = sorted(folder.glob("*.npz"))
+    return [f.name for f in files], [load_prediction(f, KEYS) for f in files]
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("folders", nargs="+", help="LABEL=FOLDER of cached predictions")
-    parser.add_argument("--keep", type=float, nargs="+", default=[1.0, 0.75, 0.5],
-                        help="shares of each pair's inliers, most confident first, to refit on")
-    args = parser.parse_args(argv)
-    if any(not 0 < q <= 1 for q in args.keep):
-        parser.error("--keep: shares in (0, 1]")
-    first = None
-    for item in args.folders:
+def load_folders(items: list[str]) -> list[tuple[str, list[str], list[dict]]]:
+    """(label, pair file names, predictions) of each LABEL=FOLDER, all read before anything
+    is printed; ValueError (one line) for a folder without predictions or a bad file."""
+    out = []
+    for item in items:
         label, _, path = item.rpartition("=")
         folder = Path(path)
         names, preds = load_folder(folder) if folder.is_dir() else ([], [])
         if not preds:
-            print(f"error: no readable predictions in {folder}", file=sys.stderr)
-            return 2
-        label = label or folder.name
+            raise ValueError(f"no readable predictions in {folder}")
+        out.append((label or folder.name, names, preds))
+    return out
+
+
+def main(argv=None) -> int:
+    parser = OneLineErrorParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("folders", nargs="+", help="LABEL=FOLDER of cached predictions")
+    parser.add_argument("--keep", type=float, nargs="+", default=[1.0, 0.75, 0.5],
+                        help="shares of each pair's inliers, most confident first, to refit on")
+    args = parser.parse_args(argv)
+    check_ranges(parser, args, {}, {"keep": (lambda q: 0 < q <= 1, "in (0, 1]")})
+    try:
+        folders = load_folders(args.folders)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    first = None
+    for label, names, preds in folders:
         columns, parts = report(label, preds, args.keep)
         if first is None:
             first = (label, names, columns, parts)

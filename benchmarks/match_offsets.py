@@ -20,7 +20,6 @@ within 3 px) yet lose AUC when more of them are 1-3 px off (weights/README.md).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -34,9 +33,25 @@ from datasets.homographies import warp_points  # noqa: E402
 from evaluation.cache import load_npz  # noqa: E402
 from evaluation.harness import MIN_MATCHES  # noqa: E402
 from evaluation.metrics import corner_error, pose_auc  # noqa: E402
+from matching.cli import OneLineErrorParser  # noqa: E402
 from matching.ransac import ransac_homography, refine_homography  # noqa: E402
 
 EDGES = (1.0, 2.0, 3.0)       # px: buckets [0, 1), [1, 2), [2, 3), [3, inf)
+# The arrays of a cached prediction this script reads (evaluation.cache.PredictionCache)
+PREDICTION_KEYS = ("keypoints0", "keypoints1", "matches", "inliers", "homography", "H_true",
+                   "size0")
+
+
+def load_prediction(path: Path, keys=PREDICTION_KEYS) -> dict:
+    """All arrays of one cached prediction file; ValueError (one line naming the file) when it
+    cannot be read or lacks one of ``keys`` (e.g. a feature-cache file among predictions)."""
+    z = load_npz(path)
+    if z is None:
+        raise ValueError(f"{path}: unreadable prediction file")
+    missing = [k for k in keys if k not in z]
+    if missing:
+        raise ValueError(f"{path}: not a cached prediction (no {', '.join(missing)})")
+    return z
 
 
 def matched_points(z: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -124,9 +139,7 @@ def summarize(folder: Path) -> dict:
         raise FileNotFoundError(f"{folder}: no prediction files (*.npz)")
     offsets, inlier, errors, refit, tight, precise = [], [], [], [], [], []
     for path in files:
-        z = load_npz(path)
-        if z is None:
-            raise FileNotFoundError(f"{path}: unreadable prediction file")
+        z = load_prediction(path)
         o, i = pair_offsets(z)
         offsets.append(o)
         inlier.append(i)
@@ -143,16 +156,22 @@ def summarize(folder: Path) -> dict:
 
 
 def describe(folder: Path) -> str:
-    """method, max keypoints and weights of a folder (from its settings.json), for a label."""
+    """method, max keypoints and weights of a folder (from its settings.json), for a label;
+    ValueError (one line) when that file is not a prediction cache's settings."""
     settings = folder / "settings.json"
     if not settings.is_file():
         return folder.name
-    s = json.loads(settings.read_text())
-    return f"{s['method']} {s['options'].get('max_keypoints')} {s['weights'][:20]}".strip()
+    try:
+        s = json.loads(settings.read_text())
+        return f"{s['method']} {s['options'].get('max_keypoints')} {s['weights'][:20]}".strip()
+    # bad JSON or text, or JSON of another shape (a missing key, a list, a number for a name)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{settings}: not a prediction cache's settings "
+                         f"({type(exc).__name__}: {exc})") from None
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("folders", nargs="+", metavar="[LABEL=]FOLDER")
     args = p.parse_args(argv)
     rows = []
@@ -160,7 +179,7 @@ def main(argv=None) -> int:
         label, _, path = item.rpartition("=")
         try:
             rows.append((label or describe(Path(path)), summarize(Path(path))))
-        except FileNotFoundError as exc:
+        except (FileNotFoundError, ValueError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
     names = ("< 1", "1-2", "2-3", ">= 3")

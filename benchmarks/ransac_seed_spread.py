@@ -15,7 +15,6 @@ matches do not depend on RANSAC and are printed once.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -23,44 +22,59 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.compare_evaluations import (METHODS, check_same_warps,  # noqa: E402
+                                             read_pairs)
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
+from matching.cli import OneLineErrorParser, at_least, check_ranges  # noqa: E402
 
 THRESHOLDS = (5.0, 10.0, 25.0)
 
 
-def _read_pairs(folder: Path, method: str) -> dict:
-    from importlib.util import module_from_spec, spec_from_file_location
-    spec = spec_from_file_location("compare_evaluations",
-                                   Path(__file__).with_name("compare_evaluations.py"))
-    module = module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.read_pairs(folder, method)
-
-
 def seed_errors(folders: list[Path], method: str) -> tuple[list[str], np.ndarray, np.ndarray]:
     """(pairs every folder scored, (seeds, pairs) corner errors with inf for failures,
-    (pairs,) GT-correct of the first folder)."""
-    runs = [_read_pairs(f, method) for f in folders]
+    (pairs,) GT-correct of the first folder); ValueError (one line) for a bad per_pair.csv."""
+    runs = [read_pairs(f, method) for f in folders]
     pairs = sorted(set.intersection(*(set(r) for r in runs))) if runs else []
     errors = np.array([[run[p][0] for p in pairs] for run in runs], dtype=np.float64)
     correct = np.array([runs[0][p][1] for p in pairs], dtype=np.float64)
     return pairs, errors.reshape(len(runs), len(pairs)), correct
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parse_args(argv=None):
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("folders", nargs="+", type=Path,
                    help="evaluate.py output folders of the same pairs, one per RANSAC seed")
-    p.add_argument("--methods", nargs="+", default=["ssn", "scn", "dgims", "gims"])
-    p.add_argument("--baseline", default="ssn")
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    p.add_argument("--baseline", choices=METHODS, default="ssn")
     p.add_argument("--samples", type=int, default=2000)
     args = p.parse_args(argv)
+    if args.baseline not in args.methods:
+        p.error(f"--baseline {args.baseline} is not one of --methods")
+    check_ranges(p, args, {"samples": at_least(1)})   # 0 resamples leave no interval
+    return args
+
+
+def read_runs(folders: list[Path], methods: list[str]) -> dict:
+    """{method: seed_errors(...)} of the methods every folder scored a pair of; ValueError
+    (one line) for a bad per_pair.csv or folders whose pairs of one name are warped
+    differently (another warp --seed, not another RANSAC seed)."""
+    for folder in folders[1:]:
+        check_same_warps(folders[0], folder)
+    data = {m: seed_errors(folders, m) for m in methods}
+    return {m: d for m, d in data.items() if d[0]}
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     missing = [str(f) for f in args.folders if not (f / "per_pair.csv").is_file()]
     if missing:
         print(f"error: no per_pair.csv in {', '.join(missing)}", file=sys.stderr)
         return 2
-    data = {m: seed_errors(args.folders, m) for m in args.methods}
-    data = {m: d for m, d in data.items() if d[0]}
+    try:
+        data = read_runs(args.folders, args.methods)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if args.baseline not in data:
         print(f"error: the baseline {args.baseline} is not in every folder", file=sys.stderr)
         return 2

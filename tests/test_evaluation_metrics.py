@@ -270,6 +270,89 @@ def test_compare_evaluations_pools_validations_of_other_warp_seeds(tmp_path, cap
     assert "repeats 2 pairs" in err and err.count("\n") == 1
 
 
+def _one_line_error(capsys) -> str:
+    """The stderr of a refusal, checked to be one line and no traceback."""
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+def _write_run(folder, rows, pair_list=None):
+    """An evaluate.py output folder: per_pair.csv rows (text after the header) and, when given,
+    the {name: H} pair list it drew (pairs_samples_seed0.txt)."""
+    folder.mkdir()
+    (folder / "per_pair.csv").write_text("method,pair,corner_error,failed,correct,error\n" + rows)
+    if pair_list is not None:
+        (folder / "pairs_samples_seed0.txt").write_text("".join(
+            name + " " + " ".join(repr(float(v)) for v in np.ravel(H)) + "\n"
+            for name, H in pair_list.items()))
+    return str(folder)
+
+
+def test_compare_evaluations_refuses_bad_tables_and_flags_in_one_line(tmp_path, capsys):
+    cmp = _compare_evaluations_module()
+    good = _write_run(tmp_path / "good", "gims,p,1.0,False,10,\ngims,q,2.0,False,5,\n")
+    bad = {"cut": "gims,p,1.0,False,10,\ngims,q,2.0,Fal",           # a file cut mid-row
+           "twice": "gims,p,1.0,False,10,\ngims,p,2.0,False,10,\n",
+           "number": "gims,p,1.0,False,ten,\n"}
+    for name, rows in bad.items():
+        assert cmp.main([_write_run(tmp_path / name, rows), good, "--methods", "gims"]) == 2
+        assert str(tmp_path / name / "per_pair.csv") in _one_line_error(capsys)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "per_pair.csv").write_text("name,score\np,1\n")
+    assert cmp.main([str(tmp_path / "other"), good]) == 2
+    assert "not an evaluate.py per_pair.csv" in _one_line_error(capsys)
+    # rows on other pairs only: nothing to pair
+    elsewhere = _write_run(tmp_path / "elsewhere", "gims,x,1.0,False,10,\n")
+    assert cmp.main([good, elsewhere, "--methods", "gims"]) == 2
+    assert "share no pair" in _one_line_error(capsys)
+    for flags, says in ((["--methods", "bogus"], "invalid choice: 'bogus'"),
+                        (["--samples", "0"], "--samples must be >= 1"),
+                        (["--samples", "-5"], "--samples must be >= 1"),
+                        (["--bogus"], "unrecognized arguments")):
+        with pytest.raises(SystemExit) as stop:
+            cmp.main([good, good, *flags])
+        err = _one_line_error(capsys)
+        assert stop.value.code == 2 and says in err and "usage" not in err
+    from matching.pipeline import METHODS
+    assert cmp.METHODS == METHODS                    # written out there to spare torch
+
+
+def test_compare_evaluations_refuses_runs_whose_pairs_are_warped_differently(tmp_path, capsys):
+    """Runs that drew their pair lists under other warp seeds hold pairs of the same names but
+    other homographies: not the same pairs. The same list (other methods or settings) pairs."""
+    cmp = _compare_evaluations_module()
+    rows = "gims,p,1.0,False,10,\ngims,q,2.0,False,5,\n"
+    H, H2 = np.eye(3), np.diag([2.0, 2.0, 1.0])
+    seed0 = _write_run(tmp_path / "seed0", rows, {"p": H, "q": H})
+    same = _write_run(tmp_path / "same", rows, {"p": H, "q": H, "r": H2})
+    seed1 = _write_run(tmp_path / "seed1", rows, {"p": H2, "q": H})
+    unlisted = _write_run(tmp_path / "unlisted", rows)       # a set with its own pairs
+    assert cmp.main([seed0, same, "--methods", "gims"]) == 0
+    assert cmp.main([seed0, unlisted, "--methods", "gims"]) == 0
+    assert "gims (2 pairs)" in capsys.readouterr().out
+    assert cmp.main([seed0, seed1, "--methods", "gims"]) == 2
+    assert "not the same pairs" in _one_line_error(capsys)
+    # comma lists pair their folders by position
+    assert cmp.main([f"{seed0},{seed1}", f"{same},{seed1}", "--methods", "gims"]) == 0
+    assert cmp.main([f"{seed0},{seed1}", f"{seed1},{seed0}", "--methods", "gims"]) == 2
+    _one_line_error(capsys)
+    # a folder rerun under another seed keeps both lists: summary.json names the run's own
+    (tmp_path / "seed1" / "pairs_samples_seed1.txt").write_text(
+        (tmp_path / "seed1" / "pairs_samples_seed0.txt").read_text())
+    (tmp_path / "seed1" / "pairs_samples_seed0.txt").write_text(
+        (tmp_path / "seed0" / "pairs_samples_seed0.txt").read_text())
+    (tmp_path / "seed1" / "summary.json").write_text(
+        '{"notes": ["pair list written to /moved/seed1/pairs_samples_seed1.txt"]}')
+    assert cmp.main([seed0, seed1, "--methods", "gims"]) == 2
+    _one_line_error(capsys)
+    (tmp_path / "seed1" / "pairs_samples_seed0.txt").write_text("p 1 2 3\n")
+    (tmp_path / "seed1" / "summary.json").write_text(
+        '{"notes": ["pair list written to /moved/seed1/pairs_samples_seed0.txt"]}')
+    assert cmp.main([seed0, seed1, "--methods", "gims"]) == 2
+    assert "pairs_samples_seed0.txt:1: not a 'name h00 ... h22' line" in _one_line_error(capsys)
+
+
 def test_match_offsets_buckets_matches_by_their_true_offset(tmp_path, capsys):
     offsets = _benchmark("match_offsets")
     H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])          # shift right by 10 px
@@ -301,6 +384,46 @@ def test_match_offsets_buckets_matches_by_their_true_offset(tmp_path, capsys):
     assert summary["inlier_shares"] == [0.5, 0.5, 0.0, 0.0]
     assert offsets.main([str(tmp_path / "missing")]) == 2
     assert "no prediction files" in capsys.readouterr().err
+
+
+def _prediction(folder, name="p.npz", **changes):
+    """Write a cached prediction of 20 exact matches of a shift into folder; return its path."""
+    H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])
+    g0 = np.array([[x, y] for x in range(10, 90, 16) for y in range(10, 90, 20)], float)
+    z = dict(keypoints0=g0, keypoints1=g0 + [10, 0], matches=np.arange(20),
+             inliers=np.ones(20, bool), match_confidence=np.linspace(1, 0.1, 20), H_true=H,
+             homography=H, size0=np.array([100, 100]))
+    z.update(changes)
+    folder.mkdir(parents=True, exist_ok=True)
+    np.savez(folder / name, **{k: v for k, v in z.items() if v is not None})
+    return folder / name
+
+
+def _bad_prediction_folders(tmp_path) -> dict:
+    """{folder: the file its one-line refusal must name} of folders that hold a bad file."""
+    cut = _prediction(tmp_path / "cut")
+    cut.write_bytes(cut.read_bytes()[:1000])                   # a file cut short
+    no_matches = _prediction(tmp_path / "no_matches", matches=None)
+    _prediction(tmp_path / "mixed")
+    features = tmp_path / "mixed" / "feat.npz"                  # a feature-cache file
+    np.savez(features, xy=np.zeros((4, 2)), descriptors=np.zeros((4, 128)))
+    return {tmp_path / "cut": cut, tmp_path / "no_matches": no_matches,
+            tmp_path / "mixed": features}
+
+
+def test_match_offsets_refuses_a_bad_prediction_file_in_one_line(tmp_path, capsys):
+    offsets = _benchmark("match_offsets")
+    for folder, culprit in _bad_prediction_folders(tmp_path).items():
+        assert offsets.main([f"x={folder}"]) == 2
+        assert str(culprit) in _one_line_error(capsys)
+    _prediction(tmp_path / "settings")
+    (tmp_path / "settings" / "settings.json").write_text("{not json")
+    assert offsets.main([str(tmp_path / "settings")]) == 2       # the label comes from it
+    assert "settings.json: not a prediction cache's settings" in _one_line_error(capsys)
+    assert offsets.main([f"x={tmp_path / 'settings'}"]) == 0
+    with pytest.raises(SystemExit):
+        offsets.main(["--bogus"])
+    assert "usage" not in _one_line_error(capsys)
 
 
 def test_precision_by_scale_buckets_inliers_by_the_larger_keypoint_size(tmp_path, capsys):
@@ -578,6 +701,24 @@ def test_ransac_seed_spread_averages_the_seeds_of_the_same_pairs(tmp_path, capsy
     assert "no per_pair.csv" in capsys.readouterr().err
 
 
+def test_ransac_seed_spread_refuses_other_warps_bad_tables_and_flags(tmp_path, capsys):
+    spread = _benchmark("ransac_seed_spread")
+    rows = "ssn,p,1.0,False,7,\ngims,p,2.0,False,7,\n"
+    seed0 = _write_run(tmp_path / "s0", rows, {"p": np.eye(3)})
+    rseed1 = _write_run(tmp_path / "r1", rows, {"p": np.eye(3)})     # another RANSAC seed
+    wseed1 = _write_run(tmp_path / "w1", rows, {"p": 2 * np.eye(3)})  # another warp seed
+    assert spread.main([seed0, rseed1, "--samples", "20"]) == 0
+    assert spread.main([seed0, rseed1, wseed1]) == 2
+    assert "not the same pairs" in _one_line_error(capsys)
+    cut = _write_run(tmp_path / "cut", "ssn,p,1.0,Fal")
+    assert spread.main([seed0, cut]) == 2
+    assert "fields where the header has" in _one_line_error(capsys)
+    for flags in (["--samples", "0"], ["--methods", "bogus"], ["--methods", "gims"]):
+        with pytest.raises(SystemExit) as stop:
+            spread.main([seed0, rseed1, *flags])
+        assert stop.value.code == 2 and "usage" not in _one_line_error(capsys)
+
+
 def test_confidence_precision_ranks_and_refits_on_the_confident_inliers(tmp_path, capsys):
     conf = _benchmark("confidence_precision")
     assert conf.separation(np.array([3.0, 4.0]), np.array([1.0, 2.0])) == 1.0
@@ -623,3 +764,21 @@ def test_confidence_precision_ranks_and_refits_on_the_confident_inliers(tmp_path
     assert [len(p) for p in parts[0]] == [20, 4] and conf.pooled_separation(parts) == 1.0
     assert conf.main([str(tmp_path / "missing")]) == 2
     assert "no readable predictions" in capsys.readouterr().err
+
+
+def test_confidence_precision_refuses_a_bad_prediction_file_before_printing(tmp_path, capsys):
+    conf = _benchmark("confidence_precision")
+    good = _prediction(tmp_path / "good").parent
+    for folder, culprit in _bad_prediction_folders(tmp_path).items():
+        assert conf.main([f"a={good}", f"b={folder}"]) == 2
+        captured = capsys.readouterr()                 # every folder read before a's line
+        assert captured.out == "" and str(culprit) in captured.err
+        assert captured.err.count("\n") == 1 and "Traceback" not in captured.err
+    unsure = _prediction(tmp_path / "unsure", match_confidence=None)
+    assert conf.main([f"a={unsure.parent}"]) == 2
+    assert "no match_confidence" in _one_line_error(capsys)
+    for keep in ("0", "1.5", "nan"):
+        with pytest.raises(SystemExit):
+            conf.main([f"a={good}", "--keep", keep])
+        err = _one_line_error(capsys)
+        assert "usage" not in err and "--keep: each value must be in (0, 1]" in err
