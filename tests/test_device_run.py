@@ -1,5 +1,6 @@
 """training/device_run.py: pack the training split, a CPU dry run of the device run, join."""
 import json
+import shutil
 
 import cv2
 import pytest
@@ -116,7 +117,7 @@ class _Done:
     def ready(self):
         return True
 
-    def wait(self):
+    def wait(self, timeout=None):
         pass
 
     def get(self):
@@ -189,3 +190,202 @@ def test_probe_loss_weighs_its_terms_as_training_does(photos, random_carhynet_di
     assert pos > 0 and neg > 0
     assert probe(None, None) == pytest.approx(POS_WEIGHT * pos + NEG_WEIGHT * neg, rel=1e-5)
     assert probe(1.0, 0.45) == pytest.approx(pos + 0.45 * neg, rel=1e-5)
+
+
+# --------------------------------------------------------------------------- bad input
+# Each refusal is one line on stderr and exit status 2, before anything is written.
+
+def one_line_error(capsys) -> str:
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_pack_refuses_an_output_it_must_not_replace(photos, tmp_path, capsys):
+    def pack(data, out):
+        return device_run.main(["pack", "--data", str(data), "--out", str(out),
+                                "--heldout", "1", "--val", "1"])
+
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    for out in (afile, afile / "sub"):                 # a file, or a file as its parent
+        assert pack(photos, out) == 2 and "is a file" in one_line_error(capsys)
+    assert afile.read_text() == "keep" and not (tmp_path / "afile.partial").exists()
+    other = tmp_path / "other"                          # a folder that is not an earlier pack
+    other.mkdir()
+    (other / "notes.txt").write_text("keep")
+    assert pack(photos, other) == 2 and "not an earlier pack" in one_line_error(capsys)
+    assert (other / "notes.txt").read_text() == "keep"
+    source = tmp_path / "source"                        # the source folder itself
+    shutil.copytree(photos, source)
+    assert pack(source, source) == 2 and "source" in one_line_error(capsys)
+    assert sorted(p.name for p in source.iterdir()) == sorted(p.name for p in photos.iterdir())
+    packed = tmp_path / "packed"                        # an earlier pack as its own source
+    assert pack(photos, packed) == 0
+    capsys.readouterr()
+    before = sorted(p.name for p in packed.iterdir())
+    assert pack(packed, packed) == 2 and "source" in one_line_error(capsys)
+    assert sorted(p.name for p in packed.iterdir()) == before
+    listing = tmp_path / "list.txt"                     # a list of images that lie in --out
+    listing.write_text("\n".join(str(packed / name) for name in before if name.endswith(".jpg")))
+    assert pack(listing, packed) == 2 and "source image" in one_line_error(capsys)
+    assert sorted(p.name for p in packed.iterdir()) == before
+
+
+def test_pack_of_no_image_is_an_error_and_keeps_the_earlier_pack(photos, tmp_path, capsys):
+    out = tmp_path / "packed"
+    argv = ["pack", "--data", str(photos), "--out", str(out), "--heldout", "1", "--val", "1"]
+    assert device_run.main([*argv, "--max_mib", "0.0001"]) == 2     # not even one image fits
+    assert "nothing to pack" in one_line_error(capsys)
+    assert not out.exists() and not (tmp_path / "packed.partial").exists()
+    assert device_run.main(argv) == 0
+    manifest = (out / "manifest.json").read_text()
+    assert device_run.main([*argv, "--max_mib", "0.0001"]) == 2
+    assert (out / "manifest.json").read_text() == manifest
+    assert not (tmp_path / "packed.partial").exists()
+
+
+def test_interrupted_pack_leaves_no_partial_folder(photos, tmp_path, monkeypatch, capsys):
+    import cv2 as cv
+
+    def interrupt(*args):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(cv, "imencode", interrupt)
+    out = tmp_path / "packed"
+    try:
+        rc = device_run.main(["pack", "--data", str(photos), "--out", str(out),
+                              "--heldout", "1", "--val", "1"])
+    except KeyboardInterrupt:             # escaping, it would stop the whole test session
+        pytest.fail("Ctrl-C escaped main()")
+    assert rc == 130
+    assert capsys.readouterr().err == "interrupted\n"
+    assert not out.exists() and not (tmp_path / "packed.partial").exists()
+
+
+@pytest.fixture(scope="module")
+def parts(tmp_path_factory):
+    """A complete set of matcher_final parts, as a device run returns them."""
+    from models.gnn_matcher import GNNMatcher
+    folder = tmp_path_factory.mktemp("parts")
+    names = device_run.save_parts(GNNMatcher({"sage_backend": "torch"}), folder, "final",
+                                  {"step": 3, "command": "test"})
+    assert len(names) >= 2
+    return folder
+
+
+@pytest.mark.parametrize("bad", ["garbage", "truncated", "tensor", "empty dict", "wrong keys"])
+def test_join_names_a_bad_part_and_writes_nothing(bad, parts, random_carhynet_dir, tmp_path,
+                                                  capsys):
+    folder = tmp_path / "parts"
+    shutil.copytree(parts, folder)
+    part = folder / "matcher_final.part1.pt"
+    if bad == "garbage":
+        part.write_bytes(b"not a torch file")
+    elif bad == "truncated":
+        part.write_bytes(part.read_bytes()[:100000])
+    elif bad == "tensor":
+        torch.save(torch.zeros(3), part)
+    elif bad == "empty dict":
+        torch.save({}, part)
+    else:                        # a part whose tensors are not the matcher's
+        saved = torch.load(part, weights_only=True)
+        torch.save(dict(saved, model={"foo": torch.zeros(1), **dict(list(
+            saved["model"].items())[1:])}), part)
+    out = tmp_path / "joined"
+    assert device_run.main(["join", str(folder), "--output", str(out),
+                            "--carhynet_weights", str(random_carhynet_dir)]) == 2
+    err = one_line_error(capsys)
+    assert str(folder) in err and ("part1" in err or bad == "wrong keys"), err
+    assert not out.exists()
+
+
+def test_join_checks_its_output_and_the_carhynet_file_before_writing(parts, tmp_path, capsys):
+    out = tmp_path / "joined"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert device_run.main(["join", str(parts), "--output", str(out),
+                            "--carhynet_weights", str(empty)]) == 2
+    assert "car_hynet.pt" in one_line_error(capsys) and not out.exists()
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    assert device_run.main(["join", str(parts), "--output", str(afile),
+                            "--carhynet_weights", ""]) == 2
+    assert "is a file" in one_line_error(capsys) and afile.read_text() == "keep"
+
+
+def train_argv(data, out, *more):
+    return ["train", "--data", str(data), "--out", str(out), "--device", "cpu",
+            "--workers", "1", "--minutes", "0.5", "--probe_pairs", "1", "--init", "", *more]
+
+
+def test_train_refuses_bad_input_before_the_log_and_the_pool(photos, random_carhynet_dir,
+                                                             tmp_path, monkeypatch, capsys):
+    import multiprocessing
+
+    def no_pool(*args, **kwargs):
+        raise AssertionError("the pair pool started")
+    monkeypatch.setattr(multiprocessing, "get_context", no_pool)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "log.jsonl").write_text("an earlier run's log\n")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    carhynet = ["--carhynet_weights", str(random_carhynet_dir)]
+    for more, says in ((["--carhynet_weights", str(empty)], "car_hynet.pt"),
+                       ([*carhynet, "--group_lr", "foo"], "--group_lr"),
+                       ([*carhynet, "--init", str(tmp_path / "missing.pt")], "--init")):
+        assert device_run.main(train_argv(photos, out, *more)) == 2
+        assert says in one_line_error(capsys)
+    assert device_run.main(train_argv(tmp_path / "nothing", tmp_path / "new", *carhynet)) == 2
+    assert "not found" in one_line_error(capsys) and not (tmp_path / "new").exists()
+    assert (out / "log.jsonl").read_text() == "an earlier run's log\n"
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    assert device_run.main(train_argv(photos, afile, *carhynet)) == 2
+    assert "is a file" in one_line_error(capsys) and afile.read_text() == "keep"
+    for flag in ("--device", "--pair_device"):           # refused by the parser: exit 2
+        with pytest.raises(SystemExit) as exc:
+            device_run.main(train_argv(photos, out, flag, "bogus"))
+        assert exc.value.code == 2
+        assert "not a torch device" in one_line_error(capsys)
+
+
+def test_a_pair_worker_that_cannot_start_fails_its_jobs(monkeypatch):
+    """Raised in the initialiser, the error would make the pool restart the worker forever
+    while the run waits for its first pair; kept, each job reports it."""
+    import signal as signals
+
+    from datasets import online_pairs
+    from models.weights import WeightsNotFoundError
+
+    def missing(*args):
+        raise WeightsNotFoundError("weight file x/car_hynet.pt not found")
+    monkeypatch.setattr(online_pairs, "make_front_end", missing)
+    monkeypatch.setattr(signals, "signal", lambda *args: None)     # this is no worker
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: None)
+    monkeypatch.setattr(device_run, "_WORKER", {})
+    device_run._init_worker([], (160, 120), 64, "x", "cpu", "agc", {}, 0)
+    with pytest.raises(RuntimeError, match="could not start: WeightsNotFoundError"):
+        device_run._make_pair((0, 0))
+
+
+class _Lost:
+    """A job whose worker died: never ready."""
+
+    def ready(self):
+        return False
+
+    def wait(self, timeout=None):
+        assert timeout is not None and timeout < 1     # bounded by the deadline
+
+
+class _DeadPool:
+    def apply_async(self, fn, args):
+        return _Lost()
+
+
+def test_waiting_for_a_pair_ends_at_the_deadline():
+    import time
+    pipe = device_run.PairPipeline(_DeadPool(), count=3, depth=2, seed=0)
+    with pytest.raises(device_run.PairError, match="deadline"):
+        pipe.ready(block=True, deadline=time.perf_counter() + 0.05)

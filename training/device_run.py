@@ -35,6 +35,7 @@ import json
 import os
 import random
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -58,19 +59,44 @@ def pack(data: str, out: Path, max_mib: float, seed: int, heldout: int, val: int
     both axes, so training's own resize to 640x480 never upsamples, and stored as JPEG.
     The split is train.py's (same held-out / val counts and seed): no held-out or validation
     image is ever packed. Returns the manifest also written to ``out/manifest.json``.
+    ``out`` is replaced whole, so it must be new or an earlier pack, and must not hold the
+    source; the pack is built in OUT.partial, which an error or Ctrl-C removes again.
     """
-    import cv2
     from datasets.feature_cache import split_images
     from datasets.images import list_images
+    check_pack_out(out, Path(data))
     listing = list_images(data)
+    check_sources_outside(out, listing.paths)
     train = split_images(listing.paths, heldout, val, split_seed)["train"]
     order = np.random.default_rng(seed).permutation(len(train))
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    budget, used, files = max_mib * 2 ** 20, 0, []
-    for i in order:
-        image = cv2.imread(str(train[i]), cv2.IMREAD_COLOR)
+    try:
+        tmp.mkdir(parents=True)
+        files, used = pack_images([train[i] for i in order], tmp, max_mib, quality)
+        manifest = {"data": str(data),
+                    "split": {"heldout": heldout, "val": val, "seed": split_seed},
+                    "train_images": len(train), "packed": len(files), "bytes": used,
+                    "quality": quality, "files": files}
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+        shutil.rmtree(out, ignore_errors=True)
+        tmp.rename(out)
+    except BaseException:         # an error or Ctrl-C: no half-written pack left behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return manifest
+
+
+def pack_images(sources: list[Path], folder: Path, max_mib: float, quality: int
+                ) -> tuple[list[dict], int]:
+    """``sources`` in order, shrunk and JPEG-encoded into ``folder`` until ``max_mib``;
+    returns (manifest entries, bytes). Packing nothing is a DatasetError: a run on an empty
+    pack would fail only on the device."""
+    import cv2
+    from datasets.errors import DatasetError
+    budget, used, files, too_big = max_mib * 2 ** 20, 0, [], None
+    for source in sources:
+        image = cv2.imread(str(source), cv2.IMREAD_COLOR)
         if image is None:
             continue
         h, w = image.shape[:2]
@@ -80,18 +106,57 @@ def pack(data: str, out: Path, max_mib: float, seed: int, heldout: int, val: int
                                interpolation=cv2.INTER_AREA)
         ok, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
         if not ok or used + len(encoded) > budget:
+            too_big = f"{source.name} ({len(encoded) / 2 ** 20:.2f} MiB as JPEG)" if ok else None
             break
-        name = f"{len(files):04d}_{train[i].stem}.jpg"
-        (tmp / name).write_bytes(encoded.tobytes())
+        name = f"{len(files):04d}_{source.stem}.jpg"
+        (folder / name).write_bytes(encoded.tobytes())
         used += len(encoded)
-        files.append({"file": name, "source": train[i].name})
-    manifest = {"data": str(data), "split": {"heldout": heldout, "val": val, "seed": split_seed},
-                "train_images": len(train), "packed": len(files), "bytes": used,
-                "quality": quality, "files": files}
-    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    shutil.rmtree(out, ignore_errors=True)
-    tmp.rename(out)
-    return manifest
+        files.append({"file": name, "source": source.name})
+    if not files:
+        why = f"the first image, {too_big}, exceeds --max_mib {max_mib:g}" if too_big else \
+            f"none of the {len(sources)} training images could be read or encoded"
+        raise DatasetError(f"nothing to pack: {why}")
+    return files, used
+
+
+def check_output_dir(path: Path, flag: str) -> None:
+    """ValueError unless ``path`` is a folder or can be made one: no file in the way, neither
+    ``path`` itself nor a parent (mkdir would fail half-way, after other work)."""
+    for folder in (path, *path.parents):
+        if folder.exists():
+            if not folder.is_dir():
+                raise ValueError(f"{flag} {path}: {folder} is a file, not a folder")
+            return
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    """``path`` is ``folder`` or lies under it (absolute spellings compared, no file access)."""
+    path, folder = Path(os.path.abspath(path)), Path(os.path.abspath(folder))
+    return path == folder or folder in path.parents
+
+
+def check_pack_out(out: Path, data: Path) -> None:
+    """ValueError unless ``out`` may be replaced whole: a new folder or an earlier pack (with
+    its manifest.json), not the source, and with no file where OUT.partial goes. Anything
+    else there (photos, a run) would be deleted without a word."""
+    check_output_dir(out, "--out")
+    if _inside(data, out):
+        raise ValueError(f"--out {out} holds the source --data {data}: packing would delete it")
+    if out.is_dir() and not (out / "manifest.json").is_file():
+        raise ValueError(f"--out {out} is a folder but not an earlier pack (no manifest.json); "
+                         f"pack replaces it whole, so name a new folder")
+    partial = out.with_name(out.name + ".partial")
+    if partial.exists() and not partial.is_dir():
+        raise ValueError(f"--out {out}: {partial}, where the pack is built, is a file")
+
+
+def check_sources_outside(out: Path, paths: list[Path]) -> None:
+    """ValueError if a listed image lies in ``out`` (a list file may point there): replacing
+    ``out`` would delete the images being packed."""
+    for path in paths:
+        if _inside(path, out):
+            raise ValueError(f"--out {out} holds the source image {path}: packing would "
+                             f"delete it")
 
 
 # --------------------------------------------------------------------------- pairs (device)
@@ -101,10 +166,19 @@ _WORKER: dict = {}
 
 def _init_worker(paths: list[str], size, max_keypoints: int, carhynet_dir: str, device: str,
                  graph: str, graph_params: dict, seed: int) -> None:
-    """Per-process front end: the pair maker, SIFT and CAR-HyNet (on ``device``)."""
+    """Per-process front end: the pair maker, SIFT and CAR-HyNet (on ``device``).
+
+    A failure is kept, not raised: a Pool replaces a worker whose initialiser raised, again
+    and again, and its jobs then wait forever. Kept, it fails this worker's jobs
+    (``_make_pair``), which the pipeline counts and reports."""
     from datasets.online_pairs import make_front_end
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the main process' to handle
     torch.set_num_threads(1)
-    pairs, sift, carhynet = make_front_end(paths, carhynet_dir, size, True, seed, device)
+    try:
+        pairs, sift, carhynet = make_front_end(paths, carhynet_dir, size, True, seed, device)
+    except Exception as exc:
+        _WORKER["error"] = f"pair worker could not start: {type(exc).__name__}: {exc}"
+        return
     _WORKER.update(pairs=pairs, sift=sift, carhynet=carhynet, device=device, size=tuple(size),
                    max_keypoints=max_keypoints, graph=graph, graph_params=graph_params)
 
@@ -115,12 +189,18 @@ def _make_pair(task: tuple[int, int]) -> dict:
     from datasets.online_pairs import build_training_pair, describe_pair
     index, visit = task
     w = _WORKER
+    if "error" in w:       # a plain RuntimeError: the main process must be able to unpickle it
+        raise RuntimeError(w["error"])
     w["pairs"].set_epoch(visit)
     record = describe_pair(w["pairs"][index], w["size"], w["max_keypoints"], w["sift"],
                            w["carhynet"], w["device"])
     pair = build_training_pair(record, w["max_keypoints"], w["graph"], w["graph_params"])
     pair.update(index=index, visit=visit)
     return pair
+
+
+class PairError(RuntimeError):
+    """The pool makes no usable pairs: too many failed, or none came before the deadline."""
 
 
 class PairPipeline:
@@ -146,11 +226,17 @@ class PairPipeline:
         while len(self.pending) < self.depth:
             self.pending.append(self.pool.apply_async(_make_pair, (self._next_task(),)))
 
-    def ready(self, block: bool = False) -> list[dict]:
-        """Finished pairs, oldest first; with ``block`` waits for at least one."""
+    def ready(self, block: bool = False, deadline: float | None = None) -> list[dict]:
+        """Finished pairs, oldest first; with ``block`` waits for at least one, until
+        ``deadline`` (perf_counter) at most: a worker that died takes its job with it, and
+        waiting for that job must not outlive the device call."""
         self.fill()
         if block:
-            self.pending[0].wait()
+            timeout = None if deadline is None else max(0.0, deadline - time.perf_counter())
+            self.pending[0].wait(timeout)
+            if not self.pending[0].ready():
+                raise PairError(f"no pair came before the deadline ({self.made} made, "
+                                f"{self.failed} failed; last error: {self.last_error})")
         done = []
         while self.pending and self.pending[0].ready():
             try:
@@ -159,8 +245,8 @@ class PairPipeline:
                 self.failed += 1
                 self.last_error = repr(exc)
                 if self.failed > max(10, self.made):
-                    raise RuntimeError(f"{self.failed} pairs failed, {self.made} made; "
-                                       f"last: {self.last_error}") from exc
+                    raise PairError(f"{self.failed} pairs failed, {self.made} made; "
+                                    f"last: {self.last_error}") from exc
         self.made += len(done)
         self.fill()
         return done
@@ -204,7 +290,7 @@ def probe_loss(model, pairs: list[dict], device: str, weights: dict) -> float:
 
 def save_parts(model, out: Path, tag: str, meta: dict) -> list[str]:
     """fp16 state of ``model`` in parts of at most PART_BYTES each: out/matcher_TAG.partK.pt."""
-    from models.weights import half_state
+    from models.weights import atomic_torch_save, half_state
     state = half_state(model.state_dict())
     parts, current, size = [], {}, 0
     for key, tensor in state.items():
@@ -218,9 +304,9 @@ def save_parts(model, out: Path, tag: str, meta: dict) -> list[str]:
     names = []
     for k, part in enumerate(parts):
         name = f"matcher_{tag}.part{k}.pt"
-        torch.save({"config": model.config.to_dict(), "model": part, "meta": meta,
-                    "part": k, "parts": len(parts), "keys": len(state)}, out / f"{name}.tmp")
-        os.replace(out / f"{name}.tmp", out / name)
+        # atomic: an error or Ctrl-C mid-save leaves neither a half part nor its temporary file
+        atomic_torch_save({"config": model.config.to_dict(), "model": part, "meta": meta,
+                           "part": k, "parts": len(parts), "keys": len(state)}, out / name)
         names.append(name)
     return names
 
@@ -228,8 +314,8 @@ def save_parts(model, out: Path, tag: str, meta: dict) -> list[str]:
 class RunLog:
     """log.jsonl of the run (and the same lines on stdout), each with its time since start."""
 
-    def __init__(self, path: Path):
-        self.start = time.perf_counter()
+    def __init__(self, path: Path, start: float | None = None):
+        self.start = time.perf_counter() if start is None else start
         self.file = open(path, "w")
 
     def write(self, **record) -> None:
@@ -241,12 +327,13 @@ class RunLog:
 
 
 def next_pair(pipe: PairPipeline, fresh: collections.deque, buffer: collections.deque,
-              workers: int) -> tuple[dict, bool]:
+              workers: int, deadline: float | None = None) -> tuple[dict, bool]:
     """The oldest fresh pair if one is ready, else one of the recent pairs again; bool: fresh.
     Fresh pairs are only collected while fewer than ``workers`` wait, so memory stays bounded
-    when the GPU is slower than the pool (the pool then idles on its finished jobs)."""
+    when the GPU is slower than the pool (the pool then idles on its finished jobs). With no
+    pair at all it waits for one until ``deadline`` (``PairPipeline.ready``)."""
     if len(fresh) < workers:
-        fresh.extend(pipe.ready(block=not buffer and not fresh))
+        fresh.extend(pipe.ready(block=not buffer and not fresh, deadline=deadline))
     if fresh:
         buffer.append(fresh.popleft())
         return buffer[-1], True
@@ -263,10 +350,11 @@ def train_steps(model, opt, sched, pipe, probe, args, log: RunLog, save_mid,
     device = args.device
     fresh, buffer = collections.deque(), collections.deque(maxlen=args.buffer)
     losses, mid_at = [], log.start + (until - log.start) / 2
+    end = log.start + 60 * args.minutes               # no wait for a pair outlives --minutes
     while counts["steps"] < args.max_steps and time.perf_counter() < until:
         opt.zero_grad(set_to_none=True)
         for _ in range(args.pairs_per_step):          # the mean gradient of several pairs
-            pair, is_fresh = next_pair(pipe, fresh, buffer, workers)
+            pair, is_fresh = next_pair(pipe, fresh, buffer, workers, end)
             counts["fresh_pairs"] += is_fresh
             with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=args.bf16):
                 loss, _ = matcher_pair_loss(model, pair, device, **weights)
@@ -293,26 +381,44 @@ def train_steps(model, opt, sched, pipe, probe, args, log: RunLog, save_mid,
             save_mid = None
 
 
+def prepare_run(args) -> tuple[list[str], torch.nn.Module, torch.optim.Optimizer]:
+    """(image paths, matcher, optimiser) of the run, from inputs the user may have got wrong,
+    all checked before --out is touched (a refused run must not truncate an earlier run's
+    log.jsonl) and before the pool starts (a worker that cannot start costs a device start).
+    --device / --pair_device were checked by parse_args."""
+    from datasets.images import list_images
+    from models.weights import load_carhynet
+    from training.optim import make_optimizer, parse_group_lrs
+    paths = [str(p) for p in list_images(args.data).paths]
+    check_output_dir(Path(args.out), "--out")
+    group_lrs = parse_group_lrs(args.group_lr)
+    try:                                           # what every worker loads: there, readable
+        load_carhynet(args.carhynet_weights, "cpu")
+    except (FileNotFoundError, ValueError) as exc:  # its text names train.py's --weights
+        raise type(exc)(f"--carhynet_weights: {exc}") from None
+    torch.manual_seed(args.seed)                   # after CAR-HyNet's own random init
+    random.seed(args.seed)
+    model = build_matcher(args.init, args.device)
+    model.train()
+    opt = make_optimizer(model, args.lr, args.weight_decay, args.optimizer, group_lrs)
+    return paths, model, opt
+
+
 def train(args) -> dict:
     """The device run: pairs from a process pool, matcher steps on the GPU, until --minutes.
     Whatever happens after the first pairs, the weights trained so far are saved: a device
     call cannot be repeated at will."""
     import multiprocessing as mp
-    from datasets.images import list_images
-    from training.optim import make_optimizer, make_scheduler, parse_group_lrs
+    from training.optim import make_scheduler
+    start = time.perf_counter()                    # --minutes counts the checks too
+    paths, model, opt = prepare_run(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    log = RunLog(out / "log.jsonl")
+    log = RunLog(out / "log.jsonl", start)
     until = log.start + 60 * args.minutes - args.reserve_s    # then the final probe and save
+    end = log.start + 60 * args.minutes          # no wait for a pair outlives --minutes
     workers = args.workers or max(1, (os.cpu_count() or 2) - 1)
-    torch.manual_seed(args.seed)
-    random.seed(args.seed)
-    paths = [str(p) for p in list_images(args.data).paths]
-    model = build_matcher(args.init, args.device)
-    model.train()
     weights = loss_weights(args)
-    opt = make_optimizer(model, args.lr, args.weight_decay, args.optimizer,
-                         parse_group_lrs(args.group_lr))
     sched = make_scheduler(opt, args.warmup, args.max_steps, "constant")
     graph_params = dict(beta=args.beta, alpha=args.alpha, theta=args.theta) \
         if args.graph == "agc" else {}
@@ -331,8 +437,8 @@ def train(args) -> dict:
                    args.pair_device, args.graph, graph_params, args.seed)) as pool:
         pipe = PairPipeline(pool, len(paths), depth=2 * workers, seed=args.seed)
         probe = []
-        while len(probe) < args.probe_pairs:
-            probe += pipe.ready(block=True)
+        while len(probe) < args.probe_pairs:   # PairError if the pool makes none in time
+            probe += pipe.ready(block=True, deadline=end)
         probe = probe[:args.probe_pairs]      # never trained on
         log.write(event="probe", step=0,
                   probe_loss=probe_loss(model, probe, args.device, weights))
@@ -359,12 +465,18 @@ def train(args) -> dict:
 def join(parts_dir: Path, tag: str, output: Path, carhynet_weights: str | None) -> Path:
     """matcher_TAG.part*.pt of ``parts_dir`` -> ``output``/gims_matcher.pt (fp16, this
     project's weight-file format), with a copy of the CAR-HyNet it was trained on beside it so
-    that the folder is an evaluate.py --weights folder. Refuses an incomplete or mixed set."""
-    from models.gnn_matcher import GNNMatcher, save_gnn_matcher
+    that the folder is an evaluate.py --weights folder. Refuses an incomplete or mixed set, or
+    a part that is not one; every input is checked before anything is written."""
+    from models.gnn_matcher import save_gnn_matcher
+    check_output_dir(output, "--output")
+    carhynet = Path(carhynet_weights) / "car_hynet.pt" if carhynet_weights else None
+    if carhynet is not None and not carhynet.is_file():
+        raise FileNotFoundError(f"--carhynet_weights: no {carhynet} to copy beside the matcher "
+                                f"(pass --carhynet_weights '' to skip the copy)")
     files = sorted(parts_dir.glob(f"matcher_{tag}.part*.pt"))
     if not files:
         raise FileNotFoundError(f"no matcher_{tag}.part*.pt in {parts_dir}")
-    loaded = [torch.load(f, map_location="cpu", weights_only=True) for f in files]
+    loaded = [load_part(f) for f in files]
     expected = loaded[0]["parts"]
     if sorted(p["part"] for p in loaded) != list(range(expected)) or \
             any(p["parts"] != expected or p["meta"].get("step") != loaded[0]["meta"].get("step")
@@ -375,17 +487,45 @@ def join(parts_dir: Path, tag: str, output: Path, carhynet_weights: str | None) 
     if len(state) != loaded[0]["keys"]:
         raise ValueError(f"{parts_dir}: matcher_{tag} parts hold {len(state)} of "
                          f"{loaded[0]['keys']} tensors")
-    config = dict(loaded[0]["config"], sage_backend="auto")   # here DGL may run it
-    model = GNNMatcher(config)
-    model.load_state_dict({k: v.float() for k, v in state.items()})
+    model = matcher_from_parts(loaded[0]["config"], state, f"{parts_dir}: matcher_{tag} parts")
     output.mkdir(parents=True, exist_ok=True)
     target = output / "gims_matcher.pt"
     meta = loaded[0]["meta"]
     save_gnn_matcher(model, target, {"device_run": {"step": meta.get("step"),
                                                     "command": meta.get("command")}}, half=True)
-    if carhynet_weights:
-        shutil.copy2(Path(carhynet_weights) / "car_hynet.pt", output / "car_hynet.pt")
+    if carhynet is not None:
+        shutil.copy2(carhynet, output / "car_hynet.pt")
     return target
+
+
+# What save_parts writes in each part, and the type join relies on.
+PART_FIELDS = {"config": dict, "model": dict, "meta": dict, "part": int, "parts": int,
+               "keys": int}
+
+
+def load_part(path: Path) -> dict:
+    """One part file; a ValueError naming it when it is truncated, not a torch file, or not
+    a part (a download cut short must be a line, not a traceback)."""
+    from models.weights import load_checkpoint
+    part = load_checkpoint(path, "cpu")          # ValueError naming the file if unreadable
+    if not isinstance(part, dict) or \
+            any(not isinstance(part.get(k), t) for k, t in PART_FIELDS.items()):
+        raise ValueError(f"{path} is not a matcher part (expected a dict with "
+                         f"{', '.join(PART_FIELDS)})")
+    return part
+
+
+def matcher_from_parts(config: dict, state: dict, what: str):
+    """The matcher of a part set's config and joined state, checked key by key and shape by
+    shape (``check_state``): a ValueError starting with ``what`` otherwise."""
+    from models.gnn_matcher import GNNMatcher
+    from models.reference_checkpoints import check_state
+    try:
+        model = GNNMatcher(dict(config, sage_backend="auto"))   # here DGL may run it
+        model.load_state_dict(check_state(state, model.state_dict(), "GNN matcher"))
+    except (TypeError, ValueError) as exc:     # unknown config keys; key or shape mismatch
+        raise ValueError(f"{what}: {exc}") from None
+    return model
 
 
 # --------------------------------------------------------------------------- command line
@@ -403,6 +543,20 @@ TRAIN_RANGES = {
 PACK_RANGES = {"max_mib": above(0), "seed": at_least(0), "heldout": at_least(0),
                "val": at_least(0), "split_seed": at_least(0),
                "quality": (lambda v: 0 <= v <= 100, "in [0, 100]")}
+
+
+def check_device(p: argparse.ArgumentParser, flag: str, value: str) -> None:
+    """p.error unless ``value`` names a device torch can use here: a bad one would fail only
+    in the run, or in every pair worker (which the pool would restart without end)."""
+    try:
+        device = torch.device(value)
+    except RuntimeError:
+        p.error(f"--{flag} {value!r} is not a torch device (cpu, cuda, cuda:N)")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        p.error(f"--{flag} {value}: no CUDA device here (use --device cpu for a dry run)")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        p.error(f"--{flag} {value}: there are {torch.cuda.device_count()} CUDA devices here")
+
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = OneLineErrorParser(prog="python -m training.device_run",
@@ -468,8 +622,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         check_ranges(p, args, PACK_RANGES)
     if args.verb == "train":
         args.pair_device = args.pair_device or args.device
-        if args.device.startswith("cuda") and not torch.cuda.is_available():
-            p.error("--device cuda: no CUDA device here (use --device cpu for a dry run)")
+        for flag in ("device", "pair_device"):
+            check_device(p, flag, getattr(args, flag))
         check_ranges(p, args, TRAIN_RANGES, {"size": at_least(64)})
         from models.losses import resolve_loss_weights
         try:
@@ -495,9 +649,12 @@ def main(argv=None) -> int:
             target = join(Path(args.parts_dir), args.tag, Path(args.output),
                           args.carhynet_weights)
             print(f"wrote {target}")
-    except (DatasetError, FileNotFoundError, ValueError) as exc:
+    except (DatasetError, PairError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:            # pack and save_parts have removed their partial files
+        print("interrupted", file=sys.stderr)
+        return 130
     return 0
 
 
