@@ -94,10 +94,12 @@ def pack_images(sources: list[Path], folder: Path, max_mib: float, quality: int
     pack would fail only on the device."""
     import cv2
     from datasets.errors import DatasetError
+    from datasets.images import read_image
     budget, used, files, too_big = max_mib * 2 ** 20, 0, [], None
     for source in sources:
-        image = cv2.imread(str(source), cv2.IMREAD_COLOR)
-        if image is None:
+        try:       # as training reads it: a cut-off JPEG is skipped, without libjpeg's line
+            image = read_image(source)
+        except DatasetError:
             continue
         h, w = image.shape[:2]
         scale = min(1.0, max(PACK_SIZE[0] / w, PACK_SIZE[1] / h))
