@@ -39,8 +39,11 @@ def carhynet_index(cache: Path, fingerprint: str) -> dict[bytes, tuple[np.ndarra
 
 def pair_features(path: Path, index: dict) -> tuple[dict, list]:
     """(cached pair, [(sizes, descriptors) of image 0, of image 1]) from ``carhynet_index``;
-    KeyError when its images are not in the index."""
+    KeyError (the callers' one-line error) when it is unreadable or not a prediction, or when
+    its images are not in the index."""
     z = load_npz(path)
+    if z is None or "keypoints0" not in z or "keypoints1" not in z:
+        raise KeyError(f"{path}: unreadable or not a cached prediction")
     features = [index.get(np.asarray(z[k], np.float32).tobytes()) for k in ("keypoints0", "keypoints1")]
     if features[0] is None or features[1] is None:
         raise KeyError(f"{path.name}: these weights' CAR-HyNet features of the pair are not in "

@@ -782,3 +782,13 @@ def test_confidence_precision_refuses_a_bad_prediction_file_before_printing(tmp_
             conf.main([f"a={good}", "--keep", keep])
         err = _one_line_error(capsys)
         assert "usage" not in err and "--keep: each value must be in (0, 1]" in err
+
+
+def test_cached_pair_probes_refuse_an_unreadable_prediction_with_their_key_error(tmp_path):
+    """size_dustbin.py and descriptor_whitening.py turn this KeyError into their one line."""
+    cached_pairs = _benchmark("cached_pairs")
+    (tmp_path / "cut.npz").write_bytes(b"PK\x03\x04 cut here")
+    np.savez(tmp_path / "other.npz", xy=np.zeros((2, 2)))            # a features file
+    for name in ("cut.npz", "other.npz"):
+        with pytest.raises(KeyError, match="unreadable or not a cached prediction"):
+            cached_pairs.pair_features(tmp_path / name, {})
