@@ -46,7 +46,7 @@ from evaluation.harness import (Protocol, check_weights, find_pair,  # noqa: E40
                                 summarize)
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
-from matching.cli import OneLineErrorParser  # noqa: E402
+from matching.cli import OneLineErrorParser, above, at_least, check_ranges  # noqa: E402
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings  # noqa: E402
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
@@ -173,26 +173,23 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             p.error("--tables oxford needs --set oxford-affine or graf")
     else:
         args.tables = (["oxford"] if args.set in OXFORD_SETS else []) + ["auc", "mn", "pictures"]
-    for flag in ("limit", "workers", "num_pairs", "cgm_keypoints"):
-        value = getattr(args, flag)
-        if value is not None and value < 1:
-            p.error(f"--{flag} must be at least 1")
-    if args.max_keypoints < 0 or args.pictures < 0 or args.latency_warmup < 0:
-        p.error("--max_keypoints, --pictures and --latency_warmup cannot be negative")
-    if not args.thresholds or min(args.thresholds) <= 0:
-        p.error("--thresholds must be positive")
-    if args.seed < 0 or args.ransac_seed < 0 or args.min_matches < 0:
-        p.error("--seed, --ransac_seed and --min_matches cannot be negative")
-    if not args.correct_threshold > 0:
-        p.error("--correct_threshold must be positive (px)")
-    if min(args.eval_size) < 64:
-        p.error("--eval_size needs W and H of at least 64 px")
+    if not args.thresholds:
+        p.error("--thresholds needs at least one value")
+    check_ranges(p, args, RANGES, LIST_RANGES)
     grid = parse_grid(args.grid, args.grid_beta, args.grid_alpha, args.grid_theta)
     try:        # every grid point must be settings a Matcher accepts
         for beta, alpha, theta in product(grid["beta"], grid["alpha"], grid["theta"]):
             check_agc_settings(beta, alpha, theta)
     except ValueError as exc:
         p.error(f"--grid_beta/--grid_alpha/--grid_theta: {exc}")
+
+
+# The numeric flags' ranges (matching.cli.check_ranges: one line, exit 2, NaN refused too).
+RANGES = {"limit": at_least(1), "workers": at_least(1), "num_pairs": at_least(1),
+          "cgm_keypoints": at_least(1), "max_keypoints": at_least(0), "pictures": at_least(0),
+          "latency_warmup": at_least(0), "seed": at_least(0), "ransac_seed": at_least(0),
+          "min_matches": at_least(0), "correct_threshold": above(0)}
+LIST_RANGES = {"thresholds": above(0), "eval_size": at_least(64)}
 
 
 def _device(name: str) -> str:

@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from matching.cli import OneLineErrorParser, above, at_least, check_ranges
+from matching.cli import OneLineErrorParser, above, at_least, check_folder_flags, check_ranges
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
@@ -198,11 +198,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     except ValueError as exc:
         p.error(str(exc))
     check_ranges(p, args, RANGES, LIST_RANGES)
-    for flag in ("output", "cache", "export"):
-        # A file where a folder goes would fail at its mkdir, after the data work.
-        value = getattr(args, flag)
-        if value and Path(value).exists() and not Path(value).is_dir():
-            p.error(f"--{flag} {value} is a file, not a folder")
+    check_folder_flags(p, args, ("output", "cache", "export"))
     if args.accumulate < 1:
         p.error("--accumulate must be >= 1")
     if args.warmup < 0:

@@ -21,8 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from evaluation.cache import load_npz  # noqa: E402
-from match_offsets import matched_points, pair_error, pair_offsets  # noqa: E402
+from match_offsets import load_prediction, matched_points, pair_error, pair_offsets  # noqa: E402
 from precision_by_scale import cached_features  # noqa: E402
 
 SCALE = 10.0          # the start's s (models/matcher_init.py): scores (s^2 / 8) cos
@@ -41,9 +40,10 @@ def pair_features(path: Path, index: dict) -> tuple[dict, list]:
     """(cached pair, [(sizes, descriptors) of image 0, of image 1]) from ``carhynet_index``;
     KeyError (the callers' one-line error) when it is unreadable or not a prediction, or when
     its images are not in the index."""
-    z = load_npz(path)
-    if z is None or "keypoints0" not in z or "keypoints1" not in z:
-        raise KeyError(f"{path}: unreadable or not a cached prediction")
+    try:
+        z = load_prediction(path, ("keypoints0", "keypoints1"))
+    except ValueError:
+        raise KeyError(f"{path}: unreadable or not a cached prediction") from None
     features = [index.get(np.asarray(z[k], np.float32).tobytes()) for k in ("keypoints0", "keypoints1")]
     if features[0] is None or features[1] is None:
         raise KeyError(f"{path.name}: these weights' CAR-HyNet features of the pair are not in "

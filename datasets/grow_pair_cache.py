@@ -31,7 +31,8 @@ from datasets.errors import DatasetError  # noqa: E402
 from datasets.feature_cache import (pair_record, cache_key, carhynet_fingerprint,  # noqa: E402
                                     describe_record, has_descriptors, save_record,
                                     split_images, write_settings)
-from matching.cli import OneLineErrorParser, at_least, check_ranges  # noqa: E402
+from matching.cli import (OneLineErrorParser, at_least, check_folder_flags,  # noqa: E402
+                          check_ranges)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -53,8 +54,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--limit", type=int, default=0, help="only the first N training images")
     args = p.parse_args(argv)
     check_ranges(p, args, RANGES, {"size": at_least(64)})
-    if Path(args.cache).exists() and not Path(args.cache).is_dir():
-        p.error(f"--cache {args.cache} is a file, not a folder")
+    check_folder_flags(p, args, ("cache",))
     return args
 
 

@@ -7,6 +7,7 @@ decode x.png as an image") are single lines, so flag errors are made to look the
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 class OneLineErrorParser(argparse.ArgumentParser):
@@ -45,3 +46,12 @@ def check_ranges(p: argparse.ArgumentParser, args: argparse.Namespace, ranges: d
         bad = [v for v in getattr(args, name) if not ok(v)]
         if bad:
             p.error(f"--{name}: each value must be {what}, got {bad[0]:g}")
+
+
+def check_folder_flags(p: argparse.ArgumentParser, args: argparse.Namespace, flags) -> None:
+    """p.error (one line, exit 2) when a folder flag names an existing file: its mkdir would
+    fail only later, after the data work. Unset flags are skipped."""
+    for flag in flags:
+        value = getattr(args, flag)
+        if value and Path(value).exists() and not Path(value).is_dir():
+            p.error(f"--{flag} {value} is a file, not a folder")

@@ -272,10 +272,18 @@ def save_gnn_matcher(model: GNNMatcher, path: Union[str, os.PathLike],
     atomic_torch_save({"config": model.config.to_dict(), "model": state, "meta": meta}, path)
 
 
-def _key_mismatch(model: nn.Module, state: dict) -> tuple[list[str], list[str]]:
-    """(keys the model has and ``state`` lacks, keys ``state`` has and the model lacks)."""
+def _state_mismatch(model: nn.Module, state: dict, exc: RuntimeError) -> str:
+    """One line for load_state_dict's report, which lists every key on lines of its own (3 kB
+    for a part of a file): how many keys are missing or unexpected and the first of each,
+    else (all keys there) its first size mismatch."""
     want, have = set(model.state_dict()), set(state)
-    return sorted(want - have), sorted(have - want)
+    missing, unexpected = sorted(want - have), sorted(have - want)
+    if missing or unexpected:
+        return (f"not a complete GNN matcher for its config ({len(missing)} missing keys, "
+                f"first {missing[:1]}; {len(unexpected)} unexpected, first {unexpected[:1]})")
+    lines = str(exc).splitlines() or [""]
+    detail = " ".join(lines[min(1, len(lines) - 1)].split())[:160]   # the line after the heading
+    return f"weights do not fit its config ({detail})"
 
 
 def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.device] = "cpu",
@@ -302,18 +310,10 @@ def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.dev
     state = ckpt.get("ema") or ckpt.get("model")
     if not isinstance(state, dict):
         raise ValueError(f"{path}: not a GNN matcher weight file (no 'model' state_dict)")
-    # Torch lists every missing key on lines of their own (3 kB for a part of a file): say
-    # how many and the first of each instead, on one line.
-    missing, unexpected = _key_mismatch(model, state)
-    if missing or unexpected:
-        raise ValueError(f"{path}: not a complete GNN matcher for its config ({len(missing)} "
-                         f"missing keys, first {missing[:1]}; {len(unexpected)} unexpected, "
-                         f"first {unexpected[:1]})")
     try:
         model.load_state_dict(state)
-    except RuntimeError as exc:         # a size mismatch: the same multi-line report
-        detail = " ".join(str(exc).split("\n", 2)[1].split())[:160]
-        raise ValueError(f"{path}: weights do not fit its config ({detail})") from None
+    except RuntimeError as exc:
+        raise ValueError(f"{path}: {_state_mismatch(model, state, exc)}") from None
     model.meta = dict(ckpt.get("meta", {}))
     model.meta.update(source=path, weights=f"GNN matcher {path} (this project's format)")
     return model.to(device).eval()
