@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matching.io import atomic_write
+from matching.io import atomic_write_together
 
 FEATURES_FILE = "features.h5"
 MATCHES_FILE = "matches.h5"
@@ -53,8 +53,9 @@ def write_hloc(jobs, output_dir: str | Path, image_sizes: dict[str, tuple[int, i
                                                      np.asarray(z["match_confidence"], np.float32))
         for name, image in ((job.name0, job.image0), (job.name1, job.image1)):
             sizes[name] = image_sizes.get(name) or _read_size(image)
-    atomic_write(out / FEATURES_FILE, lambda tmp: _write_features(tmp, keypoints, sizes))
-    atomic_write(out / MATCHES_FILE, lambda tmp: _write_matches(tmp, pairs))
+    # the two files appear together: hloc reads each pair's matches against the features
+    atomic_write_together([(out / FEATURES_FILE, lambda tmp: _write_features(tmp, keypoints, sizes)),
+                           (out / MATCHES_FILE, lambda tmp: _write_matches(tmp, pairs))])
     return len(pairs)
 
 

@@ -76,9 +76,8 @@ def quiet_imdecode(data: np.ndarray, flags: int = cv2.IMREAD_UNCHANGED) -> np.nd
         cv2.setLogLevel(level)
 
 
-def atomic_write(path: str | os.PathLike, write) -> None:
-    """Call write(tmp_path) for a temporary file beside ``path``, then rename it into place."""
-    path = Path(path)
+def _temp_beside(path: Path) -> str:
+    """An empty temporary file in ``path``'s folder (made if missing), named after it."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(
@@ -89,21 +88,58 @@ def atomic_write(path: str | os.PathLike, write) -> None:
     except OSError as exc:
         raise OSError(f"cannot write {path}: {exc.strerror or exc}") from exc
     os.close(fd)
+    return tmp
+
+
+def atomic_write(path: str | os.PathLike, write) -> None:
+    """Call write(tmp_path) for a temporary file beside ``path``, then rename it into place."""
+    atomic_write_together([(path, write)])
+
+
+def atomic_write_together(outputs) -> None:
+    """Write files that belong together (a video and its frame table, hloc's two h5 files).
+
+    ``outputs``: (path, write) pairs; each write(tmp_path) fills a temporary file beside its
+    path. The renames into place come only after every write has succeeded, so an error or
+    Ctrl-C during any write changes none of the files: the set is never left out of step
+    (but for the moment between two renames).
+    """
+    temps: list[tuple[str, Path]] = []
     try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; outputs are ordinary files
-        os.replace(tmp, path)
+        for path, write in outputs:
+            path = Path(path)
+            temps.append((_temp_beside(path), path))
+            write(temps[-1][0])
+            os.chmod(temps[-1][0], 0o644)  # mkstemp makes 0600 files; outputs are ordinary files
+        for tmp, path in temps:
+            os.replace(tmp, path)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for tmp, _ in temps:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
         raise
 
 
-def save_npz(path: str | os.PathLike, **arrays) -> None:
+def npz_writer(**arrays):
+    """write(tmp) for atomic_write: an uncompressed .npz of ``arrays``."""
     def write(tmp):
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
-    atomic_write(Path(path), write)
+    return write
+
+
+def csv_writer(fields, rows: list[dict]):
+    """write(tmp) for atomic_write: ``rows`` (dicts; missing fields left blank) under a
+    ``fields`` header."""
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(fields), restval="")
+    writer.writeheader()
+    writer.writerows(rows)
+    return lambda tmp: Path(tmp).write_text(text.getvalue())
+
+
+def save_npz(path: str | os.PathLike, **arrays) -> None:
+    atomic_write(Path(path), npz_writer(**arrays))
 
 
 def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
@@ -120,8 +156,4 @@ def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
 
 def save_csv(path: str | os.PathLike, fields, rows: list[dict]) -> None:
     """``rows`` (dicts; missing fields left blank) under a ``fields`` header, written whole."""
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=list(fields), restval="")
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text.getvalue()))
+    atomic_write(Path(path), csv_writer(fields, rows))

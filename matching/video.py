@@ -10,8 +10,8 @@ sequence of its images in name order; a frame of another size than the first is 
 since a video's frames share one size. ``<output stem>_frames.csv`` lists every frame's counts,
 and ``<output stem>_frames.npz`` holds ``frames`` (F,), ``homographies`` (F,3,3; reference ->
 frame in their pixels, a resized frame's after resizing; NaN where RANSAC found none) and
-``inliers`` (F,), for stabilising or fusing. The files are written whole or not at all (an
-error or Ctrl-C leaves none).
+``inliers`` (F,), for stabilising or fusing. The three files are written whole and together,
+or not at all: an error or Ctrl-C leaves none of them changed.
 """
 from __future__ import annotations
 
@@ -24,7 +24,8 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from matching.io import ImageError, atomic_write, load_image, save_csv, save_npz, to_bgr_uint8
+from matching.io import (ImageError, atomic_write_together, csv_writer, load_image, npz_writer,
+                         to_bgr_uint8)
 from matching.viz import draw_result
 
 # Output containers and the codecs OpenCV's FFmpeg build writes into them.
@@ -140,13 +141,19 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
             if writer is not None:
                 writer.release()
 
-    atomic_write(output, write_video)       # the video whole, or no file at all
+    def write_table(tmp: str) -> None:     # runs after write_video: summary.rows is full
+        csv_writer(CSV_FIELDS, summary.rows)(tmp)
+
+    def write_homographies(tmp: str) -> None:
+        npz_writer(frames=np.array([r["frame"] for r in summary.rows], np.int64),
+                   homographies=np.array(summary.homographies, np.float64).reshape(-1, 3, 3),
+                   inliers=np.array([r["inliers"] for r in summary.rows], np.int64))(tmp)
+
     summary.csv_path = output.with_name(f"{output.stem}_frames.csv")
-    save_csv(summary.csv_path, CSV_FIELDS, summary.rows)
     summary.npz_path = output.with_name(f"{output.stem}_frames.npz")
-    save_npz(summary.npz_path, frames=np.array([r["frame"] for r in summary.rows], np.int64),
-             homographies=np.array(summary.homographies, np.float64).reshape(-1, 3, 3),
-             inliers=np.array([r["inliers"] for r in summary.rows], np.int64))
+    # the video and its two tables appear together, or none of them changes
+    atomic_write_together([(output, write_video), (summary.csv_path, write_table),
+                           (summary.npz_path, write_homographies)])
     return summary
 
 

@@ -171,6 +171,25 @@ def test_hloc_files_hold_one_keypoint_set_per_image_and_every_pair(image_dir, tm
     assert not (out / "matches.h5").exists()
 
 
+
+def test_an_interrupt_while_writing_matches_h5_leaves_features_h5_as_it_was(image_dir, tmp_path,
+                                                                           monkeypatch, capsys):
+    """hloc reads each pair's matches against the image's features: the two files are
+    written together, so an interrupt cannot leave a new features.h5 beside an old matches.h5."""
+    import matching.hloc_export as hloc_export
+    out = tmp_path / "out"
+    (image_dir / "pairs.txt").write_text("a.png b.png\n")
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, "--hloc", *FAST) == 0
+    before = {name: (out / name).read_bytes() for name in ("features.h5", "matches.h5")}
+    (image_dir / "pairs.txt").write_text("a.png b.png\na.png c.png\n")
+
+    def interrupted(tmp, pairs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(hloc_export, "_write_matches", interrupted)
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, "--hloc", *FAST) == 130
+    assert {name: (out / name).read_bytes() for name in before} == before
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]   # no temporaries
+
 def test_hloc_needs_pairs():
     with pytest.raises(SystemExit):
         match.parse_args(["--hloc"])

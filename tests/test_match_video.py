@@ -124,3 +124,17 @@ def test_an_empty_video_file_is_one_line_without_ffmpegs_own(tmp_path):
                           capture_output=True, text=True, cwd=match.__file__.rsplit("/", 1)[0])
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "cannot open" in proc.stderr, proc.stderr
+
+
+def test_an_interrupt_while_writing_the_tables_leaves_no_video(tmp_path, frame_dir, monkeypatch):
+    """The video, its CSV and its .npz appear together: an interrupt as the last of them is
+    written leaves none of them (a video without its tables, or with the last run's)."""
+    import matching.video as video
+
+    def interrupted(**arrays):
+        def write(tmp):
+            raise KeyboardInterrupt
+        return write
+    monkeypatch.setattr(video, "npz_writer", interrupted)
+    assert run_cli("--video", frame_dir, "--output_video", tmp_path / "m.mp4", *FAST) == 130
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames"]
