@@ -31,7 +31,7 @@ os.environ.setdefault("DGLBACKEND", "pytorch")
 
 from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
-from matching.cli import OneLineErrorParser  # noqa: E402
+from matching.cli import OneLineErrorParser, device_error  # noqa: E402
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
@@ -148,6 +148,9 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error(f"--{flag} must end in one of {', '.join(allowed)}")
     if args.graph_viz and args.method not in ("gims", "dgims", None):
         p.error("--graph_viz needs --method gims or dgims")
+    problem = device_error("device", args.device)
+    if problem:
+        p.error(problem)
     return args
 
 

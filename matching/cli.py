@@ -55,3 +55,25 @@ def check_folder_flags(p: argparse.ArgumentParser, args: argparse.Namespace, fla
         value = getattr(args, flag)
         if value and Path(value).exists() and not Path(value).is_dir():
             p.error(f"--{flag} {value} is a file, not a folder")
+
+
+def device_error(flag: str, value: str) -> str | None:
+    """Why ``--flag value`` names no device this project can run on here, in one line, or
+    None when it does: cpu, cuda or cuda:N with N below this machine's CUDA device count.
+
+    Checked before any work: torch would refuse a bad name only at the first tensor moved
+    there, with its list of twenty device types, or (mps, xla, ...) run code this project
+    was never tested on.
+    """
+    import torch
+    try:
+        device = torch.device(value)
+    except (RuntimeError, TypeError):
+        return f"--{flag} {value!r} is not a device name (cpu, cuda or cuda:N)"
+    if device.type not in ("cpu", "cuda"):
+        return f"--{flag} {value}: this project runs on cpu or cuda only"
+    if device.type == "cuda" and not torch.cuda.is_available():
+        return f"--{flag} {value}: this torch build sees no CUDA device (use cpu)"
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        return f"--{flag} {value}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+    return None

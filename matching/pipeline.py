@@ -22,6 +22,7 @@ import torch
 
 from features.patches import extract_patches
 from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
+from matching.cli import device_error
 from matching.io import MAX_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
 from matching.ransac import (DEFAULT_ESTIMATOR, RANSAC_SEED, RANSAC_THRESHOLD, RansacResult,
@@ -62,8 +63,9 @@ class MatchOptions:
             raise ValueError("resize needs W and H of at least 64 px")
         if not 0 < self.ratio <= 1:
             raise ValueError("ratio must be in (0, 1]")
-        if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ValueError("--device cuda asked for, but this torch build sees no CUDA device")
+        problem = device_error("device", self.device)
+        if problem:
+            raise ValueError(problem)
         check_estimator(self.estimator)
         if self.refit_px is not None and not self.refit_px > 0:
             raise ValueError("refit_px must be > 0 (or None: OpenCV's fit, the protocol)")

@@ -347,7 +347,7 @@ def test_train_refuses_bad_input_before_the_log_and_the_pool(photos, random_carh
         with pytest.raises(SystemExit) as exc:
             device_run.main(train_argv(photos, out, flag, "bogus"))
         assert exc.value.code == 2
-        assert "not a torch device" in one_line_error(capsys)
+        assert "not a device name" in one_line_error(capsys)
 
 
 def test_a_pair_worker_that_cannot_start_fails_its_jobs(monkeypatch):

@@ -9,6 +9,7 @@ import pytest
 
 import match
 from matching.io import save_npz
+from matching.pipeline import MatchOptions
 
 KEYS = {"keypoints0", "keypoints1", "matches", "match_confidence", "homography", "inliers"}
 
@@ -208,6 +209,34 @@ def test_bad_flag_values_are_one_line_errors(tmp_path, pair_files, capsys):
     with pytest.raises(SystemExit):                   # an output path that is a folder
         match.parse_args(["--image0", str(p0), "--image1", str(p1), "--output", str(tmp_path)])
 
+
+
+@pytest.mark.parametrize("device, says", [
+    ("bogus", "not a device name (cpu, cuda or cuda:N)"),
+    ("", "not a device name"),
+    ("mps", "runs on cpu or cuda only"),             # torch knows it, this project does not
+])
+def test_a_device_this_project_cannot_use_is_refused_before_any_work(device, says, capsys):
+    with pytest.raises(SystemExit) as exc:
+        match.parse_args(["--device", device])          # the demo: nothing read or matched
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0], err
+
+
+def test_device_error_names_the_cuda_devices_there_are(monkeypatch):
+    import torch
+
+    from matching.cli import device_error
+    assert device_error("device", "cpu") is None and device_error("device", "cpu:0") is None
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert "sees no CUDA device" in device_error("device", "cuda")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert device_error("gpu", "cuda:1") is None
+    assert device_error("gpu", "cuda:2") == "--gpu cuda:2: this machine has 2 CUDA device(s)"
+    with pytest.raises(ValueError, match="this machine has 2"):   # the Python API says the same
+        MatchOptions(method="ssn", device="cuda:3").validate()
 
 def test_unwritable_output_is_one_line_error_before_any_file(tmp_path, pair_files, capsys):
     p0, p1, _ = pair_files

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from matching.cli import OneLineErrorParser, above, at_least, check_ranges
+from matching.cli import OneLineErrorParser, above, at_least, check_ranges, device_error
 
 PART_BYTES = 15 * 2 ** 20          # the device tool returns files of at most 16 MiB
 PACK_SIZE = (640, 480)             # the matcher's training size (train.py --size)
@@ -550,14 +550,9 @@ PACK_RANGES = {"max_mib": above(0), "seed": at_least(0), "heldout": at_least(0),
 def check_device(p: argparse.ArgumentParser, flag: str, value: str) -> None:
     """p.error unless ``value`` names a device torch can use here: a bad one would fail only
     in the run, or in every pair worker (which the pool would restart without end)."""
-    try:
-        device = torch.device(value)
-    except RuntimeError:
-        p.error(f"--{flag} {value!r} is not a torch device (cpu, cuda, cuda:N)")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        p.error(f"--{flag} {value}: no CUDA device here (use --device cpu for a dry run)")
-    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
-        p.error(f"--{flag} {value}: there are {torch.cuda.device_count()} CUDA devices here")
+    problem = device_error(flag, value)
+    if problem:
+        p.error(problem)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
