@@ -46,7 +46,7 @@ from evaluation.harness import (Protocol, check_weights, find_pair,  # noqa: E40
                                 summarize)
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
-from matching.cli import OneLineErrorParser, above, at_least, check_ranges  # noqa: E402
+from matching.cli import AGC_RANGES, OneLineErrorParser, above, at_least, check_ranges  # noqa: E402
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings  # noqa: E402
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
@@ -188,7 +188,7 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
 RANGES = {"limit": at_least(1), "workers": at_least(1), "num_pairs": at_least(1),
           "cgm_keypoints": at_least(1), "max_keypoints": at_least(0), "pictures": at_least(0),
           "latency_warmup": at_least(0), "seed": at_least(0), "ransac_seed": at_least(0),
-          "min_matches": at_least(0), "correct_threshold": above(0)}
+          "min_matches": at_least(0), "correct_threshold": above(0), **AGC_RANGES}
 LIST_RANGES = {"thresholds": above(0), "eval_size": at_least(64)}
 
 

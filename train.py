@@ -16,7 +16,8 @@ import os
 import sys
 from pathlib import Path
 
-from matching.cli import OneLineErrorParser, above, at_least, check_folder_flags, check_ranges
+from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, check_folder_flags,
+                         check_ranges)
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
@@ -271,8 +272,7 @@ RANGES = {
     "seed": at_least(0), "lr": at_least(0), "weight_decay": at_least(0),
     "batch_size": at_least(1), "pairs_per_batch": at_least(1), "clip_grad": above(0),
     "margin": above(0), "shift_margin": at_least(0), "shift_weight": at_least(0),
-    "max_keypoints": at_least(0), "val_keypoints": at_least(0), "beta": above(0),
-    "alpha": (lambda v: 0 <= v <= 100, "in [0, 100]"), "theta": at_least(0),
+    "max_keypoints": at_least(0), "val_keypoints": at_least(0), **AGC_RANGES,
     "match_threshold": (lambda v: 0 <= v < 1, "in [0, 1)"),
     "pair_workers": (lambda v: v in (0, 1), "0 or 1"), "init_scale": above(0),
     "cache_workers": at_least(1), "log_every": at_least(1), "val_every": at_least(0),

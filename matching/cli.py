@@ -30,6 +30,12 @@ def above(low):
     return lambda v: v > low, f"> {low}"
 
 
+# The AGC settings a Matcher accepts (matching.pipeline.check_agc_settings); the scripts'
+# --beta/--alpha/--theta flags are held to the same ranges before any work.
+AGC_RANGES = {"beta": above(0), "alpha": (lambda v: 0 <= v <= 100, "in [0, 100]"),
+              "theta": at_least(0)}
+
+
 def check_ranges(p: argparse.ArgumentParser, args: argparse.Namespace, ranges: dict,
                  list_ranges: dict | None = None) -> None:
     """p.error (one line, exit 2) on the first flag outside its range.

@@ -22,7 +22,7 @@ import torch
 
 from features.patches import extract_patches
 from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
-from matching.cli import device_error
+from matching.cli import AGC_RANGES, device_error
 from matching.io import MAX_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
 from matching.ransac import (DEFAULT_ESTIMATOR, RANSAC_SEED, RANSAC_THRESHOLD, RansacResult,
@@ -79,10 +79,12 @@ class MatchOptions:
 
 
 def check_agc_settings(beta: float, alpha: float, theta: int) -> None:
-    """The AGC settings a Matcher accepts (ValueError otherwise); evaluate.py holds its
-    parameter grid to the same rule before it runs."""
-    if beta <= 0 or not 0 <= alpha <= 100 or theta < 0:
-        raise ValueError("AGC needs beta > 0, 0 <= alpha <= 100 and theta >= 0")
+    """ValueError unless the AGC settings are in AGC_RANGES; evaluate.py holds its parameter
+    grid to the same rule before it runs."""
+    for name, value in (("beta", beta), ("alpha", alpha), ("theta", theta)):
+        ok, what = AGC_RANGES[name]
+        if not ok(value):
+            raise ValueError(f"AGC's {name} must be {what}, got {value:g}")
 
 
 @dataclass

@@ -68,6 +68,7 @@ def test_train_refuses_every_numeric_flag_out_of_range(capsys):
     ["--seed", "-1"], ["--ransac_seed", "-1"], ["--min_matches", "-1"],
     ["--correct_threshold", "0"], ["--eval_size", "0", "0"], ["--grid_beta", "10,-1"],
     ["--grid_alpha", "200"], ["--grid_theta", "-1"],
+    ["--beta", "nan"], ["--beta", "0"], ["--alpha", "-1"], ["--theta", "-1"],   # AGC_RANGES
 ])
 def test_evaluate_refuses_protocol_values_out_of_range(argv, capsys):
     err = refusal("evaluate", ["--set", "samples", *argv], capsys)

@@ -238,6 +238,15 @@ def test_device_error_names_the_cuda_devices_there_are(monkeypatch):
     with pytest.raises(ValueError, match="this machine has 2"):   # the Python API says the same
         MatchOptions(method="ssn", device="cuda:3").validate()
 
+
+@pytest.mark.parametrize("setting, says", [(dict(beta=float("nan")), "beta must be > 0, got nan"),
+                                           (dict(alpha=101.0), "alpha must be in [0, 100]"),
+                                           (dict(theta=-1), "theta must be >= 0")])
+def test_agc_settings_out_of_range_are_refused_by_the_matcher(setting, says):
+    """The same AGC_RANGES as the scripts' --beta/--alpha/--theta; NaN fails every test."""
+    with pytest.raises(ValueError, match=re.escape(says)):
+        MatchOptions(method="gims", **setting).validate()
+
 def test_unwritable_output_is_one_line_error_before_any_file(tmp_path, pair_files, capsys):
     p0, p1, _ = pair_files
     blocker = tmp_path / "afile"

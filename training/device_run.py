@@ -43,7 +43,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from matching.cli import OneLineErrorParser, above, at_least, check_ranges, device_error
+from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, check_ranges,
+                          device_error)
 
 PART_BYTES = 15 * 2 ** 20          # the device tool returns files of at most 16 MiB
 PACK_SIZE = (640, 480)             # the matcher's training size (train.py --size)
@@ -538,7 +539,7 @@ TRAIN_RANGES = {
     "minutes": above(0), "reserve_s": at_least(0), "workers": at_least(0), "lr": at_least(0),
     "weight_decay": at_least(0), "warmup": at_least(0), "max_steps": at_least(1),
     "clip_grad": above(0), "max_keypoints": at_least(0), "pairs_per_step": at_least(1),
-    "beta": above(0), "alpha": (lambda v: 0 <= v <= 100, "in [0, 100]"), "theta": at_least(0),
+    **AGC_RANGES,
     "buffer": at_least(1), "probe_pairs": at_least(1), "probe_every": at_least(1),
     "log_every": at_least(1), "seed": at_least(0),
 }
