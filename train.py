@@ -2,6 +2,7 @@
 
     python train.py --model carhynet --data ../shared/data/train-photos --output runs/carhynet
     python train.py --model gims --data DIR --carhynet_weights weights --gpus 0,1,2,3
+    python train.py --data /data/coco --gpus 0,1,2,3          # the same: gims is the default
     python train.py --model gims --data DIR --procs 2          # CPU DDP with gloo
 
 Images: a COCO root (train2017/), a flat folder or a list file. A seeded split keeps
@@ -34,7 +35,9 @@ DESCRIPTOR_INIT_DEFAULTS = dict(lr=1e-5, weight_decay=0.0, warmup=100)
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = OneLineErrorParser(description=__doc__.split("\n")[0])
-    p.add_argument("--model", choices=sorted(DEFAULTS), required=True)
+    p.add_argument("--model", choices=sorted(DEFAULTS), default="gims",
+                   help="gims (default): the GNN matcher, on the frozen CAR-HyNet of "
+                        "--carhynet_weights; carhynet: the patch descriptor")
     p.add_argument("--data", help="image folder, COCO root or list file (required to train)")
     p.add_argument("--output", help="run folder (default runs/<model>)")
     p.add_argument("--cache", default="cache", help="folder for precomputed pairs")

@@ -1182,3 +1182,12 @@ def test_paths_that_cannot_work_stop_before_any_file_is_written(photo_folder, tm
                 "--resume"], tmp_path) == 2
     assert "is unreadable" in capsys.readouterr().err
     assert (out / "args.json").read_text() == "the run's own"
+
+
+def test_the_model_defaults_to_the_matcher_as_the_briefs_multi_gpu_command_runs_it(capsys):
+    """``python train.py --data DIR --gpus 0,1,2,3`` trains the GIMS matcher on the shipped
+    CAR-HyNet, with the matcher's defaults (its start's learning rate, run folder runs/gims)."""
+    args = train.parse_args(["--data", "x"])
+    assert args.model == "gims" and args.output == "runs/gims" and args.carhynet_weights == "weights"
+    assert args.lr == train.parse_args(["--model", "gims", "--data", "x"]).lr
+    assert_refused(["--gpus", "0,1,2,3"], "--data is required", capsys)
