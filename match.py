@@ -221,11 +221,22 @@ def demo_method(weights_dir) -> tuple[str, str]:
     return "gims", f"weights from {folder}"
 
 
+# A homography from fewer inliers than this is flagged in the summary. Six pairs of unrelated
+# training photographs gave SIFT + ratio test 5-15 chance inliers (five of them under 12) at
+# the default 10,000 keypoints; 12 is also evaluate.py's --min_matches (the reference's).
+FEW_INLIERS = 12
+
+
 def summary(result: MatchResult, true_H=None, size0=None) -> list[str]:
     """Printed lines; with the true H (the demo) also the GT-correct matches and, given image
     0's (W, H), the estimate's mean corner error."""
     lines = [f"method {result.method}: {len(result.keypoints0)} + {len(result.keypoints1)} keypoints, "
              f"{result.num_matches} matches, {result.num_inliers} RANSAC inliers"]
+    if result.H is None:
+        lines.append("homography: none (RANSAC found no consistent set of matches)")
+    elif result.num_inliers < FEW_INLIERS:
+        lines.append(f"homography: from only {result.num_inliers} inliers, likely wrong "
+                     f"(do the images overlap?)")
     if true_H is not None:
         correct = correct_ends(result.keypoints0, result.endpoints1, true_H)
         lines.append(f"correct matches under the true homography (<3 px): {int(correct.sum())}")

@@ -151,6 +151,19 @@ def test_blank_image_gives_a_valid_empty_result(tmp_path, pair_files):
         assert np.isnan(z["homography"]).all()
 
 
+def test_the_summary_says_when_there_is_no_homography_or_a_doubtful_one():
+    """Unrelated photographs give RANSAC a handful of chance inliers and an H all the same:
+    the summary says so, so that nobody trusts its --warp_viz picture."""
+    from types import SimpleNamespace
+    result = SimpleNamespace(method="ssn", keypoints0=np.zeros((50, 2)), keypoints1=np.zeros((40, 2)),
+                             num_matches=30, num_inliers=7, H=np.eye(3), graph0=None, timings={})
+    assert "from only 7 inliers, likely wrong" in "\n".join(match.summary(result))
+    result.num_inliers = match.FEW_INLIERS
+    assert "homography:" not in "\n".join(match.summary(result))
+    result.H = None
+    assert "homography: none" in "\n".join(match.summary(result))
+
+
 def test_single_keypoint_gives_a_valid_result(tmp_path, pair_files, random_carhynet_dir):
     p0, p1, _ = pair_files
     for method in ("ssn", "scn"):
