@@ -7,6 +7,7 @@ decode x.png as an image") are single lines, so flag errors are made to look the
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -83,3 +84,24 @@ def device_error(flag: str, value: str) -> str | None:
     if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
         return f"--{flag} {value}: this machine has {torch.cuda.device_count()} CUDA device(s)"
     return None
+
+
+def report_errors(work, errors: tuple = ()) -> int:
+    """Run ``work()`` (returns the exit status) as a script's main body.
+
+    ValueError, OSError, DatasetError (a file or folder that is missing, unreadable or of the
+    wrong kind; the message names it) and ``errors`` are one line on stderr and exit 2; Ctrl-C
+    is "interrupted" and 130. Any other exception is a bug and keeps its traceback. A message
+    that spans lines (torch's state_dict report) is joined into one line and cut at 300
+    characters.
+    """
+    from datasets.errors import DatasetError
+    try:
+        return work()
+    except (ValueError, OSError, DatasetError, *errors) as exc:
+        text = " ".join(str(exc).split())
+        print(f"error: {text[:300]}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

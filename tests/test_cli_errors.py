@@ -93,3 +93,26 @@ def test_device_run_refuses_every_numeric_flag_out_of_range(capsys):
     args = device_run.parse_args(["train", "--data", "x", "--out", "y", "--device", "cpu",
                                   "--workers", "0", "--reserve_s", "0", "--alpha", "0"])
     assert args.workers == 0 and args.alpha == 0         # the edges still parse
+
+
+def test_report_errors_turns_expected_errors_into_one_line_and_keeps_bugs_loud(capsys):
+    from datasets.errors import DatasetError
+    from matching.cli import report_errors
+
+    def raising(exc):
+        def work():
+            raise exc
+        return work
+    assert report_errors(lambda: 0) == 0
+    for exc in (ValueError("bad\nvalue\n  on lines"), FileNotFoundError("gone.npz"),
+                DatasetError("no images in d")):
+        assert report_errors(raising(exc)) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("error: ")
+    report_errors(raising(ValueError("bad\nvalue\n  on lines")))
+    assert capsys.readouterr().err == "error: bad value on lines\n"
+    assert report_errors(raising(KeyboardInterrupt())) == 130
+    assert capsys.readouterr().err == "interrupted\n"
+    with pytest.raises(ZeroDivisionError):                 # a bug: its traceback is kept
+        report_errors(raising(ZeroDivisionError()))
+    assert report_errors(raising(KeyError("x")), errors=(KeyError,)) == 2
