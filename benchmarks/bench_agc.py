@@ -27,11 +27,18 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from evaluation.cache import load_npz  # noqa: E402
 from graph import adaptive_graph  # noqa: E402
+from matching.cli import (AGC_RANGES, OneLineErrorParser, at_least, check_ranges,  # noqa: E402
+                          report_errors)
+
+RANGES = {**AGC_RANGES, "dim": at_least(1), "repeats": at_least(1),
+          "oracle_repeats": at_least(1)}
+LIST_RANGES = {"size": at_least(1), "sizes": at_least(1)}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrorParser(
         description=__doc__.splitlines()[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -52,17 +59,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     add("--oracle_repeats", type=int, default=1, help="timed runs of the oracle")
     add("--no_memory", action="store_true", help="skip the memory subprocesses")
     add("--_measure", nargs=3, metavar=("NPZ", "IMPL", "N"), help=argparse.SUPPRESS)
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    check_ranges(parser, args, RANGES, LIST_RANGES)
+    if args.image and args.descriptors:
+        parser.error("--descriptors replaces the SIFT keypoints of --image: give one or the other")
+    return args
 
 
 def sift_scene(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Keypoints (N,2), responses (N,) and random unit descriptors (N,dim)."""
     import cv2
 
+    from matching.io import load_image
+
     if args.image:
-        image = cv2.imread(args.image, cv2.IMREAD_COLOR)
-        if image is None:
-            sys.exit(f"cannot read image {args.image}")
+        image = load_image(args.image)  # ImageError (a ValueError): one line naming the file
     else:
         import skimage.data
 
@@ -81,12 +92,26 @@ def sift_scene(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray, np.nda
 def load_scene(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if not args.descriptors:
         return sift_scene(args)
-    data = np.load(args.descriptors)
+    path = args.descriptors
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: no such file" if not Path(path).exists() else
+                         f"{path} is a folder; give an npz file")
+    data = load_npz(Path(path))
+    if data is None:
+        raise ValueError(f"{path}: not a readable npz file (cut short, or another format)")
+    missing = [k for k in ("keypoints", "descriptors") if k not in data]
+    if missing:
+        raise ValueError(f"{path}: no {' or '.join(missing)} array")
     pts, desc = data["keypoints"], data["descriptors"]
     if "scores" in data:
         scores = data["scores"]
     else:  # keep the file's order
         scores = -np.arange(len(pts), dtype=np.float64)
+    n = len(pts)
+    if pts.ndim != 2 or pts.shape[1] != 2 or desc.ndim != 2 or len(desc) != n \
+            or scores.shape != (n,):
+        raise ValueError(f"{path}: keypoints {pts.shape}, descriptors {desc.shape} and scores "
+                         f"{scores.shape} are not (N,2), (N,D) and (N,)")
     return pts, scores, desc
 
 
@@ -165,13 +190,19 @@ def print_table(rows, args) -> None:
               f"{mf:>8} {mr:>10}  {same}")
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args._measure:
         measure_child(args._measure[0], args._measure[1], int(args._measure[2]))
-        return
+        return 0
+    return report_errors(lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
     beta = args.beta if args.beta is not None else 15.0 * args.size[0] / 800
     pts_all, scores, desc_all = load_scene(args)
+    if not len(pts_all):
+        raise ValueError(f"no keypoints in {args.descriptors or 'the image'}: nothing to time")
     print(f"{len(pts_all)} keypoints available; β={beta:g} α={args.alpha:g} "
           f"θ={args.theta}; {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
     rows = []
@@ -187,7 +218,8 @@ def main(argv: list[str] | None = None) -> None:
             rows.append(bench_size(args, npz, pts, desc, beta))
     print_table(rows, args)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -21,7 +21,12 @@ import torch
 from torch.nn import functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from matching.cli import OneLineErrorParser, at_least, check_ranges, up_to_cores  # noqa: E402
 from training.distributed import cpu_model, native_cpu_bf16  # noqa: E402
+
+RANGES = {"repeats": at_least(1),
+          "threads": up_to_cores()}
+LIST_RANGES = {"sizes": at_least(1)}
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -42,12 +47,18 @@ def products(n: int, dtype: torch.dtype):
     return {"mm": lambda: a @ w, "sdpa": lambda: F.scaled_dot_product_attention(q, k, v)}
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def parse_args(argv=None) -> argparse.Namespace:
+    p = OneLineErrorParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[1024, 4096])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
+    check_ranges(p, args, RANGES, LIST_RANGES)
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     torch.set_num_threads(args.threads)
     print(f"cpu: {cpu_model()}; native bf16 (avx512_bf16/amx_bf16): {native_cpu_bf16()}; "
           f"torch {torch.__version__}, {args.threads} thread(s)")

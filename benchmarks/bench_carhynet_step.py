@@ -28,9 +28,18 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import models.carhynet as carhynet  # noqa: E402
+from matching.cli import (OneLineErrorParser, at_least, check_ranges, report_errors,  # noqa: E402
+                          up_to_cores)
 from models.hynet_loss import hynet_loss  # noqa: E402
 
 FUSED_FRN = carhynet.FRN.forward
+ONLINE_BATCHES = 4     # timed online batches (after one untimed)
+RANGES = {"repeats": at_least(1),
+          "threads": up_to_cores()}
+# A step's patches are half anchors, half their positives; the HyNet loss takes each pair's
+# hardest negative from the other pairs, so a step needs an even count and at least 2 pairs.
+LIST_RANGES = {"patches": (lambda v: v >= 4 and v % 2 == 0,
+                           "an even count >= 4 (half anchors, half positives, 2 pairs at least)")}
 
 
 def three_pass_frn(self, x):
@@ -73,11 +82,20 @@ def profile_step(patches: int) -> None:
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
 
 
-def time_online_batch(data: str, batches: int) -> float:
+def online_paths(data: str, batches: int) -> list[Path]:
+    """The training images of ``batches`` + 1 online batches of --data; DatasetError or
+    ValueError (one line) when it has too few readable images."""
     from datasets.feature_cache import split_images
     from datasets.images import list_images
+    listed, needed = list_images(data).paths, 200 + 50 + 4 * (batches + 1)
+    if len(listed) < needed:
+        raise ValueError(f"--data {data}: {len(listed)} readable image(s); {needed} are needed "
+                         f"(200 held out, 50 validation, 4 per online batch)")
+    return split_images(listed, 200, 50)["train"][: 4 * (batches + 1)]
+
+
+def time_online_batch(paths: list[Path], batches: int) -> float:
     from datasets.online_patches import OnlinePatchPairs
-    paths = split_images(list_images(data).paths, 200, 50)["train"][: 4 * (batches + 1)]
     loader = iter(OnlinePatchPairs(paths, images_per_batch=4, pairs_per_image=64))
     next(loader)
     times = []
@@ -88,14 +106,25 @@ def time_online_batch(data: str, batches: int) -> float:
     return statistics.median(times)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parse_args(argv=None) -> argparse.Namespace:
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--patches", type=int, nargs="+", default=[128, 256, 512])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--profile", action="store_true", help="also print the top ops of one step")
     p.add_argument("--data", help="image folder: also time making one online batch")
-    a = p.parse_args()
+    a = p.parse_args(argv)
+    check_ranges(p, a, RANGES, LIST_RANGES)
+    return a
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    return report_errors(lambda: _run(a))
+
+
+def _run(a: argparse.Namespace) -> int:
+    paths = online_paths(a.data, ONLINE_BATCHES) if a.data else None  # before minutes of timing
     torch.set_num_threads(a.threads)
     print(f"threads {a.threads}, torch {torch.__version__}")
     for patches in a.patches:
@@ -108,10 +137,11 @@ def main() -> None:
     carhynet.FRN.forward = FUSED_FRN
     if a.profile:
         profile_step(a.patches[0])
-    if a.data:
+    if paths:
         print(f"online batch (4 images x 64 pairs, 1 thread for OpenCV): "
-              f"{time_online_batch(a.data, 4):.3f} s")
+              f"{time_online_batch(paths, ONLINE_BATCHES):.3f} s")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -29,7 +29,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from features.patches import extract_patches_from_pyramid, extract_patches_loop  # noqa: E402
 from features.pyramid import build_pyramid  # noqa: E402
 from features.sift import detect_sift  # noqa: E402
+from matching.cli import (OneLineErrorParser, at_least, check_ranges, device_error,  # noqa: E402
+                          report_errors)
+from matching.io import load_image  # noqa: E402
 from models.carhynet import CARHyNet, describe_patches  # noqa: E402
+
+RANGES = {"repeats": at_least(1)}
+LIST_RANGES = {"batch_sizes": at_least(1)}
 
 
 def median_time(fn, repeats: int):
@@ -43,30 +49,45 @@ def median_time(fn, repeats: int):
 
 def load_photo(path: str | None) -> np.ndarray:
     if path:
-        img = cv2.imread(path, cv2.IMREAD_COLOR)
-        if img is None:
-            sys.exit(f"error: cannot read {path}")
-        return img
+        return load_image(path)  # ImageError (a ValueError): one line naming the file
     from skimage import data
     img = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
     return cv2.resize(img, (1600, 1200), interpolation=cv2.INTER_CUBIC)
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parse_args(argv=None) -> argparse.Namespace:
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("--image")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--skip_descriptors", action="store_true")
     p.add_argument("--device", help="also time the grid_sample sampler on this torch device "
                    "(e.g. cuda), transfers included, against the same loop")
-    p.add_argument("--batch_sizes", type=int, nargs="+",
+    p.add_argument("--batch_sizes", type=int, nargs="+", default=[],
                    help="instead: CAR-HyNet ms per patch at these batch sizes (2,048 patches)")
-    args = p.parse_args()
+    args = p.parse_args(argv)
+    check_ranges(p, args, RANGES, LIST_RANGES)
+    # The batch-size table replaces the keypoint table, and with it the --device row and the
+    # descriptor column that --skip_descriptors drops.
+    if args.batch_sizes and (args.device or args.skip_descriptors):
+        p.error("--batch_sizes times CAR-HyNet on the CPU alone: it takes neither --device "
+                "nor --skip_descriptors")
+    problem = args.device and device_error("device", args.device)
+    if problem:
+        p.error(problem)
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    return report_errors(lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
     img = load_photo(args.image)
     net = CARHyNet().eval()          # timing only: random weights cost the same as trained ones
     if args.batch_sizes:
         batch_size_table(net, img, args.batch_sizes, args.repeats)
-        return
+        return 0
     print(f"image {img.shape[1]}x{img.shape[0]}, torch threads {torch.get_num_threads()}")
     print("| keypoints | detection s | pyramid s | patches (vectorised) s | patches (loop) s "
           "| loop / vectorised | max abs diff | mean abs diff | descriptors s |")
@@ -84,6 +105,7 @@ def main() -> None:
               f"{t_loop / t_vec:.2f}x | {diff.max():.4f} | {diff.mean():.2e} | {t_desc:.2f} |")
         if args.device:
             device_row(args.device, pyr, kpts, slow, t_loop, args.repeats)
+    return 0
 
 
 def device_row(device: str, pyr, kpts, slow: np.ndarray, t_loop: float, repeats: int) -> None:
@@ -114,4 +136,4 @@ def batch_size_table(net: CARHyNet, img: np.ndarray, sizes: list[int], repeats: 
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

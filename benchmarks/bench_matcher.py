@@ -27,10 +27,26 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import Dict, List
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from matching.cli import (OneLineErrorParser, at_least, check_ranges, report_errors,  # noqa: E402
+                          up_to_cores)
+
 IMAGE_SIZE = (800, 600)
+NEIGHBOURS = 7         # of each keypoint in the spatial graph: mean degree ~8 once deduplicated
+VARIANTS = ("random", "start", "start_noskip")
+# The spatial graph's k-nearest-neighbour query needs NEIGHBOURS other keypoints.
+RANGES = {"worker": at_least(NEIGHBOURS + 1),
+          "threads": up_to_cores()}
+LIST_RANGES = {"sizes": at_least(NEIGHBOURS + 1), "repeats": at_least(1)}
+
+
+class WorkerError(RuntimeError):
+    """A size's subprocess failed; the message holds its last stderr line."""
 
 
 def max_rss_mb() -> float:
@@ -60,7 +76,7 @@ def make_inputs(n: int, seed: int) -> Dict:
         kpts = torch.rand(n, 2, generator=gen) * torch.tensor(IMAGE_SIZE, dtype=torch.float32)
         data[f"keypoints{k}"] = kpts
         data[f"descriptors{k}"] = F.normalize(torch.randn(n, 128, generator=gen), dim=1)
-        data[f"edges{k}"] = spatial_graph(kpts, neighbours=7)  # mean degree ~8 once deduplicated
+        data[f"edges{k}"] = spatial_graph(kpts, neighbours=NEIGHBOURS)
         data[f"image_size{k}"] = IMAGE_SIZE
     return data
 
@@ -94,7 +110,6 @@ def worker(n: int, repeats: int, threads: int, warmup: bool, variant: str = "ran
     """Run in the subprocess: build model and inputs, then time ``repeats`` forwards."""
     import torch
 
-    sys.path.insert(0, ROOT)
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     model = build_model(variant)
@@ -131,12 +146,28 @@ def run_size(n: int, repeats: int, threads: int, warmup: bool, variant: str = "r
            "--repeats", str(repeats), "--threads", str(threads), "--variant", variant]
     if not warmup:
         cmd.append("--no-warmup")
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:  # its traceback's last line says why (out of memory: none)
+        lines = proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"]
+        raise WorkerError(f"the {variant} worker for {n} keypoints failed: {lines[-1]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def check_output(parser: argparse.ArgumentParser, flag: str, path: str | None) -> None:
+    """parser.error before the benchmark when ``path`` cannot be written as a file."""
+    if not path:
+        return
+    nearest = Path(path).absolute().parent
+    while not nearest.exists():
+        nearest = nearest.parent
+    if Path(path).is_dir():
+        parser.error(f"--{flag} {path} is a folder; give a file name")
+    if not nearest.is_dir():
+        parser.error(f"--{flag} {path}: a parent of it is a file")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = OneLineErrorParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[2000, 10000],
                         help="keypoints per image")
     parser.add_argument("--repeats", type=int, nargs="+", default=[3, 1],
@@ -149,14 +180,23 @@ def main() -> None:
                         help="time the untrained start, with and without the zero-layer skip")
     parser.add_argument("--json", help="also write the results to this file")
     parser.add_argument("--worker", type=int, help=argparse.SUPPRESS)
-    parser.add_argument("--variant", default="random", help=argparse.SUPPRESS)
-    args = parser.parse_args()
+    parser.add_argument("--variant", default="random", choices=VARIANTS, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    check_ranges(parser, args, RANGES, LIST_RANGES)
+    check_output(parser, "json", args.json)
+    return args
 
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     if args.worker is not None:
         warm = not args.no_warmup and args.worker < 5000
         print(json.dumps(worker(args.worker, args.repeats[0], args.threads, warm, args.variant)))
-        return
+        return 0
+    return report_errors(lambda: _run(args), errors=(WorkerError,))
 
+
+def _run(args: argparse.Namespace) -> int:
     results = []
     variants = ["start", "start_noskip"] if args.start else ["random"]
     for i, n in enumerate(args.sizes):
@@ -171,8 +211,9 @@ def main() -> None:
             print(f"{n:>6} + {n:<6} kpts | start without / with the skip: "
                   f"{timed['start_noskip'] / timed['start']:.2f}x", flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+        from matching.io import atomic_write  # not at the top: OpenCV would swell workers' RSS
+        atomic_write(args.json, lambda tmp: Path(tmp).write_text(json.dumps(results, indent=2)))
+    return 0
 
 
 def report(n: int, repeats: int, result: Dict) -> None:
@@ -186,4 +227,4 @@ def report(n: int, repeats: int, result: Dict) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -33,25 +33,39 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from datasets.feature_cache import carhynet_fingerprint  # noqa: E402
+from datasets.feature_cache import cached_pairs, carhynet_fingerprint  # noqa: E402
 from evaluation.cache import load_npz  # noqa: E402
 from evaluation.harness import weight_file_fingerprint  # noqa: E402
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
+from matching.cli import (OneLineErrorParser, at_least, check_ranges, report_errors,  # noqa: E402
+                          up_to_cores)
 from cached_pairs import (SHARED, carhynet_index, map_pairs, pair_features,  # noqa: E402
                           protocol_score, start_matches)
 
 METHODS = ("scn", "dgims")
+DIM = 128             # CAR-HyNet's descriptor size, what P (128,128) whitens
+RANGES = {"train_pairs": at_least(1),
+          "workers": up_to_cores()}
 
 
 def training_correspondences(folder: Path, fingerprint: str, limit: int):
     """(a (K,128), b (K,128), x (M,128)): descriptor pairs of true correspondences and every
-    descriptor of the first ``limit`` cached training pairs described by that network."""
+    descriptor of the first ``limit`` cached training pairs described by that network; None
+    when none is. ValueError (one line naming the file) for a file that is not such a pair."""
     a, b, x = [], [], []
-    for path in sorted(folder.glob("*.npz"))[:limit]:
+    for path in cached_pairs(folder)[:limit]:
         z = load_npz(path)
-        if z is None or str(z.get("desc_carhynet", "")) != fingerprint:
+        if z is None:
+            raise ValueError(f"{path}: unreadable cached training pair")
+        if str(z.get("desc_carhynet", "")) != fingerprint:
             continue
+        missing = [k for k in ("desc0", "desc1", "gt0") if k not in z]
+        if missing:
+            raise ValueError(f"{path}: not a described training pair (no {', '.join(missing)})")
         d0, d1 = (np.asarray(z[k], np.float32) for k in ("desc0", "desc1"))
+        if d0.ndim != 2 or d1.ndim != 2 or d0.shape[1] != DIM or d1.shape[1] != DIM:
+            raise ValueError(f"{path}: descriptors of shape {d0.shape} and {d1.shape}, "
+                             f"want (N, {DIM})")
         gt = np.asarray(z["gt0"])[:len(d0)]
         ok = (gt >= 0) & (gt < len(d1))
         a.append(d0[ok])
@@ -59,6 +73,9 @@ def training_correspondences(folder: Path, fingerprint: str, limit: int):
         x += [d0, d1]
     if not a:
         return None
+    if not sum(len(v) for v in a):    # C_S would be 0/0: a NaN whitening scored as AUC 0
+        raise ValueError(f"the cached training pairs of {folder} hold no true correspondence "
+                         "to fit the whitening on")
     return np.concatenate(a), np.concatenate(b), np.concatenate(x)
 
 
@@ -103,7 +120,7 @@ def parse_setting(text: str) -> tuple[float, float]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("--train", required=True, type=Path, help="a train.py matcher pair cache folder")
     p.add_argument("--train_pairs", type=int, default=400, help="cached training pairs to fit on")
     p.add_argument("--cache", required=True, type=Path, help="the evaluation's --cache_dir")
@@ -112,12 +129,14 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("settings", nargs="+", type=parse_setting, metavar="T:U")
     args = p.parse_args(argv)
-    try:
-        stamp = weight_file_fingerprint("carhynet", args.carhynet_weights)
-        train_stamp = carhynet_fingerprint(args.carhynet_weights)   # train.py's pair-cache stamp
-    except OSError as exc:                # WeightsNotFoundError, or only the authors' file there
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    check_ranges(p, args, RANGES)
+    return report_errors(lambda: _run(args))
+
+
+def _run(args) -> int:
+    # OSError: WeightsNotFoundError, or only the authors' file there (report_errors' one line)
+    stamp = weight_file_fingerprint("carhynet", args.carhynet_weights)
+    train_stamp = carhynet_fingerprint(args.carhynet_weights)   # train.py's pair-cache stamp
     fitted = training_correspondences(args.train, train_stamp, args.train_pairs)
     files = sorted(args.pairs.glob("*.npz"))
     index = carhynet_index(args.cache, stamp)

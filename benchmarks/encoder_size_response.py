@@ -17,7 +17,6 @@ An encoder that responds by a few thousandths cannot move a matching score: the 
 """
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
@@ -26,20 +25,30 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from matching.cli import OneLineErrorParser, check_ranges  # noqa: E402
+
 POSITIONS = 500
+# A size of 0, below, NaN or inf has no log2 to feed the encoder (NaN fails the test).
+LIST_RANGES = {"sizes": (lambda v: 0 < v < math.inf, "> 0 px and finite")}
 
 
 def load_matcher(path: Path):
     """(the matcher of a run checkpoint or a weight file in eval mode, the run's step or None);
     ValueError (the project's checkpoint errors) when ``path`` is neither."""
-    from models.gnn_matcher import GNNMatcher, load_gnn_matcher
+    from models.gnn_matcher import GNNMatcher, _state_mismatch, load_gnn_matcher
     from training import checkpoint
     try:
         ckpt = checkpoint.load(path, "gims")
     except checkpoint.CheckpointError:
         return load_gnn_matcher(path).eval(), None          # an exported weight file, or its error
+    state = ckpt.get("model")
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: a gims training checkpoint without its 'model' state")
     model = GNNMatcher({"keypoint_inputs": ckpt.get("args", {}).get("keypoint_inputs", "xy")})
-    model.load_state_dict(ckpt["model"])
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:         # its report lists every key on a line of its own
+        raise ValueError(f"{path}: {_state_mismatch(model, state, exc)}") from None
     return model.eval(), ckpt.get("step")
 
 
@@ -59,16 +68,14 @@ def size_response(model, sizes, seed: int = 0) -> tuple[float, dict]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--sizes", type=float, nargs="+", default=[3.0, 16.0, 32.0, 64.0],
                    help="SIFT sizes (diameter, px) to probe")
     args = p.parse_args(argv)
+    check_ranges(p, args, {}, LIST_RANGES)
     if not args.checkpoint.is_file():
         print(f"error: no checkpoint at {args.checkpoint}", file=sys.stderr)
-        return 2
-    if any(s <= 0 for s in args.sizes):
-        print("error: --sizes must be > 0 px", file=sys.stderr)
         return 2
     try:
         model, step = load_matcher(args.checkpoint)

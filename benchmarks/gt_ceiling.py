@@ -15,7 +15,7 @@ seed 0, 800x600), SIFT keypoints are detected as every method detects them. A ke
 """
 from __future__ import annotations
 
-import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -26,6 +26,12 @@ import numpy as np  # noqa: E402
 from scipy.sparse import csr_matrix  # noqa: E402
 from scipy.sparse.csgraph import maximum_bipartite_matching  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
+
+from matching.cli import OneLineErrorParser, at_least, check_ranges, report_errors  # noqa: E402
+
+RANGES = {"num_pairs": at_least(1)}
+LIST_RANGES = {"keypoints": at_least(0),                  # 0: every keypoint SIFT finds
+               "radii": (lambda v: 0 < v < math.inf, "> 0 and finite")}
 
 
 def true_correspondences(xy0: np.ndarray, xy1: np.ndarray, H: np.ndarray,
@@ -44,17 +50,24 @@ def true_correspondences(xy0: np.ndarray, xy1: np.ndarray, H: np.ndarray,
 
 
 def main(argv=None) -> int:
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
+    # --data_root too: evaluation.sets names that flag in its messages (as evaluate.py does)
+    p.add_argument("--data", "--data_root", dest="data", default="../shared/data/train-photos")
+    p.add_argument("--set", default="heldout", choices=("heldout", "val"))
+    p.add_argument("--num_pairs", type=int, default=100)
+    p.add_argument("--keypoints", type=int, nargs="+", default=[1024, 2048],
+                   help="SIFT budgets per image (0: every keypoint)")
+    p.add_argument("--radii", type=float, nargs="+", default=[1.0, 2.0, 3.0])
+    args = p.parse_args(argv)
+    check_ranges(p, args, RANGES, LIST_RANGES)
+    return report_errors(lambda: _run(args))
+
+
+def _run(args) -> int:
     from evaluation.metrics import corner_error, pose_auc
     from evaluation.sets import resolve_set
     from features.sift import create_sift, detect_sift
     from matching.ransac import ransac_homography
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--data", default="../shared/data/train-photos")
-    p.add_argument("--set", default="heldout", choices=("heldout", "val"))
-    p.add_argument("--num_pairs", type=int, default=100)
-    p.add_argument("--keypoints", type=int, nargs="+", default=[1024, 2048])
-    p.add_argument("--radii", type=float, nargs="+", default=[1.0, 2.0, 3.0])
-    args = p.parse_args(argv)
     pairs = resolve_set(args.set, args.data, 0, None, args.num_pairs, (800, 600), None).pairs
     sift = create_sift()
     counts = {(k, r): [] for k in args.keypoints for r in args.radii}
@@ -76,7 +89,7 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|")
     for (k, r), c in counts.items():
         auc = pose_auc(errors[k, r], (5, 10, 25))
-        print(f"| {k} | {r:g} | {np.mean(c):.1f} | " + " | ".join(f"{a:.2f}" for a in auc) + " |")
+        print(f"| {k or 'all'} | {r:g} | {np.mean(c):.1f} | " + " | ".join(f"{a:.2f}" for a in auc) + " |")
     return 0
 
 

@@ -23,7 +23,9 @@ direction the training pairs agree on carry over to other pairs?
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import pickle
 import sys
 from pathlib import Path
 
@@ -33,7 +35,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from matching.cli import OneLineErrorParser, at_least, check_ranges, report_errors  # noqa: E402
+
 GRAPH = dict(beta=25.0, alpha=7.0, theta=8)
+GROUPS = ("all", "sage", "gnn", "kenc", "final_proj", "bin_score")   # --line_search
+PAIR_KEYS = {"kpts0", "kpts1", "desc0", "desc1", "graph0", "graph1", "gt0", "gt1", "size"}
+# A step size or learning rate of NaN, inf, 0 or below probes nothing (NaN fails the test).
+POSITIVE = (lambda v: 0 < v < math.inf, "> 0 and finite")
+RANGES = {"pairs": at_least(1), "keypoints": at_least(2), "steps": at_least(1),
+          "train_pairs": at_least(1), "eval_every": at_least(1)}
+LIST_RANGES = {"lrs": POSITIVE, "etas": POSITIVE}
 
 
 def probe_pairs(data: str, count: int, keypoints: int) -> list[dict]:
@@ -47,14 +58,85 @@ def probe_pairs(data: str, count: int, keypoints: int) -> list[dict]:
             for i in range(count)]
 
 
-def cached_pairs(path: str | None, make) -> list[dict]:
-    """make() once; with a path, keep the pairs there for the next probe (they take minutes)."""
+def cached_pairs(path: str | None, make, needed: int, keypoints: int) -> list[dict]:
+    """make() once; with a path, keep the pairs there for the next probe (they take minutes).
+    A kept file must hold ``needed`` pairs drawn with ``keypoints`` (ValueError if not)."""
+    from matching.io import atomic_write
     if path and Path(path).is_file():
-        return torch.load(path, weights_only=False)
+        return load_pair_cache(path, needed, keypoints)
     pairs = make()
     if path:
-        torch.save(pairs, path)
+        atomic_write(path, lambda tmp: torch.save(pairs, tmp))    # never a cut-off cache
     return pairs
+
+
+def load_pair_cache(path: str, needed: int, keypoints: int) -> list[dict]:
+    """The first ``needed`` pairs of a --pair_cache file; ValueError naming it when it is not
+    one, holds fewer, or was drawn with another --keypoints (its pairs would be used silently)."""
+    try:
+        pairs = torch.load(path, weights_only=False)
+    except (EOFError, RuntimeError, pickle.UnpicklingError) as exc:
+        raise ValueError(f"--pair_cache {path}: not a pair cache (truncated or not a torch "
+                         f"file: {type(exc).__name__})") from None
+    if not (isinstance(pairs, list) and pairs
+            and all(isinstance(q, dict) and PAIR_KEYS <= q.keys() for q in pairs)):
+        raise ValueError(f"--pair_cache {path}: not a pair cache of this script "
+                         "(a list of training pairs)")
+    if len(pairs) < needed:
+        raise ValueError(f"--pair_cache {path} holds {len(pairs)} pairs, fewer than --pairs + "
+                         f"--train_pairs = {needed}; give another path to draw them")
+    most = max(max(len(q["kpts0"]), len(q["kpts1"])) for q in pairs)
+    if most != keypoints:
+        raise ValueError(f"--pair_cache {path} holds pairs of up to {most} keypoints, not "
+                         f"--keypoints {keypoints}; pass --keypoints {most} to use it")
+    return pairs[:needed]
+
+
+def check_output_file(flag: str, path: str) -> None:
+    """ValueError when ``path`` cannot be written as a file (checked before the pairs are drawn,
+    which takes minutes): it is a folder, or a parent of it is a file."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"--{flag} {path} is a folder, not a file")
+    parent = next((q for q in path.parents if q.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise ValueError(f"--{flag} {path}: {parent} is a file, not a folder")
+
+
+def checkpoint_matcher(path: str):
+    """A GNNMatcher holding the 'model' state of a run's checkpoint; ValueError naming the
+    file when it is unreadable, holds no 'model' state or one of another architecture."""
+    from models.gnn_matcher import GNNMatcher, _state_mismatch
+    from models.weights import load_checkpoint
+    if not Path(path).is_file():
+        raise ValueError(f"--checkpoints {path}: no checkpoint file there")
+    ckpt = load_checkpoint(path, "cpu", trust_checkpoint=True)   # as torch.load(weights_only=False)
+    state = ckpt.get("model") if isinstance(ckpt, dict) else None
+    if not isinstance(state, dict):
+        raise ValueError(f"--checkpoints {path}: not a training checkpoint (no 'model' state)")
+    model = GNNMatcher()
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:     # its report lists every key on a line of its own
+        raise ValueError(f"--checkpoints {path}: {_state_mismatch(model, state, exc)}") from None
+    return model
+
+
+def optimizer_spec(text: str) -> str:
+    """argparse type of --optimizers: ``kind:lr`` with a known kind and a positive lr."""
+    from training.optim import OPTIMIZERS
+    kind, _, lr = text.partition(":")
+    if kind not in OPTIMIZERS:
+        raise argparse.ArgumentTypeError(f"{text!r}: the optimiser is one of "
+                                         f"{', '.join(OPTIMIZERS)} (KIND:LR, e.g. adam:1e-5)")
+    try:
+        ok = POSITIVE[0](float(lr))
+    except ValueError:
+        ok = False
+    if not ok:
+        raise argparse.ArgumentTypeError(f"{text!r}: the learning rate after ':' must be "
+                                         f"{POSITIVE[1]} (KIND:LR, e.g. adam:1e-5)")
+    return text
 
 
 def pair_loss(model, pair) -> torch.Tensor:
@@ -175,42 +257,60 @@ def mean_losses(model, pairs, modes=("train", "eval")) -> dict:
     return out
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parse_args(argv=None) -> argparse.Namespace:
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", default="../shared/data/train-photos")
     p.add_argument("--pairs", type=int, default=3)
     p.add_argument("--keypoints", type=int, default=1024)
     p.add_argument("--lrs", type=float, nargs="*", default=[1e-4, 1e-5])
     p.add_argument("--steps", type=int, default=12)
     p.add_argument("--checkpoints", nargs="*", default=[])
-    p.add_argument("--optimizers", nargs="*", default=[], metavar="KIND:LR")
+    p.add_argument("--optimizers", nargs="*", default=[], metavar="KIND:LR", type=optimizer_spec)
     p.add_argument("--train_pairs", type=int, default=24, help="--optimizers: pairs trained on")
     p.add_argument("--eval_every", type=int, default=20)
     p.add_argument("--pair_cache", help="keep the drawn pairs in this file for later probes")
-    p.add_argument("--line_search", nargs="*", default=[], metavar="GROUP",
-                   help="all, sage, gnn, kenc, final_proj, bin_score")
+    p.add_argument("--line_search", nargs="*", default=[], metavar="GROUP", choices=GROUPS,
+                   help=", ".join(GROUPS))
     p.add_argument("--etas", type=float, nargs="*", default=[1e-3, 1e-2, 1e-1])
     p.add_argument("--start", help="probe from this matcher (weights/ file or a run's "
                                    "checkpoint) instead of the descriptor-preserving init")
     args = p.parse_args(argv)
+    check_ranges(p, args, RANGES, LIST_RANGES)
+    unseen = args.line_search or args.optimizers
+    if unseen and args.checkpoints:
+        p.error("--checkpoints cannot be combined with --line_search or --optimizers")
+    if args.pair_cache and not unseen:
+        p.error("--pair_cache is used by --line_search and --optimizers only")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    return report_errors(lambda: _run(args))
+
+
+def _run(args) -> int:
     global START
     START = args.start
+    if START is not None:
+        init_model()                    # a bad --start stops here, before the pairs are drawn
     if args.line_search or args.optimizers:
+        if args.pair_cache:
+            check_output_file("pair_cache", args.pair_cache)
+        needed = args.pairs + args.train_pairs
         drawn = cached_pairs(args.pair_cache, lambda: probe_pairs(
-            args.data, args.pairs + args.train_pairs, args.keypoints))
+            args.data, needed, args.keypoints), needed, args.keypoints)
         test, train = drawn[:args.pairs], drawn[args.pairs:]
         if args.line_search:
             run_line_search(args.line_search, args.etas, train, test)
         for spec in args.optimizers:
             run_optimizer(spec, train, test, args.steps, args.eval_every)
         return 0
+    checkpoints = [(path, checkpoint_matcher(path)) for path in args.checkpoints]
     pairs = probe_pairs(args.data, args.pairs, args.keypoints)
-    if args.checkpoints:
-        from models.gnn_matcher import GNNMatcher
+    if checkpoints:
         print(f"init: {mean_losses(init_model(), pairs)}")
-        for path in args.checkpoints:
-            model = GNNMatcher()
-            model.load_state_dict(torch.load(path, map_location="cpu", weights_only=False)["model"])
+        for path, model in checkpoints:
             print(f"{path}: {mean_losses(model, pairs)}")
         return 0
     for lr in args.lrs:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -39,7 +40,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least,  # noqa: E402
+                          check_ranges, up_to_cores)
+
 THRESHOLDS = (5.0, 10.0, 25.0)
+RANGES = {**{name: at_least(1) for name in ("train_pairs", "epochs", "keypoints", "score_every")},
+          **{name: at_least(0) for name in ("unseen_pairs", "warmup", "seed")},
+          **{name: (lambda v: 0 <= v < math.inf, ">= 0 and finite")
+             for name in ("lr", "near_miss_weight")},
+          **{name: above(0) for name in ("clip_grad", "positive_px", "near_miss_px")},
+          "threshold": (lambda v: 0 <= v < 1, "in [0, 1)"),     # a match probability
+          "threads": up_to_cores()}
+# What build_training_pair reads of a described pair (datasets/online_pairs.py)
+RECORD_KEYS = ("H", "size", "kpts0", "kpts1", "desc0", "desc1")
 
 
 def load_pairs(cache: Path, carhynet_dir: Path, count: int, skip: int, keypoints: int,
@@ -50,6 +63,7 @@ def load_pairs(cache: Path, carhynet_dir: Path, count: int, skip: int, keypoints
     from datasets.errors import DatasetError
     from datasets.feature_cache import cached_pairs, carhynet_fingerprint
     from datasets.online_pairs import build_training_pair
+    from evaluation.cache import load_npz
     fp = carhynet_fingerprint(carhynet_dir)
     files = cached_pairs(cache)[skip:skip + count]
     if len(files) < count:
@@ -57,10 +71,14 @@ def load_pairs(cache: Path, carhynet_dir: Path, count: int, skip: int, keypoints
                            f"{skip + count}: grow it (datasets.grow_pair_cache)")
     pairs = []
     for path in files:
-        with np.load(path) as z:
-            record = dict(z)
+        record = load_npz(path)
+        if record is None:
+            raise ValueError(f"{path}: unreadable cached training pair")
         if str(record.get("desc_carhynet", "")) != fp:
             raise DatasetError(f"{path}: not described by {carhynet_dir}/car_hynet.pt")
+        missing = [k for k in RECORD_KEYS if k not in record]
+        if missing:
+            raise ValueError(f"{path}: not a cached training pair (no {', '.join(missing)})")
         pairs.append(build_training_pair(record, keypoints, "agc", graph_params, positive_px,
                                          near_px))
     return pairs
@@ -171,8 +189,20 @@ def _line(epoch: int, name: str, now: dict, start: dict, extra: str = "") -> str
             f"{extra}")
 
 
+def log_error(path: Path) -> str | None:
+    """Why the --log file cannot be appended to (a folder, or a file where a parent folder
+    must be), in one line, or None: checked before the epochs, not after the first one."""
+    if path.is_dir():
+        return f"--log {path} is a folder, not a file"
+    parent = next((q for q in path.parents if q.exists()), None)     # the nearest that exists
+    if parent is not None and not parent.is_dir():
+        return f"--log {path}: {parent} is a file, not a folder"
+    return None
+
+
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    from training.optim import parse_group_lrs
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("--cache", required=True, type=Path, help="a training pair cache folder")
     p.add_argument("--carhynet_weights", default=Path("weights"), type=Path)
     p.add_argument("--train_pairs", type=int, default=48)
@@ -199,11 +229,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--log", type=Path, help="also write one JSON line per epoch here")
     args = p.parse_args(argv)
-    for name in ("train_pairs", "epochs", "keypoints", "threads", "score_every"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name} must be >= 1")
-    if args.unseen_pairs < 0 or args.warmup < 0 or args.near_miss_weight < 0:
-        p.error("--unseen_pairs, --warmup and --near_miss_weight must be >= 0")
+    check_ranges(p, args, RANGES)
+    for name, value in zip(("beta", "alpha", "theta"), args.graph_params):
+        ok, what = AGC_RANGES[name]
+        if not ok(value):
+            p.error(f"--graph_params: {name} must be {what}, got {value:g}")
+    if not float(args.graph_params[2]).is_integer():   # AGC's theta counts vertices
+        p.error(f"--graph_params: theta must be a whole number, got {args.graph_params[2]:g}")
+    try:
+        lrs = parse_group_lrs(args.group_lr)
+    except ValueError as exc:
+        p.error(str(exc))
+    bad = [f"{name}={lr:g}" for name, lr in lrs.items() if not math.isfinite(lr)]
+    if bad:            # parse_group_lrs lets NaN through: a NaN loss from the first step
+        p.error(f"--group_lr wants finite rates, got {bad[0]}")
+    if args.log is not None and log_error(args.log):
+        p.error(log_error(args.log))
     if args.near_miss_weight > 0 and not args.near_miss_px > args.positive_px:
         p.error("--near_miss_px must exceed --positive_px")
     return args

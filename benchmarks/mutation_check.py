@@ -3,14 +3,14 @@
     python benchmarks/mutation_check.py            # all planted bugs, the tests that guard them
     python benchmarks/mutation_check.py --full     # run the whole suite against each bug
 
-Each mutation is an exact source edit (the script stops if its target text is gone, so it
-cannot silently test nothing). The copy holds the tracked files plus the shipped weights; the
-repository itself is never touched. Prints one line per bug and "N of M caught"; exits 1 when a
-bug survives. Not part of the default test run (a few minutes on 2 cores).
+Each mutation is an exact source edit. Every target text is checked against the current files
+before anything is copied or run (one line naming a stale one), so the check cannot silently
+test nothing. The copy holds the tracked files plus the shipped weights; the repository itself
+is never touched. Prints one line per bug and "N of M caught"; exits 1 when a bug survives.
+Not part of the default test run (a few minutes on 2 cores).
 """
 from __future__ import annotations
 
-import argparse
 import shutil
 import subprocess
 import sys
@@ -19,6 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from matching.cli import OneLineErrorParser  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -39,8 +42,8 @@ MUTATIONS = (
              '        opt.load_state_dict(ckpt["optimizer"])\n', "",
              ("tests/test_training.py::test_resumed_matcher_run_equals_an_uninterrupted_one",)),
     Mutation("model state not restored on resume", "training/loop.py",
-             '        model.load_state_dict(ckpt["model"])\n        recorded',
-             "        recorded",
+             '        model.load_state_dict(ckpt["model"])\n        check_same_validation',
+             "        check_same_validation",
              ("tests/test_training.py::test_resumed_matcher_run_equals_an_uninterrupted_one",)),
     Mutation("last partial batch dropped in descriptor inference", "models/carhynet.py",
              "for start in range(0, len(patches), batch_size):",
@@ -64,6 +67,18 @@ def copy_repository(target: Path) -> None:
             shutil.copy2(src, dst)
 
 
+def stale_mutations(root: Path = ROOT) -> list[str]:
+    """One line per mutation whose target text is not found exactly once under ``root``."""
+    stale = []
+    for mutation in MUTATIONS:
+        path = root / mutation.path
+        found = path.read_text().count(mutation.old) if path.is_file() else 0
+        if found != 1:
+            stale.append(f"mutation {mutation.name!r}: target text found {found} times in "
+                         f"{mutation.path}; update the script")
+    return stale
+
+
 def apply(copy: Path, mutation: Mutation) -> str:
     path = copy / mutation.path
     text = path.read_text()
@@ -80,9 +95,13 @@ def run_tests(copy: Path, tests: tuple[str, ...]) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("--full", action="store_true", help="run the whole suite for each bug")
     args = p.parse_args(argv)
+    stale = stale_mutations()
+    if stale:                   # before minutes of copying and clean tests
+        print(f"error: {stale[0]}", file=sys.stderr)
+        return 2
     caught = 0
     with tempfile.TemporaryDirectory(prefix="gims-mutants-") as tmp:
         copy = Path(tmp)

@@ -19,7 +19,6 @@ positions and scale-normalised descriptors, so it has no input that says which t
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -30,9 +29,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from evaluation.cache import load_npz  # noqa: E402
 from evaluation.metrics import pose_auc  # noqa: E402
-from match_offsets import filtered_error, pair_error, pair_offsets  # noqa: E402
+from match_offsets import filtered_error, load_prediction, pair_error, pair_offsets  # noqa: E402
+from matching.cli import OneLineErrorParser, above, check_ranges, report_errors  # noqa: E402
 
 SIZE_EDGES = (3.0, 5.0, 8.0, 15.0)      # px: buckets [0, 3), [3, 5), [5, 8), [8, 15), [15, inf)
+LIST_RANGES = {"below": above(0)}       # a size filter of 0 px or less keeps no match
 
 
 def cached_features(cache: Path):
@@ -59,6 +60,18 @@ def match_sizes(z: dict, sizes: dict[bytes, np.ndarray]) -> np.ndarray:
     return np.maximum(found[0][rows], found[1][z["matches"][rows]])
 
 
+def check_matches(path: Path, z: dict) -> None:
+    """ValueError (one line naming the file) unless matches and inliers have one entry per
+    image-0 keypoint and every match is -1 or an image-1 keypoint."""
+    matches, n0, n1 = z["matches"], len(z["keypoints0"]), len(z["keypoints1"])
+    if matches.shape != (n0,) or z["inliers"].shape != (n0,):
+        raise ValueError(f"{path}: matches {matches.shape} and inliers {z['inliers'].shape} "
+                         f"for {n0} image-0 keypoints")
+    bad = matches[(matches < -1) | (matches >= n1)]
+    if len(bad):
+        raise ValueError(f"{path}: match index {bad[0]} out of range for {n1} image-1 keypoints")
+
+
 def summarize(folder: Path, sizes: dict[bytes, np.ndarray], below: list[float]) -> dict:
     """Inlier offset shares per size bucket and the size-filtered AUC@5 of one folder."""
     files = sorted(folder.glob("*.npz"))
@@ -66,9 +79,8 @@ def summarize(folder: Path, sizes: dict[bytes, np.ndarray], below: list[float]) 
         raise FileNotFoundError(f"{folder}: no prediction files (*.npz)")
     offsets, size_of, errors = [], [], {"protocol": [], **{b: [] for b in below}}
     for path in files:
-        z = load_npz(path)
-        if z is None:
-            raise FileNotFoundError(f"{path}: unreadable prediction file")
+        z = load_prediction(path)
+        check_matches(path, z)
         try:
             s = match_sizes(z, sizes)
         except KeyError as exc:
@@ -92,12 +104,17 @@ def summarize(folder: Path, sizes: dict[bytes, np.ndarray], below: list[float]) 
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("--cache", required=True, type=Path, help="the evaluation's --cache_dir")
     p.add_argument("--below", type=float, nargs="+", default=[8.0, 12.0, 16.0, 24.0],
                    metavar="PX", help="size filters for the AUC columns")
     p.add_argument("folders", nargs="+", metavar="[LABEL=]FOLDER")
     args = p.parse_args(argv)
+    check_ranges(p, args, {}, LIST_RANGES)
+    return report_errors(lambda: _run(args))
+
+
+def _run(args) -> int:
     sizes = size_index(args.cache)
     if not sizes:
         print(f"error: {args.cache}/features: no cached features", file=sys.stderr)
@@ -105,11 +122,7 @@ def main(argv=None) -> int:
     rows = []
     for item in args.folders:       # every folder read before anything is printed
         label, _, path = item.rpartition("=")
-        try:
-            rows.append((label or Path(path).name, summarize(Path(path), sizes, args.below)))
-        except FileNotFoundError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        rows.append((label or Path(path).name, summarize(Path(path), sizes, args.below)))
     edges = (0.0, *SIZE_EDGES, float("inf"))
     print("| method | size (px) | share of inliers | < 1 px | 1-3 px | >= 3 px |")
     print("|---|---|---|---|---|---|")

@@ -28,6 +28,7 @@ which network made it (evaluation/cache.py).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -40,7 +41,12 @@ from cached_pairs import (SHARED, carhynet_index, map_pairs, pair_features,  # n
                           protocol_score, start_matches)
 from evaluation.harness import weight_file_fingerprint  # noqa: E402
 from evaluation.metrics import paired_auc_difference, pose_auc  # noqa: E402
+from matching.cli import OneLineErrorParser, check_ranges, up_to_cores  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
+
+# Sinkhorn match probabilities lie in [0, 1]: a threshold of 1 or more keeps no match.
+RANGES = {"threshold": (lambda v: 0 <= v < 1, "in [0, 1)"),
+          "workers": up_to_cores()}
 
 
 def size_bins(size: np.ndarray, a: float, s0: float):
@@ -69,13 +75,13 @@ def parse_setting(text: str) -> tuple[float, float]:
         a, s0 = (float(v) for v in text.split(":"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"want A:S0 (e.g. 20:8), got {text!r}") from None
-    if a < 0 or s0 <= 0:
-        raise argparse.ArgumentTypeError(f"want A >= 0 and S0 > 0, got {text!r}")
+    if not (0 <= a < math.inf and 0 < s0 < math.inf):     # NaN fails both too
+        raise argparse.ArgumentTypeError(f"want finite A >= 0 and S0 > 0, got {text!r}")
     return a, s0
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("--cache", required=True, type=Path, help="the evaluation's --cache_dir")
     p.add_argument("--pairs", required=True, type=Path, help="a cached prediction folder")
     p.add_argument("--carhynet_weights", default="weights", type=Path,
@@ -84,6 +90,7 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("settings", nargs="+", type=parse_setting, metavar="A:S0")
     args = p.parse_args(argv)
+    check_ranges(p, args, RANGES)
     files = sorted(args.pairs.glob("*.npz"))
     try:
         fingerprint = weight_file_fingerprint("carhynet", args.carhynet_weights)

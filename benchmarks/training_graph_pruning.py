@@ -28,6 +28,11 @@ from datasets.errors import DatasetError  # noqa: E402
 from datasets.feature_cache import cached_pairs  # noqa: E402
 from datasets.online_pairs import build_training_pair  # noqa: E402
 from evaluation.cache import load_npz  # noqa: E402
+from matching.cli import AGC_RANGES, OneLineErrorParser, at_least, check_ranges  # noqa: E402
+
+RANGES = {"pairs": at_least(1), "max_keypoints": at_least(1)}
+# What build_training_pair reads of a described pair (datasets/online_pairs.py)
+RECORD_KEYS = ("H", "size", "kpts0", "kpts1", "desc0", "desc1")
 
 
 def parse_setting(text: str) -> tuple[float, float, int]:
@@ -37,7 +42,7 @@ def parse_setting(text: str) -> tuple[float, float, int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"want beta:alpha:theta (e.g. 15:2:7), got {text!r}") \
             from None
-    if setting[0] <= 0 or not 0 <= setting[1] <= 100 or setting[2] < 0:
+    if not all(AGC_RANGES[name][0](v) for name, v in zip(("beta", "alpha", "theta"), setting)):
         raise argparse.ArgumentTypeError(f"want beta > 0, 0 <= alpha <= 100, theta >= 0: {text!r}")
     return setting
 
@@ -51,13 +56,14 @@ def pair_counts(record: dict, max_keypoints: int, graph: str, params: dict) -> t
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineErrorParser(description=__doc__.split("\n")[0])
     p.add_argument("--cache", required=True, type=Path, help="a matcher training pair cache folder")
     p.add_argument("--pairs", type=int, default=200, help="the first N cached pairs")
     p.add_argument("--max_keypoints", type=int, default=1024)
     p.add_argument("--settings", nargs="+", type=parse_setting, default=[(15, 2, 7), (25, 7, 8)],
                    metavar="B:A:T")
     args = p.parse_args(argv)
+    check_ranges(p, args, RANGES)
     try:
         files = cached_pairs(args.cache)[: args.pairs]
     except DatasetError as exc:
@@ -70,6 +76,11 @@ def main(argv=None) -> int:
             print(f"error: {path}: unreadable cached pair", file=sys.stderr)
             return 2
         if "desc0" in z and "desc1" in z:             # complete (described) pairs only
+            missing = [k for k in RECORD_KEYS if k not in z]
+            if missing:
+                print(f"error: {path}: not a cached training pair (no {', '.join(missing)})",
+                      file=sys.stderr)
+                return 2
             records.append(z)
     if not records:
         print(f"error: no described pairs in {args.cache}", file=sys.stderr)

@@ -28,8 +28,8 @@ session 29).
 """
 from __future__ import annotations
 
-import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -37,19 +37,34 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from matching.cli import (OneLineErrorParser, at_least, check_folder_flags,  # noqa: E402
+                         check_ranges, report_errors, up_to_cores)
 
 END_STATES = ("auto", "model", "ema")
+VAL_IMAGES = 50       # the validation part of train.py's split: --val_pairs takes the first N
+# (an alpha below 0 or above 1 extrapolates, which is meaningful; NaN and inf are not)
+RANGES = {"val_pairs": (lambda v: 1 <= v <= VAL_IMAGES, f"in [1, {VAL_IMAGES}]"),
+          "val_keypoints": at_least(0),
+          "threads": up_to_cores()}
+SEED = (lambda v: 0 <= v < 2 ** 32, "in [0, 2^32)")      # what numpy's generators take
+LIST_RANGES = {"alphas": (math.isfinite, "finite"), "val_seeds": SEED, "ransac_seeds": SEED}
 
 
 def load_state(path: Path, which: str = "auto") -> dict:
     """The matcher state of a weight file or a training checkpoint (float32): its weight
     average ('ema') when it holds one and ``which`` is 'auto', else the one ``which`` names."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(ckpt, dict) or "model" not in ckpt:
+    from models.weights import load_checkpoint
+    if not path.is_file():
+        raise ValueError(f"{path}: no weight file or checkpoint there")
+    # ValueError naming the file when it is cut off or not a torch file
+    ckpt = load_checkpoint(path, "cpu", trust_checkpoint=True)
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("model"), dict):
         raise ValueError(f"{path}: neither a matcher weight file nor a training checkpoint")
     if which == "ema" and not ckpt.get("ema"):
         raise ValueError(f"{path} holds no weight average (a run without train.py --ema)")
     state = ckpt["model"] if which == "model" else ckpt.get("ema") or ckpt["model"]
+    if not all(torch.is_tensor(v) for v in state.values()):
+        raise ValueError(f"{path}: its matcher state holds entries that are not tensors")
     return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
 
 
@@ -61,8 +76,8 @@ def interpolate(start: dict, end: dict, alpha: float) -> dict:
             for k, v in start.items()}
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def parse_args(argv=None):
+    p = OneLineErrorParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--start", type=Path, default=Path("weights/gims_matcher.pt"))
     p.add_argument("--end", type=Path, required=True)
     p.add_argument("--end_state", choices=END_STATES, default="auto",
@@ -72,7 +87,7 @@ def main(argv=None) -> int:
     p.add_argument("--output", type=Path, required=True, help="a .jsonl file (appended to)")
     p.add_argument("--data", default="../shared/data/train-photos")
     p.add_argument("--carhynet_weights", default="weights")
-    p.add_argument("--val_pairs", type=int, default=50)
+    p.add_argument("--val_pairs", type=int, default=VAL_IMAGES)
     p.add_argument("--val_seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--val_keypoints", type=int, default=1024)
     p.add_argument("--graph", choices=["agc", "delaunay"], default="agc")
@@ -81,18 +96,34 @@ def main(argv=None) -> int:
     p.add_argument("--cache", default="cache", help="the per-image feature cache")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
+    check_ranges(p, args, RANGES, LIST_RANGES)
+    check_folder_flags(p, args, ["cache"])
+    for flag in ("data", "carhynet_weights"):     # folders (the validation split, car_hynet.pt)
+        if not Path(getattr(args, flag)).is_dir():
+            p.error(f"--{flag} {getattr(args, flag)} is not a folder")
+    # Checked now: the first line is appended only after the first validation (minutes).
+    if args.output.is_dir():
+        p.error(f"--output {args.output} is a folder, not a .jsonl file")
+    parent = next((q for q in args.output.parents if q.exists()), None)
+    if parent is not None and not parent.is_dir():
+        p.error(f"--output {args.output}: {parent} is a file, not a folder")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    return report_errors(lambda: _run(args))
+
+
+def _run(args) -> int:
     from datasets.feature_cache import carhynet_fingerprint
     from models.gnn_matcher import load_gnn_matcher
     from models.weights import load_carhynet
     from training.matcher_validation import MatcherValidation
-    try:
-        model = load_gnn_matcher(args.start)
-        start, end = load_state(args.start), load_state(args.end, args.end_state)
-        interpolate(start, end, 0.0)                    # same tensors? (one line if not)
-    except (OSError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    model = load_gnn_matcher(args.start)
+    start, end = load_state(args.start), load_state(args.end, args.end_state)
+    interpolate(start, end, 0.0)                    # same tensors? (one line if not)
     validation = MatcherValidation(
         args.data, load_carhynet(args.carhynet_weights),
         carhynet_fingerprint(args.carhynet_weights), count=args.val_pairs,

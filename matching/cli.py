@@ -7,6 +7,7 @@ decode x.png as an image") are single lines, so flag errors are made to look the
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -31,10 +32,18 @@ def above(low):
     return lambda v: v > low, f"> {low}"
 
 
+def up_to_cores(per_core: int = 4):
+    """(test, wording) of a thread or worker count: 1 to ``per_core`` x this machine's cores.
+    torch.set_num_threads refuses 0 and hangs on an absurd count (100000)."""
+    most = per_core * (os.cpu_count() or 1)
+    return lambda v: 1 <= v <= most, f"in [1, {most}] ({per_core}x this machine's cores)"
+
+
 # The AGC settings a Matcher accepts (matching.pipeline.check_agc_settings); the scripts'
-# --beta/--alpha/--theta flags are held to the same ranges before any work.
-AGC_RANGES = {"beta": above(0), "alpha": (lambda v: 0 <= v <= 100, "in [0, 100]"),
-              "theta": at_least(0)}
+# --beta/--alpha/--theta flags are held to the same ranges before any work. An infinite
+# radius would join every keypoint to every other (10^8 edges at 10,000 keypoints).
+AGC_RANGES = {"beta": (lambda v: 0 < v < float("inf"), "> 0 and finite"),
+              "alpha": (lambda v: 0 <= v <= 100, "in [0, 100]"), "theta": at_least(0)}
 
 
 def check_ranges(p: argparse.ArgumentParser, args: argparse.Namespace, ranges: dict,
@@ -50,7 +59,7 @@ def check_ranges(p: argparse.ArgumentParser, args: argparse.Namespace, ranges: d
         if value is not None and not ok(value):
             p.error(f"--{name} must be {what}, got {value:g}")
     for name, (ok, what) in (list_ranges or {}).items():
-        bad = [v for v in getattr(args, name) if not ok(v)]
+        bad = [v for v in getattr(args, name) or () if not ok(v)]
         if bad:
             p.error(f"--{name}: each value must be {what}, got {bad[0]:g}")
 

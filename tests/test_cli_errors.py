@@ -68,7 +68,8 @@ def test_train_refuses_every_numeric_flag_out_of_range(capsys):
     ["--seed", "-1"], ["--ransac_seed", "-1"], ["--min_matches", "-1"],
     ["--correct_threshold", "0"], ["--eval_size", "0", "0"], ["--grid_beta", "10,-1"],
     ["--grid_alpha", "200"], ["--grid_theta", "-1"],
-    ["--beta", "nan"], ["--beta", "0"], ["--alpha", "-1"], ["--theta", "-1"],   # AGC_RANGES
+    ["--beta", "nan"], ["--beta", "0"], ["--beta", "inf"], ["--alpha", "-1"],  # AGC_RANGES
+    ["--theta", "-1"],
 ])
 def test_evaluate_refuses_protocol_values_out_of_range(argv, capsys):
     err = refusal("evaluate", ["--set", "samples", *argv], capsys)
@@ -116,3 +117,12 @@ def test_report_errors_turns_expected_errors_into_one_line_and_keeps_bugs_loud(c
     with pytest.raises(ZeroDivisionError):                 # a bug: its traceback is kept
         report_errors(raising(ZeroDivisionError()))
     assert report_errors(raising(KeyError("x")), errors=(KeyError,)) == 2
+
+
+def test_check_ranges_skips_a_flag_left_at_none_also_a_list_flag():
+    import argparse
+
+    from matching.cli import at_least, check_ranges
+    p = argparse.ArgumentParser()
+    check_ranges(p, argparse.Namespace(n=None, sizes=None), {"n": at_least(1)},
+                 {"sizes": at_least(1)})

@@ -4,19 +4,11 @@ import math
 import numpy as np
 import pytest
 
+from benchmark_scripts import load_benchmark
 from evaluation.metrics import (auc_table, average_match_number, corner_error, homography_auc,
                                 match_precision_recall, pose_auc)
 
-
-def _benchmark(name: str):
-    """Import benchmarks/<name>.py (the folder is not a package)."""
-    import importlib.util
-    from pathlib import Path
-    bench = Path(__file__).resolve().parent.parent / "benchmarks"
-    spec = importlib.util.spec_from_file_location(name, bench / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+_benchmark = load_benchmark
 
 
 def test_corner_error_known_cases():

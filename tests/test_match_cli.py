@@ -252,7 +252,7 @@ def test_device_error_names_the_cuda_devices_there_are(monkeypatch):
         MatchOptions(method="ssn", device="cuda:3").validate()
 
 
-@pytest.mark.parametrize("setting, says", [(dict(beta=float("nan")), "beta must be > 0, got nan"),
+@pytest.mark.parametrize("setting, says", [(dict(beta=float("nan")), "beta must be > 0 and finite, got nan"),
                                            (dict(alpha=101.0), "alpha must be in [0, 100]"),
                                            (dict(theta=-1), "theta must be >= 0")])
 def test_agc_settings_out_of_range_are_refused_by_the_matcher(setting, says):
