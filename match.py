@@ -31,7 +31,7 @@ os.environ.setdefault("DGLBACKEND", "pytorch")
 
 from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
-from matching.cli import OneLineErrorParser, device_error  # noqa: E402
+from matching.cli import OneLineErrorParser, check_file_flags, device_error  # noqa: E402
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
@@ -131,12 +131,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--output_video, --every and --max_frames go with --video")
     elif (args.image0 is None) != (args.image1 is None):
         p.error("give both --image0 and --image1, or neither for the demo")
-    for flag in ("output", "viz", "graph_viz", "warp_viz"):
-        path = getattr(args, flag)
-        if path and Path(path).is_dir():
-            p.error(f"--{flag} {path} is a folder; give a file name")
-        if path and not _nearest_existing(Path(path).parent).is_dir():
-            p.error(f"--{flag} {path}: a parent of it is a file")
+    check_file_flags(p, args, ("output", "viz", "graph_viz", "warp_viz"))
     if args.output and not args.output.endswith(".npz"):
         p.error("--output must end in .npz")
     # Checked before any work, so that a bad picture name cannot leave the .npz
@@ -189,14 +184,6 @@ def _check_video_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> N
         p.error(f"--output_video {args.output_video} is a folder; give a file name")
     if args.every < 1 or args.max_frames < 0:
         p.error("--every must be >= 1 and --max_frames >= 0")
-
-
-def _nearest_existing(folder: Path) -> Path:
-    """``folder`` or its closest ancestor that exists (outputs create the rest)."""
-    folder = folder.absolute()
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
-    return folder
 
 
 def demo_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -33,8 +33,8 @@ from typing import Dict, List
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from matching.cli import (OneLineErrorParser, at_least, check_ranges, report_errors,  # noqa: E402
-                          up_to_cores)
+from matching.cli import (OneLineErrorParser, at_least, check_file_flags, check_ranges,  # noqa: E402
+                          report_errors, up_to_cores)
 
 IMAGE_SIZE = (800, 600)
 NEIGHBOURS = 7         # of each keypoint in the spatial graph: mean degree ~8 once deduplicated
@@ -153,19 +153,6 @@ def run_size(n: int, repeats: int, threads: int, warmup: bool, variant: str = "r
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def check_output(parser: argparse.ArgumentParser, flag: str, path: str | None) -> None:
-    """parser.error before the benchmark when ``path`` cannot be written as a file."""
-    if not path:
-        return
-    nearest = Path(path).absolute().parent
-    while not nearest.exists():
-        nearest = nearest.parent
-    if Path(path).is_dir():
-        parser.error(f"--{flag} {path} is a folder; give a file name")
-    if not nearest.is_dir():
-        parser.error(f"--{flag} {path}: a parent of it is a file")
-
-
 def parse_args(argv=None) -> argparse.Namespace:
     parser = OneLineErrorParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[2000, 10000],
@@ -183,7 +170,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--variant", default="random", choices=VARIANTS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     check_ranges(parser, args, RANGES, LIST_RANGES)
-    check_output(parser, "json", args.json)
+    check_file_flags(parser, args, ["json"])      # before the benchmark, not after it
     return args
 
 

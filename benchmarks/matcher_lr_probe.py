@@ -35,7 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from matching.cli import OneLineErrorParser, at_least, check_ranges, report_errors  # noqa: E402
+from matching.cli import (OneLineErrorParser, at_least, check_ranges, output_file_error,  # noqa: E402
+                          report_errors)
 
 GRAPH = dict(beta=25.0, alpha=7.0, theta=8)
 GROUPS = ("all", "sage", "gnn", "kenc", "final_proj", "bin_score")   # --line_search
@@ -90,17 +91,6 @@ def load_pair_cache(path: str, needed: int, keypoints: int) -> list[dict]:
         raise ValueError(f"--pair_cache {path} holds pairs of up to {most} keypoints, not "
                          f"--keypoints {keypoints}; pass --keypoints {most} to use it")
     return pairs[:needed]
-
-
-def check_output_file(flag: str, path: str) -> None:
-    """ValueError when ``path`` cannot be written as a file (checked before the pairs are drawn,
-    which takes minutes): it is a folder, or a parent of it is a file."""
-    path = Path(path)
-    if path.is_dir():
-        raise ValueError(f"--{flag} {path} is a folder, not a file")
-    parent = next((q for q in path.parents if q.exists()), None)
-    if parent is not None and not parent.is_dir():
-        raise ValueError(f"--{flag} {path}: {parent} is a file, not a folder")
 
 
 def checkpoint_matcher(path: str):
@@ -296,7 +286,9 @@ def _run(args) -> int:
         init_model()                    # a bad --start stops here, before the pairs are drawn
     if args.line_search or args.optimizers:
         if args.pair_cache:
-            check_output_file("pair_cache", args.pair_cache)
+            problem = output_file_error("pair_cache", args.pair_cache)   # before the drawing
+            if problem:
+                raise ValueError(problem)
         needed = args.pairs + args.train_pairs
         drawn = cached_pairs(args.pair_cache, lambda: probe_pairs(
             args.data, needed, args.keypoints), needed, args.keypoints)

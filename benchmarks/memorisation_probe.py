@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least,  # noqa: E402
-                          check_ranges, up_to_cores)
+                          check_file_flags, check_ranges, up_to_cores)
 
 THRESHOLDS = (5.0, 10.0, 25.0)
 RANGES = {**{name: at_least(1) for name in ("train_pairs", "epochs", "keypoints", "score_every")},
@@ -189,17 +189,6 @@ def _line(epoch: int, name: str, now: dict, start: dict, extra: str = "") -> str
             f"{extra}")
 
 
-def log_error(path: Path) -> str | None:
-    """Why the --log file cannot be appended to (a folder, or a file where a parent folder
-    must be), in one line, or None: checked before the epochs, not after the first one."""
-    if path.is_dir():
-        return f"--log {path} is a folder, not a file"
-    parent = next((q for q in path.parents if q.exists()), None)     # the nearest that exists
-    if parent is not None and not parent.is_dir():
-        return f"--log {path}: {parent} is a file, not a folder"
-    return None
-
-
 def parse_args(argv=None) -> argparse.Namespace:
     from training.optim import parse_group_lrs
     p = OneLineErrorParser(description=__doc__.split("\n")[0])
@@ -243,8 +232,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     bad = [f"{name}={lr:g}" for name, lr in lrs.items() if not math.isfinite(lr)]
     if bad:            # parse_group_lrs lets NaN through: a NaN loss from the first step
         p.error(f"--group_lr wants finite rates, got {bad[0]}")
-    if args.log is not None and log_error(args.log):
-        p.error(log_error(args.log))
+    check_file_flags(p, args, ["log"])        # before the epochs, not after the first one
     if args.near_miss_weight > 0 and not args.near_miss_px > args.positive_px:
         p.error("--near_miss_px must exceed --positive_px")
     return args

@@ -37,7 +37,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from matching.cli import (OneLineErrorParser, at_least, check_folder_flags,  # noqa: E402
+from matching.cli import (OneLineErrorParser, at_least, check_file_flags, check_folder_flags,  # noqa: E402
                          check_ranges, report_errors, up_to_cores)
 
 END_STATES = ("auto", "model", "ema")
@@ -102,11 +102,7 @@ def parse_args(argv=None):
         if not Path(getattr(args, flag)).is_dir():
             p.error(f"--{flag} {getattr(args, flag)} is not a folder")
     # Checked now: the first line is appended only after the first validation (minutes).
-    if args.output.is_dir():
-        p.error(f"--output {args.output} is a folder, not a .jsonl file")
-    parent = next((q for q in args.output.parents if q.exists()), None)
-    if parent is not None and not parent.is_dir():
-        p.error(f"--output {args.output}: {parent} is a file, not a folder")
+    check_file_flags(p, args, ["output"])
     return args
 
 

@@ -64,6 +64,29 @@ def check_ranges(p: argparse.ArgumentParser, args: argparse.Namespace, ranges: d
             p.error(f"--{name}: each value must be {what}, got {bad[0]:g}")
 
 
+def output_file_error(flag: str, path) -> str | None:
+    """Why ``--flag path`` cannot be written as a file, in one line, or None (also for an
+    unset flag): it is a folder, or a parent of it is a file. Checked before the work, since
+    the write comes after it; missing parent folders are made by the write."""
+    if not path:
+        return None
+    path = Path(path)
+    if path.is_dir():
+        return f"--{flag} {path} is a folder; give a file name"
+    parent = next((q for q in path.absolute().parents if q.exists()), None)
+    if parent is not None and not parent.is_dir():
+        return f"--{flag} {path}: a parent of it is a file ({parent})"
+    return None
+
+
+def check_file_flags(p: argparse.ArgumentParser, args: argparse.Namespace, flags) -> None:
+    """p.error (one line, exit 2) on the first output-file flag ``output_file_error`` refuses."""
+    for flag in flags:
+        problem = output_file_error(flag, getattr(args, flag))
+        if problem:
+            p.error(problem)
+
+
 def check_folder_flags(p: argparse.ArgumentParser, args: argparse.Namespace, flags) -> None:
     """p.error (one line, exit 2) when a folder flag names an existing file: its mkdir would
     fail only later, after the data work. Unset flags are skipped."""

@@ -94,7 +94,8 @@ def test_bad_flags_are_one_line_refusals(name, argv, fragment, capsys):
 
 def test_an_unusable_log_path_is_refused_before_the_epochs(tmp_path, capsys):
     (tmp_path / "file.txt").write_text("")
-    for log, fragment in [(tmp_path, "is a folder"), (tmp_path / "file.txt" / "m.jsonl", "is a file")]:
+    for log, fragment in [(tmp_path, "is a folder"),
+                          (tmp_path / "file.txt" / "m.jsonl", "a parent of it is a file")]:
         one_line(refusal("memorisation_probe", PROBE + ["--log", str(log)], capsys), fragment)
 
 

@@ -87,8 +87,8 @@ def _pair_cache(path: Path, count: int, keypoints: int) -> None:
     ("x.pt", "not a pair cache (truncated"),
     ("trunc.pt", "not a pair cache (truncated"),
     ("whole.pt", "not a pair cache of this script"),
-    ("folder", "is a folder, not a file"),
-    ("file.txt/pc.pt", "file.txt is a file, not a folder"),
+    ("folder", "is a folder; give a file name"),
+    ("file.txt/pc.pt", "a parent of it is a file"),
     ("two.pt", "holds 2 pairs, fewer than --pairs + --train_pairs = 8"),
     ("two128.pt", "holds pairs of up to 128 keypoints, not --keypoints 512"),
 ])
@@ -149,7 +149,7 @@ def _interp_argv(tmp_path, *extra) -> list[str]:
     (["--carhynet_weights", str(ROOT / "weights/car_hynet.pt")], "is not a folder"),
     (["--cache", "{bad}/file.txt"], "--cache {bad}/file.txt is a file, not a folder"),
     (["--output", "{bad}/folder"], "--output {bad}/folder is a folder"),
-    (["--output", "{bad}/file.txt/i.jsonl"], "file.txt is a file, not a folder"),
+    (["--output", "{bad}/file.txt/i.jsonl"], "a parent of it is a file"),
 ])
 def test_weight_interpolation_bad_flags(bad_files, tmp_path, extra, fragment, capsys):
     interp = _benchmark("weight_interpolation")

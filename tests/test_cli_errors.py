@@ -126,3 +126,13 @@ def test_check_ranges_skips_a_flag_left_at_none_also_a_list_flag():
     p = argparse.ArgumentParser()
     check_ranges(p, argparse.Namespace(n=None, sizes=None), {"n": at_least(1)},
                  {"sizes": at_least(1)})
+
+
+def test_output_file_error_says_why_a_path_cannot_be_written_as_a_file(tmp_path):
+    from matching.cli import output_file_error
+    (tmp_path / "afile").write_text("")
+    assert output_file_error("out", None) is None
+    assert output_file_error("out", tmp_path / "new" / "deeper" / "x.npz") is None  # made later
+    assert output_file_error("out", tmp_path) == f"--out {tmp_path} is a folder; give a file name"
+    assert output_file_error("out", tmp_path / "afile" / "x.npz") == \
+        f"--out {tmp_path}/afile/x.npz: a parent of it is a file ({tmp_path}/afile)"
