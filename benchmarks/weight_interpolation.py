@@ -98,9 +98,6 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     check_ranges(p, args, RANGES, LIST_RANGES)
     check_folder_flags(p, args, ["cache"])
-    for flag in ("data", "carhynet_weights"):     # folders (the validation split, car_hynet.pt)
-        if not Path(getattr(args, flag)).is_dir():
-            p.error(f"--{flag} {getattr(args, flag)} is not a folder")
     # Checked now: the first line is appended only after the first validation (minutes).
     check_file_flags(p, args, ["output"])
     return args
@@ -120,6 +117,9 @@ def _run(args) -> int:
     model = load_gnn_matcher(args.start)
     start, end = load_state(args.start), load_state(args.end, args.end_state)
     interpolate(start, end, 0.0)                    # same tensors? (one line if not)
+    for flag in ("data", "carhynet_weights"):     # folders (the validation split, car_hynet.pt)
+        if not Path(getattr(args, flag)).is_dir():
+            raise ValueError(f"--{flag} {getattr(args, flag)} is not a folder")
     validation = MatcherValidation(
         args.data, load_carhynet(args.carhynet_weights),
         carhynet_fingerprint(args.carhynet_weights), count=args.val_pairs,

@@ -154,7 +154,8 @@ def _interp_argv(tmp_path, *extra) -> list[str]:
 def test_weight_interpolation_bad_flags(bad_files, tmp_path, extra, fragment, capsys):
     interp = _benchmark("weight_interpolation")
     argv = _interp_argv(tmp_path, *(a.format(bad=bad_files) for a in extra))
-    assert fragment.format(bad=bad_files) in refusal(lambda: interp.parse_args(argv), capsys)
+    # main: the folders are checked after the two weight files, before the validation
+    assert fragment.format(bad=bad_files) in refusal(lambda: interp.main(argv), capsys)
 
 
 @pytest.mark.parametrize("name, fragment", [
