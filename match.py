@@ -253,7 +253,7 @@ def run(args: argparse.Namespace) -> int:
                              f"({why}); pass --method gims or dgims")
         args.viz = args.viz or str(DEMO_DIR / "demo_matches.png")
         args.output = args.output or str(DEMO_DIR / "demo_matches.npz")
-        # CAR-HyNet costs ~10 ms per keypoint on a CPU core: keep the demo to a minute or less.
+        # CAR-HyNet costs ~1.7 ms per keypoint on this project's 2-core CPU: keep the demo short.
         args.max_keypoints = DEMO_KEYPOINTS if args.max_keypoints is None else args.max_keypoints
         print(f"demo: scikit-image 'astronaut' and its warp by a known homography, method {method} "
               f"({why}), up to {args.max_keypoints} keypoints")
