@@ -3,6 +3,11 @@
 argparse's own parser prints the whole usage block (15 lines for match.py) before the message,
 which buries the one line that says what is wrong. The scripts' other refusals ("error: cannot
 decode x.png as an image") are single lines, so flag errors are made to look the same.
+
+Beside the parser, the checks every script shares, so that a flag means the same everywhere:
+value ranges (``check_ranges``, ``AGC_RANGES``, ``up_to_cores``), output paths
+(``check_file_flags``, ``check_folder_flags``), devices (``device_error``), and a main body
+whose expected errors are one line (``report_errors``).
 """
 from __future__ import annotations
 
