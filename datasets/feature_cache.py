@@ -38,7 +38,8 @@ def split_images(paths: list[Path], heldout: int, val: int, seed: int = 0) -> di
     order = np.random.default_rng(seed).permutation(len(paths))
     if heldout + val >= len(paths):
         raise DatasetError(f"{len(paths)} readable image(s) cannot give {heldout} held out + "
-                           f"{val} validation + at least 1 training image (--heldout, --val)")
+                           f"{val} validation + at least 1 training image (the split of "
+                           f"train.py --heldout/--val)")
     pick = [paths[i] for i in order]
     return {"heldout": pick[:heldout], "val": pick[heldout:heldout + val],
             "train": pick[heldout + val:]}
