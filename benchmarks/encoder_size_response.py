@@ -35,7 +35,7 @@ LIST_RANGES = {"sizes": (lambda v: 0 < v < math.inf, "> 0 px and finite")}
 def load_matcher(path: Path):
     """(the matcher of a run checkpoint or a weight file in eval mode, the run's step or None);
     ValueError (the project's checkpoint errors) when ``path`` is neither."""
-    from models.gnn_matcher import GNNMatcher, _state_mismatch, load_gnn_matcher
+    from models.gnn_matcher import GNNMatcher, load_gnn_matcher, load_matcher_state
     from training import checkpoint
     try:
         ckpt = checkpoint.load(path, "gims")
@@ -45,10 +45,7 @@ def load_matcher(path: Path):
     if not isinstance(state, dict):
         raise ValueError(f"{path}: a gims training checkpoint without its 'model' state")
     model = GNNMatcher({"keypoint_inputs": ckpt.get("args", {}).get("keypoint_inputs", "xy")})
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:         # its report lists every key on a line of its own
-        raise ValueError(f"{path}: {_state_mismatch(model, state, exc)}") from None
+    load_matcher_state(model, state, path)
     return model.eval(), ckpt.get("step")
 
 

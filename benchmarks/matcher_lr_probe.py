@@ -96,7 +96,7 @@ def load_pair_cache(path: str, needed: int, keypoints: int) -> list[dict]:
 def checkpoint_matcher(path: str):
     """A GNNMatcher holding the 'model' state of a run's checkpoint; ValueError naming the
     file when it is unreadable, holds no 'model' state or one of another architecture."""
-    from models.gnn_matcher import GNNMatcher, _state_mismatch
+    from models.gnn_matcher import GNNMatcher, load_matcher_state
     from models.weights import load_checkpoint
     if not Path(path).is_file():
         raise ValueError(f"--checkpoints {path}: no checkpoint file there")
@@ -105,10 +105,7 @@ def checkpoint_matcher(path: str):
     if not isinstance(state, dict):
         raise ValueError(f"--checkpoints {path}: not a training checkpoint (no 'model' state)")
     model = GNNMatcher()
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:     # its report lists every key on a line of its own
-        raise ValueError(f"--checkpoints {path}: {_state_mismatch(model, state, exc)}") from None
+    load_matcher_state(model, state, f"--checkpoints {path}")
     return model
 
 

@@ -69,6 +69,12 @@ def check_ranges(p: argparse.ArgumentParser, args: argparse.Namespace, ranges: d
             p.error(f"--{name}: each value must be {what}, got {bad[0]:g}")
 
 
+def nearest_existing(path) -> Path | None:
+    """``path`` or its closest ancestor that exists (None when none does); what a write that
+    makes the missing folders will run into first."""
+    return next((q for q in (Path(path), *Path(path).absolute().parents) if q.exists()), None)
+
+
 def output_file_error(flag: str, path) -> str | None:
     """Why ``--flag path`` cannot be written as a file, in one line, or None (also for an
     unset flag): it is a folder, or a parent of it is a file. Checked before the work, since
@@ -78,7 +84,7 @@ def output_file_error(flag: str, path) -> str | None:
     path = Path(path)
     if path.is_dir():
         return f"--{flag} {path} is a folder; give a file name"
-    parent = next((q for q in path.absolute().parents if q.exists()), None)
+    parent = nearest_existing(path.absolute().parent)
     if parent is not None and not parent.is_dir():
         return f"--{flag} {path}: a parent of it is a file ({parent})"
     return None

@@ -272,6 +272,15 @@ def save_gnn_matcher(model: GNNMatcher, path: Union[str, os.PathLike],
     atomic_torch_save({"config": model.config.to_dict(), "model": state, "meta": meta}, path)
 
 
+def load_matcher_state(model: nn.Module, state: dict, where) -> None:
+    """model.load_state_dict(state), strictly; a state that does not fit is one ValueError line
+    naming ``where`` (a file), instead of torch's key-by-key report."""
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ValueError(f"{where}: {_state_mismatch(model, state, exc)}") from None
+
+
 def _state_mismatch(model: nn.Module, state: dict, exc: RuntimeError) -> str:
     """One line for load_state_dict's report, which lists every key on lines of its own (3 kB
     for a part of a file): how many keys are missing or unexpected and the first of each,
@@ -310,10 +319,7 @@ def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.dev
     state = ckpt.get("ema") or ckpt.get("model")
     if not isinstance(state, dict):
         raise ValueError(f"{path}: not a GNN matcher weight file (no 'model' state_dict)")
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:
-        raise ValueError(f"{path}: {_state_mismatch(model, state, exc)}") from None
+    load_matcher_state(model, state, path)
     model.meta = dict(ckpt.get("meta", {}))
     model.meta.update(source=path, weights=f"GNN matcher {path} (this project's format)")
     return model.to(device).eval()

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, check_ranges,
-                          device_error)
+                          device_error, nearest_existing)
 
 PART_BYTES = 15 * 2 ** 20          # the device tool returns files of at most 16 MiB
 PACK_SIZE = (640, 480)             # the matcher's training size (train.py --size)
@@ -125,11 +125,9 @@ def pack_images(sources: list[Path], folder: Path, max_mib: float, quality: int
 def check_output_dir(path: Path, flag: str) -> None:
     """ValueError unless ``path`` is a folder or can be made one: no file in the way, neither
     ``path`` itself nor a parent (mkdir would fail half-way, after other work)."""
-    for folder in (path, *path.parents):
-        if folder.exists():
-            if not folder.is_dir():
-                raise ValueError(f"{flag} {path}: {folder} is a file, not a folder")
-            return
+    folder = nearest_existing(path)
+    if folder is not None and not folder.is_dir():
+        raise ValueError(f"{flag} {path}: {folder} is a file, not a folder")
 
 
 def _inside(path: Path, folder: Path) -> bool:
