@@ -46,7 +46,8 @@ from evaluation.harness import (Protocol, check_weights, find_pair,  # noqa: E40
                                 summarize)
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
-from matching.cli import AGC_RANGES, OneLineErrorParser, above, at_least, check_ranges  # noqa: E402
+from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least,  # noqa: E402
+                          check_ranges, one_line_warnings)
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings  # noqa: E402
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
@@ -213,6 +214,8 @@ def _options(args, device: str) -> MatchOptions:
 def main(argv=None, nets: dict | None = None) -> int:
     """CLI entry; ``nets`` ({"carhynet": module, "gnn": module}) runs in-process networks."""
     args = parse_args(argv)
+    if not args.debug:
+        one_line_warnings()
     try:
         return run(args, nets)
     except (DatasetError, UsageError, WeightsNotFoundError, ImageError, ValueError,

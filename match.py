@@ -31,7 +31,8 @@ os.environ.setdefault("DGLBACKEND", "pytorch")
 
 from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
-from matching.cli import OneLineErrorParser, check_file_flags, device_error  # noqa: E402
+from matching.cli import (OneLineErrorParser, check_file_flags, device_error,  # noqa: E402
+                          one_line_warnings)
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
@@ -351,6 +352,8 @@ def run_video(args: argparse.Namespace) -> int:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if not args.debug:
+        one_line_warnings()
     try:
         return run(args)
     except (ImageError, FileNotFoundError, ValueError, RuntimeError, OSError) as exc:

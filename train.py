@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, check_folder_flags,
-                         check_ranges)
+                         check_ranges, one_line_warnings)
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
@@ -366,6 +366,7 @@ def _one_line_errors() -> tuple[type[BaseException], ...]:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    one_line_warnings()
     one_line_errors = _one_line_errors()
     from training.checkpoint import CheckpointError
     from training.distributed import bf16_warning, launch, parse_devices

@@ -113,7 +113,8 @@ def build_cache(paths: list[Path], folder: str | Path, seed: int = 0, size=(640,
     if workers <= 1:
         _worker(jobs[0])
     else:
-        with mp.get_context("spawn").Pool(workers) as pool:
+        from matching.cli import one_line_warnings   # a skipped image: one line, not two
+        with mp.get_context("spawn").Pool(workers, initializer=one_line_warnings) as pool:
             pool.map(_worker, jobs)
     return target
 

@@ -32,7 +32,7 @@ from datasets.feature_cache import (pair_record, cache_key, carhynet_fingerprint
                                     describe_record, has_descriptors, save_record,
                                     split_images, write_settings)
 from matching.cli import (OneLineErrorParser, at_least, check_folder_flags,  # noqa: E402
-                          check_ranges)
+                          check_ranges, one_line_warnings)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -116,6 +116,7 @@ def grow(args) -> tuple[Path, int, int]:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    one_line_warnings()
     try:
         folder, written, complete = grow(args)
     except (DatasetError, OSError, ValueError) as exc:   # OSError: a path it cannot write

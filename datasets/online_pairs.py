@@ -164,9 +164,10 @@ def online_loader(dataset: torch.utils.data.IterableDataset, workers: int = 1,
         return iter(dataset)
     if workers > 1:
         raise ValueError("online pairs use one worker per training process (order is exact)")
+    from matching.cli import one_line_warnings       # a skipped image: one line, not two
     return torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=workers,
                                        prefetch_factor=prefetch, multiprocessing_context="spawn",
-                                       collate_fn=_as_is)
+                                       collate_fn=_as_is, worker_init_fn=one_line_warnings)
 
 
 def _as_is(item):

@@ -6,14 +6,16 @@ decode x.png as an image") are single lines, so flag errors are made to look the
 
 Beside the parser, the checks every script shares, so that a flag means the same everywhere:
 value ranges (``check_ranges``, ``AGC_RANGES``, ``up_to_cores``), output paths
-(``check_file_flags``, ``check_folder_flags``), devices (``device_error``), and a main body
-whose expected errors are one line (``report_errors``).
+(``check_file_flags``, ``check_folder_flags``), devices (``device_error``), a main body
+whose expected errors are one line (``report_errors``), and warnings that are one line too
+(``one_line_warnings``).
 """
 from __future__ import annotations
 
 import argparse
 import os
 import sys
+import warnings
 from pathlib import Path
 
 
@@ -129,6 +131,22 @@ def device_error(flag: str, value: str) -> str | None:
     return None
 
 
+def _warning_line(message, category, filename, lineno, line=None) -> str:
+    return f"warning: {' '.join(str(message).split())}\n"
+
+
+def one_line_warnings(*_ignored) -> None:
+    """Show every warning of this process as one line, ``warning: <message>``.
+
+    Python's default is two lines: the file and line that warned, then that line's source. In a
+    spawned data worker that source is torch's fetch loop, which tells a script's user nothing;
+    the message (it names the file or setting) is what they need. Meant for the scripts' own
+    processes and their workers: it takes and ignores arguments so that it can also be a
+    DataLoader ``worker_init_fn`` or a Pool ``initializer``.
+    """
+    warnings.formatwarning = _warning_line
+
+
 def report_errors(work, errors: tuple = ()) -> int:
     """Run ``work()`` (returns the exit status) as a script's main body.
 
@@ -136,9 +154,10 @@ def report_errors(work, errors: tuple = ()) -> int:
     wrong kind; the message names it) and ``errors`` are one line on stderr and exit 2; Ctrl-C
     is "interrupted" and 130. Any other exception is a bug and keeps its traceback. A message
     that spans lines (torch's state_dict report) is joined into one line and cut at 300
-    characters.
+    characters. Warnings are one line too (``one_line_warnings``).
     """
     from datasets.errors import DatasetError
+    one_line_warnings()
     try:
         return work()
     except (ValueError, OSError, DatasetError, *errors) as exc:

@@ -12,6 +12,16 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
+@pytest.fixture(autouse=True)
+def _restore_warning_format():
+    """Scripts' main() makes warnings one line for the process (matching.cli.one_line_warnings);
+    a test that calls one in-process leaves the next test Python's own format."""
+    import warnings
+    format_warning = warnings.formatwarning
+    yield
+    warnings.formatwarning = format_warning
+
+
 @pytest.fixture(scope="session")
 def photo_bgr() -> np.ndarray:
     """scikit-image's astronaut photograph (512x512), BGR uint8."""

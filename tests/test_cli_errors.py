@@ -1,7 +1,12 @@
 """Every user-facing script refuses a bad flag with one line on stderr and exit status 2."""
 import importlib
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
 
 # (module, argv that argparse itself refuses, argv that the script's own check refuses)
 SCRIPTS = [
@@ -117,6 +122,15 @@ def test_report_errors_turns_expected_errors_into_one_line_and_keeps_bugs_loud(c
     with pytest.raises(ZeroDivisionError):                 # a bug: its traceback is kept
         report_errors(raising(ZeroDivisionError()))
     assert report_errors(raising(KeyError("x")), errors=(KeyError,)) == 2
+
+
+def test_a_script_shows_warnings_as_one_line():
+    """In a process of its own: pytest records warnings itself, so none would be shown here."""
+    code = ("import warnings\nfrom matching.cli import report_errors\n"
+            "report_errors(lambda: warnings.warn('skipping\\nunreadable image x.png') or 0)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=ROOT, timeout=60)
+    assert done.returncode == 0 and done.stderr == "warning: skipping unreadable image x.png\n"
 
 
 def test_check_ranges_skips_a_flag_left_at_none_also_a_list_flag():

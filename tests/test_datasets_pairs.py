@@ -137,6 +137,19 @@ def test_dataset_falls_through_unreadable_file(tmp_path):
     assert item["path"].endswith("good.png")
 
 
+def test_an_image_skipped_in_a_data_worker_is_one_line_on_stderr(tmp_path, capfd):
+    """Training reads pairs in a spawned worker: Python's own warning format there is two
+    lines that point at torch's fetch loop; the worker shows the message alone."""
+    from datasets.online_pairs import online_loader
+    write_images(tmp_path, ["good.png"], size=(96, 72))
+    (tmp_path / "bad.png").write_bytes(b"junk")
+    ds = HomographyPairDataset([tmp_path / "bad.png", tmp_path / "good.png"], size=(80, 60))
+    items = list(online_loader(ds, workers=1, prefetch=1))   # to the end: the worker exits
+    assert [Path(item["path"]).name for item in items] == ["good.png", "good.png"]
+    err = capfd.readouterr().err
+    assert err == f"warning: skipping unreadable image {tmp_path / 'bad.png'}\n"
+
+
 def test_read_image_refuses_a_truncated_jpeg_without_libjpegs_own_line(tmp_path, capfd):
     """As match.py reads images: a cut-off JPEG is an error (cv2.imread would print
     'Premature end of JPEG file' on stderr and return the part it read)."""
