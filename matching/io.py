@@ -1,6 +1,7 @@
 """Reading images and writing results safely.
 
-Every image becomes BGR uint8 (H,W,3): grey is expanded, alpha dropped, 16-bit scaled to 8-bit.
+Every image becomes BGR uint8 (H,W,3): grey is expanded, alpha dropped, 16-bit scaled to 8-bit,
+float read as 0..1; any other array is an ImageError that names the image.
 Outputs are written to a temporary file beside the target and renamed into place, so a failed or
 interrupted run never leaves a half-written file.
 """
@@ -23,14 +24,27 @@ class ImageError(ValueError):
     """An input image is missing, unreadable, or unusable."""
 
 
-def to_bgr_uint8(image: np.ndarray) -> np.ndarray:
-    """Any grey / BGR / BGRA array of 8 or 16 bits (or float in [0,1]) -> (H,W,3) uint8 BGR."""
+# Float pixels up to this far outside [0, 1] are clipped: resampling rings past the range (a
+# float TIFF that OpenCV wrote and read back spans [-0.001, 1.014]). Beyond it the image is on
+# another scale (0..255, or mean/std-normalised), which clipping would turn to white or black.
+FLOAT_SLACK = 0.25
+
+
+def to_bgr_uint8(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """Any grey / BGR / BGRA array of 8 or 16 bits (or float in [0,1]) -> (H,W,3) uint8 BGR.
+
+    What cannot be read that way is an ImageError that names ``name``, never a silent guess: a
+    float image on a 0..255 scale would otherwise clip to white and give no keypoints.
+    """
+    if not isinstance(image, np.ndarray):
+        raise ImageError(f"{name}: {_not_an_array(image)}")
     if image.dtype == np.uint16:
         image = (image.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
-    elif image.dtype in (np.float32, np.float64):
-        image = (np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    elif image.dtype in (np.float16, np.float32, np.float64):
+        image = (np.clip(_unit_float(image, name), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     elif image.dtype != np.uint8:
-        raise ImageError(f"unsupported pixel type {image.dtype}")
+        raise ImageError(f"{name}: unsupported pixel type {image.dtype} (uint8, uint16 or "
+                         f"float in [0, 1])")
     if image.ndim == 2:
         return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
     if image.ndim == 3 and image.shape[2] == 1:
@@ -39,7 +53,32 @@ def to_bgr_uint8(image: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(image[:, :, :3])
     if image.ndim == 3 and image.shape[2] == 3:
         return image
-    raise ImageError(f"unsupported image shape {image.shape}")
+    raise ImageError(f"{name}: unsupported image shape {image.shape} (H x W, or H x W x 1, 3 "
+                     f"or 4 channels)")
+
+
+def _not_an_array(image) -> str:
+    """Why ``image`` is not an image array, and what to pass instead."""
+    if image is None:
+        return "got None (cv2.imread returns None for a file it cannot read)"
+    if type(image).__module__.startswith("torch"):
+        return ("got a torch tensor; pass a numpy array, H x W x 3 BGR as cv2.imread gives "
+                "(tensor.permute(1, 2, 0).cpu().numpy() for a C x H x W one)")
+    return f"expected a numpy array, got {type(image).__name__}"
+
+
+def _unit_float(image: np.ndarray, name: str) -> np.ndarray:
+    """``image`` itself when its values are finite and within [0, 1], give or take FLOAT_SLACK."""
+    if image.size == 0:
+        return image
+    if not np.isfinite(image).all():
+        raise ImageError(f"{name}: NaN or infinite pixels")
+    low, high = float(image.min()), float(image.max())
+    if low < -FLOAT_SLACK or high > 1 + FLOAT_SLACK:
+        hint = " (divide a 0..255 image by 255)" if high > 1 + FLOAT_SLACK and low >= -1 else ""
+        raise ImageError(f"{name}: float pixels span [{low:g}, {high:g}]; a float image is "
+                         f"read as 0..1{hint}")
+    return image
 
 
 def check_size(image: np.ndarray, name: str = "image") -> None:
@@ -59,7 +98,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     image = quiet_imdecode(data) if data.size else None
     if image is None:
         raise ImageError(f"cannot decode {path} as an image")
-    image = to_bgr_uint8(image)
+    image = to_bgr_uint8(image, str(path))
     check_size(image, str(path))
     return image
 

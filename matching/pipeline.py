@@ -220,7 +220,7 @@ class Matcher:
         notice (a downscaled image, say)."""
         timings = {} if timings is None else timings
         notices = [] if notices is None else notices
-        image = to_bgr_uint8(image)
+        image = to_bgr_uint8(image, name)
         check_size(image, name)
         work, to_input = _working_image(image, self.opts, notices, name)
         cached = None

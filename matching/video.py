@@ -86,7 +86,7 @@ def _video_frames(capture, source: Path) -> Iterator[tuple[int, np.ndarray]]:
             ok, frame = capture.read()
             if not ok:
                 break
-            yield n, to_bgr_uint8(frame)
+            yield n, to_bgr_uint8(frame, f"{source} frame {n}")
             n += 1
     finally:
         capture.release()

@@ -1,8 +1,10 @@
-"""matching/io.py's writers: an output is whole or absent, and files that belong together
-change together."""
+"""matching/io.py: an input array becomes BGR uint8 or a one-line error that names it; an
+output is whole or absent, and files that belong together change together."""
+import numpy as np
 import pytest
+import torch
 
-from matching.io import atomic_write, atomic_write_together
+from matching.io import ImageError, atomic_write, atomic_write_together, to_bgr_uint8
 
 
 def _write(text):
@@ -37,3 +39,38 @@ def test_files_written_together_change_together_or_not_at_all(tmp_path):
         atomic_write_together([(tmp_path / "new.txt", _write("x")),
                                (first / "inside.txt", _write("y"))])
     assert not (tmp_path / "new.txt").exists()
+
+
+# --- input arrays ------------------------------------------------------------------------------
+def test_every_supported_array_becomes_the_same_bgr_uint8():
+    rng = np.random.default_rng(0)
+    bgr = rng.integers(0, 256, (70, 80, 3), dtype=np.uint8)
+    grey = bgr[:, :, 0]
+    assert np.array_equal(to_bgr_uint8(bgr), bgr)
+    assert np.array_equal(to_bgr_uint8(np.dstack([bgr, bgr[:, :, :1]])), bgr)      # alpha dropped
+    assert np.array_equal(to_bgr_uint8(bgr.astype(np.uint16) * 257), bgr)          # 16 bits
+    for dtype in (np.float16, np.float32, np.float64):
+        assert np.array_equal(to_bgr_uint8(bgr.astype(dtype) / 255), bgr)
+    for g in (grey, grey[:, :, None]):
+        out = to_bgr_uint8(g)
+        assert out.shape == (70, 80, 3) and all(np.array_equal(out[:, :, c], grey) for c in range(3))
+    ringing = np.array([[-0.2, 1.2]]).repeat(70, 0).repeat(40, 1)   # resampling's overshoot
+    assert np.array_equal(to_bgr_uint8(ringing)[0, [0, -1], 0], [0, 255])    # is clipped
+
+
+@pytest.mark.parametrize("image, says", [
+    (None, r"image0: got None \(cv2.imread returns None"),
+    (torch.zeros(3, 70, 80), "image0: got a torch tensor; pass a numpy array"),
+    ([[0, 1], [1, 0]], "image0: expected a numpy array, got list"),
+    (np.full((70, 80, 3), 200.0, np.float32), r"float pixels span \[200, 200\]; a float image "
+                                               r"is read as 0..1 \(divide a 0..255 image by 255\)"),
+    (np.full((70, 80), -1.5), r"float pixels span \[-1.5, -1.5\]; a float image is read as 0..1$"),
+    (np.full((70, 80), np.nan, np.float32), "image0: NaN or infinite pixels"),
+    (np.zeros((70, 80), bool), "image0: unsupported pixel type bool"),
+    (np.zeros((70, 80), np.int64), "image0: unsupported pixel type int64"),
+    (np.zeros((70, 80, 5), np.uint8), r"image0: unsupported image shape \(70, 80, 5\)"),
+])
+def test_an_array_that_is_not_an_image_is_an_error_naming_it(image, says):
+    """A float image on a 0..255 scale used to clip to white: no keypoints and no word why."""
+    with pytest.raises(ImageError, match=says):
+        to_bgr_uint8(image, "image0")
