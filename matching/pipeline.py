@@ -12,6 +12,7 @@ coordinate and the homography are in the pixels of the images as they were passe
 """
 from __future__ import annotations
 
+import numbers
 import time
 import warnings
 from dataclasses import dataclass, field, replace
@@ -57,8 +58,14 @@ class MatchOptions:
     def validate(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
-        if self.max_keypoints is not None and self.max_keypoints < 0:
-            raise ValueError("max_keypoints must be >= 0 (0 keeps all)")
+        if self.max_keypoints is not None and not (_is_int(self.max_keypoints)
+                                                   and self.max_keypoints >= 0):
+            raise ValueError(f"max_keypoints must be an integer >= 0 (0 keeps all), got "
+                             f"{self.max_keypoints!r}")
+        if self.resize is not None and not (isinstance(self.resize, (tuple, list))
+                                            and len(self.resize) == 2
+                                            and all(_is_int(v) for v in self.resize)):
+            raise ValueError(f"resize must be (W, H) in whole px, got {self.resize!r}")
         if self.resize is not None and min(self.resize) < 64:
             raise ValueError("resize needs W and H of at least 64 px")
         if not 0 < self.ratio <= 1:
@@ -76,6 +83,11 @@ class MatchOptions:
         if self.match_threshold is not None and not 0 <= self.match_threshold < 1:
             # a threshold of 1 or more keeps no match at all (the probabilities are below 1)
             raise ValueError("match_threshold must be in [0, 1)")
+
+
+def _is_int(value) -> bool:
+    """A whole number (a numpy integer too), not a bool, a float or a string."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def check_agc_settings(beta: float, alpha: float, theta: int) -> None:
@@ -428,7 +440,8 @@ def match_pair(image0: np.ndarray, image1: np.ndarray, method: str = "gims", car
                gnn=None, weights_dir=None, **options) -> MatchResult:
     """One-shot API: ``match_pair(img0, img1, method='scn', max_keypoints=2048)``.
 
-    Images: (H,W,3) BGR or (H,W) grey, uint8/uint16. For many pairs build a ``Matcher`` once.
+    Images: (H,W,3) BGR, (H,W,4) BGRA or (H,W) grey; uint8, uint16 or float in [0, 1]
+    (``matching.io.to_bgr_uint8``). For many pairs build a ``Matcher`` once.
     """
     return Matcher(MatchOptions(method=method, **options), carhynet, gnn, weights_dir).match(
         image0, image1)

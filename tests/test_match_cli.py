@@ -260,6 +260,20 @@ def test_agc_settings_out_of_range_are_refused_by_the_matcher(setting, says):
     with pytest.raises(ValueError, match=re.escape(says)):
         MatchOptions(method="gims", **setting).validate()
 
+
+@pytest.mark.parametrize("setting, says", [
+    (dict(max_keypoints="1024"), "max_keypoints must be an integer >= 0 (0 keeps all), got '1024'"),
+    (dict(max_keypoints=1.5), "max_keypoints must be an integer >= 0 (0 keeps all), got 1.5"),
+    (dict(max_keypoints=True), "max_keypoints must be an integer"),
+    (dict(resize=(640,)), "resize must be (W, H) in whole px, got (640,)"),
+    (dict(resize=(640.5, 480)), "resize must be (W, H) in whole px"),
+    (dict(resize="640x480"), "resize must be (W, H) in whole px")])
+def test_python_api_sizes_of_the_wrong_type_are_refused_by_name(setting, says):
+    """They failed deep inside detection with a TypeError that named no option."""
+    with pytest.raises(ValueError, match=re.escape(says)):
+        MatchOptions(method="ssn", **setting).validate()
+    MatchOptions(method="ssn", max_keypoints=np.int64(512), resize=[np.int32(640), 480]).validate()
+
 def test_unwritable_output_is_one_line_error_before_any_file(tmp_path, pair_files, capsys):
     p0, p1, _ = pair_files
     blocker = tmp_path / "afile"
