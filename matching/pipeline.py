@@ -109,6 +109,9 @@ class ImageFeatures:
     to_input: tuple[float, float]    # multiply working px by this to get input px
     graph: object | None = None      # graph.types.Graph for gims / dgims
     gray: np.ndarray | None = None   # (H,W) float32 input image, kept when matches are refined
+    # What made them (Matcher.features sets both; None: features made by hand, taken as given):
+    descriptor: str | None = None    # "sift" or "carhynet"
+    graph_settings: tuple | None = None  # the graph's (builder, params), as Matcher.graph_settings
 
 
 @dataclass
@@ -244,12 +247,13 @@ class Matcher:
             kpts, desc = self._describe(work, timings)
             if self.feature_cache is not None:
                 self.feature_cache.save(work, self.descriptor_settings(), kpts, desc)
-        feats = ImageFeatures(kpts, desc, (work.shape[1], work.shape[0]), to_input)
+        feats = ImageFeatures(kpts, desc, (work.shape[1], work.shape[0]), to_input,
+                              descriptor=self.descriptor_settings()["descriptor"])
         if self.opts.refine:   # refined at the input's resolution, not the working one
             feats.gray = gray_intensities(image)
         if self.opts.method in GRAPH_METHODS:
             t = time.perf_counter()
-            feats.graph = self._graph(feats)
+            feats.graph, feats.graph_settings = self._graph(feats), self.graph_settings()
             _add(timings, "graph", t)
         return feats
 
@@ -284,12 +288,18 @@ class Matcher:
         _add(timings, "descriptors", t)
         return desc
 
-    def _graph(self, feats: ImageFeatures):
-        from graph.builders import build_graph
+    def graph_settings(self) -> tuple:
+        """(builder, its parameters) of this matcher's graph: ("agc", ((alpha, a), ...)) for
+        gims, ("delaunay", ()) for dgims."""
         o = self.opts
         builder = GRAPH_METHODS[o.method]
         params = dict(beta=o.beta, alpha=o.alpha, theta=o.theta) if builder == "agc" else {}
-        return build_graph(builder, feats.kpts.xy, feats.descriptors, **params)
+        return builder, tuple(sorted(params.items()))
+
+    def _graph(self, feats: ImageFeatures):
+        from graph.builders import build_graph
+        builder, params = self.graph_settings()
+        return build_graph(builder, feats.kpts.xy, feats.descriptors, **dict(params))
 
     # --- per pair --------------------------------------------------------------------------
     def match(self, image0: np.ndarray, image1: np.ndarray) -> MatchResult:
@@ -306,13 +316,24 @@ class Matcher:
         """Matching + RANSAC on features from ``features()`` (adds 'matching' and 'ransac' to
         ``timings``; 'total' is left to the caller)."""
         timings = {} if timings is None else timings
+        if self.opts.method in GRAPH_METHODS:   # the result reports the graphs matched on
+            t = time.perf_counter()
+            f0, f1 = self._with_own_graph(f0), self._with_own_graph(f1)
+            _add(timings, "graph", t)
         t = time.perf_counter()
         matches, conf = self.raw_matches(f0, f1)
         _add(timings, "matching", t)
         return self.verify(f0, f1, matches, conf, timings, notices)
 
     def raw_matches(self, f0: ImageFeatures, f1: ImageFeatures) -> tuple[np.ndarray, np.ndarray]:
-        """matches (N,) index into f1's keypoints or -1, confidence (N,), before RANSAC."""
+        """matches (N,) index into f1's keypoints or -1, confidence (N,), before RANSAC.
+
+        Features of another Matcher are fine when their descriptors are this method's kind (a
+        graph method builds its own graph on them when theirs is missing or of other
+        settings); SIFT descriptors for a CAR-HyNet method, or the other way, are a ValueError.
+        """
+        self._check_descriptors(f0, "image0")
+        self._check_descriptors(f1, "image1")
         if self.opts.method in GRAPH_METHODS:
             return self._gnn_match(f0, f1)
         return nndr_match(f0.descriptors, f1.descriptors, self.opts.ratio, self.opts.mutual)
@@ -370,15 +391,28 @@ class Matcher:
         refined1[valid] = pts1
         return pts1, refined1, votes
 
+    def _check_descriptors(self, feats: ImageFeatures, name: str) -> None:
+        mine = self.descriptor_settings()["descriptor"]
+        if feats.descriptor is not None and feats.descriptor != mine:
+            raise ValueError(f"{name}: its features hold {feats.descriptor} descriptors, and "
+                             f"method {self.opts.method} matches {mine} ones: make them with "
+                             f"this Matcher's features()")
+
     def with_graph(self, feats: ImageFeatures) -> ImageFeatures:
         """The same features with this matcher's graph built on them (graph methods only)."""
-        return replace(feats, graph=self._graph(feats))
+        return replace(feats, graph=self._graph(feats), graph_settings=self.graph_settings())
+
+    def _with_own_graph(self, feats: ImageFeatures) -> ImageFeatures:
+        """``feats`` when its graph is this matcher's (or made by hand), else ``with_graph``."""
+        if feats.graph is not None and feats.graph_settings in (None, self.graph_settings()):
+            return feats
+        return self.with_graph(feats)
 
     @torch.no_grad()
     def _gnn_match(self, f0: ImageFeatures, f1: ImageFeatures) -> tuple[np.ndarray, np.ndarray]:
         """GNNMatcher on the kept vertices; removed keypoints stay unmatched (-1)."""
         dev = self.opts.device
-        g0, g1 = f0.graph, f1.graph
+        g0, g1 = self._with_own_graph(f0).graph, self._with_own_graph(f1).graph
         data = {}
         for k, f, g in (("0", f0, g0), ("1", f1, g1)):
             data[f"keypoints{k}"] = torch.from_numpy(f.kpts.xy[g.kept]).float().to(dev)

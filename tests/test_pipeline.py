@@ -218,3 +218,29 @@ def test_features_described_once_match_as_a_pair_does(warped_pair):
     assert reused.num_matches > 50
     assert np.array_equal(reused.matches, whole.matches)
     assert np.allclose(reused.H, whole.H)
+
+
+def test_features_of_another_matcher_are_used_refused_or_given_this_matchers_graph(warped_pair):
+    """scn's features serve gims (the graph is built for it, and the result reports that graph);
+    a graph of other settings is rebuilt; SIFT descriptors for a CAR-HyNet method, or the
+    reverse, are refused by name (they were matched as if they were the other kind)."""
+    image0, image1, _ = warped_pair
+    torch.manual_seed(0)
+    carhynet = CARHyNet().eval()
+    gnn = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"})).eval()
+    opts = dict(max_keypoints=200)
+    made = {m: Matcher(MatchOptions(method=m, **opts), carhynet=carhynet, gnn=gnn)
+            for m in ("ssn", "scn", "dgims")}
+    gims = Matcher(MatchOptions(method="gims", beta=25.0, **opts), carhynet=carhynet, gnn=gnn)
+    own = gims.match(image0, image1)
+    for other in ("scn", "dgims"):
+        f0, f1 = made[other].features(image0), made[other].features(image1)
+        result = gims.match_features(f0, f1)
+        assert np.array_equal(result.matches, own.matches)
+        assert np.array_equal(result.graph0.kept, own.graph0.kept)
+        assert "graph" in result.timings
+    for maker, user in (("ssn", gims), ("ssn", made["scn"]), ("scn", made["ssn"])):
+        f = made[maker].features(image0)
+        with pytest.raises(ValueError, match="image0: its features hold .* descriptors, and "
+                                             f"method {user.opts.method} matches"):
+            user.match_features(f, f)
