@@ -47,7 +47,7 @@ from evaluation.harness import (Protocol, check_weights, find_pair,  # noqa: E40
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
 from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least,  # noqa: E402
-                          check_ranges, one_line_warnings)
+                          check_folder_flags, check_ranges, one_line_warnings)
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings  # noqa: E402
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
@@ -177,6 +177,7 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     if not args.thresholds:
         p.error("--thresholds needs at least one value")
     check_ranges(p, args, RANGES, LIST_RANGES)
+    check_folder_flags(p, args, ("weights",))   # else every learned method is "skipped"
     grid = parse_grid(args.grid, args.grid_beta, args.grid_alpha, args.grid_theta)
     try:        # every grid point must be settings a Matcher accepts
         for beta, alpha, theta in product(grid["beta"], grid["alpha"], grid["theta"]):

@@ -31,8 +31,8 @@ os.environ.setdefault("DGLBACKEND", "pytorch")
 
 from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
-from matching.cli import (OneLineErrorParser, check_file_flags, device_error,  # noqa: E402
-                          one_line_warnings)
+from matching.cli import (OneLineErrorParser, check_file_flags, check_folder_flags,  # noqa: E402
+                          device_error, one_line_warnings)
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
@@ -133,6 +133,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     elif (args.image0 is None) != (args.image1 is None):
         p.error("give both --image0 and --image1, or neither for the demo")
     check_file_flags(p, args, ("output", "viz", "graph_viz", "warp_viz"))
+    check_folder_flags(p, args, ("weights",))
     if args.output and not args.output.endswith(".npz"):
         p.error("--output must end in .npz")
     # Checked before any work, so that a bad picture name cannot leave the .npz

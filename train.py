@@ -202,7 +202,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     except ValueError as exc:
         p.error(str(exc))
     check_ranges(p, args, RANGES, LIST_RANGES)
-    check_folder_flags(p, args, ("output", "cache", "export"))
+    check_folder_flags(p, args, ("output", "cache", "export", "carhynet_weights"))
     if args.accumulate < 1:
         p.error("--accumulate must be >= 1")
     if args.warmup < 0:

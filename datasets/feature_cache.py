@@ -129,9 +129,9 @@ def cached_pairs(folder: str | Path) -> list[Path]:
 def carhynet_fingerprint(weights_dir) -> str:
     """First 12 hex digits of the sha1 of ``weights_dir/car_hynet.pt``: which network described
     a cached pair."""
-    path = Path(weights_dir) / "car_hynet.pt"
+    from models.weights import WeightsNotFoundError, weights_folder
+    path = weights_folder(weights_dir, "--carhynet_weights") / "car_hynet.pt"
     if not path.is_file():
-        from models.weights import WeightsNotFoundError
         raise WeightsNotFoundError(f"{path} not found: the matcher trains and validates on "
                                    "this CAR-HyNet's descriptors (--carhynet_weights DIR)")
     return hashlib.sha1(path.read_bytes()).hexdigest()[:12]

@@ -57,7 +57,7 @@ class WeightFile:
 
 def resolve_weight_file(kind: str, weights_dir: str | Path | None = None) -> WeightFile:
     """This project's file for ``kind`` if the folder has it, else the authors' one."""
-    folder = Path(weights_dir or WEIGHTS_DIR)
+    folder = weights_folder(weights_dir)
     ours, theirs = (folder / name for name in WEIGHT_FILES[kind])
     if ours.is_file():
         return WeightFile(kind, ours, False, theirs if theirs.is_file() else None)
@@ -68,13 +68,14 @@ def resolve_weight_file(kind: str, weights_dir: str | Path | None = None) -> Wei
         f"train.py (see weights/README.md) or pass --weights DIR")
 
 
-def weight_path(name: str, weights_dir: str | Path | None = None) -> Path:
-    path = Path(weights_dir or WEIGHTS_DIR) / name
-    if not path.is_file():
-        raise WeightsNotFoundError(
-            f"weight file {path} not found: train it with train.py (see weights/README.md) "
-            f"or pass --weights DIR")
-    return path
+def weights_folder(weights_dir: str | Path | None = None, flag: str = "--weights") -> Path:
+    """The weights folder (default ``weights/``); a file given for it is refused by name, since
+    ``--weights weights/car_hynet.pt`` otherwise reads as a missing weights/car_hynet.pt/..."""
+    folder = Path(weights_dir or WEIGHTS_DIR)
+    if folder.is_file():
+        raise WeightsNotFoundError(f"{folder} is a file; {flag} takes the folder that holds "
+                                   f"the weight files (car_hynet.pt, gims_matcher.pt)")
+    return folder
 
 
 # How the safe unpickler names an object it will not build (torch 2.2 ... 2.6 wordings), as

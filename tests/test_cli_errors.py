@@ -38,6 +38,23 @@ def test_bad_flags_are_one_line_errors(module, parser_argv, check_argv, capsys):
         assert "usage:" not in err and err.rstrip().endswith("--help)")
 
 
+@pytest.mark.parametrize("module, flag", [("match", "--weights"), ("evaluate", "--weights"),
+                                          ("train", "--carhynet_weights")])
+def test_a_weight_file_given_for_the_weights_folder_is_refused_by_name(module, flag, capsys):
+    """``--weights weights/car_hynet.pt`` read as a missing weights/car_hynet.pt/car_hynet.pt,
+    and evaluate.py then skipped every learned method."""
+    argv = {"match": [], "evaluate": ["--set", "samples"], "train": ["--model", "gims"]}[module]
+    err = refusal(module, [*argv, flag, str(ROOT / "weights" / "car_hynet.pt")], capsys)
+    assert f"error: {flag} " in err and "car_hynet.pt is a file, not a folder" in err
+
+
+def test_the_python_api_refuses_a_weight_file_for_the_folder_too():
+    from models.weights import WeightsNotFoundError, load_carhynet
+    with pytest.raises(WeightsNotFoundError, match="car_hynet.pt is a file; --weights takes the "
+                                                   "folder"):
+        load_carhynet(ROOT / "weights" / "car_hynet.pt")
+
+
 def test_help_still_prints_the_usage(capsys):
     with pytest.raises(SystemExit) as exit_:
         importlib.import_module("match").parse_args(["--help"])
