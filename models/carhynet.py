@@ -158,17 +158,42 @@ CPU_BATCH = 128
 GPU_BATCH = 1024
 
 
+PATCH_SHAPE = (3, 32, 32)
+
+
 @torch.no_grad()
 def describe_patches(model: CARHyNet, patches: np.ndarray, device: str = "cpu",
                      batch_size: int | None = None) -> np.ndarray:
-    """Batched inference: (N,3,32,32) float32 -> (N,128) float32 unit descriptors."""
+    """Batched inference: (N,3,32,32) float in [0,1] (array or tensor) -> (N,128) float32 unit
+    descriptors. Other shapes are a ValueError: the network's pooling would take any patch of
+    17 px or more and return descriptors of another width. The model's train/eval mode is kept."""
+    if tuple(patches.shape[1:]) != PATCH_SHAPE or len(patches.shape) != 4:
+        raise ValueError(f"patches must be (N, {', '.join(map(str, PATCH_SHAPE))}), got "
+                         f"{tuple(patches.shape)}")
+    if not _is_float(patches.dtype):
+        raise ValueError(f"patches must be float in [0, 1], got {patches.dtype}")
     if len(patches) == 0:
         return np.zeros((0, DESCRIPTOR_DIM), np.float32)
     if batch_size is None:
         batch_size = CPU_BATCH if torch.device(device).type == "cpu" else GPU_BATCH
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    was_training = model.training
     model.eval()
     out = []
-    for start in range(0, len(patches), batch_size):
-        batch = torch.from_numpy(np.ascontiguousarray(patches[start:start + batch_size])).to(device)
-        out.append(model(batch).float().cpu())
+    try:
+        for start in range(0, len(patches), batch_size):
+            batch = torch.as_tensor(np.ascontiguousarray(patches[start:start + batch_size])
+                                    if isinstance(patches, np.ndarray)
+                                    else patches[start:start + batch_size])
+            out.append(model(batch.to(device, torch.float32)).float().cpu())
+    finally:
+        model.train(was_training)
     return torch.cat(out).numpy()
+
+
+def _is_float(dtype) -> bool:
+    """numpy's or torch's floating dtypes."""
+    if isinstance(dtype, torch.dtype):
+        return dtype.is_floating_point
+    return np.issubdtype(dtype, np.floating)

@@ -8,6 +8,8 @@ and mutual-argmax matches. The default configuration has 12,187,617 parameters, 
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
@@ -127,6 +129,16 @@ class GNNMatcher(nn.Module):
         if cfg.keypoint_normalization not in KEYPOINT_NORMALIZATIONS:
             raise ValueError(f"keypoint_normalization must be one of {KEYPOINT_NORMALIZATIONS}")
         check_size_dustbin(cfg.size_dustbin)
+        for name in ("sinkhorn_iterations", "sinkhorn_iterations_eval"):
+            steps = getattr(cfg, name)
+            if not (isinstance(steps, numbers.Integral) and not isinstance(steps, bool)
+                    and steps >= 1):
+                # 0 steps leave the raw scores: every confidence ~1e7, every point "matched"
+                raise ValueError(f"{name} must be an integer >= 1, got {steps!r}")
+        if not (isinstance(cfg.match_threshold, numbers.Real)
+                and 0 <= cfg.match_threshold < 1):
+            raise ValueError(f"match_threshold must be a number in [0, 1), got "
+                             f"{cfg.match_threshold!r}")
         if cfg.keypoint_inputs not in KEYPOINT_INPUTS:
             raise ValueError(f"keypoint_inputs must be one of {KEYPOINT_INPUTS}, got "
                              f"{cfg.keypoint_inputs!r}")
@@ -145,6 +157,12 @@ class GNNMatcher(nn.Module):
             self.config.sinkhorn_iterations_eval
 
     def _check_image(self, data: Mapping[str, Any], k: int) -> int:
+        for name in (f"keypoints{k}", f"descriptors{k}", f"sizes{k}"):
+            _check_float_tensor(name, data.get(name), required=name != f"sizes{k}")
+        if f"edges{k}" in data and not torch.is_tensor(data[f"edges{k}"]):
+            raise ValueError(f"edges{k} must be a torch tensor, got "
+                             f"{type(data[f'edges{k}']).__name__}")
+        _check_image_size(f"image_size{k}", data.get(f"image_size{k}"))
         kpts, desc = data[f"keypoints{k}"], data[f"descriptors{k}"]
         if kpts.ndim != 2 or kpts.shape[1] != 2:
             raise ValueError(f"keypoints{k} must be (N, 2), got {tuple(kpts.shape)}")
@@ -199,6 +217,7 @@ class GNNMatcher(nn.Module):
         else:
             check_size_dustbin(size_dustbin)
         n, m = self._check_image(data, 0), self._check_image(data, 1)
+        data = self._in_model_dtype(data)
         if n < 2 or m < 2:
             return self._unmatched(n, m, data["keypoints0"], threshold)
         desc0, desc1 = self.gnn(self.encode(data, 0), self.encode(data, 1))
@@ -210,6 +229,14 @@ class GNNMatcher(nn.Module):
                                    self._size_bins(data, 1, size_dustbin))
         log_assignment = sinkhorn_log(couplings, self.sinkhorn_steps())
         return self._result(log_assignment, threshold)
+
+    def _in_model_dtype(self, data: Mapping[str, Any]) -> Mapping[str, Any]:
+        """``data`` with its float inputs in the parameters' dtype (numpy's float64 is the
+        usual other one; torch would refuse to mix them inside the first layer)."""
+        dtype = self.bin_score.dtype
+        cast = {key: data[key].to(dtype) for key in FLOAT_INPUTS
+                if key in data and data[key] is not None and data[key].dtype != dtype}
+        return {**data, **cast} if cast else data
 
     def _result(self, log_assignment: torch.Tensor, threshold: float) -> Dict[str, torch.Tensor]:
         matches = extract_matches(log_assignment, threshold)
@@ -225,6 +252,34 @@ class GNNMatcher(nn.Module):
                    ) -> Dict[str, torch.Tensor]:
         like = like.to(self.bin_score.dtype)
         return self._result(empty_log_assignment(n, m, like), threshold)
+
+
+FLOAT_INPUTS = tuple(f"{name}{k}" for k in (0, 1) for name in ("keypoints", "descriptors", "sizes"))
+
+
+def _check_float_tensor(name: str, value, required: bool = True) -> None:
+    """ValueError unless ``value`` is a float tensor of finite values (or absent and optional):
+    one NaN would spread through attention and Sinkhorn to every score, leaving no match."""
+    if value is None:
+        if required:
+            raise ValueError(f"{name} is missing")
+        return
+    if not torch.is_tensor(value):
+        raise ValueError(f"{name} must be a torch tensor, got {type(value).__name__}")
+    if not value.is_floating_point():
+        raise ValueError(f"{name} must be a float tensor, got {value.dtype}")
+    if not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{name} holds NaN or infinite values")
+
+
+def _check_image_size(name: str, value) -> None:
+    """ValueError unless ``value`` is (W, H), two finite sizes > 0 (a tuple, list or tensor)."""
+    try:
+        sizes = torch.as_tensor(value, dtype=torch.float64).reshape(-1).tolist()
+    except (TypeError, ValueError, RuntimeError):
+        sizes = None
+    if sizes is None or len(sizes) != 2 or not all(math.isfinite(v) and v > 0 for v in sizes):
+        raise ValueError(f"{name} must be (W, H), two sizes > 0, got {value!r}")
 
 
 def keypoint_input_channels(config: GNNMatcherConfig) -> int:

@@ -1,6 +1,7 @@
 """CAR-HyNet, NNDR and RANSAC with known answers."""
 import cv2
 import numpy as np
+import pytest
 import torch
 
 from matching.nndr import nndr_match
@@ -19,6 +20,28 @@ def test_carhynet_parameter_count_and_unit_output():
     # batching must not change the result (eval mode: no dropout, BN running stats)
     again = describe_patches(net, np.random.rand(0, 3, 32, 32).astype(np.float32))
     assert again.shape == (0, 128)
+
+
+@pytest.mark.parametrize("patches, says", [
+    (np.zeros((5, 3, 64, 64), np.float32), r"patches must be \(N, 3, 32, 32\), got \(5, 3, 64, 64\)"),
+    (np.zeros((5, 32, 32, 3), np.float32), r"got \(5, 32, 32, 3\)"),
+    (np.zeros((3, 32, 32), np.float32), r"got \(3, 32, 32\)"),
+    (np.zeros((5, 3, 32, 32), np.uint8), "patches must be float in \\[0, 1\\], got uint8")])
+def test_patches_of_another_shape_or_type_are_refused(patches, says):
+    """64x64 patches went through the pooling and came back as 10,368-wide 'descriptors'."""
+    with pytest.raises(ValueError, match=says):
+        describe_patches(CARHyNet(), patches)
+
+
+def test_describe_patches_takes_float64_and_tensors_and_keeps_the_models_mode():
+    torch.manual_seed(0)
+    net = CARHyNet().train()
+    patches = np.random.default_rng(0).random((6, 3, 32, 32))
+    as_float32 = describe_patches(net, patches.astype(np.float32))
+    assert net.training                                # left as the caller had it
+    np.testing.assert_allclose(describe_patches(net, patches), as_float32, atol=1e-6)
+    np.testing.assert_allclose(describe_patches(net, torch.from_numpy(patches)), as_float32,
+                               atol=1e-6)
 
 
 def test_carhynet_weights_round_trip(tmp_path):

@@ -223,6 +223,61 @@ def test_rejects_malformed_inputs(model):
         model(data)
 
 
+def _nan_at(key, row):
+    def spoil(data):
+        data[key] = data[key].clone()
+        data[key][row] = float("nan")
+    return spoil
+
+
+def _set(key, make):
+    def spoil(data):
+        data[key] = make(data)
+    return spoil
+
+
+@pytest.mark.parametrize("spoil, says", [
+    (_nan_at("keypoints0", 3), "keypoints0 holds NaN or infinite values"),
+    (_nan_at("descriptors1", 2), "descriptors1 holds NaN or infinite values"),
+    (_set("sizes0", lambda d: torch.full((10,), float("inf"))), "sizes0 holds NaN"),
+    (_set("keypoints1", lambda d: d["keypoints1"].numpy()),
+     "keypoints1 must be a torch tensor, got ndarray"),
+    (_set("keypoints0", lambda d: d["keypoints0"].long()),
+     "keypoints0 must be a float tensor, got torch.int64"),
+    (_set("edges0", lambda d: d["edges0"].numpy()), "edges0 must be a torch tensor"),
+    (_set("image_size0", lambda d: (0, 0)), r"image_size0 must be \(W, H\), two sizes > 0"),
+    (_set("image_size1", lambda d: (480, 640, 3)), r"image_size1 must be \(W, H\)"),
+    (_set("image_size1", lambda d: None), r"image_size1 must be \(W, H\)")])
+def test_inputs_that_would_poison_every_score_are_refused_by_name(model, spoil, says):
+    """One NaN keypoint used to turn the whole log-assignment to NaN: no match, no error."""
+    gen = torch.Generator().manual_seed(9)
+    data = pair_data(image(10, gen), image(10, gen))
+    spoil(data)
+    with pytest.raises(ValueError, match=says):
+        model(data)
+
+
+def test_float64_inputs_match_as_float32_ones(model):
+    gen = torch.Generator().manual_seed(9)
+    data = pair_data(image(12, gen), image(12, gen))
+    doubled = {k: v.double() if torch.is_tensor(v) and v.is_floating_point() else v
+               for k, v in data.items()}
+    with torch.no_grad():
+        a, b = model(data), model(doubled)
+    assert torch.equal(a["matches0"], b["matches0"])
+    assert torch.allclose(a["log_assignment"], b["log_assignment"], atol=1e-5)
+
+
+@pytest.mark.parametrize("setting", [{"sinkhorn_iterations_eval": 0},
+                                     {"sinkhorn_iterations": -5},
+                                     {"sinkhorn_iterations_eval": 2.5},
+                                     {"match_threshold": "0.2"}, {"match_threshold": 1.0}])
+def test_config_values_that_break_matching_are_refused_when_the_model_is_built(setting):
+    """Zero Sinkhorn steps left raw scores: confidences near 1e7, every point 'matched'."""
+    with pytest.raises(ValueError, match=next(iter(setting))):
+        GNNMatcher(setting)
+
+
 # ----------------------------------------------------------------------------- loss
 
 
