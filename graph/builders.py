@@ -17,7 +17,7 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from .agc import adaptive_graph
 from .spatial import candidate_pairs, flatten_ball_lists
-from .types import Graph, check_per_point, check_points, make_graph
+from .types import Graph, check_per_point, check_points, check_positive, make_graph
 
 
 def _all_kept(n: int, pairs: np.ndarray, name: str) -> Graph:
@@ -49,7 +49,7 @@ def size_circle_graph(
 ) -> Graph:
     """(b) Link j to i when j lies in i's SIFT circle, radius scale·size_i/2."""
     points = check_points(points)
-    radii = scale * check_per_point(sizes, points.shape[0], "sizes") / 2
+    radii = check_positive(scale, "scale") * check_per_point(sizes, points.shape[0], "sizes") / 2
     pairs = _per_point_radius_pairs(points, radii)
     return _all_kept(points.shape[0], pairs, "size_circle")
 
@@ -59,7 +59,8 @@ def radius_graph(
 ) -> Graph:
     """(c) Link every pair within the fixed distance β (ε-neighbourhood graph)."""
     points = check_points(points)
-    return _all_kept(points.shape[0], candidate_pairs(points, beta), "radius")
+    return _all_kept(points.shape[0], candidate_pairs(points, check_positive(beta, "beta")),
+                     "radius")
 
 
 def size_or_radius_graph(
@@ -74,7 +75,7 @@ def size_or_radius_graph(
     """(d) As (b) with each radius capped at β: radius min(scale·size_i/2, β)."""
     points = check_points(points)
     sizes = check_per_point(sizes, points.shape[0], "sizes")
-    radii = np.minimum(scale * sizes / 2, beta)
+    radii = np.minimum(check_positive(scale, "scale") * sizes / 2, check_positive(beta, "beta"))
     pairs = _per_point_radius_pairs(points, radii)
     return _all_kept(points.shape[0], pairs, "size_or_radius")
 
@@ -95,7 +96,7 @@ def stronger_response_graph(
     """
     points = check_points(points)
     resp = check_per_point(responses, points.shape[0], "responses")
-    pairs = _directed_pairs(points, beta)
+    pairs = _directed_pairs(points, check_positive(beta, "beta"))
     pairs = pairs[resp[pairs[:, 1]] > resp[pairs[:, 0]]]
     # Per source vertex: strongest neighbour first, ties to the lower index.
     order = np.lexsort((pairs[:, 1], -resp[pairs[:, 1]], pairs[:, 0]))
@@ -113,7 +114,7 @@ def above_local_mean_graph(
     points = check_points(points)
     n = points.shape[0]
     resp = check_per_point(responses, n, "responses")
-    pairs = _directed_pairs(points, beta)
+    pairs = _directed_pairs(points, check_positive(beta, "beta"))
     total = resp + np.bincount(pairs[:, 0], weights=resp[pairs[:, 1]], minlength=n)
     local_mean = total / (1 + np.bincount(pairs[:, 0], minlength=n))
     stronger = resp[pairs[:, 1]] > local_mean[pairs[:, 0]]

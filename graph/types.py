@@ -52,8 +52,16 @@ class Graph:
         return np.flatnonzero(mask).astype(np.int64)
 
     def local_edges(self) -> np.ndarray:
-        """(E, 2) int64 edges re-indexed to positions 0..K−1 within ``kept``."""
-        return np.searchsorted(self.kept, self.edges).astype(np.int64)
+        """(E, 2) int64 edges re-indexed to positions 0..K−1 within ``kept``.
+
+        ValueError when an edge ends at a vertex that is not kept (a hand-made graph): the
+        search would quietly give it the next kept vertex's position."""
+        local = np.searchsorted(self.kept, self.edges).astype(np.int64)
+        missing = np.append(self.kept, -1)[local] != self.edges   # past the end: no vertex
+        if missing.any():
+            raise ValueError(f"an edge ends at vertex {int(self.edges[missing][0])}, which is "
+                             f"not kept")
+        return local
 
     def same_structure(self, other: "Graph") -> bool:
         """True when N, kept vertices, edges and γ agree (nan equals nan)."""
@@ -141,4 +149,15 @@ def check_per_point(
     values = np.asarray(values, dtype=np.float64).reshape(-1)
     if values.shape[0] != num_points:
         raise ValueError(f"{name} must have {num_points} values, got {values.shape[0]}")
+    if not np.isfinite(values).all():
+        raise ValueError(f"{name} contain nan or inf")
     return values
+
+
+def check_positive(value: float, name: str) -> float:
+    """``value`` as a float when it is finite and > 0 (a radius, a scale), else ValueError:
+    a negative or NaN radius would give a graph without edges and no word why."""
+    value = float(value)
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be > 0 and finite, got {value:g}")
+    return value

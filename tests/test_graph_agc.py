@@ -424,6 +424,15 @@ def test_local_edges_index_into_kept():
     assert np.array_equal(graph.kept[graph.local_edges()], graph.edges)
 
 
+@pytest.mark.parametrize("edges, vertex", [([[0, 1], [2, 4]], 1), ([[0, 5]], 5)])
+def test_local_edges_refuse_an_edge_to_a_removed_vertex(edges, vertex):
+    """A hand-made graph's edge to removed vertex 1 was re-indexed onto kept vertex 2."""
+    from graph.types import Graph
+    graph = Graph(6, kept=np.array([0, 2, 4]), edges=np.array(edges))
+    with pytest.raises(ValueError, match=f"an edge ends at vertex {vertex}, which is not kept"):
+        graph.local_edges()
+
+
 @pytest.mark.parametrize("bad", [
     dict(points=np.zeros((3, 3))), dict(descriptors=np.zeros((4, 8))), dict(beta=-1.0),
     dict(alpha=101.0), dict(theta=-2), dict(gamma_scope="local"), dict(impl="gpu"),

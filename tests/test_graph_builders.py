@@ -188,6 +188,26 @@ def test_builder_errors_are_clear():
         build_graph("radius", **s, radius=3.0)  # misspelt parameter
 
 
+@pytest.mark.parametrize("name, params, says", [
+    ("radius", dict(beta=-1.0), "beta must be > 0 and finite, got -1"),
+    ("radius", dict(beta=float("nan")), "beta must be > 0 and finite, got nan"),
+    ("size_circle", dict(scale=0.0), "scale must be > 0"),
+    ("size_or_radius", dict(beta=0.0), "beta must be > 0"),
+    ("stronger_response", dict(beta=-2.0), "beta must be > 0"),
+    ("above_local_mean", dict(beta=float("inf")), "beta must be > 0 and finite")])
+def test_radii_that_would_leave_no_edge_are_refused(name, params, says):
+    """A negative or NaN radius gave a graph without a single edge, and no word why."""
+    with pytest.raises(ValueError, match=says):
+        build_graph(name, **scene(), **params)
+
+
+def test_nan_sizes_are_refused_by_the_size_builders():
+    s = scene()
+    s["sizes"] = np.where(np.arange(len(s["sizes"])) == 3, np.nan, s["sizes"])
+    with pytest.raises(ValueError, match="sizes contain nan or inf"):
+        build_graph("size_circle", **s)
+
+
 def test_to_dgl_has_both_directions_and_no_self_loops():
     import dgl  # a broken DGL install must fail here, not skip
 
