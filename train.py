@@ -62,6 +62,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--split_seed", type=int, default=0)
     p.add_argument("--seed", type=int, default=10)
     p.add_argument("--resume", action="store_true", help="continue from <output>/last.pt")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start over in an --output that holds a run: its checkpoints, log and "
+                        "curves are deleted first (without it such a folder is refused)")
     p.add_argument("--init", help="start from these weights (a run's best.pt/last.pt, a "
                                   "weights/ file, or the authors' gims_minloss_L.pt / "
                                   "car_hynet.pth); optimiser and step start fresh")
@@ -258,6 +261,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--val_seeds must not repeat a seed (a repeated warp is the same pairs again)")
     if args.export_only and not args.export:
         p.error("--export_only needs --export DIR")
+    if args.overwrite and (args.resume or args.export_only):
+        p.error("--overwrite starts a run over: it goes with neither --resume nor --export_only")
     if not args.data and not args.export_only:
         p.error("--data is required (an image folder, COCO root or list file)")
     if args.epochs < 1 and not args.max_steps:
@@ -352,6 +357,22 @@ def export_best(args, task, metrics=None) -> None:
           f"{ckpt['step']}, the run's best val score {ckpt['best']:.4f})")
 
 
+RUN_FILES = ("last.pt", "best.pt", "log.jsonl", "curves.png")   # what a run writes and reads back
+
+
+def check_fresh_output(out: Path, overwrite: bool) -> None:
+    """A run folder that holds a run is refused, unless ``overwrite`` deletes that run's files:
+    starting in it would replace its checkpoints and append to its log, whose curves would then
+    splice the two runs together."""
+    from training.checkpoint import CheckpointError
+    held = [out / name for name in RUN_FILES if (out / name).is_file()]
+    if held and not overwrite:
+        raise CheckpointError(f"{out} holds a run ({', '.join(p.name for p in held)}): "
+                              f"continue it with --resume, or start over with --overwrite")
+    for path in held:
+        path.unlink()
+
+
 def _one_line_errors() -> tuple[type[BaseException], ...]:
     """The errors train.py reports in one line (also when a DDP process raises them)."""
     from datasets.errors import DatasetError
@@ -367,6 +388,8 @@ def _one_line_errors() -> tuple[type[BaseException], ...]:
 def main(argv=None) -> int:
     args = parse_args(argv)
     one_line_warnings()
+    from training.interrupt import sigterm_as_interrupt
+    sigterm_as_interrupt()
     one_line_errors = _one_line_errors()
     from training.checkpoint import CheckpointError
     from training.distributed import bf16_warning, launch, parse_devices
@@ -381,6 +404,8 @@ def main(argv=None) -> int:
             print(warning, file=sys.stderr)
         if args.resume and not (Path(args.output) / "last.pt").is_file():
             raise CheckpointError(f"--resume: no checkpoint at {Path(args.output) / 'last.pt'}")
+        if not args.resume:
+            check_fresh_output(Path(args.output), args.overwrite)
         if args.init and not args.resume:
             # Read and convert --init once before any data work: a bad or untrusted file
             # stops here with one line; this also settles --keypoint_normalization.
@@ -411,10 +436,22 @@ def main(argv=None) -> int:
     except one_line_errors as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted; continue with --resume", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        print(interrupted_message(exc, Path(args.output) if args.output else None),
+              file=sys.stderr)
         return 130
     return 0
+
+
+def interrupted_message(exc: KeyboardInterrupt, out: Path | None) -> str:
+    """What a Ctrl-C left: the step it saved, or the checkpoint there is, or none."""
+    from training.interrupt import StoppedAtStep
+    if isinstance(exc, StoppedAtStep):
+        return f"interrupted: step {exc.step} is saved in {exc.path}; continue with --resume"
+    if out is not None and (out / "last.pt").is_file():
+        return (f"interrupted; continue with --resume (from {out / 'last.pt'}, saved every "
+                f"--save_every steps)")
+    return "interrupted before the run saved a step: start it again (with --overwrite)"
 
 
 if __name__ == "__main__":

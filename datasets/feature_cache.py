@@ -114,7 +114,10 @@ def build_cache(paths: list[Path], folder: str | Path, seed: int = 0, size=(640,
         _worker(jobs[0])
     else:
         from matching.cli import one_line_warnings   # a skipped image: one line, not two
-        with mp.get_context("spawn").Pool(workers, initializer=one_line_warnings) as pool:
+        from training.interrupt import signals_ignored  # Ctrl-C stops the pool, not each worker
+        with signals_ignored():
+            pool = mp.get_context("spawn").Pool(workers, initializer=one_line_warnings)
+        with pool:
             pool.map(_worker, jobs)
     return target
 

@@ -164,10 +164,32 @@ def online_loader(dataset: torch.utils.data.IterableDataset, workers: int = 1,
         return iter(dataset)
     if workers > 1:
         raise ValueError("online pairs use one worker per training process (order is exact)")
-    from matching.cli import one_line_warnings       # a skipped image: one line, not two
-    return torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=workers,
-                                       prefetch_factor=prefetch, multiprocessing_context="spawn",
-                                       collate_fn=_as_is, worker_init_fn=one_line_warnings)
+    # The loader's own generator seeds its worker: drawing that seed from the global torch
+    # generator (the default) would shift the trainer's dropout masks by one draw per loader
+    # made, and a resumed run makes one more loader than the run it continues.
+    loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=workers,
+                                         prefetch_factor=prefetch, multiprocessing_context="spawn",
+                                         collate_fn=_as_is, worker_init_fn=_start_worker,
+                                         generator=torch.Generator().manual_seed(0))
+    return _iterate_with_a_quiet_worker(loader)
+
+
+def _start_worker(worker_id: int) -> None:
+    from matching.cli import one_line_warnings
+    from training.interrupt import leave_process_group
+    one_line_warnings()                  # a skipped image: one line, not two
+    leave_process_group()                # the trainer's Ctrl-C / SIGTERM are for it alone
+
+
+def _iterate_with_a_quiet_worker(loader) -> Iterator:
+    """``loader``'s items. Its worker ignores Ctrl-C and SIGTERM from its start until it has
+    left the trainer's process group (training/interrupt.py): the trainer stops it, saves its
+    step, and the worker prints nothing."""
+    import signal
+    from training.interrupt import signals_ignored
+    with signals_ignored(signal.SIGINT, signal.SIGTERM):
+        items = iter(loader)             # the worker process starts here
+    yield from items
 
 
 def _as_is(item):

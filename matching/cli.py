@@ -101,12 +101,16 @@ def check_file_flags(p: argparse.ArgumentParser, args: argparse.Namespace, flags
 
 
 def check_folder_flags(p: argparse.ArgumentParser, args: argparse.Namespace, flags) -> None:
-    """p.error (one line, exit 2) when a folder flag names an existing file: its mkdir would
-    fail only later, after the data work. Unset flags are skipped."""
+    """p.error (one line, exit 2) when a folder flag names an existing file, or a folder below
+    one: its mkdir would fail only later, after the data work (train.py --export: after the
+    training). Unset flags are skipped."""
     for flag in flags:
         value = getattr(args, flag)
         if value and Path(value).exists() and not Path(value).is_dir():
             p.error(f"--{flag} {value} is a file, not a folder")
+        parent = nearest_existing(value) if value else None
+        if parent is not None and not parent.is_dir():
+            p.error(f"--{flag} {value}: a parent of it is a file ({parent})")
 
 
 def device_error(flag: str, value: str) -> str | None:

@@ -13,13 +13,17 @@ if str(ROOT) not in sys.path:
 
 
 @pytest.fixture(autouse=True)
-def _restore_warning_format():
-    """Scripts' main() makes warnings one line for the process (matching.cli.one_line_warnings);
-    a test that calls one in-process leaves the next test Python's own format."""
+def _restore_process_settings():
+    """Scripts' main() sets process-wide things: one-line warnings (matching.cli), SIGTERM as
+    Ctrl-C (train.py); a test that calls one in-process leaves the next test Python's own."""
+    import signal
     import warnings
     format_warning = warnings.formatwarning
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     yield
     warnings.formatwarning = format_warning
+    for s, handler in handlers.items():
+        signal.signal(s, handler)
 
 
 @pytest.fixture(scope="session")

@@ -459,6 +459,65 @@ def test_a_run_with_the_scale_input_from_an_xy_start(photo_folder, random_carhyn
                         *flags], "--keypoint_inputs xy_scale needs --model gims", capsys)
 
 
+def test_ctrl_c_saves_the_step_it_stops_after_and_the_resume_equals_a_whole_run(
+        photo_folder, random_carhynet_dir, tmp_path, capsys, monkeypatch):
+    """With --save_every 50 a bare KeyboardInterrupt at step 2 left nothing to resume from."""
+    import os
+    import signal
+    from training import loop
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "100", *TINY, "--save_every", "50", "--max_steps", "3"]
+    assert run([*common, "--output", str(tmp_path / "whole")], tmp_path) == 0
+    step = loop._accumulated_step
+    calls = []
+
+    def interrupted_step(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:                     # the terminal's Ctrl-C, in the middle of step 2
+            os.kill(os.getpid(), signal.SIGINT)
+        return step(*a, **kw)
+    monkeypatch.setattr(loop, "_accumulated_step", interrupted_step)
+    capsys.readouterr()
+    assert run([*common, "--output", str(tmp_path / "cut")], tmp_path) == 130
+    err = capsys.readouterr().err
+    assert f"interrupted: step 2 is saved in {tmp_path / 'cut' / 'last.pt'}; continue with " \
+           f"--resume" in err and "Traceback" not in err
+    assert checkpoint.load(tmp_path / "cut" / "last.pt", "gims")["step"] == 2
+    monkeypatch.setattr(loop, "_accumulated_step", step)
+    assert run([*common, "--output", str(tmp_path / "cut"), "--resume"], tmp_path) == 0
+    whole = checkpoint.load(tmp_path / "whole" / "last.pt", "gims")["model"]
+    cut = checkpoint.load(tmp_path / "cut" / "last.pt", "gims")["model"]
+    assert all(torch.equal(v, cut[k]) for k, v in whole.items())
+
+
+def test_a_folder_that_holds_a_run_is_refused_unless_resumed_or_overwritten(
+        photo_folder, random_carhynet_dir, tmp_path, capsys):
+    """Starting again in it replaced its checkpoints and appended to its log, whose curves then
+    spliced the two runs."""
+    out = tmp_path / "run"
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "100", *TINY, "--output", str(out)]
+    assert run([*common, "--max_steps", "2"], tmp_path) == 0
+    before = (out / "last.pt").read_bytes()
+    capsys.readouterr()
+    assert run([*common, "--max_steps", "1"], tmp_path) == 2
+    assert f"error: {out} holds a run (last.pt, best.pt, log.jsonl, curves.png): continue it " \
+           f"with --resume, or start over with --overwrite" in capsys.readouterr().err
+    assert (out / "last.pt").read_bytes() == before
+    assert run([*common, "--max_steps", "1", "--overwrite"], tmp_path) == 0
+    steps = [json.loads(line)["step"] for line in open(out / "log.jsonl") if "loss" in line]
+    assert steps == [1] and checkpoint.load(out / "last.pt", "gims")["step"] == 1
+    assert_refused([*common, "--resume", "--overwrite"], "--overwrite starts a run over", capsys)
+
+
+def test_temporaries_of_a_killed_save_are_removed_when_the_run_starts_again(tmp_path):
+    for name in (".last.pt.a1b2c3.pt", ".best.pt.zz.pt", "last.pt", "notes.pt"):
+        (tmp_path / name).write_bytes(b"x")
+    removed = checkpoint.remove_stale_temporaries(tmp_path)
+    assert sorted(p.name for p in removed) == [".best.pt.zz.pt", ".last.pt.a1b2c3.pt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt", "notes.pt"]
+
+
 def test_cached_carhynet_batches_resume_at_the_same_batch(photo_folder, tmp_path):
     from training.tasks import CARHyNetTask
     args = train.parse_args([*CARHYNET, "--pairs", "cache", "--data", str(photo_folder),

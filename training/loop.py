@@ -29,6 +29,7 @@ from tqdm import tqdm
 from training import checkpoint
 from training.ema import WeightAverage
 from training.distributed import all_reduce_mean, is_main
+from training.interrupt import StopRequest, StoppedAtStep
 from training.optim import freeze_batchnorm, make_optimizer, make_scheduler, parse_group_lrs
 
 
@@ -97,9 +98,21 @@ def total_steps(args, task, world: int, resumed: dict | None = None) -> int:
 
 
 def train(rank: int, world: int, device: str, args, task):
-    """Run (or resume) training; returns (model, last validation metrics on the main process)."""
+    """Run (or resume) training; returns (model, last validation metrics on the main process).
+
+    In a single process the first Ctrl-C stops the run after its step and saves it
+    (training/interrupt.py: StoppedAtStep); DDP processes stop on KeyboardInterrupt as it comes.
+    """
+    with StopRequest(enabled=world == 1) as stop:
+        return _train(rank, world, device, args, task, stop)
+
+
+def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
     out = Path(args.output)
     main = is_main(rank)
+    if main:
+        for path in checkpoint.remove_stale_temporaries(out):
+            tqdm.write(f"note: removed {path.name}, a checkpoint save that did not finish")
     torch.manual_seed(args.seed + rank)
     model = task.build_model().to(device)
     opt = make_optimizer(model, args.lr, args.weight_decay, getattr(args, "optimizer", "adam"),
@@ -138,6 +151,9 @@ def train(rank: int, world: int, device: str, args, task):
     model.train()
     ddp = DDP(model) if world > 1 else model
     log = Logger(out / "log.jsonl", main)
+    if main and step >= total:
+        tqdm.write(f"note: the run is at step {step}, and its length is {total} steps "
+                   f"(--max_steps / --epochs): nothing to train")
     bar = tqdm(total=total, initial=step, disable=not main, desc=task.model_name,
                dynamic_ncols=True)
     metrics: dict = {}
@@ -148,6 +164,8 @@ def train(rank: int, world: int, device: str, args, task):
         # The starting point is a candidate too: training never ships worse than its start.
         metrics, best = _validate(model, task, device, main, step, best, log, out,
                                   (opt, sched, total, epoch, args, drawn, average), world)
+    if stop.requested:
+        raise KeyboardInterrupt       # during the start's validation: no step to save
     while step < total:
         # Every rank gets as many batches as the others (the task's shards), so the ranks step
         # together; an epoch's last batches that do not fill a step are skipped.
@@ -176,11 +194,14 @@ def train(rank: int, world: int, device: str, args, task):
             if args.val_every and (step % args.val_every == 0 or step == total):
                 metrics, best = _validate(model, task, device, main, step, best, log, out,
                                           (opt, sched, total, epoch, args, drawn, average), world)
-            if main and (step % args.save_every == 0 or step == total):
+            if main and (step % args.save_every == 0 or step == total or stop.requested):
                 checkpoint.atomic_save(
                     _state(model, opt, sched, step, total, epoch, best, args, task, drawn,
                            average),
                     out / "last.pt")
+            if stop.requested:
+                bar.close()
+                raise StoppedAtStep(step, out / "last.pt")
             if step >= total:
                 break
         else:
@@ -313,14 +334,16 @@ def check_same_architecture(args, recorded: dict | None) -> None:
 
 
 # Flags that define what the steps optimise: the optimiser and its schedule (whose state a
-# resume restores, so a new --lr would be silently ignored), the loss and the training pairs.
+# resume restores, so a new --lr would be silently ignored), the loss and the training pairs
+# (their images, their seed, online or cached, and the CAR-HyNet that describes them).
 # --bf16, --threads, --max_steps and the logging flags may change under --resume.
 OBJECTIVE_ARGS = ("lr", "weight_decay", "optimizer", "group_lr", "schedule", "warmup",
                   "clip_grad", "batch_size", "pairs_per_batch", "margin", "positive_px",
                   "pos_weight", "neg_weight", "near_miss_weight", "near_miss_px",
                   "near_miss_target", "shift_negatives", "shift_margin", "shift_weight",
                   "bn_frozen", "beta", "alpha", "theta", "size", "no_photometric", "perspective",
-                  "ema", "ema_tau")
+                  "ema", "ema_tau", "data", "seed", "pairs", "carhynet_weights",
+                  "keypoint_normalization")
 
 
 def check_same_objective(args, recorded: dict | None) -> None:
@@ -329,7 +352,13 @@ def check_same_objective(args, recorded: dict | None) -> None:
     not record (it predates the flag) is not checked."""
     recorded = recorded or {}
     now = checkpoint.plain_args({k: getattr(args, k, None) for k in OBJECTIVE_ARGS})
-    changed = [k for k in OBJECTIVE_ARGS if k in recorded and recorded[k] != now[k]]
+    # --keypoint_normalization left unset takes the run's own (apply_keypoint_normalization);
+    # a run that recorded none used the model's default, which an explicit value may name
+    inherited = ({"keypoint_normalization"} if None in (now.get("keypoint_normalization"),
+                                                         recorded.get("keypoint_normalization"))
+                 else set())
+    changed = [k for k in OBJECTIVE_ARGS
+               if k in recorded and recorded[k] != now[k] and k not in inherited]
     if changed:
         raise ValueError("--resume with other training settings than the run's ("
                          + ", ".join(f"--{k} {recorded[k]} -> {now[k]}" for k in changed)

@@ -1,0 +1,59 @@
+"""training/interrupt.py: the first Ctrl-C asks the run to stop, a second stops it; processes
+started without SIGINT outlive a Ctrl-C (their starter stops them)."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from training.interrupt import StopRequest, signals_ignored
+
+
+def test_the_first_ctrl_c_is_a_request_and_the_second_stops(capsys):
+    with StopRequest() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.requested
+        assert "the run stops after this step and saves it" in capsys.readouterr().err
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # restored
+
+
+def test_train_py_turns_sigterm_into_its_ctrl_c_path():
+    from training.interrupt import sigterm_as_interrupt
+    sigterm_as_interrupt()
+    with pytest.raises(KeyboardInterrupt):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def test_a_sigterm_is_a_stop_request_too():
+    before = signal.getsignal(signal.SIGTERM)
+    with StopRequest() as stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.requested
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_stop_request_that_is_off_leaves_ctrl_c_alone():
+    with StopRequest(enabled=False) as stop:
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    assert not stop.requested
+
+
+def test_a_process_started_without_sigint_outlives_a_ctrl_c():
+    """As the data workers: a spawned Python inherits the ignored signal across exec."""
+    code = "import time; print('up', flush=True); time.sleep(30)"
+    with signals_ignored():
+        child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    try:
+        assert child.stdout.readline() == "up\n"          # Python is up, its handlers set
+        child.send_signal(signal.SIGINT)
+        time.sleep(0.5)
+        assert child.poll() is None
+    finally:
+        child.kill()
+        child.wait(timeout=10)

@@ -1,0 +1,99 @@
+"""Ctrl-C in training: the first one stops the run after the step it is in and saves that
+step; a second one stops at once. A SIGTERM (``kill``, ``timeout``, a job scheduler's notice)
+counts as a Ctrl-C. Processes that serve the run ignore Ctrl-C.
+
+Why not stop at once: a run saves last.pt every --save_every steps, so a bare KeyboardInterrupt
+loses up to that many steps, and one that lands inside an optimiser update leaves weights that
+no step count describes, which cannot be saved. The data workers are stopped by the trainer that
+started them: left to the terminal's SIGINT, each printed its own traceback (or torch's "worker
+killed by signal") after the trainer's one-line message.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+from contextlib import contextmanager
+
+
+class StoppedAtStep(KeyboardInterrupt):
+    """The run stopped on a Ctrl-C after step ``step``, which is saved in ``path``."""
+
+    def __init__(self, step: int, path):
+        super().__init__(f"stopped at step {step}")
+        self.step, self.path = step, path
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()   # signals are set only there
+
+
+class StopRequest:
+    """Context manager: while inside, the first SIGINT or SIGTERM only sets ``requested`` (the
+    loop checks it between steps); a second raises KeyboardInterrupt. Outside the main thread,
+    where no handler can be set, ``requested`` stays False and the signals work as usual."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled, self.requested, self._previous = enabled, False, {}
+
+    def __enter__(self) -> "StopRequest":
+        if self.enabled and _main_thread():
+            self._previous = {s: signal.signal(s, self._on_signal) for s in STOP_SIGNALS}
+        return self
+
+    def _on_signal(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        sys.stderr.write("\ninterrupt: the run stops after this step and saves it "
+                         "(Ctrl-C again stops now, without saving)\n")
+        sys.stderr.flush()
+
+    def __exit__(self, *exc) -> bool:
+        for s, previous in self._previous.items():
+            signal.signal(s, previous)
+        return False
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def sigterm_as_interrupt() -> None:
+    """Make SIGTERM a KeyboardInterrupt in this process: the script's Ctrl-C path then runs (a
+    one-line message, temporaries removed) instead of a silent exit that leaves them behind."""
+    if _main_thread():
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+
+
+@contextmanager
+def signals_ignored(*signals: int):
+    """Processes started inside ignore ``signals`` (default SIGINT) from their first
+    instruction: an ignored signal stays ignored across exec, and Python then sets no
+    KeyboardInterrupt handler. Terminals send Ctrl-C, and ``timeout`` and job schedulers their
+    SIGTERM, to the whole process group; the process that starts these stops them (a DataLoader
+    or a Pool does, when it is closed). Only SIGINT for a Pool: it stops its workers by SIGTERM.
+    """
+    signals = signals or (signal.SIGINT,)
+    if not _main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in signals}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def leave_process_group(*_ignored) -> None:
+    """Move this process into a process group of its own, out of reach of signals sent to
+    the trainer's group. For a DataLoader worker (a ``worker_init_fn``): torch sets its own
+    SIGTERM handler in the worker (ending it unless the trainer sent the signal), which
+    undoes an inherited ignore, and a worker ended that way makes torch raise in the trainer
+    wherever it happens to be, in the middle of an optimiser step too."""
+    os.setpgid(0, 0)
