@@ -326,13 +326,30 @@ def worker(rank: int, world: int, device: str, args) -> None:
         export_best(args, task, metrics)
 
 
-def export_best(args, task, metrics=None) -> None:
-    """Write the run's --export_checkpoint (best.pt unless told) as a weight file into --export
-    (fp16 for the matcher)."""
+# The flags that say which model a run trained (its shapes, its initialisation's constraints,
+# the CAR-HyNet it was fitted to): --export_only takes them from the run, not the command.
+RUN_MODEL_FLAGS = ("aggregator", "keypoint_inputs", "matcher_init", "carhynet_weights")
+
+
+def adopt_run_model_flags(args, recorded: dict) -> None:
+    """Set ``args``' RUN_MODEL_FLAGS to the run's recorded values, with a note for each that
+    the command gave otherwise: built from the command's defaults, a gcn run failed to load,
+    and the export recorded the sha1 of another car_hynet.pt than the run's."""
+    for key in RUN_MODEL_FLAGS:
+        if key in recorded and hasattr(args, key) and str(getattr(args, key)) != str(recorded[key]):
+            print(f"note: exporting with the run's --{key} {recorded[key]} (this command's: "
+                  f"{getattr(args, key)})")
+            setattr(args, key, recorded[key])
+
+
+def export_best(args, task, metrics=None, ckpt: dict | None = None) -> None:
+    """Write the run's --export_checkpoint (best.pt unless told; ``ckpt`` when already read)
+    as a weight file into --export (fp16 for the matcher)."""
     from models.reference_checkpoints import apply_keypoint_normalization
     from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE
     from training.checkpoint import load as load_checkpoint, plain_args
-    ckpt = load_checkpoint(Path(args.output) / args.export_checkpoint, args.model)
+    if ckpt is None:
+        ckpt = load_checkpoint(Path(args.output) / args.export_checkpoint, args.model)
     model = task.build_model()
     # With --ema the average is what validation scored (training/ema.py).
     model.load_state_dict(ckpt.get("ema") or ckpt["model"])
@@ -395,8 +412,11 @@ def main(argv=None) -> int:
     from training.distributed import bf16_warning, launch, parse_devices
     try:
         if args.export_only:
+            from training.checkpoint import load as load_checkpoint
             from training.tasks import TASKS
-            export_best(args, TASKS[args.model](args))
+            ckpt = load_checkpoint(Path(args.output) / args.export_checkpoint, args.model)
+            adopt_run_model_flags(args, ckpt.get("args") or {})
+            export_best(args, TASKS[args.model](args), ckpt=ckpt)
             return 0
         devices = parse_devices(args.gpus, args.procs)
         warning = bf16_warning(devices, args.bf16)

@@ -510,6 +510,27 @@ def test_a_folder_that_holds_a_run_is_refused_unless_resumed_or_overwritten(
     assert_refused([*common, "--resume", "--overwrite"], "--overwrite starts a run over", capsys)
 
 
+def test_export_only_builds_the_model_the_run_trained(photo_folder, random_carhynet_dir,
+                                                     tmp_path, capsys):
+    """Built from the command's defaults, a gcn run's export failed with torch's state_dict
+    report, and the export recorded the default weights/car_hynet.pt as the matcher's CAR-HyNet."""
+    from evaluation.cache import file_sha1
+    from models.gnn_matcher import load_gnn_matcher_dir
+    out = tmp_path / "gcn"
+    assert run([*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+                "--aggregator", "gcn", "--matcher_init", "random", "--val_every", "100", *TINY,
+                "--max_steps", "1", "--output", str(out)], tmp_path) == 0
+    capsys.readouterr()
+    assert run(["--model", "gims", "--output", str(out), "--export", str(tmp_path / "w"),
+                "--export_only", "--export_checkpoint", "last.pt"], tmp_path) == 0
+    said = capsys.readouterr().out
+    assert "note: exporting with the run's --aggregator gcn (this command's: mean)" in said
+    assert "--carhynet_weights" in said and "--matcher_init random" in said
+    model = load_gnn_matcher_dir(tmp_path / "w")
+    assert model.config.aggregator == "gcn"
+    assert model.meta["carhynet_sha1"] == file_sha1(random_carhynet_dir / "car_hynet.pt")
+
+
 def test_temporaries_of_a_killed_save_are_removed_when_the_run_starts_again(tmp_path):
     for name in (".last.pt.a1b2c3.pt", ".best.pt.zz.pt", "last.pt", "notes.pt"):
         (tmp_path / name).write_bytes(b"x")
