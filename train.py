@@ -372,6 +372,28 @@ def export_best(args, task, metrics=None, ckpt: dict | None = None) -> None:
     task.export(model, Path(args.export) / name, meta)
     print(f"exported {Path(args.export) / name} from {args.export_checkpoint} (step "
           f"{ckpt['step']}, the run's best val score {ckpt['best']:.4f})")
+    if args.model == "carhynet":
+        note = stale_matcher_note(Path(args.export))
+        if note:
+            print(note)
+
+
+def stale_matcher_note(folder: Path) -> str | None:
+    """A note when ``folder``'s gims_matcher.pt was fitted to another car_hynet.pt than the
+    one just written there: they load together, and the matcher's scores belong to its own."""
+    from evaluation.cache import file_sha1
+    from models.weights import GNN_MATCHER_FILE, load_checkpoint
+    matcher = folder / GNN_MATCHER_FILE
+    if not matcher.is_file():
+        return None
+    try:
+        want = (load_checkpoint(matcher).get("meta") or {}).get("carhynet_sha1")
+    except (ValueError, OSError, AttributeError):    # not this project's matcher file
+        return None
+    if want and want != file_sha1(folder / "car_hynet.pt"):
+        return (f"note: {matcher} was trained on another CAR-HyNet ({want[:12]}): retrain it "
+                f"on this one (train.py --model gims), or loading the two together warns")
+    return None
 
 
 RUN_FILES = ("last.pt", "best.pt", "log.jsonl", "curves.png")   # what a run writes and reads back

@@ -111,6 +111,12 @@ def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_
     for k, v in shipped.items():
         if k.endswith("weight") and v.is_floating_point():
             torch.testing.assert_close(tuned[k], v.float())   # lr 0: nothing moved
+    # a new car_hynet.pt written beside the matcher fitted to the old one is said at once
+    capsys.readouterr()
+    assert run([*CARHYNET, "--output", str(out), "--export", str(weights), "--export_only",
+                "--export_checkpoint", "last.pt"], tmp_path) == 0
+    assert f"note: {weights / 'gims_matcher.pt'} was trained on another CAR-HyNet" in \
+        capsys.readouterr().out
 
 
 def _train_and_save(rank, world, device, args):

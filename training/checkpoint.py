@@ -63,6 +63,7 @@ def load(path: str | Path, model_name: str) -> dict:
     except Exception as exc:
         raise CheckpointError(f"checkpoint {path} is unreadable ({exc.__class__.__name__}); "
                               f"delete it or resume from another one") from None
-    if not isinstance(ckpt, dict) or ckpt.get("model_name") != model_name:
+    if (not isinstance(ckpt, dict) or ckpt.get("model_name") != model_name
+            or not isinstance(ckpt.get("model"), dict)):
         raise CheckpointError(f"checkpoint {path} is not a {model_name} training checkpoint")
     return ckpt
