@@ -199,7 +199,7 @@ def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
                     _state(model, opt, sched, step, total, epoch, best, args, task, drawn,
                            average),
                     out / "last.pt")
-            if stop.requested:
+            if stop.requested and step < total:     # at the end the run is simply done
                 bar.close()
                 raise StoppedAtStep(step, out / "last.pt")
             if step >= total:
