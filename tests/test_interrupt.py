@@ -11,6 +11,13 @@ import pytest
 from training.interrupt import StopRequest, signals_ignored
 
 
+@pytest.fixture(autouse=True)
+def _python_sigint():
+    """Python's own Ctrl-C handler, also where the tests were started with SIGINT ignored (a
+    script's ``cmd &``); conftest restores what was there."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def test_the_first_ctrl_c_is_a_request_and_the_second_stops(capsys):
     with StopRequest() as stop:
         os.kill(os.getpid(), signal.SIGINT)
@@ -26,6 +33,13 @@ def test_train_py_turns_sigterm_into_its_ctrl_c_path():
     sigterm_as_interrupt()
     with pytest.raises(KeyboardInterrupt):
         os.kill(os.getpid(), signal.SIGTERM)
+
+
+def test_a_signal_the_process_was_started_ignoring_stays_ignored():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    with StopRequest() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert not stop.requested and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
 
 def test_a_sigterm_is_a_stop_request_too():

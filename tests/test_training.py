@@ -471,6 +471,7 @@ def test_ctrl_c_saves_the_step_it_stops_after_and_the_resume_equals_a_whole_run(
     import os
     import signal
     from training import loop
+    signal.signal(signal.SIGINT, signal.default_int_handler)   # also under a script's `cmd &`
     common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
               "--val_every", "100", *TINY, "--save_every", "50", "--max_steps", "3"]
     assert run([*common, "--output", str(tmp_path / "whole")], tmp_path) == 0

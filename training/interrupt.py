@@ -42,7 +42,9 @@ class StopRequest:
 
     def __enter__(self) -> "StopRequest":
         if self.enabled and _main_thread():
-            self._previous = {s: signal.signal(s, self._on_signal) for s in STOP_SIGNALS}
+            # A signal the process was started ignoring (``cmd &`` in a script) stays ignored.
+            self._previous = {s: signal.signal(s, self._on_signal) for s in STOP_SIGNALS
+                              if signal.getsignal(s) is not signal.SIG_IGN}
         return self
 
     def _on_signal(self, signum, frame) -> None:
@@ -65,8 +67,9 @@ def _raise_interrupt(signum, frame) -> None:
 
 def sigterm_as_interrupt() -> None:
     """Make SIGTERM a KeyboardInterrupt in this process: the script's Ctrl-C path then runs (a
-    one-line message, temporaries removed) instead of a silent exit that leaves them behind."""
-    if _main_thread():
+    one-line message, temporaries removed) instead of a silent exit that leaves them behind.
+    A SIGTERM the process was started ignoring stays ignored."""
+    if _main_thread() and signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN:
         signal.signal(signal.SIGTERM, _raise_interrupt)
 
 
