@@ -347,12 +347,13 @@ def export_best(args, task, metrics=None, ckpt: dict | None = None) -> None:
     as a weight file into --export (fp16 for the matcher)."""
     from models.reference_checkpoints import apply_keypoint_normalization
     from models.weights import CARHYNET_FILE, GNN_MATCHER_FILE
-    from training.checkpoint import load as load_checkpoint, plain_args
+    from training.checkpoint import load as load_checkpoint, model_state, plain_args
+    path = Path(args.output) / args.export_checkpoint
     if ckpt is None:
-        ckpt = load_checkpoint(Path(args.output) / args.export_checkpoint, args.model)
+        ckpt = load_checkpoint(path, args.model)
     model = task.build_model()
     # With --ema the average is what validation scored (training/ema.py).
-    model.load_state_dict(ckpt.get("ema") or ckpt["model"])
+    model.load_state_dict(model_state(ckpt, path, average=True))
     apply_keypoint_normalization(model, args, ckpt.get("args"))   # e.g. the authors' convention
     name = CARHYNET_FILE if args.model == "carhynet" else GNN_MATCHER_FILE
     run_args = plain_args({k: v for k, v in ckpt.get("args", {}).items() if k != "train_paths"})

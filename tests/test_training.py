@@ -538,6 +538,14 @@ def test_export_only_builds_the_model_the_run_trained(photo_folder, random_carhy
     assert model.meta["carhynet_sha1"] == file_sha1(random_carhynet_dir / "car_hynet.pt")
 
 
+def test_a_checkpoint_without_its_model_state_is_one_line(tmp_path, capsys):
+    torch.save({"model_name": "gims", "args": {}, "step": 1, "best": 0.0}, tmp_path / "best.pt")
+    assert train.main(["--model", "gims", "--output", str(tmp_path), "--export",
+                       str(tmp_path / "w"), "--export_only"]) == 2
+    assert capsys.readouterr().err == f"error: checkpoint {tmp_path / 'best.pt'} holds no " \
+                                      f"model state\n"
+
+
 def test_temporaries_of_a_killed_save_are_removed_when_the_run_starts_again(tmp_path):
     for name in (".last.pt.a1b2c3.pt", ".best.pt.zz.pt", "last.pt", "notes.pt"):
         (tmp_path / name).write_bytes(b"x")

@@ -63,7 +63,15 @@ def load(path: str | Path, model_name: str) -> dict:
     except Exception as exc:
         raise CheckpointError(f"checkpoint {path} is unreadable ({exc.__class__.__name__}); "
                               f"delete it or resume from another one") from None
-    if (not isinstance(ckpt, dict) or ckpt.get("model_name") != model_name
-            or not isinstance(ckpt.get("model"), dict)):
+    if not isinstance(ckpt, dict) or ckpt.get("model_name") != model_name:
         raise CheckpointError(f"checkpoint {path} is not a {model_name} training checkpoint")
     return ckpt
+
+
+def model_state(ckpt: dict, path: str | Path, average: bool = False) -> dict:
+    """The model's state_dict in a loaded checkpoint (its weight average first when
+    ``average`` and it has one), or CheckpointError naming ``path`` (not a KeyError)."""
+    state = (ckpt.get("ema") if average else None) or ckpt.get("model")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path} holds no model state")
+    return state

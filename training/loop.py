@@ -132,7 +132,7 @@ def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
     if args.resume:
         recorded = ckpt.get("args")
         check_same_architecture(args, recorded)
-        model.load_state_dict(ckpt["model"])
+        model.load_state_dict(checkpoint.model_state(ckpt, out / "last.pt"))
         check_same_validation(args, recorded)
         check_same_accumulation(args, recorded)
         check_same_objective(args, recorded)
