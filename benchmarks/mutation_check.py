@@ -42,7 +42,8 @@ MUTATIONS = (
              '        opt.load_state_dict(ckpt["optimizer"])\n', "",
              ("tests/test_training.py::test_resumed_matcher_run_equals_an_uninterrupted_one",)),
     Mutation("model state not restored on resume", "training/loop.py",
-             '        model.load_state_dict(ckpt["model"])\n        check_same_validation',
+             '        model.load_state_dict(checkpoint.model_state(ckpt, out / "last.pt"))\n'
+             '        check_same_validation',
              "        check_same_validation",
              ("tests/test_training.py::test_resumed_matcher_run_equals_an_uninterrupted_one",)),
     Mutation("last partial batch dropped in descriptor inference", "models/carhynet.py",
