@@ -16,6 +16,7 @@ run continues inside an epoch.
 """
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -185,7 +186,6 @@ def _iterate_with_a_quiet_worker(loader) -> Iterator:
     """``loader``'s items. Its worker ignores Ctrl-C and SIGTERM from its start until it has
     left the trainer's process group (training/interrupt.py): the trainer stops it, saves its
     step, and the worker prints nothing."""
-    import signal
     from training.interrupt import signals_ignored
     with signals_ignored(signal.SIGINT, signal.SIGTERM):
         items = iter(loader)             # the worker process starts here

@@ -13,6 +13,7 @@ whose expected errors are one line (``report_errors``), and warnings that are on
 from __future__ import annotations
 
 import argparse
+import numbers
 import os
 import sys
 import warnings
@@ -27,6 +28,11 @@ class OneLineErrorParser(argparse.ArgumentParser):
 
     def error(self, message: str):  # argparse calls this for every parsing and p.error() failure
         self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
+def is_whole_number(value) -> bool:
+    """An integer (a numpy one too), not a bool, a float or a string."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def at_least(low):

@@ -12,7 +12,6 @@ coordinate and the homography are in the pixels of the images as they were passe
 """
 from __future__ import annotations
 
-import numbers
 import time
 import warnings
 from dataclasses import dataclass, field, replace
@@ -23,7 +22,7 @@ import torch
 
 from features.patches import extract_patches
 from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
-from matching.cli import AGC_RANGES, device_error
+from matching.cli import AGC_RANGES, device_error, is_whole_number
 from matching.io import MAX_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
 from matching.ransac import (DEFAULT_ESTIMATOR, RANSAC_SEED, RANSAC_THRESHOLD, RansacResult,
@@ -58,13 +57,13 @@ class MatchOptions:
     def validate(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
-        if self.max_keypoints is not None and not (_is_int(self.max_keypoints)
+        if self.max_keypoints is not None and not (is_whole_number(self.max_keypoints)
                                                    and self.max_keypoints >= 0):
             raise ValueError(f"max_keypoints must be an integer >= 0 (0 keeps all), got "
                              f"{self.max_keypoints!r}")
         if self.resize is not None and not (isinstance(self.resize, (tuple, list))
                                             and len(self.resize) == 2
-                                            and all(_is_int(v) for v in self.resize)):
+                                            and all(is_whole_number(v) for v in self.resize)):
             raise ValueError(f"resize must be (W, H) in whole px, got {self.resize!r}")
         if self.resize is not None and min(self.resize) < 64:
             raise ValueError("resize needs W and H of at least 64 px")
@@ -83,11 +82,6 @@ class MatchOptions:
         if self.match_threshold is not None and not 0 <= self.match_threshold < 1:
             # a threshold of 1 or more keeps no match at all (the probabilities are below 1)
             raise ValueError("match_threshold must be in [0, 1)")
-
-
-def _is_int(value) -> bool:
-    """A whole number (a numpy integer too), not a bool, a float or a string."""
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def check_agc_settings(beta: float, alpha: float, theta: int) -> None:

@@ -17,6 +17,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 import torch
 from torch import nn
 
+from matching.cli import is_whole_number
 from models.attention import AttentionalGNN, conv_mlp
 from models.sage import GraphSAGEEncoder
 from models.sinkhorn import dustbin_scores, empty_log_assignment, extract_matches, sinkhorn_log
@@ -131,8 +132,7 @@ class GNNMatcher(nn.Module):
         check_size_dustbin(cfg.size_dustbin)
         for name in ("sinkhorn_iterations", "sinkhorn_iterations_eval"):
             steps = getattr(cfg, name)
-            if not (isinstance(steps, numbers.Integral) and not isinstance(steps, bool)
-                    and steps >= 1):
+            if not (is_whole_number(steps) and steps >= 1):
                 # 0 steps leave the raw scores: every confidence ~1e7, every point "matched"
                 raise ValueError(f"{name} must be an integer >= 1, got {steps!r}")
         if not (isinstance(cfg.match_threshold, numbers.Real)
