@@ -101,15 +101,26 @@ def sinkhorn_log(couplings: torch.Tensor, iterations: int) -> torch.Tensor:
     return couplings.add_(u.unsqueeze(1)).add_(v.unsqueeze(0)).add_(shift)
 
 
-def log_optimal_transport(scores: torch.Tensor, bin_score: torch.Tensor, iterations: int
-                          ) -> torch.Tensor:
-    """scores (N, M), bin_score scalar -> Z (N+1, M+1) (see module doc). Convenience entry point
-    for callers that already hold the (N, M) scores; ``dustbin_scores`` avoids that copy."""
+def log_optimal_transport(scores: torch.Tensor, bin_score, iterations: int) -> torch.Tensor:
+    """scores (N, M), bin_score a number or scalar tensor -> Z (N+1, M+1) (see module doc).
+    Convenience entry point for callers that already hold the (N, M) scores; ``dustbin_scores``
+    avoids that copy."""
+    if not isinstance(scores, torch.Tensor) or scores.dim() != 2:
+        raise ValueError(f"scores must be an (N, M) tensor, got {_shape_of(scores)}")
+    bin_score = torch.as_tensor(bin_score, dtype=scores.dtype, device=scores.device)
+    if bin_score.numel() != 1:
+        raise ValueError(f"bin_score must be one number, got shape {tuple(bin_score.shape)}")
     n, m = scores.shape
+    bin_score = bin_score.reshape(1, 1)
     bins0 = bin_score.expand(n, 1)
     bins1 = bin_score.expand(1, m + 1)
     couplings = torch.cat([torch.cat([scores, bins0], dim=1), bins1], dim=0)
     return sinkhorn_log(couplings, iterations)
+
+
+def _shape_of(value) -> str:
+    shape = getattr(value, "shape", None)
+    return f"shape {tuple(shape)}" if shape is not None else type(value).__name__
 
 
 def extract_matches(log_assignment: torch.Tensor, threshold: float) -> Dict[str, torch.Tensor]:

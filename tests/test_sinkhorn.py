@@ -110,3 +110,27 @@ def test_extract_matches_on_empty_sides(n, m):
     out = extract_matches(empty_log_assignment(n, m, torch.zeros(1)), 0.2)
     assert out["matches0"].shape == (n,) and out["matches1"].shape == (m,)
     assert out["conf0"].shape == (n,) and out["conf1"].shape == (m,)
+
+
+def test_log_optimal_transport_takes_a_number_or_a_tensor_bin_score():
+    torch.manual_seed(3)
+    scores = torch.randn(5, 4)
+    from_number = log_optimal_transport(scores, 1.0, iterations=20)
+    from_tensor = log_optimal_transport(scores, torch.tensor(1.0), iterations=20)
+    assert torch.equal(from_number, from_tensor)
+
+
+def test_log_optimal_transport_passes_the_bin_score_gradient():
+    bin_score = torch.nn.Parameter(torch.tensor(0.5))
+    log_optimal_transport(torch.randn(4, 3), bin_score, iterations=5)[:4, 3].sum().backward()
+    assert bin_score.grad is not None and torch.isfinite(bin_score.grad)
+
+
+@pytest.mark.parametrize("scores,bin_score,message", [
+    (torch.zeros(3), 1.0, "scores must be an"),
+    ([[0.0]], 1.0, "scores must be an"),
+    (torch.zeros(3, 2), torch.zeros(2), "bin_score must be one number"),
+])
+def test_log_optimal_transport_refuses_bad_shapes(scores, bin_score, message):
+    with pytest.raises(ValueError, match=message):
+        log_optimal_transport(scores, bin_score, iterations=3)
