@@ -69,8 +69,11 @@ def _add_keypoints(keypoints: dict, name: str, kpts: np.ndarray) -> None:
 
 
 def _read_size(path: Path) -> tuple[int, int]:
-    from matching.io import load_image
-    h, w = load_image(path).shape[:2]
+    import warnings
+    from matching.io import BitDepthWarning, load_image
+    with warnings.catch_warnings():  # the match already said how the image was read
+        warnings.simplefilter("ignore", BitDepthWarning)
+        h, w = load_image(path).shape[:2]
     return w, h
 
 

@@ -1,10 +1,13 @@
 """matching/io.py: an input array becomes BGR uint8 or a one-line error that names it; an
 output is whole or absent, and files that belong together change together."""
+import warnings
+
 import numpy as np
 import pytest
 import torch
 
-from matching.io import ImageError, atomic_write, atomic_write_together, to_bgr_uint8
+from matching.io import (BitDepthWarning, ImageError, atomic_write, atomic_write_together,
+                         to_bgr_uint8)
 
 
 def _write(text):
@@ -74,3 +77,24 @@ def test_an_array_that_is_not_an_image_is_an_error_naming_it(image, says):
     """A float image on a 0..255 scale used to clip to white: no keypoints and no word why."""
     with pytest.raises(ImageError, match=says):
         to_bgr_uint8(image, "image0")
+
+
+@pytest.mark.parametrize("bits", [10, 12, 14])
+def test_a_16_bit_file_of_fewer_bits_is_read_at_its_depth_and_says_so(bits):
+    rng = np.random.default_rng(bits)
+    bgr = rng.integers(0, 256, (70, 80, 3), dtype=np.uint8)
+    bgr[0, 0] = 255                                                   # the depth's top value
+    sensor = np.round(bgr.astype(np.float64) * (2 ** bits - 1) / 255).astype(np.uint16)
+    with pytest.warns(BitDepthWarning, match=f"cam.png: 16-bit pixels all below {2 ** bits}; "
+                                              f"read as {bits}-bit"):
+        out = to_bgr_uint8(sensor, "cam.png")
+    assert np.array_equal(out, bgr)
+
+
+def test_a_full_16_bit_image_is_read_without_a_warning():
+    full = np.full((70, 80), 65535, np.uint16)
+    full[:10] = 4096
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = to_bgr_uint8(full)
+    assert out.max() == 255 and out[0, 0, 0] == round(4096 / 257)
