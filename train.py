@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, check_folder_flags,
-                         check_ranges, one_line_warnings)
+                         check_ranges, one_line_warnings, typed_dests)
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
@@ -185,6 +185,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="write the best model of --output into --export now and stop (also "
                         "while that run is still training)")
     args = p.parse_args(argv)
+    typed = typed_dests(p, argv)
+    run_flags = take_run_flags(p, args, typed) if args.resume else None
     if args.model == "gims" and args.matcher_init == "descriptor" and not args.init:
         for key, value in DESCRIPTOR_INIT_DEFAULTS.items():
             if getattr(args, key) is None:
@@ -197,7 +199,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         from models.matcher_init import DEFAULT_SCALE
         args.init_scale = DEFAULT_SCALE
     from models.losses import resolve_loss_weights
-    loss_tuned = (args.pos_weight, args.neg_weight) != (None, None)
+    loss_tuned = bool({"pos_weight", "neg_weight"} & typed)
     if loss_tuned and args.model != "gims":
         p.error("--pos_weight and --neg_weight apply to --model gims only")
     try:
@@ -263,11 +265,48 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--export_only needs --export DIR")
     if args.overwrite and (args.resume or args.export_only):
         p.error("--overwrite starts a run over: it goes with neither --resume nor --export_only")
-    if not args.data and not args.export_only:
+    if not args.data and not args.export_only and not (args.resume and run_flags is None):
+        # (a --resume whose last.pt cannot be read is reported by main(), which names it)
         p.error("--data is required (an image folder, COCO root or list file)")
     if args.epochs < 1 and not args.max_steps:
         p.error("--epochs must be >= 1 (or give --max_steps)")
     return args
+
+
+# Flags that --resume takes from this command only: where the run is and what to do with it,
+# and how this session runs it (devices, threads, precision, workers), which may change
+# between sessions. Every other flag left out takes the value the run recorded, so
+# `--output RUN --resume` continues RUN as it was started; one given is checked against the run
+# (training/loop.py's check_same_*), and refused where it would change what the run optimises.
+SESSION_FLAGS = frozenset({"output", "resume", "overwrite", "export", "export_checkpoint",
+                           "export_only", "gpus", "procs", "threads", "bf16",
+                           "trust_checkpoint", "cache_workers", "pair_workers"})
+
+
+def take_run_flags(p: argparse.ArgumentParser, args, typed: set[str]) -> dict | None:
+    """Set each flag the command left out (but SESSION_FLAGS) to what the resumed run's
+    last.pt recorded; returns that record, or None when there is no readable last.pt (main()
+    then says so)."""
+    from training.checkpoint import recorded_args
+    recorded = recorded_args(Path(args.output or f"runs/{args.model}") / "last.pt")
+    if recorded is None:
+        return None
+    for action in p._actions:
+        key = action.dest
+        if key in typed or key in SESSION_FLAGS or key not in recorded:
+            continue
+        setattr(args, key, _as_parsed(action, recorded[key]))
+    return recorded
+
+
+def _as_parsed(action: argparse.Action, value):
+    """A recorded plain value (training/checkpoint.plain_args: numbers, strings, lists of
+    strings) as argparse would have parsed it for ``action``."""
+    if value is None or action.type is None:
+        return value
+    if isinstance(value, list):
+        return [action.type(v) for v in value]
+    return action.type(value)
 
 
 # Every numeric flag's valid range, checked before any data work or output folder is made:
@@ -457,9 +496,13 @@ def main(argv=None) -> int:
             print(load_init_weights(TASKS[args.model](args).build_model(), args.init,
                                     args.model, args))
         if args.resume:
-            # Read last.pt now: a broken one stops here, before args.json is rewritten.
+            # Read last.pt now: a broken one, or a flag the run cannot take, stops here, before
+            # any data work and before args.json is rewritten.
             from training.checkpoint import load as load_checkpoint
-            load_checkpoint(Path(args.output) / "last.pt", args.model)
+            from training.loop import check_resume_flags
+            ckpt = load_checkpoint(Path(args.output) / "last.pt", args.model)
+            check_resume_flags(args, ckpt.get("args"))
+            del ckpt
         if args.model == "gims":
             from datasets.feature_cache import carhynet_fingerprint
             carhynet_fingerprint(args.carhynet_weights)     # a missing file stops here

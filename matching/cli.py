@@ -30,6 +30,16 @@ class OneLineErrorParser(argparse.ArgumentParser):
         self.exit(2, f"error: {message} (see {self.prog} --help)\n")
 
 
+def typed_dests(parser: argparse.ArgumentParser, argv) -> set[str]:
+    """The destinations that ``argv`` sets itself (abbreviated flags included), as opposed to
+    those left at their defaults. ``argv`` must already parse."""
+    unset = object()
+    namespace = argparse.Namespace(**{a.dest: unset for a in parser._actions
+                                      if a.dest != argparse.SUPPRESS})
+    parser.parse_args(argv, namespace=namespace)   # argparse fills in no default that is set
+    return {k for k, v in vars(namespace).items() if v is not unset}
+
+
 def is_whole_number(value) -> bool:
     """An integer (a numpy one too), not a bool, a float or a string."""
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)

@@ -458,8 +458,10 @@ def test_a_run_with_the_scale_input_from_an_xy_start(photo_folder, random_carhyn
     model = load_gnn_matcher_dir(tmp_path / "w")
     assert model.config.keypoint_inputs == "xy_scale" and model.kenc[0].weight.shape[1] == 3
     capsys.readouterr()
-    assert run([*common, "--output", str(out), "--resume", "--max_steps", "3"], tmp_path) == 2
+    assert run([*common, "--output", str(out), "--resume", "--max_steps", "3",
+                "--keypoint_inputs", "xy"], tmp_path) == 2
     assert "--resume with --keypoint_inputs xy, the run used xy_scale" in capsys.readouterr().err
+    assert train.parse_args(["--output", str(out), "--resume"]).keypoint_inputs == "xy_scale"
     for flags in (["--pairs", "cache"], ["--model", "carhynet"]):
         assert_refused([*GIMS, "--data", str(photo_folder), "--keypoint_inputs", "xy_scale",
                         *flags], "--keypoint_inputs xy_scale needs --model gims", capsys)
@@ -589,7 +591,8 @@ def test_resumed_matcher_run_equals_an_uninterrupted_one(photo_folder, random_ca
               "--val_every", "100", *TINY]
     assert run([*common, "--output", str(tmp_path / "whole"), "--max_steps", "3"], tmp_path) == 0
     assert run([*common, "--output", str(tmp_path / "cut"), "--max_steps", "2"], tmp_path) == 0
-    assert run([*common, "--output", str(tmp_path / "cut"), "--max_steps", "3", "--resume"],
+    # the bare resume: every flag it leaves out is the run's own (train.take_run_flags)
+    assert run(["--output", str(tmp_path / "cut"), "--max_steps", "3", "--resume"],
                tmp_path) == 0
     whole = checkpoint.load(tmp_path / "whole" / "last.pt", "gims")
     cut = checkpoint.load(tmp_path / "cut" / "last.pt", "gims")
@@ -1037,6 +1040,32 @@ def test_resume_refuses_another_optimiser_or_loss_but_not_another_precision(
     check_same_objective(train.parse_args(common), {})      # a run from before the flags
     assert run([*common, "--max_steps", "2", "--resume", "--bf16"], tmp_path) == 0
     assert checkpoint.load(tmp_path / "r" / "last.pt", "gims")["step"] == 2
+
+
+def test_a_resume_takes_the_flags_it_leaves_out_from_the_run(photo_folder, random_carhynet_dir,
+                                                             tmp_path, capsys):
+    """`--output RUN --resume` continues RUN as started: a flag left out is the run's (its
+    defaults included, here --lr and --warmup of the descriptor start), a flag given is the
+    command's and checked, and the session's own flags (--bf16, --threads) stay the command's."""
+    out = tmp_path / "r"
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "100", "--output", str(out), *TINY]
+    assert run([*common, "--max_steps", "1", "--lr", "3e-5", "--beta", "20", "--bf16",
+                "--threads", "1"], tmp_path) == 0
+    args = train.parse_args(["--output", str(out), "--resume", "--max_steps", "2"])
+    assert (args.model, args.data, args.lr, args.beta, args.size) == (
+        "gims", str(photo_folder), 3e-5, 20.0, [160, 120])
+    assert (args.max_steps, args.bf16, args.threads) == (2, False, 0)
+    assert train.parse_args(["--output", str(out), "--resume", "--lr", "1e-3"]).lr == 1e-3
+    capsys.readouterr()
+    assert run(["--output", str(out), "--resume", "--lr", "1e-3"], tmp_path) == 2
+    err = capsys.readouterr().err
+    assert "--lr 3e-05 -> 0.001" in err and "--beta" not in err and "--warmup" not in err
+    assert run(["--output", str(out), "--resume", "--max_steps", "2"], tmp_path) == 0
+    assert checkpoint.load(out / "last.pt", "gims")["step"] == 2
+    # no readable last.pt: main() names it (no --data is asked for first)
+    assert run(["--output", str(tmp_path / "none"), "--resume"], tmp_path) == 2
+    assert "--resume: no checkpoint at" in capsys.readouterr().err
 
 
 def test_perspective_reaches_the_online_pairs_and_is_checked(photo_folder, capsys):

@@ -68,6 +68,18 @@ def load(path: str | Path, model_name: str) -> dict:
     return ckpt
 
 
+def recorded_args(path: str | Path) -> dict | None:
+    """The run arguments a checkpoint recorded, with its ``model_name`` as ``model``; None
+    when the file is absent, unreadable or records none (``load`` then says which)."""
+    try:
+        ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
+    except Exception:
+        return None
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("args"), dict):
+        return None
+    return {**ckpt["args"], "model": ckpt.get("model_name", ckpt["args"].get("model"))}
+
+
 def model_state(ckpt: dict, path: str | Path, average: bool = False) -> dict:
     """The model's state_dict in a loaded checkpoint (its weight average first when
     ``average`` and it has one), or CheckpointError naming ``path`` (not a KeyError)."""

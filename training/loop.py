@@ -131,11 +131,8 @@ def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
         load_init_weights(model, args.init, task.model_name, args)
     if args.resume:
         recorded = ckpt.get("args")
-        check_same_architecture(args, recorded)
+        check_resume_flags(args, recorded)
         model.load_state_dict(checkpoint.model_state(ckpt, out / "last.pt"))
-        check_same_validation(args, recorded)
-        check_same_accumulation(args, recorded)
-        check_same_objective(args, recorded)
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         step, epoch, best = ckpt["step"], ckpt["epoch"], ckpt["best"]
@@ -294,6 +291,15 @@ def _accumulated_step(ddp, model, opt, task, group, device, args, world):
 
 def sum_steps_before(epoch: int, task, world: int) -> int:
     return epoch * task.steps_per_epoch(world)
+
+
+def check_resume_flags(args, recorded: dict | None) -> None:
+    """Refuse, in one line, a resume whose flags would build other parameters, validate on
+    other pairs, count other steps or optimise something else than the run recorded."""
+    check_same_architecture(args, recorded)
+    check_same_validation(args, recorded)
+    check_same_accumulation(args, recorded)
+    check_same_objective(args, recorded)
 
 
 VALIDATION_ARGS = ("val_pairs", "val_seeds", "val_keypoints", "max_keypoints", "graph", "val",
