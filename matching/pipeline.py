@@ -93,6 +93,20 @@ def check_agc_settings(beta: float, alpha: float, theta: int) -> None:
             raise ValueError(f"AGC's {name} must be {what}, got {value:g}")
 
 
+def input_pixels(xy: np.ndarray, to_input: tuple[float, float]) -> np.ndarray:
+    """(N, 2) working-frame points -> the input image's pixels (float32).
+
+    cv2.resize aligns the images' pixel edges, so a working pixel centre x lies at
+    (x + 0.5) * s - 0.5 in the input (datasets.homographies.scaling_matrix): the plain x * s
+    put every point, and so the homography, 0.5 * (s - 1) px off (0.76 px for a 4032 px phone
+    photograph under the 1,600 px cap).
+    """
+    xy = np.asarray(xy, np.float32)
+    if tuple(to_input) == (1.0, 1.0):
+        return xy.copy()             # matched as given: bit for bit, not through +0.5 - 0.5
+    return (xy + 0.5) * np.asarray(to_input, np.float32) - 0.5
+
+
 @dataclass
 class ImageFeatures:
     """One image's keypoints and descriptors in the working frame (after any internal resize)."""
@@ -100,7 +114,7 @@ class ImageFeatures:
     kpts: Keypoints
     descriptors: np.ndarray          # (N,128) float32
     size: tuple[int, int]            # working (W, H)
-    to_input: tuple[float, float]    # multiply working px by this to get input px
+    to_input: tuple[float, float]    # working -> input scale (see input_pixels)
     graph: object | None = None      # graph.types.Graph for gims / dgims
     gray: np.ndarray | None = None   # (H,W) float32 input image, kept when matches are refined
     # What made them (Matcher.features sets both; None: features made by hand, taken as given):
@@ -338,8 +352,7 @@ class Matcher:
         """RANSAC homography on given matches; coordinates go back to input pixels."""
         timings = {} if timings is None else timings
         notices = [] if notices is None else notices
-        k0 = f0.kpts.xy * np.array(f0.to_input, np.float32)
-        k1 = f1.kpts.xy * np.array(f1.to_input, np.float32)
+        k0, k1 = input_pixels(f0.kpts.xy, f0.to_input), input_pixels(f1.kpts.xy, f1.to_input)
         t = time.perf_counter()
         valid = np.flatnonzero(matches >= 0)
         pts0, pts1 = k0[valid], k1[matches[valid]]

@@ -244,3 +244,25 @@ def test_features_of_another_matcher_are_used_refused_or_given_this_matchers_gra
         with pytest.raises(ValueError, match="image0: its features hold .* descriptors, and "
                                              f"method {user.opts.method} matches"):
             user.match_features(f, f)
+
+
+def test_points_matched_at_another_size_come_back_to_the_input_pixel_centres():
+    """Image 1 is image 0 upscaled 3x by cv2.resize, matched at image 0's size: in input pixels
+    a point x of image 0 lies at 3 (x + 0.5) - 0.5 in image 1. Mapped back by the plain 3x
+    every match was off by 1 px in x and y, and the homography with it."""
+    import cv2
+    from datasets.homographies import scaling_matrix
+    from evaluation.sets import sample_image
+    img = cv2.resize(sample_image("astronaut"), (320, 240), interpolation=cv2.INTER_AREA)
+    big = cv2.resize(img, (960, 720), interpolation=cv2.INTER_LINEAR)
+    result = Matcher(MatchOptions(method="ssn", max_keypoints=400, resize=(320, 240))).match(
+        img, big)
+    truth = scaling_matrix((3.0, 3.0))
+    inliers = np.flatnonzero(result.inliers)
+    assert len(inliers) > 50
+    pts0 = result.keypoints0[inliers].astype(np.float64)
+    pts1 = result.keypoints1[result.matches[inliers]]
+    projected = cv2.perspectiveTransform(pts0[None], truth)[0]
+    offset = (pts1 - projected).mean(axis=0)
+    assert np.abs(offset).max() < 0.2, offset                  # 1.0 before
+    assert np.allclose(result.H[:2, 2], truth[:2, 2], atol=0.3), result.H
