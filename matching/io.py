@@ -22,6 +22,9 @@ MIN_SIDE = 64        # smaller images hold too little for a 64x64 patch recipe
 MAX_SIDE = 1600      # larger images are downscaled before matching (coordinates stay in input px)
 
 
+READ_FLAGS = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR   # applies the EXIF orientation
+
+
 class ImageError(ValueError):
     """An input image is missing, unreadable, or unusable."""
 
@@ -115,14 +118,20 @@ def check_size(image: np.ndarray, name: str = "image") -> None:
 
 
 def load_image(path: str | os.PathLike) -> np.ndarray:
-    """Read an image file as (H,W,3) BGR uint8, or raise ImageError with a one-line reason."""
+    """Read an image file as (H,W,3) BGR uint8, or raise ImageError with a one-line reason.
+
+    Turned upright by its EXIF orientation, as cv2.imread and the training and evaluation
+    loaders (datasets.images.read_image) read it; IMREAD_UNCHANGED would keep the stored frame,
+    so a phone's portrait photograph came out on its side, in other pixels than the API's.
+    """
     path = Path(path)
     if not path.exists():
         raise ImageError(f"image not found: {path}")
     if not path.is_file():
         raise ImageError(f"not a file: {path}")
     data = np.fromfile(str(path), dtype=np.uint8)
-    image = quiet_imdecode(data) if data.size else None
+    # any depth (16-bit, float) and any channel count, but not the alpha, which is dropped anyway
+    image = quiet_imdecode(data, READ_FLAGS) if data.size else None
     if image is None:
         raise ImageError(f"cannot decode {path} as an image")
     image = to_bgr_uint8(image, str(path))

@@ -98,3 +98,26 @@ def test_a_full_16_bit_image_is_read_without_a_warning():
         warnings.simplefilter("error")
         out = to_bgr_uint8(full)
     assert out.max() == 255 and out[0, 0, 0] == round(4096 / 257)
+
+
+def _jpeg_with_orientation(path, image, orientation: int) -> None:
+    """Write ``image`` as a JPEG whose EXIF block says it is stored turned (tag 0x0112)."""
+    import struct
+    import cv2
+    jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    tiff = (b"II" + struct.pack("<HI", 42, 8) + struct.pack("<H", 1)
+            + struct.pack("<HHIHH", 0x0112, 3, 1, orientation, 0) + struct.pack("<I", 0))
+    payload = b"Exif\0\0" + tiff
+    path.write_bytes(jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
+                     + jpeg[2:])
+
+
+def test_a_photograph_is_read_upright_by_its_exif_orientation_as_cv2_imread_reads_it(tmp_path):
+    import cv2
+    from matching.io import load_image
+    stored = np.random.default_rng(1).integers(0, 256, (80, 120, 3), dtype=np.uint8)
+    path = tmp_path / "portrait.jpg"
+    _jpeg_with_orientation(path, stored, 6)           # 6: turn 90 degrees clockwise to view
+    image = load_image(path)
+    assert image.shape == (120, 80, 3)
+    assert np.array_equal(image, cv2.imread(str(path)))
