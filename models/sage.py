@@ -17,6 +17,7 @@ each edge once (i < j expected, not required). Messages flow both ways; no self-
 
 from __future__ import annotations
 
+import os
 import warnings
 from dataclasses import dataclass
 from typing import Optional, Sequence
@@ -29,6 +30,9 @@ BACKENDS = ("auto", "dgl", "torch")
 
 
 _DGL_IMPORT: dict = {}
+# Without a backend named, DGL prints a notice and writes ~/.dgl/config.json at its first import
+# (the scripts set this too; a library user importing the Matcher does not).
+os.environ.setdefault("DGLBACKEND", "pytorch")
 
 
 def dgl_available() -> bool:

@@ -111,3 +111,20 @@ def test_rejects_unknown_aggregator_and_backend():
         GraphSAGEEncoder(aggregator="max")
     with pytest.raises(ValueError):
         GraphSAGEEncoder(backend="cuda")
+
+
+def test_using_dgl_through_the_library_writes_nothing_in_the_home_folder(tmp_path):
+    """Without DGLBACKEND, DGL's first import prints a notice and writes ~/.dgl/config.json;
+    models.sage names the backend, so a library user's import does neither."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    env = {k: v for k, v in os.environ.items() if k != "DGLBACKEND"}
+    env["HOME"] = str(tmp_path)
+    code = ("import torch; from models.sage import GraphSAGEEncoder; "
+            "GraphSAGEEncoder(backend='dgl')(torch.zeros(3, 256), torch.tensor([[0, 1], [1, 2]]))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert not (tmp_path / ".dgl").exists() and "backend" not in done.stdout + done.stderr
