@@ -269,7 +269,7 @@ def run(args: argparse.Namespace) -> int:
     lines = summary(result, true_H, (image0.shape[1], image0.shape[0]))
     print("\n".join(lines))
     if args.output:
-        save_npz(args.output, **result.arrays())
+        save_npz(args.output, **result.arrays(), settings=np.array(matcher.settings_json()))
         print(f"wrote {args.output}")
     if args.viz:
         label = [f"{method.upper()}: {result.num_inliers} inliers / {result.num_matches} matches",

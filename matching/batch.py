@@ -9,15 +9,21 @@ rotations and intrinsics) are ignored, as are blank lines and lines starting wit
 For each pair ``OUT/<stem0>_<stem1>_matches.npz`` holds what ``match.py --output`` writes, and
 with ``--pictures`` ``OUT/<stem0>_<stem1>_matches.png`` shows the matches. A pair whose .npz
 exists is skipped (rerun the same command to finish an interrupted batch; ``--overwrite`` redoes
-it). A pair that fails (an unreadable image, say) is reported in one line and the batch goes on.
-``OUT/matches.csv`` lists every pair with its counts or its error.
+it), unless --pictures asks for a picture it lacks. Each .npz records the matcher's settings
+(``Matcher.settings``): a rerun with other settings is refused before any work, since skipping
+would leave results of the old settings under the new command. A pair that fails (an
+unreadable image, say) is reported in one line, any earlier output of it is removed, and the
+batch goes on. ``OUT/matches.csv`` lists every pair with its counts or its error.
 """
 from __future__ import annotations
 
+import json
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from matching.io import ImageError, load_image, save_csv, save_image, save_npz
 from matching.viz import draw_result
@@ -39,6 +45,10 @@ class PairJob:
     def npz_name(self) -> str:
         return f"{self.stem}_matches.npz"
 
+    @property
+    def picture_name(self) -> str:
+        return f"{self.stem}_matches.png"
+
 
 @dataclass
 class BatchSummary:
@@ -50,9 +60,11 @@ class BatchSummary:
     hloc_pairs: int | None = None                     # pairs written to the h5 files (--hloc)
 
 
-def read_pairs_file(path: str | Path, input_dir: str | Path | None = None) -> list[PairJob]:
+def read_pairs_file(path: str | Path, input_dir: str | Path | None = None,
+                    log=print) -> list[PairJob]:
     """The pairs of a pairs file; raises ValueError (one line) for an absent file, a line with
-    fewer than two columns, no pair at all, or two pairs that would write the same output."""
+    fewer than two columns, no pair at all, or two different pairs that would write the same
+    output. A line that repeats an earlier pair is matched once, with a note."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"pairs file not found: {path}")
@@ -67,9 +79,13 @@ def read_pairs_file(path: str | Path, input_dir: str | Path | None = None) -> li
         image0, image1 = root / columns[0], root / columns[1]
         stem = f"{image0.stem}_{image1.stem}"
         if stem in seen:
+            first, names = seen[stem]
+            if names == tuple(columns[:2]):
+                log(f"note: {path}:{number} repeats the pair of line {first}; matched once")
+                continue
             raise ValueError(f"{path}:{number}: this pair writes {stem}_matches.npz, as line "
-                             f"{seen[stem]} does; rename one of the images")
-        seen[stem] = number
+                             f"{first} does; rename one of the images")
+        seen[stem] = (number, tuple(columns[:2]))
         jobs.append(PairJob(image0, image1, stem, columns[0], columns[1]))
     if not jobs:
         raise ValueError(f"{path} lists no pair")
@@ -103,14 +119,16 @@ def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: 
     with ``hloc`` also features.h5 and matches.h5 (matching/hloc_export.py); ``picture_style``
     as matching.viz.draw_result's."""
     out = Path(output_dir)
+    settings = matcher.settings_json()
+    finished = {} if overwrite else finished_pairs(jobs, out, settings, pictures)
     memory = _FeatureMemory(matcher)
     summary = BatchSummary()
     for i, job in enumerate(jobs, 1):
         npz = out / job.npz_name
         row = dict(image0=str(job.image0), image1=str(job.image1), output=str(npz))
-        if npz.exists() and not overwrite:
+        if job.stem in finished:
             summary.skipped += 1
-            summary.rows.append(dict(row, status="exists"))
+            summary.rows.append(dict(row, status="exists", **finished[job.stem]))
             continue
         try:
             result, image0, image1, seconds = _match_one(matcher, memory, job)
@@ -118,15 +136,18 @@ def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: 
             summary.failed += 1
             summary.rows.append(dict(row, status="failed", error=str(exc)))
             log(f"pair {i}/{len(jobs)} {job.image0.name} {job.image1.name}: error: {exc}")
+            # an earlier run's output of this pair would read as this run's (and --hloc's)
+            for stale in (npz, out / job.picture_name):
+                stale.unlink(missing_ok=True)
             continue
         if pictures:
             label = [f"{result.method.upper()}: {result.num_inliers} inliers / "
                      f"{result.num_matches} matches"]
-            save_image(out / f"{job.stem}_matches.png",
+            save_image(out / job.picture_name,
                        draw_result(result, image0, image1, label, picture_style))
         # The .npz last: a rerun skips a pair whose .npz exists, so it must mean "done" (an
         # interrupt between the two writes would otherwise leave a pair without its picture).
-        save_npz(npz, **result.arrays())
+        save_npz(npz, **result.arrays(), settings=np.array(settings))
         summary.matched += 1
         for name, image in ((job.name0, image0), (job.name1, image1)):
             summary.image_sizes[name] = (image.shape[1], image.shape[0])
@@ -140,6 +161,46 @@ def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: 
         from matching.hloc_export import write_hloc
         summary.hloc_pairs = write_hloc(jobs, out, summary.image_sizes)
     return summary
+
+
+def finished_pairs(jobs: list[PairJob], out: Path, settings: str, pictures: bool) -> dict:
+    """stem -> matches.csv counts of each pair whose .npz in ``out`` a rerun can keep: made with
+    these ``settings`` (a JSON string) and, when ``pictures``, with its picture beside it.
+    Raises ValueError (one line) when any .npz holds results of other settings."""
+    finished, other = {}, []
+    for job in jobs:
+        npz = out / job.npz_name
+        if not npz.is_file():
+            continue
+        try:
+            with np.load(npz) as z:
+                stored = str(z["settings"]) if "settings" in z.files else None
+                counts = dict(keypoints0=len(z["keypoints0"]), keypoints1=len(z["keypoints1"]),
+                              matches=int((z["matches"] >= 0).sum()),
+                              inliers=int(np.asarray(z["inliers"]).sum()))
+        except (OSError, ValueError, KeyError, EOFError) as exc:
+            raise ValueError(f"{npz} is unreadable ({type(exc).__name__}): delete it, or redo "
+                             f"the batch with --overwrite") from None
+        if stored != settings:
+            other.append((npz, stored))
+        elif not pictures or (out / job.picture_name).is_file():
+            finished[job.stem] = counts
+    if other:
+        npz, stored = other[0]
+        raise ValueError(f"{out} holds {len(other)} pair(s) matched with other settings "
+                         f"({settings_change(stored, settings)}, in {npz.name}): --overwrite "
+                         f"redoes them, or give another --output_dir")
+    return finished
+
+
+def settings_change(stored: str | None, now: str) -> str:
+    """The settings that differ between two ``Matcher.settings_json`` strings, briefly."""
+    if stored is None:
+        return "its .npz records none"
+    before, after = json.loads(stored), json.loads(now)
+    changed = [f"{k} {before.get(k)} -> {after.get(k)}" for k in sorted({*before, *after})
+               if before.get(k) != after.get(k)]
+    return ", ".join(changed[:3]) + (", ..." if len(changed) > 3 else "")
 
 
 def _match_one(matcher, memory: _FeatureMemory, job: PairJob):

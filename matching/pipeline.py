@@ -12,9 +12,11 @@ coordinate and the homography are in the pixels of the images as they were passe
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -91,6 +93,22 @@ def check_agc_settings(beta: float, alpha: float, theta: int) -> None:
         ok, what = AGC_RANGES[name]
         if not ok(value):
             raise ValueError(f"AGC's {name} must be {what}, got {value:g}")
+
+
+def network_fingerprint(net) -> str | None:
+    """First 12 hex digits of a sha1 over a network's parameters (an ONNX matcher's file);
+    None for no network."""
+    if net is None:
+        return None
+    digest = hashlib.sha1()
+    if hasattr(net, "state_dict"):
+        for name, tensor in sorted(net.state_dict().items()):
+            digest.update(name.encode())
+            digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    else:
+        with open(net.meta["source"], "rb") as f:
+            digest.update(f.read())
+    return digest.hexdigest()[:12]
 
 
 def input_pixels(xy: np.ndarray, to_input: tuple[float, float]) -> np.ndarray:
@@ -295,6 +313,21 @@ class Matcher:
         desc = describe_patches(self.carhynet, patches, self.opts.device)
         _add(timings, "descriptors", t)
         return desc
+
+    def settings(self) -> dict:
+        """What this matcher's results depend on besides the images (JSON-ready): its options
+        but the device, the match threshold and dustbin it resolved, and its networks'
+        fingerprints. match.py stores it in every .npz, so a rerun can tell results made with
+        other settings from its own."""
+        out = {k: v for k, v in asdict(self.opts).items() if k != "device"}
+        out.update(match_threshold=self.match_threshold, size_dustbin=self.size_dustbin,
+                   carhynet=network_fingerprint(self.carhynet),
+                   gnn=network_fingerprint(self.gnn))
+        return out
+
+    def settings_json(self) -> str:
+        """``settings()`` as one JSON string, keys sorted: the .npz files' ``settings``."""
+        return json.dumps(self.settings(), sort_keys=True)
 
     def graph_settings(self) -> tuple:
         """(builder, its parameters) of this matcher's graph: ("agc", ((alpha, a), ...)) for

@@ -193,3 +193,58 @@ def test_an_interrupt_while_writing_matches_h5_leaves_features_h5_as_it_was(imag
 def test_hloc_needs_pairs():
     with pytest.raises(SystemExit):
         match.parse_args(["--hloc"])
+
+
+def test_a_rerun_with_other_settings_is_refused_before_any_work(image_dir, tmp_path, capsys):
+    """Each .npz records the matcher's settings: a rerun that would skip pairs made with
+    another --max_keypoints (or method, weights, ...) stops in one line instead; a rerun with
+    the same ones keeps each pair's counts in matches.csv."""
+    out = tmp_path / "out"
+    (image_dir / "pairs.txt").write_text("a.png b.png\na.png c.png\n")
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, *FAST) == 0
+    first = read_rows(out / "matches.csv")
+    stamp = (out / "a_b_matches.npz").stat().st_mtime_ns
+    capsys.readouterr()
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, "--method", "ssn",
+                   "--max_keypoints", "200") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "2 pair(s) matched with other settings" in err
+    assert "max_keypoints 300 -> 200" in err and "--overwrite" in err
+    assert (out / "a_b_matches.npz").stat().st_mtime_ns == stamp
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, *FAST) == 0
+    again = read_rows(out / "matches.csv")
+    assert [r["status"] for r in again] == ["exists", "exists"]
+    for key in ("keypoints0", "keypoints1", "matches", "inliers"):
+        assert [r[key] for r in again] == [r[key] for r in first]
+
+
+def test_a_rerun_with_pictures_draws_the_pictures_it_lacks(image_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    (image_dir / "pairs.txt").write_text("a.png b.png\n")
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, *FAST) == 0
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, "--pictures",
+                   *FAST) == 0
+    assert "1 matched, 0 skipped" in capsys.readouterr().out
+    assert cv2.imread(str(out / "a_b_matches.png")) is not None
+
+
+def test_a_pair_that_fails_on_overwrite_loses_its_old_output(image_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    (image_dir / "pairs.txt").write_text("a.png b.png\na.png c.png\n")
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, "--pictures",
+                   *FAST) == 0
+    (image_dir / "c.png").write_bytes(b"not an image")
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, "--pictures",
+                   "--overwrite", "--hloc", *FAST) == 2
+    assert not (out / "a_c_matches.npz").exists() and not (out / "a_c_matches.png").exists()
+    import h5py
+    with h5py.File(out / "matches.h5") as f:
+        assert list(f) == ["a.png"] and list(f["a.png"]) == ["b.png"]
+    assert "cannot decode" in capsys.readouterr().out
+
+
+def test_a_repeated_line_is_matched_once(image_dir, tmp_path, capsys):
+    (image_dir / "pairs.txt").write_text("a.png b.png\na.png c.png\na.png b.png 0 0\n")
+    jobs = read_pairs_file(image_dir / "pairs.txt")
+    assert [job.stem for job in jobs] == ["a_b", "a_c"]
+    assert "pairs.txt:3 repeats the pair of line 1; matched once" in capsys.readouterr().out
