@@ -32,7 +32,8 @@ os.environ.setdefault("DGLBACKEND", "pytorch")
 from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
 from matching.cli import (OneLineErrorParser, check_file_flags, check_folder_flags,  # noqa: E402
-                          device_error, one_line_warnings)
+                          device_error, nearest_existing, one_line_warnings, same_file_error,
+                          unwritable_folder_error)
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
@@ -124,6 +125,10 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error("--pairs needs --output_dir")
         if Path(args.output_dir).is_file():
             p.error(f"--output_dir {args.output_dir} is a file")
+        problem = unwritable_folder_error("output_dir", args.output_dir,
+                                          nearest_existing(args.output_dir))
+        if problem:
+            p.error(problem)
     elif args.input_dir or args.output_dir or args.pictures or args.overwrite or args.hloc:
         p.error("--input_dir, --output_dir, --pictures, --overwrite and --hloc go with --pairs")
     if args.video is not None:
@@ -132,7 +137,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--output_video, --every and --max_frames go with --video")
     elif (args.image0 is None) != (args.image1 is None):
         p.error("give both --image0 and --image1, or neither for the demo")
-    check_file_flags(p, args, ("output", "viz", "graph_viz", "warp_viz"))
+    check_file_flags(p, args, ("output", "viz", "graph_viz", "warp_viz", "output_video"))
+    problem = same_file_error(
+        {f: getattr(args, f) for f in ("output", "viz", "graph_viz", "warp_viz", "output_video")},
+        {"--image0": args.image0, "--image1": args.image1, "--video": args.video,
+         "--pairs": args.pairs})
+    if problem:
+        p.error(problem)
     check_folder_flags(p, args, ("weights",))
     if args.output and not args.output.endswith(".npz"):
         p.error("--output must end in .npz")

@@ -98,8 +98,9 @@ def draw_graph_grid(
 
 
 def _save(fig: Figure, path: str | Path) -> Path:
+    """Write the figure whole or not at all (an interrupted savefig left a cut-off file)."""
+    from matching.io import atomic_write
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=150))
     return path

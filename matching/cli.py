@@ -16,6 +16,7 @@ import argparse
 import numbers
 import os
 import sys
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -105,6 +106,37 @@ def output_file_error(flag: str, path) -> str | None:
     parent = nearest_existing(path.absolute().parent)
     if parent is not None and not parent.is_dir():
         return f"--{flag} {path}: a parent of it is a file ({parent})"
+    return unwritable_folder_error(flag, path, parent)
+
+
+def unwritable_folder_error(flag: str, path, parent: Path | None) -> str | None:
+    """Why nothing can be made in ``parent`` (the nearest existing folder of ``--flag path``),
+    or None: a file is created there and removed, which answers for permissions, read-only
+    disks and pseudo file systems alike (os.access answers yes to root everywhere)."""
+    if parent is None:
+        return None
+    try:
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as exc:
+        return f"--{flag} {path}: cannot write in {parent} ({exc.strerror or exc})"
+    return None
+
+
+def same_file_error(outputs: dict, inputs: dict) -> str | None:
+    """Why two of ``outputs`` ({flag: path}, unset ones None) would write one file, or one
+    would replace an input ({flag: path}), in one line; None when all differ."""
+    seen = {}
+    for flag, path in outputs.items():
+        if not path:
+            continue
+        key = Path(path).resolve()
+        for name, source in inputs.items():
+            if source and Path(source).resolve() == key:
+                return f"--{flag} {path} is the input {name}; give another file name"
+        if key in seen:
+            return f"--{seen[key]} and --{flag} name the same file {path}"
+        seen[key] = flag
     return None
 
 

@@ -289,6 +289,35 @@ def test_unwritable_output_is_one_line_error_before_any_file(tmp_path, pair_file
     assert blocker.read_text() == "not a folder"
 
 
+def test_a_folder_nothing_can_be_written_in_is_refused_before_any_file(tmp_path, pair_files,
+                                                                        capsys):
+    """/proc takes no new file, for root too (whom os.access lets write anywhere)."""
+    p0, p1, _ = pair_files
+    out = tmp_path / "out.npz"
+    for flags in (["--output", out, "--viz", "/proc/gims_test/m.png"],
+                  ["--pairs", tmp_path / "p.txt", "--output_dir", "/proc/gims_test"]):
+        with pytest.raises(SystemExit) as exc:
+            run_cli(*([] if "--pairs" in flags else [p0, p1]), "--method", "ssn", *flags)
+        assert exc.value.code == 2 and not out.exists()
+        assert "cannot write in /proc" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("outputs, says", [
+    (["--viz", "{a}"], "--viz {a} is the input --image0"),
+    (["--output", "{b}.npz", "--warp_viz", "{b}"], "--warp_viz {b} is the input --image1"),
+    (["--viz", "{d}/s.png", "--warp_viz", "{d}/./s.png"], "--viz and --warp_viz name the same"),
+])
+def test_an_output_that_would_replace_an_input_or_another_output_is_refused(
+        tmp_path, pair_files, capsys, outputs, says):
+    p0, p1, _ = pair_files
+    names = dict(a=p0, b=p1, d=tmp_path)
+    before = p0.read_bytes(), p1.read_bytes()
+    with pytest.raises(SystemExit) as exc:
+        run_cli(p0, p1, "--method", "ssn", *[o.format(**names) for o in outputs])
+    assert exc.value.code == 2 and says.format(**names) in capsys.readouterr().err
+    assert (p0.read_bytes(), p1.read_bytes()) == before
+
+
 def test_the_no_argument_demo_runs_gims_and_writes_its_default_outputs(tmp_path):
     """Exactly what the README's first command runs: no arguments, outputs under outputs/."""
     proc = subprocess.run([sys.executable, str(match.__file__)], capture_output=True, text=True,
