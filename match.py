@@ -359,6 +359,10 @@ def run_video(args: argparse.Namespace) -> int:
                        args.max_frames, args.viz_by)
     print(f"{done.frames} frames matched, {done.with_homography} with a homography; wrote "
           f"{args.output_video}, {done.csv_path} and {done.npz_path}")
+    if done.unreadable:
+        print(f"error: {len(done.unreadable)} frame(s) could not be read and were skipped "
+              f"(frame {', '.join(map(str, done.unreadable))})", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -6,8 +6,9 @@ matches as a video (SuperGlue's demo_superglue.py, offline: a file in, a file ou
 The reference is ``--image0``, or else the first frame. It is described once; each frame then
 gets SIFT, descriptors (and a graph), matching against the reference and RANSAC, and its
 picture (``matching.viz.draw_result``) becomes one frame of the output. A folder is read as a
-sequence of its images in name order; a frame of another size than the first is resized to it,
-since a video's frames share one size. ``<output stem>_frames.csv`` lists every frame's counts,
+sequence of its images in name order (only those ``--every`` keeps are read; one that cannot
+be read is skipped and listed, and the run exits 2); a frame of another size than the first is
+resized to it, since a video's frames share one size. ``<output stem>_frames.csv`` lists every frame's counts,
 and ``<output stem>_frames.npz`` holds ``frames`` (F,), ``homographies`` (F,3,3; reference ->
 frame in their pixels, a resized frame's after resizing; NaN where RANSAC found none) and
 ``inliers`` (F,), for stabilising or fusing. The three files are written whole and together,
@@ -41,6 +42,7 @@ class VideoSummary:
     with_homography: int = 0
     rows: list = field(default_factory=list)
     homographies: list = field(default_factory=list)   # (3,3) reference -> frame, NaN if none
+    unreadable: list = field(default_factory=list)     # numbers of a folder's frames skipped
     csv_path: Path | None = None
     npz_path: Path | None = None
 
@@ -62,8 +64,8 @@ def open_frames(source: str | Path, every: int = 1, max_frames: int = 0
         files = sorted(p for p in source.iterdir() if p.suffix.lower() in FRAME_SUFFIXES)
         if not files:
             raise ImageError(f"{source}: no images ({', '.join(FRAME_SUFFIXES)}) in the folder")
-        frames = ((n, load_image(p)) for n, p in enumerate(files))
-        fps = FOLDER_FPS
+        chosen = [(n, path) for n, path in enumerate(files) if n % every == 0]
+        return _folder_frames(chosen[:max_frames or None]), FOLDER_FPS / every
     elif source.is_file():
         # FFmpeg prints its own line ("moov atom not found") before the one-line error below
         # says the same. OpenCV reads this once, at its first use of FFmpeg; a user's own
@@ -73,36 +75,41 @@ def open_frames(source: str | Path, every: int = 1, max_frames: int = 0
         if not capture.isOpened():
             raise ImageError(f"cannot open {source} as a video")
         fps = capture.get(cv2.CAP_PROP_FPS) or FOLDER_FPS
-        frames = _video_frames(capture, source)
-    else:
-        raise ImageError(f"video not found: {source}")
-    return _every(frames, every, max_frames), fps / every
+        return _video_frames(capture, source, every, max_frames), fps / every
+    raise ImageError(f"video not found: {source}")
 
 
-def _video_frames(capture, source: Path) -> Iterator[tuple[int, np.ndarray]]:
-    n = 0
+def _folder_frames(chosen) -> Iterator[tuple[int, np.ndarray | ImageError]]:
+    """The chosen (number, path) frames decoded in turn; one that cannot be read comes as its
+    ImageError, so that the caller skips that frame and keeps the others."""
+    for n, path in chosen:
+        try:
+            yield n, load_image(path)
+        except ImageError as exc:
+            yield n, exc
+
+
+def _video_frames(capture, source: Path, every: int, max_frames: int
+                  ) -> Iterator[tuple[int, np.ndarray]]:
+    """Every ``every``-th frame of an opened capture, at most ``max_frames`` (0: all); the
+    frames between are grabbed, not converted to pictures."""
+    n = kept = 0
     try:
-        while True:
-            ok, frame = capture.read()
+        while not (max_frames and kept >= max_frames):
+            if n % every:
+                ok, frame = capture.grab(), None
+            else:
+                ok, frame = capture.read()
             if not ok:
                 break
-            yield n, to_bgr_uint8(frame, f"{source} frame {n}")
+            if frame is not None:
+                yield n, to_bgr_uint8(frame, f"{source} frame {n}")
+                kept += 1
             n += 1
     finally:
         capture.release()
     if n == 0:
         raise ImageError(f"{source}: no frame could be decoded")
-
-
-def _every(frames, every: int, max_frames: int) -> Iterator[tuple[int, np.ndarray]]:
-    kept = 0
-    for n, frame in frames:
-        if n % every:
-            continue
-        yield n, frame
-        kept += 1
-        if max_frames and kept >= max_frames:
-            return
 
 
 def match_video(matcher, source: str | Path, output: str | Path, reference: np.ndarray | None = None,
@@ -121,6 +128,10 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
         writer, ref_features, size = None, None, None   # size: (W, H) of the first frame
         try:
             for n, frame in frames:
+                if isinstance(frame, ImageError):      # a folder's unreadable image
+                    summary.unreadable.append(n)
+                    log(f"frame {n}: error: {frame}; skipped")
+                    continue
                 if size is None:
                     size = (frame.shape[1], frame.shape[0])
                     reference = frame if reference is None else reference
@@ -140,6 +151,8 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
         finally:
             if writer is not None:
                 writer.release()
+        if writer is None:
+            raise ImageError(f"{source}: none of the chosen frames could be read")
 
     def write_table(tmp: str) -> None:     # runs after write_video: summary.rows is full
         csv_writer(CSV_FIELDS, summary.rows)(tmp)

@@ -77,12 +77,33 @@ def test_a_video_file_with_a_reference_every_and_max_frames(tmp_path, photo_bgr)
         assert [int(r["frame"]) for r in csv.DictReader(f)] == [0, 2]
 
 
-def test_a_broken_frame_is_a_one_line_error_and_leaves_no_output(tmp_path, frame_dir, capsys):
+def test_a_broken_frame_is_skipped_and_listed_and_the_run_exits_2(tmp_path, frame_dir, capsys):
     (frame_dir / "f002.png").write_bytes(b"not a png")
     out = tmp_path / "m.mp4"
     assert run_cli("--video", frame_dir, "--output_video", out, *FAST) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and "1 frame(s) could not be read" in err[0] and "frame 2" in err[0]
+    assert "frame 2: error: cannot decode" in captured.out and "f002.png" in captured.out
+    assert len(_read_video(out)) == 4
+    with open(tmp_path / "m_frames.csv", newline="") as f:
+        assert [int(r["frame"]) for r in csv.DictReader(f)] == [0, 1, 3, 4]
+
+
+def test_frames_that_every_skips_are_not_read(tmp_path, frame_dir):
+    (frame_dir / "f001.png").write_bytes(b"not a png")
+    assert run_cli("--video", frame_dir, "--output_video", tmp_path / "m.mp4", "--every", 2,
+                   *FAST) == 0
+    assert len(_read_video(tmp_path / "m.mp4")) == 3
+
+
+def test_a_folder_of_unreadable_frames_is_one_line_and_leaves_no_output(tmp_path, frame_dir,
+                                                                         capsys):
+    for path in frame_dir.iterdir():
+        path.write_bytes(b"not a png")
+    assert run_cli("--video", frame_dir, "--output_video", tmp_path / "m.mp4", *FAST) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "f002.png" in err[0]
+    assert len(err) == 1 and "none of the chosen frames could be read" in err[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frames"]   # no video, csv or temporary
 
 
