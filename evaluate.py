@@ -30,6 +30,7 @@ with the same settings only recomputes the metrics; any changed setting computes
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from dataclasses import asdict
@@ -58,6 +59,11 @@ from models.weights import WeightsNotFoundError  # noqa: E402
 TABLES = ("auc", "mn", "oxford", "latency", "cgm", "params", "pictures")
 OXFORD_SETS = ("oxford-affine", "graf")
 PREDICTION_TABLES = {"auc", "mn", "oxford", "pictures"}
+# What those tables write (pictures/ holds one file per pair and method): all of it describes
+# per_pair.csv's records, so a run that rewrites per_pair.csv removes the previous run's first.
+PREDICTION_OUTPUTS = {"per_pair.csv", "auc.md", "auc.csv", "auc.json", "corner_error.png",
+                      "match_number.png", "oxford.md", "oxford.csv", "oxford.json",
+                      "summary.json"}
 
 
 class UsageError(RuntimeError):
@@ -163,6 +169,9 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         if bad or not args.methods:
             p.error(f"--methods: unknown {', '.join(bad) or '(empty)'}; choose from "
                     f"{', '.join(METHODS)}")
+        twice = sorted({m for m in args.methods if args.methods.count(m) > 1})
+        if twice:
+            p.error(f"--methods lists {', '.join(twice)} more than once")
     if args.tables is not None:
         if args.tables == ["all"]:
             args.tables = [t for t in TABLES if t != "oxford" or args.set in OXFORD_SETS]
@@ -176,8 +185,15 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         args.tables = (["oxford"] if args.set in OXFORD_SETS else []) + ["auc", "mn", "pictures"]
     if not args.thresholds:
         p.error("--thresholds needs at least one value")
+    if args.pairs and args.num_pairs:
+        # (it used to cut a heldout/val list and be ignored for the dataset sets' lists)
+        p.error("--num_pairs draws a pair list; a --pairs list is used whole (--limit N "
+                "evaluates its first N)")
     check_ranges(p, args, RANGES, LIST_RANGES)
     check_folder_flags(p, args, ("weights",))   # else every learned method is "skipped"
+    if args.weights and not Path(args.weights).is_dir():
+        p.error(f"--weights {args.weights}: no such folder (without it the learned methods "
+                f"would be skipped and ssn would run alone)")
     grid = parse_grid(args.grid, args.grid_beta, args.grid_alpha, args.grid_theta)
     try:        # every grid point must be settings a Matcher accepts
         for beta, alpha, theta in product(grid["beta"], grid["alpha"], grid["theta"]):
@@ -264,9 +280,10 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
         print(line)
     ctx = dict(args=args, options=options, cache=cache, out=out, set=eval_set, pairs=pairs,
                specs=specs, skipped=skipped, protocol=protocol, nets=nets, device=device,
-               outputs=[], tables={})
+               outputs=[], tables={}, failures=[])
     records = {}
     if PREDICTION_TABLES & set(args.tables):
+        remove_previous_predictions(out)
         records = _predict(ctx)
     errored = [r for recs in records.values() for r in recs if r.error]
     if errored and not args.keep_going:
@@ -280,7 +297,29 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
         TABLE_WRITERS[table](ctx, records)
     _write_summary(ctx, records)
     print(f"wrote {len(ctx['outputs'])} outputs to {out}")
+    if ctx["failures"]:      # written into the tables too; the exit status says it as well
+        more = f" (and {len(ctx['failures']) - 1} more)" if len(ctx["failures"]) > 1 else ""
+        print(f"error: {ctx['failures'][0]}{more}", file=sys.stderr)
+        return 2
     return 0
+
+
+def remove_previous_predictions(out: Path) -> None:
+    """Remove what an earlier run's prediction tables wrote into ``out`` (as its summary.json
+    lists them, or by name without one): tables of other settings or methods left beside this
+    run's per_pair.csv (or after a run that wrote no table) would read as this run's. The
+    latency, cgm and params outputs do not derive from per_pair.csv and stay."""
+    listed = set(PREDICTION_OUTPUTS)
+    try:
+        listed |= set(json.loads((out / "summary.json").read_text()).get("outputs", []))
+    except (OSError, ValueError, AttributeError):
+        pass                                          # none yet, or not one of ours
+    for name in listed:
+        path = out / name
+        inside = path.resolve().is_relative_to(out.resolve())
+        if inside and (name in PREDICTION_OUTPUTS or name.startswith("pictures/")) \
+                and path.is_file():
+            path.unlink()
 
 
 def _check_named_pairs(args: argparse.Namespace, pairs: list) -> None:
@@ -301,7 +340,7 @@ def _predict(ctx) -> dict:
         records[spec.name] = recs
         errors = [r for r in recs if r.error]
         print(f"{spec.name}: {len(recs)} pairs, {sum(r.cached for r in recs)} from the cache, "
-              f"{sum(r.failed for r in recs)} failed" +
+              f"{sum(r.failed and not r.error for r in recs)} failed" +
               (f", {len(errors)} errors (first: {errors[0].pair}: {errors[0].error})"
                if errors else ""))
     report.per_pair_csv(records, ctx["out"] / "per_pair.csv")
@@ -316,6 +355,8 @@ def _auc(ctx, records) -> None:
     graphs = {m: records[m] for m in ("dgims", "gims") if m in records}
     agc = paired_differences(graphs, "dgims", ctx["protocol"].thresholds[0]).get("gims")
     description = ctx["set"].description
+    if len(ctx["pairs"]) < len(ctx["set"].pairs):
+        description += f"; the first {len(ctx['pairs'])} of its pairs (--limit)"
     if ctx["options"].refit_px is not None:
         description += (f". Not the paper's protocol: after RANSAC, H refitted twice on its "
                         f"inliers within {ctx['options'].refit_px:g} px of the estimate "
@@ -377,6 +418,8 @@ def _latency(ctx, records) -> None:
     rows = run_latency(pair, ctx["specs"], ctx["options"], args.latency_warmup,
                        ctx["protocol"].correct_threshold, args.latency_inprocess)
     ctx["tables"]["latency"] = rows
+    ctx["failures"] += [f"the latency run of {r['method']} failed ({r['error']})"
+                        for r in rows if "error" in r]
     print(report.latency_report(rows, pair.name, ctx["device"], ctx["skipped"], ctx["out"]))
     ctx["outputs"] += ["latency.md", "latency.csv", "latency.json"]
 

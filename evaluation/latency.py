@@ -90,9 +90,16 @@ def measure(pair, spec, options, warmup: int = 0, correct_threshold: float = 3.0
 
 
 def _request(pair, spec, options, warmup: int, correct_threshold: float) -> str:
-    return json.dumps(dict(pair=asdict(pair), method=spec.name, weights_dir=spec.weights_dir,
+    """The job for the child, whose folder is the repository's (so that ``-m`` finds this
+    project, not a same-named package where the user stands): paths are sent absolute."""
+    pair = asdict(pair)
+    for key in ("path0", "path1"):
+        if pair.get(key):
+            pair[key] = str(Path(pair[key]).absolute())
+    weights_dir = str(Path(spec.weights_dir).absolute()) if spec.weights_dir else None
+    return json.dumps(dict(pair=pair, method=spec.name, weights_dir=weights_dir,
                            weights_fingerprint=spec.weights_fingerprint,
-                           options=asdict(options), warmup=warmup,
+                           trust_checkpoint=spec.trust_checkpoint, options=asdict(options), warmup=warmup,
                            correct_threshold=correct_threshold))
 
 
@@ -106,7 +113,8 @@ def _from_request(req: dict):
     p["eval_size"] = tuple(p["eval_size"]) if p["eval_size"] else None
     o = dict(req["options"])
     o["resize"] = tuple(o["resize"]) if o["resize"] else None
-    spec = MethodSpec(req["method"], req["weights_fingerprint"], weights_dir=req["weights_dir"])
+    spec = MethodSpec(req["method"], req["weights_fingerprint"], weights_dir=req["weights_dir"],
+                      trust_checkpoint=req.get("trust_checkpoint", False))
     return PairSpec(**p), spec, MatchOptions(**o)
 
 

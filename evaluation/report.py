@@ -71,6 +71,12 @@ def _skipped_lines(skipped: dict) -> list[str]:
 
 
 # --- Table "Pose Estimation with AUC" ---------------------------------------------------------
+_REUSED_NOTE = ("† features of some pairs came from the feature cache (CAR-HyNet's, shared by "
+                "scn, dgims and gims, or an earlier run's): their s/pair leaves out detection "
+                "and descriptors, so it is no speed figure; the latency table times each method "
+                "whole.")
+
+
 def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, protocol,
                out_dir: Path, differences: dict | None = None, baseline: str = "ssn",
                agc_difference=None, groups: dict | None = None,
@@ -89,12 +95,14 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
         rows.append([_label(m), s["pairs"], s["failed"], s["errors"]] +
                     [fmt(v) for v in s["auc"]] +
                     [fmt(s["amn"], 1), fmt(s["correct"], 1), fmt(s["matches"], 1),
-                     f"{fmt(s['keypoints0'], 0)}/{fmt(s['keypoints1'], 0)}", fmt(s["time"], 2)])
+                     f"{fmt(s['keypoints0'], 0)}/{fmt(s['keypoints1'], 0)}",
+                     fmt(s["time"], 2) + ("†" if s.get("features_reused") else "")])
         p = paper.get(_label(m))
         csv_rows.append(dict(method=m, label=_label(m), status="ok", pairs=s["pairs"],
                              failed=s["failed"], errors=s["errors"], amn=s["amn"], correct=s["correct"],
                              matches=s["matches"], keypoints0=s["keypoints0"],
                              keypoints1=s["keypoints1"], time_s=s["time"], cached=s["cached"],
+                             features_reused=s.get("features_reused", 0),
                              precision=s["precision"], recall=s["recall"],
                              matching_score=s["matching_score"],
                              median_error=s["median_error"],
@@ -114,6 +122,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
           f"raised an exception (listed in per_pair.csv): they are left out of every column, "
           f"never counted as failures.", "",
           "Failures counted as infinite error:", "", md_table(head, rows), "",
+          *([_REUSED_NOTE, ""] if any(s.get("features_reused") for s in summaries.values())
+            else []),
           "Reference convention (failed pairs dropped):", "",
           md_table(["method", "pairs used"] + [f"AUC@{t}" for t in th], dropped), "",
           _precision_block(summaries, protocol)]
@@ -131,12 +141,10 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
     (out_dir / "auc.md").write_text(text)
     headers = ["method", "label", "status", "pairs", "failed", "errors"] + \
         [f"auc@{t}" for t in th] + \
-        [f"auc_dropped@{t}" for t in th] + ["amn", "correct", "matches", "keypoints0",
-                                            "keypoints1", "time_s", "cached", "precision",
-                                            "recall", "matching_score", "median_error",
-                                            "paper_auc@5",
-                                            "paper_auc@10", "paper_auc@25", "paper_amn",
-                                            "skip_reason"]
+        [f"auc_dropped@{t}" for t in th] + \
+        ["amn", "correct", "matches", "keypoints0", "keypoints1", "time_s", "cached",
+         "features_reused", "precision", "recall", "matching_score", "median_error",
+         "paper_auc@5", "paper_auc@10", "paper_auc@25", "paper_amn", "skip_reason"]
     write_csv(out_dir / "auc.csv", headers, csv_rows)
     write_json(out_dir / "auc.json", dict(set=set_name, description=description,
                                           protocol=asdict(protocol), methods=summaries,

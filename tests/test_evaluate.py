@@ -399,3 +399,61 @@ def test_auc_table_says_how_sure_each_difference_against_ssn_is(tmp_path, random
     expected = summary["scn"]["auc"][0] - summary["ssn"]["auc"][0]
     assert diff["n_pairs"] == 2 and diff["difference"] == pytest.approx(expected)
     assert diff["low"] <= diff["high"]
+
+
+def test_reused_features_mark_the_time_column_and_a_rerun_removes_stale_tables(
+        tmp_path, random_weights, monkeypatch):
+    """dgims takes scn's cached CAR-HyNet features, so its s/pair leaves out the descriptors:
+    the table marks it. A rerun into the folder with fewer methods leaves none of the first
+    run's tables or pictures behind."""
+    out = tmp_path / "out"
+    assert run("--set", "samples", "--methods", "scn,dgims", "--weights", random_weights,
+               "--limit", 1, "--pictures", 1, "--output", out, *FAST) == 0
+    md = (out / "auc.md").read_text()
+    assert "features of some pairs came from the feature cache" in md
+    rows = {r["method"]: r for r in read_csv(out / "auc.csv")}
+    assert rows["dgims"]["features_reused"] == "1" and rows["scn"]["features_reused"] == "0"
+    assert any("dgims" in p.name for p in (out / "pictures").iterdir())
+    (out / "latency.md").write_text("kept: not a prediction table")
+    assert run("--set", "samples", "--methods", "ssn", "--limit", 1, "--tables", "auc",
+               "--output", out, *FAST) == 0
+    assert "D-GIMS" not in (out / "auc.md").read_text()
+    assert not any("dgims" in p.name for p in (out / "pictures").iterdir())
+    assert (out / "latency.md").read_text() == "kept: not a prediction table"
+    listed = json.loads((out / "summary.json").read_text())["outputs"]
+    assert not any(name.startswith("pictures/") for name in listed)
+
+
+@pytest.mark.parametrize("flags, says", [
+    (["--weights", "/nonexistent/weights"], "no such folder"),
+    (["--methods", "ssn,scn,ssn"], "--methods lists ssn more than once"),
+    (["--pairs", "list.txt", "--num_pairs", "5"], "a --pairs list is used whole"),
+])
+def test_flags_that_would_quietly_change_the_run_are_refused(capsys, flags, says):
+    with pytest.raises(SystemExit) as exc:
+        evaluate.parse_args(["--set", "samples", *flags])
+    assert exc.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_the_latency_child_reads_relative_paths_and_trusted_weights_as_the_parent_does(
+        tmp_path, random_weights, monkeypatch):
+    """The child runs in the repository: a relative --weights used to name another folder
+    there (every row failed, exit 0). A failed row now makes the exit status 2."""
+    import shutil
+    shutil.copytree(random_weights, tmp_path / "w")
+    monkeypatch.chdir(tmp_path)
+    assert run("--set", "samples", "--methods", "ssn,scn", "--weights", "w", "--limit", 1,
+               "--tables", "latency", "--output", "out", *FAST) == 0
+    rows = {r["method"]: r for r in read_csv(tmp_path / "out" / "latency.csv")}
+    assert float(rows["scn"]["total"]) > 0 and not rows["scn"].get("error")
+    from evaluation import latency
+    from evaluation.harness import MethodSpec
+    monkeypatch.setattr(latency, "measure_in_subprocess",
+                        lambda *a, **k: (_ for _ in ()).throw(RuntimeError("boom")))
+    assert run("--set", "samples", "--methods", "ssn", "--limit", 1, "--tables", "latency",
+               "--output", "out2", *FAST) == 2
+    request = json.loads(latency._request(
+        evaluate.resolve_set("samples", None, 0, None, None, (800, 600), None).pairs[0],
+        MethodSpec("scn", "x", weights_dir="w", trust_checkpoint=True),
+        MatchOptions(method="scn"), 0, 3.0))
+    assert request["trust_checkpoint"] is True and request["weights_dir"] == str(tmp_path / "w")
