@@ -152,7 +152,10 @@ def paired_auc_difference(errors_a: Sequence[float], errors_b: Sequence[float], 
 
 
 def average_match_number(counts: Sequence[int]) -> float:
-    """AMN: mean of per-pair match counts (a failed pair should be passed as 0); nan if empty."""
+    """AMN: mean of per-pair match counts over every pair; nan if empty. The harness passes
+    RANSAC inliers, as the reference's results.txt lists them: 0 for a pair without a
+    homography, and a pair that fails the protocol by having fewer than --min_matches matches
+    keeps its few inliers (reference-implementation.md, the AMN row)."""
     counts = np.asarray(counts, dtype=np.float64).reshape(-1)
     return float(counts.mean()) if counts.size else float("nan")
 
