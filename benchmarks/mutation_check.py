@@ -42,9 +42,7 @@ MUTATIONS = (
              '        opt.load_state_dict(ckpt["optimizer"])\n', "",
              ("tests/test_training.py::test_resumed_matcher_run_equals_an_uninterrupted_one",)),
     Mutation("model state not restored on resume", "training/loop.py",
-             '        model.load_state_dict(checkpoint.model_state(ckpt, out / "last.pt"))\n'
-             '        check_same_validation',
-             "        check_same_validation",
+             '        model.load_state_dict(checkpoint.model_state(ckpt, out / "last.pt"))\n', "",
              ("tests/test_training.py::test_resumed_matcher_run_equals_an_uninterrupted_one",)),
     Mutation("last partial batch dropped in descriptor inference", "models/carhynet.py",
              "for start in range(0, len(patches), batch_size):",

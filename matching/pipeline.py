@@ -103,8 +103,11 @@ def network_fingerprint(net) -> str | None:
     digest = hashlib.sha1()
     if hasattr(net, "state_dict"):
         for name, tensor in sorted(net.state_dict().items()):
+            tensor = tensor.detach().cpu()
+            if tensor.dtype == torch.bfloat16:      # numpy has no bfloat16
+                tensor = tensor.float()
             digest.update(name.encode())
-            digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+            digest.update(tensor.contiguous().numpy().tobytes())
     else:
         with open(net.meta["source"], "rb") as f:
             digest.update(f.read())
