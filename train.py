@@ -502,6 +502,9 @@ def main(argv=None) -> int:
             from training.loop import check_resume_flags
             ckpt = load_checkpoint(Path(args.output) / "last.pt", args.model)
             check_resume_flags(args, ckpt.get("args"))
+            note = world_change_note(ckpt.get("args") or {}, len(devices))
+            if note:
+                print(note)
             del ckpt
         if args.model == "gims":
             from datasets.feature_cache import carhynet_fingerprint
@@ -527,6 +530,19 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 130
     return 0
+
+
+def world_change_note(recorded: dict, world: int) -> str | None:
+    """A note when a resume runs on another number of processes than the run did: each
+    process's share of the epoch is cut anew, so the run continues but no longer equals an
+    uninterrupted one (and --gpus/--procs are the session's to choose, not refused)."""
+    gpus = recorded.get("gpus")
+    before = (len([g for g in str(gpus).split(",") if g.strip()]) if gpus
+              else int(recorded.get("procs") or 1))
+    if before == world:
+        return None
+    return (f"note: the run trained on {before} process(es), this resume on {world}: the rest "
+            f"of the epoch is shared out anew, so the run will not equal an uninterrupted one")
 
 
 def interrupted_message(exc: KeyboardInterrupt, out: Path | None) -> str:

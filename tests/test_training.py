@@ -1315,3 +1315,11 @@ def test_the_model_defaults_to_the_matcher_as_the_briefs_multi_gpu_command_runs_
     assert args.model == "gims" and args.output == "runs/gims" and args.carhynet_weights == "weights"
     assert args.lr == train.parse_args(["--model", "gims", "--data", "x"]).lr
     assert_refused(["--gpus", "0,1,2,3"], "--data is required", capsys)
+
+
+def test_a_resume_on_another_number_of_processes_says_it_is_no_longer_exact():
+    assert train.world_change_note({"gpus": None, "procs": 1}, 1) is None
+    assert train.world_change_note({"gpus": "0,1,2,3", "procs": 1}, 4) is None
+    note = train.world_change_note({"gpus": "0,1", "procs": 1}, 1)
+    assert note.startswith("note: the run trained on 2 process(es), this resume on 1")
+    assert "trained on 2" in train.world_change_note({"procs": 2}, 1)
