@@ -153,63 +153,66 @@ def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
                    f"(--max_steps / --epochs): nothing to train")
     bar = tqdm(total=total, initial=step, disable=not main, desc=task.model_name,
                dynamic_ncols=True)
-    metrics: dict = {}
-    k = accumulation(args)
-    nonfinite = 0       # consecutive steps skipped for a non-finite loss or gradient
-    t_last = time.perf_counter()
-    if step == 0 and args.val_every:
-        # The starting point is a candidate too: training never ships worse than its start.
-        metrics, best = _validate(model, task, device, main, step, best, log, out,
-                                  (opt, sched, total, epoch, args, drawn, average), world)
-    if stop.requested:
-        raise KeyboardInterrupt       # during the start's validation: no step to save
-    while step < total:
-        # Every rank gets as many batches as the others (the task's shards), so the ranks step
-        # together; an epoch's last batches that do not fill a step are skipped.
-        step_before = step if drawn == 0 else None
-        for group in _groups(task.batches(epoch, rank, world, start=drawn), k):
-            if main and drawn == 0 and not args.max_steps:
-                _note_growth(task, world, k, total, epoch)   # the epoch's listing is made now
-            loss_value, scalars = _accumulated_step(ddp, model, opt, task, group, device,
-                                                    args, world)
-            nonfinite = nonfinite + 1 if scalars.get("skipped_nonfinite") else 0
-            if average is not None and not nonfinite:
-                average.update(model)
-            if nonfinite:
-                _check_nonfinite(nonfinite, step + 1, main)
-            sched.step()
-            step += 1
-            drawn += k
-            if main:
-                now = time.perf_counter()
-                bar.set_postfix(loss=f"{loss_value:.3f}", s_per_step=f"{now - t_last:.2f}")
-                t_last = now
-                bar.update(1)
-                if step % args.log_every == 0 or step == total:
-                    log.write(step=step, epoch=epoch, loss=loss_value,
-                              lr=sched.get_last_lr()[0], **scalars)
-            if args.val_every and (step % args.val_every == 0 or step == total):
-                metrics, best = _validate(model, task, device, main, step, best, log, out,
-                                          (opt, sched, total, epoch, args, drawn, average), world)
-            if main and (step % args.save_every == 0 or step == total or stop.requested):
-                checkpoint.atomic_save(
-                    _state(model, opt, sched, step, total, epoch, best, args, task, drawn,
-                           average),
-                    out / "last.pt")
-            if stop.requested and step < total:     # at the end the run is simply done
-                bar.close()
-                raise StoppedAtStep(step, out / "last.pt")
-            if step >= total:
-                break
-        else:
-            if step == step_before:     # a whole epoch without a step would loop for ever
-                raise ValueError(f"an epoch holds fewer than --accumulate {k} batches per "
-                                 "process: use more training images or a smaller --accumulate")
-            epoch += 1
-            drawn = 0
-            continue
-        break
-    bar.close()
+    # closed however the loop ends, so that a message after it (an interrupt, an error)
+    # starts on its own line rather than after the bar
+    try:
+        metrics: dict = {}
+        k = accumulation(args)
+        nonfinite = 0       # consecutive steps skipped for a non-finite loss or gradient
+        t_last = time.perf_counter()
+        if step == 0 and args.val_every:
+            # The starting point is a candidate too: training never ships worse than its start.
+            metrics, best = _validate(model, task, device, main, step, best, log, out,
+                                      (opt, sched, total, epoch, args, drawn, average), world)
+        if stop.requested:
+            raise KeyboardInterrupt       # during the start's validation: no step to save
+        while step < total:
+            # Every rank gets as many batches as the others (the task's shards), so the ranks step
+            # together; an epoch's last batches that do not fill a step are skipped.
+            step_before = step if drawn == 0 else None
+            for group in _groups(task.batches(epoch, rank, world, start=drawn), k):
+                if main and drawn == 0 and not args.max_steps:
+                    _note_growth(task, world, k, total, epoch)   # the epoch's listing is made now
+                loss_value, scalars = _accumulated_step(ddp, model, opt, task, group, device,
+                                                        args, world)
+                nonfinite = nonfinite + 1 if scalars.get("skipped_nonfinite") else 0
+                if average is not None and not nonfinite:
+                    average.update(model)
+                if nonfinite:
+                    _check_nonfinite(nonfinite, step + 1, main)
+                sched.step()
+                step += 1
+                drawn += k
+                if main:
+                    now = time.perf_counter()
+                    bar.set_postfix(loss=f"{loss_value:.3f}", s_per_step=f"{now - t_last:.2f}")
+                    t_last = now
+                    bar.update(1)
+                    if step % args.log_every == 0 or step == total:
+                        log.write(step=step, epoch=epoch, loss=loss_value,
+                                  lr=sched.get_last_lr()[0], **scalars)
+                if args.val_every and (step % args.val_every == 0 or step == total):
+                    metrics, best = _validate(model, task, device, main, step, best, log, out,
+                                              (opt, sched, total, epoch, args, drawn, average), world)
+                if main and (step % args.save_every == 0 or step == total or stop.requested):
+                    checkpoint.atomic_save(
+                        _state(model, opt, sched, step, total, epoch, best, args, task, drawn,
+                               average),
+                        out / "last.pt")
+                if stop.requested and step < total:     # at the end the run is simply done
+                    raise StoppedAtStep(step, out / "last.pt")
+                if step >= total:
+                    break
+            else:
+                if step == step_before:     # a whole epoch without a step would loop for ever
+                    raise ValueError(f"an epoch holds fewer than --accumulate {k} batches per "
+                                     "process: use more training images or a smaller --accumulate")
+                epoch += 1
+                drawn = 0
+                continue
+            break
+    finally:
+        bar.close()
     return model, metrics
 
 
