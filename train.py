@@ -69,9 +69,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                                   "weights/ file, or the authors' gims_minloss_L.pt / "
                                   "car_hynet.pth); optimiser and step start fresh")
     p.add_argument("--trust_checkpoint", action="store_true",
-                   help="allow a full unpickle of an --init file the safe loader refuses (a "
-                        "run's best.pt/last.pt, or the authors' checkpoint when it holds NumPy "
-                        "values; it can run code from the file: only for files you trust)")
+                   help="allow a full unpickle of an --init file the safe loader refuses (the "
+                        "authors' checkpoint when it holds NumPy values; a run's own best.pt/"
+                        "last.pt load without it; it can run code from the file: only for "
+                        "files you trust)")
     p.add_argument("--keypoint_normalization", choices=["center", "reference"],
                    help="gims: the position encoder's keypoint normalisation (default: "
                         "'reference' when --init is the authors' checkpoint, what the resumed "
@@ -187,7 +188,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     typed = typed_dests(p, argv)
     run_flags = take_run_flags(p, args, typed) if args.resume else None
-    if args.model == "gims" and args.matcher_init == "descriptor" and not args.init:
+    if args.export_only and "model" not in typed:
+        # the run's own model (--resume takes it with the other flags): the default, gims,
+        # failed on a CAR-HyNet run as "not a gims training checkpoint"
+        from training.checkpoint import recorded_args
+        checkpoint = Path(args.output or f"runs/{args.model}") / args.export_checkpoint
+        args.model = (recorded_args(checkpoint) or {}).get("model", args.model)
+    if args.model == "gims" and descriptor_lineage(args):
         for key, value in DESCRIPTOR_INIT_DEFAULTS.items():
             if getattr(args, key) is None:
                 setattr(args, key, value)
@@ -263,6 +270,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--val_seeds must not repeat a seed (a repeated warp is the same pairs again)")
     if args.export_only and not args.export:
         p.error("--export_only needs --export DIR")
+    if (args.export and not args.export_only and args.val_every == 0
+            and args.export_checkpoint == "best.pt"):
+        p.error("--val_every 0 writes no best.pt for --export: validate, or give "
+                "--export_checkpoint last.pt")
     if args.overwrite and (args.resume or args.export_only):
         p.error("--overwrite starts a run over: it goes with neither --resume nor --export_only")
     if not args.data and not args.export_only and not (args.resume and run_flags is None):
@@ -271,6 +282,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.epochs < 1 and not args.max_steps:
         p.error("--epochs must be >= 1 (or give --max_steps)")
     return args
+
+
+def descriptor_lineage(args) -> bool:
+    """Whether a matcher run starts from the descriptor-preserving start, whose optimiser
+    defaults are DESCRIPTOR_INIT_DEFAULTS: from scratch with --matcher_init descriptor, or
+    from an --init file of that lineage (the shipped weights/gims_matcher.pt is that start
+    itself, and the reference's 1e-4 wrecks it: docs/DEVIATIONS.md M15)."""
+    if not args.init:
+        return args.matcher_init == "descriptor"
+    if any(getattr(args, key) is None for key in DESCRIPTOR_INIT_DEFAULTS):
+        from models.reference_checkpoints import continues_descriptor_start
+        return continues_descriptor_start(args.init, args.trust_checkpoint)
+    return False                                       # every rate flag given: nothing to set
 
 
 # Flags that --resume takes from this command only: where the run is and what to do with it,

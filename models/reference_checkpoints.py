@@ -341,6 +341,27 @@ def init_state(ckpt: Any, path, model_name: str) -> tuple[dict, dict, str | None
     return stripped, {}, norm, f"training checkpoint {path}"
 
 
+def continues_descriptor_start(path, trust_checkpoint: bool = False) -> bool:
+    """Whether a matcher ``--init`` file descends from this project's descriptor-preserving
+    start, so that train.py gives it that start's optimiser (docs/DEVIATIONS.md M15): this
+    project's weight files and training checkpoints do, unless their run recorded
+    ``--matcher_init random``; the authors' GMatcher checkpoint (trained from random by their
+    recipe) does not. A file that cannot be read counts as this project's: the --init load
+    then says what is wrong with it."""
+    from models.weights import load_checkpoint
+    try:
+        ckpt = load_checkpoint(Path(path), "cpu", trust_checkpoint)
+        if isinstance(ckpt, Mapping) and "config" in ckpt and _is_state_dict(ckpt.get("model")):
+            return True                                   # this project's weight file
+        raw, _ = select_matcher_state(ckpt, path)
+    except Exception:  # noqa: BLE001 - any unreadable file: load_init_weights reports it
+        return True
+    if is_reference_matcher_state(strip_wrapper_prefix(raw)[0]):
+        return False
+    recorded = ckpt.get("args") if isinstance(ckpt, Mapping) else None
+    return not (isinstance(recorded, Mapping) and recorded.get("matcher_init") == "random")
+
+
 def load_init_weights(model, path, model_name: str, args) -> str:
     """Load ``path`` into ``model`` strictly (train.py --init); returns a line to print.
 

@@ -624,3 +624,24 @@ def test_train_init_fine_tunes_from_the_authors_checkpoint(tmp_path, authors_dir
             torch.testing.assert_close(value, theirs[name])
     exported = load_gnn_matcher(export / "gims_matcher.pt")
     assert exported.config.keypoint_normalization == "reference"
+
+
+def test_the_optimiser_defaults_follow_the_init_files_lineage(tmp_path, authors_dir):
+    """The shipped matcher is the descriptor start itself: --init from it (or from a run of that
+    lineage) takes the start's 1e-5, the authors' checkpoint the reference's 1e-4."""
+    import train
+    from models.gnn_matcher import GNNMatcher, save_gnn_matcher
+    from models.matcher_init import descriptor_preserving_init_
+    ours = tmp_path / "gims_matcher.pt"
+    save_gnn_matcher(descriptor_preserving_init_(GNNMatcher()), ours, {})
+    base = ["--model", "gims", "--data", "x"]
+    start = train.parse_args([*base, "--init", str(ours)])
+    assert (start.lr, start.weight_decay, start.warmup) == (1e-5, 0.0, 100)
+    authors = train.parse_args([*base, "--init", str(authors_dir / MATCHER),
+                                "--trust_checkpoint"])
+    assert (authors.lr, authors.weight_decay, authors.warmup) == (1e-4, 5e-4, 1000)
+    assert train.parse_args([*base, "--init", str(ours), "--lr", "3e-5"]).lr == 3e-5
+    random_run = tmp_path / "last.pt"
+    torch.save({"model": GNNMatcher().state_dict(), "args": {"matcher_init": "random"}},
+               random_run)
+    assert train.parse_args([*base, "--init", str(random_run)]).lr == 1e-4

@@ -113,7 +113,8 @@ def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_
             torch.testing.assert_close(tuned[k], v.float())   # lr 0: nothing moved
     # a new car_hynet.pt written beside the matcher fitted to the old one is said at once
     capsys.readouterr()
-    assert run([*CARHYNET, "--output", str(out), "--export", str(weights), "--export_only",
+    # (--export_only takes the run's --model, as --resume does)
+    assert run(["--output", str(out), "--export", str(weights), "--export_only",
                 "--export_checkpoint", "last.pt"], tmp_path) == 0
     assert f"note: {weights / 'gims_matcher.pt'} was trained on another CAR-HyNet" in \
         capsys.readouterr().out
@@ -1323,3 +1324,11 @@ def test_a_resume_on_another_number_of_processes_says_it_is_no_longer_exact():
     note = train.world_change_note({"gpus": "0,1", "procs": 1}, 1)
     assert note.startswith("note: the run trained on 2 process(es), this resume on 1")
     assert "trained on 2" in train.world_change_note({"procs": 2}, 1)
+
+
+def test_an_export_of_a_run_that_never_validates_is_refused_before_training(capsys):
+    assert_refused(["--data", "x", "--val_every", "0", "--export", "w"],
+                   "--val_every 0 writes no best.pt", capsys)
+    args = train.parse_args(["--data", "x", "--val_every", "0", "--export", "w",
+                             "--export_checkpoint", "last.pt"])
+    assert args.export_checkpoint == "last.pt"
