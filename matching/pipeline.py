@@ -25,10 +25,11 @@ import torch
 from features.patches import extract_patches
 from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
 from matching.cli import AGC_RANGES, device_error, is_whole_number
-from matching.io import MAX_SIDE, check_size, to_bgr_uint8
+from matching.io import MAX_SIDE, MIN_SIDE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
 from matching.ransac import (DEFAULT_ESTIMATOR, RANSAC_SEED, RANSAC_THRESHOLD, RansacResult,
-                             check_estimator, ransac_homography, refine_homography)
+                             check_estimator, check_ransac_settings, ransac_homography,
+                             refine_homography)
 from matching.refinement import gray_intensities, refine_matches, voting_matches
 
 METHODS = ("ssn", "scn", "dgims", "gims")
@@ -74,7 +75,13 @@ class MatchOptions:
         problem = device_error("device", self.device)
         if problem:
             raise ValueError(problem)
+        if self.max_side is not None and not (is_whole_number(self.max_side)
+                                              and (self.max_side == 0
+                                                   or self.max_side >= MIN_SIDE)):
+            raise ValueError(f"max_side must be an integer >= {MIN_SIDE} px (0 or None: no cap), "
+                             f"got {self.max_side!r}")
         check_estimator(self.estimator)
+        check_ransac_settings(self.ransac_threshold, self.ransac_seed)
         if self.refit_px is not None and not self.refit_px > 0:
             raise ValueError("refit_px must be > 0 (or None: OpenCV's fit, the protocol)")
         if self.size_dustbin is not None:
@@ -219,7 +226,9 @@ class Matcher:
 
     def __init__(self, options: MatchOptions | None = None, carhynet=None, gnn=None,
                  weights_dir=None, feature_cache=None, trust_checkpoint: bool = False):
-        self.opts = options or MatchOptions()
+        # A copy: a caller who edits or reuses the options object (for a second, cheaper
+        # Matcher, say) must not change this one behind its checks and resolved threshold.
+        self.opts = replace(options) if options is not None else MatchOptions()
         # Optional store of per-image keypoints + descriptors (see ``descriptor_settings``);
         # evaluation/cache.py:FeatureCache is one. None computes everything every time.
         self.feature_cache = feature_cache
@@ -446,8 +455,18 @@ class Matcher:
         return replace(feats, graph=self._graph(feats), graph_settings=self.graph_settings())
 
     def _with_own_graph(self, feats: ImageFeatures) -> ImageFeatures:
-        """``feats`` when its graph is this matcher's (or made by hand), else ``with_graph``."""
-        if feats.graph is not None and feats.graph_settings in (None, self.graph_settings()):
+        """``feats`` when its graph is this matcher's (or made by hand), else ``with_graph``.
+
+        A graph built on another number of keypoints (features masked after ``features()``)
+        is rebuilt when it is a Matcher's; a hand-made one is refused, as it cannot be."""
+        graph = feats.graph
+        if graph is not None and graph.num_points != len(feats.kpts):
+            if feats.graph_settings is None:
+                raise ValueError(f"the features' graph was built on {graph.num_points} "
+                                 f"keypoints and they hold {len(feats.kpts)}: build it again "
+                                 f"on these keypoints (or leave graph None)")
+            return self.with_graph(feats)
+        if graph is not None and feats.graph_settings in (None, self.graph_settings()):
             return feats
         return self.with_graph(feats)
 

@@ -7,6 +7,8 @@ MAGSAC++, which weighs each inlier by its residual instead of counting the 3 px 
 """
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
 
 import cv2
@@ -29,6 +31,17 @@ ESTIMATOR_LABELS = {"ransac": "RANSAC", "lo-ransac": "LO-RANSAC (OpenCV USAC_DEF
 def check_estimator(name: str) -> None:
     if name not in ESTIMATORS:
         raise ValueError(f"unknown estimator {name!r}; choose one of {', '.join(ESTIMATORS)}")
+
+
+def check_ransac_settings(threshold: float, seed: int) -> None:
+    """ValueError unless the threshold is a finite px count > 0 and the seed a whole number
+    >= 0: OpenCV replaces a threshold <= 0 by 3 px without a word, and a NaN one finds no H,
+    which would read as a pair without a homography."""
+    if not (isinstance(threshold, numbers.Real) and not isinstance(threshold, bool)
+            and math.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"ransac_threshold must be a finite number of px > 0, got {threshold!r}")
+    if not (isinstance(seed, numbers.Integral) and not isinstance(seed, bool) and seed >= 0):
+        raise ValueError(f"ransac_seed must be an integer >= 0, got {seed!r}")
 
 
 @dataclass
@@ -55,6 +68,7 @@ def ransac_homography(pts0: np.ndarray, pts1: np.ndarray, threshold: float = RAN
     how much of a result is RANSAC's luck shows (``evaluate.py --ransac_seed``).
     """
     check_estimator(estimator)
+    check_ransac_settings(threshold, seed)
     k = len(pts0)
     if k < MIN_MATCHES:
         return RansacResult(None, np.zeros(k, bool))

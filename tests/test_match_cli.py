@@ -274,6 +274,25 @@ def test_python_api_sizes_of_the_wrong_type_are_refused_by_name(setting, says):
         MatchOptions(method="ssn", **setting).validate()
     MatchOptions(method="ssn", max_keypoints=np.int64(512), resize=[np.int32(640), 480]).validate()
 
+
+@pytest.mark.parametrize("setting, says", [
+    (dict(ransac_threshold=0.0), "ransac_threshold must be a finite number of px > 0, got 0.0"),
+    (dict(ransac_threshold=-5), "ransac_threshold must be a finite number of px > 0, got -5"),
+    (dict(ransac_threshold=float("nan")), "ransac_threshold must be a finite number of px > 0"),
+    (dict(ransac_seed=-1), "ransac_seed must be an integer >= 0, got -1"),
+    (dict(ransac_seed=2.5), "ransac_seed must be an integer >= 0, got 2.5"),
+    (dict(max_side=-1), "max_side must be an integer >= 64 px (0 or None: no cap), got -1"),
+    (dict(max_side=10), "max_side must be an integer >= 64 px"),
+    (dict(max_side=float("nan")), "max_side must be an integer >= 64 px")])
+def test_ransac_and_size_cap_settings_are_checked_up_front(setting, says):
+    """OpenCV took a threshold <= 0 as 3 px without a word and a NaN one found no H; a bad seed
+    failed after the features, naming no option; max_side 10 matched a photo at 64x64 and NaN
+    turned the cap off."""
+    with pytest.raises(ValueError, match=re.escape(says)):
+        MatchOptions(method="ssn", **setting).validate()
+    MatchOptions(method="ssn", max_side=None, ransac_seed=np.int64(3)).validate()
+    MatchOptions(method="ssn", max_side=0, ransac_threshold=1).validate()
+
 def test_unwritable_output_is_one_line_error_before_any_file(tmp_path, pair_files, capsys):
     p0, p1, _ = pair_files
     blocker = tmp_path / "afile"

@@ -266,3 +266,38 @@ def test_points_matched_at_another_size_come_back_to_the_input_pixel_centres():
     offset = (pts1 - projected).mean(axis=0)
     assert np.abs(offset).max() < 0.2, offset                  # 1.0 before
     assert np.allclose(result.H[:2, 2], truth[:2, 2], atol=0.3), result.H
+
+
+def test_a_matcher_keeps_its_own_copy_of_the_options(warped_pair):
+    """The options object a Matcher was made from, edited or reused for a cheaper Matcher, does
+    not change it: the first matcher found 100 keypoints after opts.max_keypoints = 100."""
+    image0, _, _ = warped_pair
+    opts = MatchOptions(method="ssn", max_keypoints=300)
+    full = Matcher(opts)
+    opts.max_keypoints = 100
+    cheap = Matcher(opts)
+    assert len(full.features(image0).kpts) == 300
+    assert len(cheap.features(image0).kpts) == 100
+
+
+def test_features_masked_after_their_graph_was_built_get_a_graph_that_fits(warped_pair):
+    """Keypoints removed with dataclasses.replace left the graph of all of them: an IndexError,
+    or a wrong graph when the removed points were ones AGC had dropped. A Matcher's graph is
+    rebuilt; a hand-made one that does not fit is refused."""
+    from dataclasses import replace
+    image0, image1, _ = warped_pair
+    torch.manual_seed(0)
+    matcher = Matcher(MatchOptions(method="dgims", max_keypoints=200), carhynet=CARHyNet().eval(),
+                      gnn=descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"})))
+    f0, f1 = matcher.features(image0), matcher.features(image1)
+    keep = np.arange(0, len(f0.kpts), 2)
+    masked = replace(f0, kpts=Keypoints(*(a[keep] for a in (
+        f0.kpts.xy, f0.kpts.size, f0.kpts.angle, f0.kpts.response, f0.kpts.octave))),
+        descriptors=f0.descriptors[keep])
+    result = matcher.match_features(masked, f1)
+    assert result.graph0.num_points == len(keep) and result.matches.shape == (len(keep),)
+    assert np.array_equal(result.matches, matcher.match_features(
+        matcher.with_graph(masked), f1).matches)
+    with pytest.raises(ValueError, match=f"graph was built on {len(f0.kpts)} keypoints and "
+                                         f"they hold {len(keep)}"):
+        matcher.match_features(replace(masked, graph_settings=None), f1)
