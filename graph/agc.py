@@ -108,7 +108,7 @@ def check_agc_inputs(
         raise ValueError(f"beta must be ≥ 0, got {beta}")
     if not 0 <= alpha <= 100:
         raise ValueError(f"alpha must be in [0, 100], got {alpha}")
-    if theta < 0:
+    if not theta >= 0:               # written so that NaN fails too
         raise ValueError(f"theta must be ≥ 0, got {theta}")
     if gamma_scope not in GAMMA_SCOPES:
         raise ValueError(

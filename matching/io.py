@@ -43,6 +43,10 @@ def to_bgr_uint8(image: np.ndarray, name: str = "image") -> np.ndarray:
     """
     if not isinstance(image, np.ndarray):
         raise ImageError(f"{name}: {_not_an_array(image)}")
+    if image.size == 0:              # before cvtColor, whose own error names no image
+        raise ImageError(f"{name}: empty image array, shape {image.shape}")
+    if not image.dtype.isnative:     # big-endian pixels (a FITS or raw reader's): same values
+        image = image.astype(image.dtype.newbyteorder("="))
     if image.dtype == np.uint16:
         image = _uint16_to_uint8(image, name)
     elif image.dtype in (np.float16, np.float32, np.float64):

@@ -28,6 +28,13 @@ def _two_nearest(desc0: torch.Tensor, desc1: torch.Tensor) -> tuple[torch.Tensor
 
 def nndr_match(desc0: np.ndarray, desc1: np.ndarray, ratio: float = DEFAULT_RATIO,
                mutual: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    for name, d in (("desc0", desc0), ("desc1", desc1)):
+        if np.ndim(d) != 2:
+            raise ValueError(f"{name} must be (N, D) descriptors, got shape {np.shape(d)}")
+    if len(desc0) and len(desc1) and np.shape(desc0)[1] != np.shape(desc1)[1]:
+        raise ValueError(f"descriptors of different widths: desc0 has {np.shape(desc0)[1]}, "
+                         f"desc1 {np.shape(desc1)[1]} (SIFT's and CAR-HyNet's are both 128: "
+                         f"were they made by the same method?)")
     n = len(desc0)
     matches = np.full(n, -1, np.int64)
     conf = np.zeros(n, np.float32)

@@ -143,6 +143,15 @@ def _lucas_kanade(template: np.ndarray, image1: np.ndarray, grads: tuple, start:
     return shift
 
 
+def _grey_float(image: np.ndarray, name: str) -> np.ndarray:
+    """``image`` as the (H,W) float32 the sampling needs; ValueError for a colour image."""
+    image = np.asarray(image)
+    if image.ndim != 2:
+        raise ValueError(f"{name} must be an (H, W) grey image (gray_intensities gives one), "
+                         f"got shape {image.shape}")
+    return np.ascontiguousarray(image, np.float32)
+
+
 def refine_matches(image0: np.ndarray, image1: np.ndarray, pts0: np.ndarray, pts1: np.ndarray,
                    H: np.ndarray, radius: int = REFINE_RADIUS, search: int = REFINE_SEARCH,
                    min_ncc: float = REFINE_MIN_NCC,
@@ -152,8 +161,15 @@ def refine_matches(image0: np.ndarray, image1: np.ndarray, pts0: np.ndarray, pts
     image0, image1: (H,W) float32 grey (``gray_intensities``); pts0, pts1: (K,2) the matches in those
     images' pixels; H: (3,3) image 0 -> image 1 (RANSAC's estimate). Returns a Refinement.
     """
+    image0, image1 = (_grey_float(im, name) for im, name in ((image0, "image0"),
+                                                              (image1, "image1")))
     p0 = np.asarray(pts0, np.float64).reshape(-1, 2)
     p1 = np.asarray(pts1, np.float64).reshape(-1, 2)
+    if len(p0) != len(p1):
+        raise ValueError(f"pts0 holds {len(p0)} points and pts1 {len(p1)}: one per match each")
+    if H is None or np.shape(H) != (3, 3):
+        raise ValueError(f"H must be a 3x3 homography (image 0 -> image 1), got "
+                         f"{'None' if H is None else np.shape(H)}")
     k = len(p0)
     if k == 0:
         return Refinement(p1.copy(), np.zeros(0, bool), np.zeros(0))

@@ -69,6 +69,16 @@ def test_nndr_on_hand_made_descriptors():
     assert nndr_match(d0[:0], d1)[0].shape == (0,)
 
 
+@pytest.mark.parametrize("desc0, desc1, says", [
+    (np.zeros((3, 128)), np.zeros((4, 64)), "descriptors of different widths: desc0 has 128, "
+                                           "desc1 64"),
+    (np.zeros(128), np.zeros((4, 128)), r"desc0 must be \(N, D\) descriptors, got shape \(128,\)")])
+def test_nndr_refuses_descriptors_that_cannot_be_compared(desc0, desc1, says):
+    """Different widths failed in torch's matrix product, naming neither array."""
+    with pytest.raises(ValueError, match=says):
+        nndr_match(desc0, desc1)
+
+
 def test_ransac_recovers_a_known_homography_and_repeats():
     rng = np.random.default_rng(0)
     H = np.array([[1.1, 0.05, 10], [-0.03, 0.95, -5], [1e-4, 2e-5, 1]])

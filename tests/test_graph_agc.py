@@ -435,7 +435,8 @@ def test_local_edges_refuse_an_edge_to_a_removed_vertex(edges, vertex):
 
 @pytest.mark.parametrize("bad", [
     dict(points=np.zeros((3, 3))), dict(descriptors=np.zeros((4, 8))), dict(beta=-1.0),
-    dict(alpha=101.0), dict(theta=-2), dict(gamma_scope="local"), dict(impl="gpu"),
+    dict(alpha=101.0), dict(theta=-2), dict(theta=float("nan")), dict(gamma_scope="local"),
+    dict(impl="gpu"),
     dict(points=np.array([[0.0, np.nan], [1, 1], [2, 2]])),
 ])
 def test_bad_arguments_raise(bad):

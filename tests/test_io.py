@@ -57,6 +57,8 @@ def test_every_supported_array_becomes_the_same_bgr_uint8():
     for g in (grey, grey[:, :, None]):
         out = to_bgr_uint8(g)
         assert out.shape == (70, 80, 3) and all(np.array_equal(out[:, :, c], grey) for c in range(3))
+    for big_endian in (bgr.astype(">u2") * 257, (bgr / 255).astype(">f4")):   # a FITS reader's
+        assert np.array_equal(to_bgr_uint8(big_endian), bgr)
     ringing = np.array([[-0.2, 1.2]]).repeat(70, 0).repeat(40, 1)   # resampling's overshoot
     assert np.array_equal(to_bgr_uint8(ringing)[0, [0, -1], 0], [0, 255])    # is clipped
 
@@ -72,6 +74,8 @@ def test_every_supported_array_becomes_the_same_bgr_uint8():
     (np.zeros((70, 80), bool), "image0: unsupported pixel type bool"),
     (np.zeros((70, 80), np.int64), "image0: unsupported pixel type int64"),
     (np.zeros((70, 80, 5), np.uint8), r"image0: unsupported image shape \(70, 80, 5\)"),
+    (np.zeros((0, 0), np.uint8), r"image0: empty image array, shape \(0, 0\)"),
+    (np.zeros((0, 80, 3), np.float32), r"image0: empty image array"),
 ])
 def test_an_array_that_is_not_an_image_is_an_error_naming_it(image, says):
     """A float image on a 0..255 scale used to clip to white: no keypoints and no word why."""

@@ -62,6 +62,27 @@ def test_flat_image_border_and_empty_input_leave_points_alone():
     assert r.points1.shape == (0, 2) and r.moved.shape == (0,)
 
 
+def test_float64_images_refine_as_float32_ones_do():
+    img0, img1, p0, _, off, H_est = _scene(n=30)
+    want = refine_matches(img0, img1, p0, off, H_est)
+    got = refine_matches(img0.astype(np.float64), img1.astype(np.float64), p0, off, H_est)
+    np.testing.assert_array_equal(got.points1, want.points1)
+
+
+@pytest.mark.parametrize("change, says", [
+    (lambda a: {**a, "image1": np.dstack([a["image1"]] * 3)},
+     r"image1 must be an \(H, W\) grey image \(gray_intensities gives one\), got shape"),
+    (lambda a: {**a, "H": None}, r"H must be a 3x3 homography \(image 0 -> image 1\), got None"),
+    (lambda a: {**a, "H": np.eye(2)}, r"H must be a 3x3 homography .*got \(2, 2\)"),
+    (lambda a: {**a, "pts1": a["pts1"][:-1]}, "pts0 holds 5 points and pts1 4")])
+def test_refine_refuses_inputs_it_cannot_use_by_name(change, says):
+    """A BGR image, no homography or unequal point lists failed in numpy or OpenCV."""
+    img0, img1, p0, _, off, H_est = _scene(n=5)
+    args = dict(image0=img0, image1=img1, pts0=p0, pts1=off, H=H_est)
+    with pytest.raises(ValueError, match=says):
+        refine_matches(**change(args))
+
+
 def test_wrong_matches_are_not_dragged_onto_something_else():
     """A partner 30 px from the truth has no peak within the search window that passes."""
     img0, img1, p0, true1, _, H_est = _scene(n=100, seed=3)
