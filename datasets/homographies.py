@@ -106,6 +106,25 @@ def normalise_homography(H: np.ndarray) -> np.ndarray:
     return H / H[2, 2]
 
 
+# A homography of image pixels whose condition number is above this is taken as singular
+# (a translation of a few thousand pixels with perspective terms is about 1e7).
+MAX_CONDITION = 1e12
+
+
+def check_true_homography(H: np.ndarray, where: str) -> np.ndarray:
+    """``H`` (3, 3) float64 when it can serve as a test pair's ground truth; else a DatasetError
+    naming ``where``. A NaN, infinite or singular H would score as a failure of every method,
+    not as an error, and one with H[2, 2] = 0 cannot be normalised."""
+    from datasets.errors import DatasetError
+    H = np.asarray(H, dtype=np.float64)
+    if not np.isfinite(H).all() or not np.linalg.cond(H) < MAX_CONDITION:
+        raise DatasetError(f"{where}: the homography is not finite and invertible")
+    if H[2, 2] == 0:
+        raise DatasetError(f"{where}: the homography's H[2, 2] is 0 (it sends the origin to "
+                           f"infinity), so it cannot be normalised")
+    return H
+
+
 def _about_centre(A: np.ndarray, cx: float, cy: float) -> np.ndarray:
     """3×3 form of the linear map A (2×2) that keeps the point (cx, cy) fixed."""
     M = np.eye(3)

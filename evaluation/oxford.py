@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from datasets.errors import DatasetError
-from datasets.homographies import normalise_homography
+from datasets.homographies import check_true_homography, normalise_homography
 
 OXFORD_SCENES = ("bark", "bikes", "boat", "graf", "leuven", "trees", "ubc", "wall")
 OXFORD_URL = "https://www.robots.ox.ac.uk/~vgg/research/affine/"
@@ -81,7 +81,7 @@ def read_text_homography(path: Path) -> np.ndarray:
         raise DatasetError(f"cannot read homography {path}: {err}") from None
     if H.shape != (3, 3):
         raise DatasetError(f"homography {path} has shape {H.shape}, expected 3×3")
-    return normalise_homography(H)
+    return normalise_homography(check_true_homography(H, f"homography {path}"))
 
 
 def scene_pairs(root: str | Path, scene: str) -> list[OxfordPair]:
@@ -110,14 +110,18 @@ def oxford_affine_pairs(root: str | Path,
 
 def read_filestorage_matrix(path: Path) -> np.ndarray:
     """The first top-level matrix of an OpenCV FileStorage file (.xml, .yml, .xml.gz)."""
-    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:    # OpenCV raises (cv2.error, then a SystemError) on a malformed or empty file
+        storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError):
+        storage = None
     try:
-        matrix = storage.getFirstTopLevelNode().mat() if storage.isOpened() else None
+        matrix = storage.getFirstTopLevelNode().mat() if storage and storage.isOpened() else None
     finally:
-        storage.release()
+        if storage is not None:
+            storage.release()
     if matrix is None or matrix.shape != (3, 3):
         raise DatasetError(f"{path} does not hold a 3×3 OpenCV matrix")
-    return np.asarray(matrix, dtype=np.float64)
+    return check_true_homography(matrix, str(path))
 
 
 def opencv_graf_pair(directory: str | Path = OPENCV_SAMPLES_DIR) -> OxfordPair:

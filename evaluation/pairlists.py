@@ -18,14 +18,12 @@ import cv2
 import numpy as np
 
 from datasets.errors import DatasetError
-from datasets.homographies import TEST_PRESET, HomographyPreset, sample_homography
+from datasets.homographies import (TEST_PRESET, HomographyPreset, check_true_homography,
+                                   sample_homography)
 from datasets.images import list_images, read_image
 from datasets.pairs import ImagePair, warp_and_resize
 
 EVAL_SIZE = (800, 600)
-# A homography of image pixels whose condition number is above this is taken as singular
-# (a translation of a few thousand pixels with perspective terms is about 1e7).
-MAX_CONDITION = 1e12
 
 
 @dataclass
@@ -53,10 +51,7 @@ def parse_pair_line(line: str, where: str = "") -> PairEntry:
         H = np.array([float(v) for v in fields[1:]], dtype=np.float64).reshape(3, 3)
     except ValueError as err:
         raise DatasetError(f"{where}: bad number in pair line ({err})") from None
-    # A NaN, infinite or singular H would score as a failure of every method, not as an error.
-    if not np.isfinite(H).all() or not np.linalg.cond(H) < MAX_CONDITION:
-        raise DatasetError(f"{where}: the homography is not finite and invertible")
-    return PairEntry(fields[0], H)
+    return PairEntry(fields[0], check_true_homography(H, where))
 
 
 def read_pair_list(path: str | Path) -> list[PairEntry]:

@@ -51,6 +51,30 @@ def test_bad_homography_file(tmp_path):
         oxford_affine_pairs(tmp_path, scenes=["wall"])
 
 
+@pytest.mark.parametrize("text, says", [
+    ("nan 0 0\n0 1 0\n0 0 1\n", "not finite and invertible"),
+    ("1 0 0\n0 1 0\n0 0 inf\n", "not finite and invertible"),
+    ("1 2 0\n2 4 0\n0 0 1\n", "not finite and invertible"),
+    ("1 0 5\n0 1 0\n1e-3 0 0\n", r"H\[2, 2\] is 0")])
+def test_a_homography_file_that_cannot_be_a_ground_truth_is_refused(tmp_path, text, says):
+    """A NaN H scored pair bark-1to2 as a failure of every method (AUC@5 92 -> 46), exit 0."""
+    make_scene(tmp_path, "bark", ".ppm")
+    (tmp_path / "bark" / "H1to2p").write_text(text)
+    with pytest.raises(DatasetError, match=f"H1to2p: the homography.*{says}"):
+        oxford_affine_pairs(tmp_path, scenes=["bark"])
+
+
+@pytest.mark.parametrize("xml", ["", '<?xml version="1.0"?><opencv_storage><H13 type_id',
+                                 '<?xml version="1.0"?>\n<opencv_storage>\n</opencv_storage>\n'])
+def test_a_malformed_graf_xml_is_a_dataset_error(tmp_path, xml):
+    """OpenCV's own parser raised cv2.error and then a SystemError: a traceback, exit 1."""
+    for name in ("graf1.png", "graf3.png"):
+        assert cv2.imwrite(str(tmp_path / name), np.zeros((8, 8, 3), np.uint8))
+    (tmp_path / "H1to3p.xml").write_text(xml)
+    with pytest.raises(DatasetError, match="H1to3p.xml does not hold a 3×3 OpenCV matrix"):
+        opencv_graf_pair(tmp_path)
+
+
 @pytest.mark.parametrize("xml_name", ["H1to3p.xml", "H1to3p.xml.gz"])
 def test_opencv_graf_pair(tmp_path, xml_name):
     for name in ("graf1.png", "graf3.png"):
