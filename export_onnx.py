@@ -70,8 +70,16 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"output folder {str(Path(output).parent)!r} does not exist")
     matcher = load_matcher(args.weights, args.trust_checkpoint)
     print(f"weights: {matcher.meta.get('weights', 'GNN matcher')}")
-    export_matcher(matcher, output)
-    difference = check_file(matcher, output)
+    # Written under another name and moved into place once onnxruntime agrees with PyTorch, so
+    # a failed check (or no onnxruntime) leaves an earlier, checked file as it was.
+    unchecked = f"{output}.unchecked"
+    try:
+        export_matcher(matcher, unchecked)
+        difference = check_file(matcher, unchecked)
+        os.replace(unchecked, output)
+    finally:
+        if os.path.exists(unchecked):
+            os.remove(unchecked)
     size = Path(output).stat().st_size / 2**20
     print(f"wrote {output} ({size:.1f} MB); onnxruntime on a {CHECK_SIZES[0]}x{CHECK_SIZES[1]} "
           f"pair: same matches as PyTorch, log-assignment within {difference:.1e}")

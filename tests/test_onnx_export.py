@@ -110,6 +110,22 @@ def test_export_cli_writes_and_checks_the_file_and_fails_in_one_line(tmp_path, c
         assert "give the path of the .onnx file" in capsys.readouterr().err
 
 
+def test_a_file_that_fails_its_check_never_replaces_the_earlier_one(tmp_path, monkeypatch, capsys):
+    """The export went into place before onnxruntime checked it: without onnxruntime, or with
+    matches that differ, an unchecked file had replaced a checked one."""
+    save_gnn_matcher(GNNMatcher({"attention_layers": ("self", "cross")}), tmp_path / "m.pt", {})
+    out = tmp_path / "m.onnx"
+    out.write_bytes(b"an earlier, checked file")
+
+    def differs(matcher, path):
+        raise RuntimeError(f"{path}: onnxruntime's matches differ from PyTorch's")
+    monkeypatch.setattr(export_onnx, "check_file", differs)
+    assert export_onnx.main(["--weights", str(tmp_path / "m.pt"), "--output", str(out)]) == 2
+    assert "matches differ" in capsys.readouterr().err
+    assert out.read_bytes() == b"an earlier, checked file"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx", "m.pt"]
+
+
 def test_a_matcher_file_with_missing_or_misshapen_weights_is_one_line(tmp_path):
     """Not torch's key-by-key report (3 kB on its own lines for a part of a file)."""
     matcher = GNNMatcher(dict(attention_layers=["self", "cross"]))
