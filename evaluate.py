@@ -55,6 +55,7 @@ from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  #
                              RANSAC_SEED)
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
+from training.interrupt import sigterm_as_interrupt  # noqa: E402
 
 TABLES = ("auc", "mn", "oxford", "latency", "cgm", "params", "pictures")
 OXFORD_SETS = ("oxford-affine", "graf")
@@ -233,6 +234,9 @@ def main(argv=None, nets: dict | None = None) -> int:
     args = parse_args(argv)
     if not args.debug:
         one_line_warnings()
+    # timeout's or a scheduler's SIGTERM takes the Ctrl-C path: the worker pool is stopped
+    # with the run (killed at once, the main process left its workers running, orphaned)
+    sigterm_as_interrupt()
     try:
         return run(args, nets)
     except (DatasetError, UsageError, WeightsNotFoundError, ImageError, ValueError,

@@ -457,3 +457,46 @@ def test_the_latency_child_reads_relative_paths_and_trusted_weights_as_the_paren
         MethodSpec("scn", "x", weights_dir="w", trust_checkpoint=True),
         MatchOptions(method="scn"), 0, 3.0))
     assert request["trust_checkpoint"] is True and request["weights_dir"] == str(tmp_path / "w")
+
+
+def _children(pid: int) -> set[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return {int(p) for p in f.read().split()}
+    except OSError:
+        return set()
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_sigterm_stops_the_worker_pool_with_the_run(tmp_path):
+    """kill -TERM (timeout's, a scheduler's) killed the main process at once: its pool workers
+    ran on, orphaned, and each printed a BrokenPipeError traceback."""
+    import signal
+    import time
+    proc = subprocess.Popen([sys.executable, "evaluate.py", "--set", "samples", "--methods", "ssn",
+                             "--max_keypoints", "2048", "--workers", "2", "--no_progress",
+                             "--tables", "auc", "--output", str(tmp_path / "out")],
+                            cwd=evaluate.__file__.rsplit("/", 1)[0], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.monotonic() + 60
+    while len(_children(proc.pid)) < 3 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)          # the pool's two workers and multiprocessing's resource tracker
+    workers = _children(proc.pid)
+    assert len(workers) >= 3, "the pool never started"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "interrupted", err
+    assert "Traceback" not in err
+    deadline = time.monotonic() + 10
+    while any(map(_running, workers)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(map(_running, workers))
