@@ -38,6 +38,7 @@ from evaluation.sets import PairSpec
 from matching.io import save_npz
 from matching.pipeline import GRAPH_METHODS, METHODS, MatchOptions, Matcher, match_endpoints
 from models.weights import WeightsNotFoundError, resolve_weight_file
+from training.interrupt import interrupts_deferred
 
 MIN_MATCHES = 12          # the reference's --min_matches
 CORRECT_THRESHOLD = 3.0   # px, GT-correct matches
@@ -275,8 +276,20 @@ def run_tasks(spec: MethodSpec, tasks: list[tuple[PairSpec, MatchOptions]], cach
         _init_worker(*args)
         return [_predict(t) for t in tqdm(tasks, **bar)]
     threads = max(1, (os.cpu_count() or 1) // workers)
-    with mp.get_context("spawn").Pool(workers, _init_worker, args + (threads,)) as pool:
+    with start_pool(workers, _init_worker, args + (threads,)) as pool:
         return list(tqdm(pool.imap(_predict, tasks), **bar))
+
+
+def start_pool(workers: int, initializer, initargs: tuple):
+    """A spawn Pool, started whole: a Ctrl-C or SIGTERM during the start is acted on once it
+    is up (the pool is stopped and KeyboardInterrupt raised), not in the middle of handing a
+    worker its start-up data, which left that worker printing its own traceback."""
+    with interrupts_deferred() as stop:
+        pool = mp.get_context("spawn").Pool(workers, initializer, initargs)
+    if stop.requested:
+        pool.terminate()
+        raise KeyboardInterrupt
+    return pool
 
 
 def run_method(spec: MethodSpec, pairs: list[PairSpec], options: MatchOptions, cache_root,

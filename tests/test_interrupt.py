@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from training.interrupt import StopRequest, signals_ignored
+from training.interrupt import StopRequest, interrupts_deferred, signals_ignored
 
 
 @pytest.fixture(autouse=True)
@@ -48,6 +48,19 @@ def test_a_sigterm_is_a_stop_request_too():
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.requested
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_deferred_interrupts_are_noted_and_left_to_the_caller():
+    before = signal.getsignal(signal.SIGTERM)
+    with interrupts_deferred() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.requested                       # and nothing raised inside
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGTERM) is before
+    with interrupts_deferred() as quiet:
+        pass
+    assert not quiet.requested
 
 
 def test_a_stop_request_that_is_off_leaves_ctrl_c_alone():

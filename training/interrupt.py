@@ -65,6 +65,27 @@ def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+@contextmanager
+def interrupts_deferred():
+    """While inside, a SIGINT or SIGTERM only sets ``.requested`` on the object yielded; the
+    caller acts on it after the block. For work that must not be cut in the middle: a
+    KeyboardInterrupt while a Pool writes a spawned worker's start-up data to its pipe leaves
+    the worker unpickling half of it, and it dies with a traceback of its own."""
+    state = type("Deferred", (), {"requested": False})()
+
+    def note(signum, frame):
+        state.requested = True
+    previous = {}
+    if _main_thread():
+        previous = {s: signal.signal(s, note) for s in STOP_SIGNALS
+                    if signal.getsignal(s) is not signal.SIG_IGN}
+    try:
+        yield state
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
 def sigterm_as_interrupt() -> None:
     """Make SIGTERM a KeyboardInterrupt in this process: the script's Ctrl-C path then runs (a
     one-line message, temporaries removed) instead of a silent exit that leaves them behind.
