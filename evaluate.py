@@ -57,6 +57,8 @@ from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
 from training.interrupt import sigterm_as_interrupt  # noqa: E402
 
+# Sets whose pairs are fixed (a dataset's own, or the samples drawn one per photograph).
+FIXED_PAIR_SETS = ("samples", "oxford-affine", "graf", "hpatches")
 TABLES = ("auc", "mn", "oxford", "latency", "cgm", "params", "pictures")
 OXFORD_SETS = ("oxford-affine", "graf")
 PREDICTION_TABLES = {"auc", "mn", "oxford", "pictures"}
@@ -190,8 +192,13 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         # (it used to cut a heldout/val list and be ignored for the dataset sets' lists)
         p.error("--num_pairs draws a pair list; a --pairs list is used whole (--limit N "
                 "evaluates its first N)")
+    if args.num_pairs and args.set in FIXED_PAIR_SETS:
+        p.error(f"--num_pairs draws pairs (coco-test, rgbd-indoor, rgbd-outdoor, heldout, val); "
+                f"--set {args.set} has its own (--limit N evaluates the first N)")
     check_ranges(p, args, RANGES, LIST_RANGES)
-    check_folder_flags(p, args, ("weights",))   # else every learned method is "skipped"
+    # A file where a folder goes is refused here, not later: --weights (every learned method
+    # was "skipped"), --output (a bare Errno 17), --cache_dir (after every pair had run).
+    check_folder_flags(p, args, ("weights", "output", "cache_dir"))
     if args.weights and not Path(args.weights).is_dir():
         p.error(f"--weights {args.weights}: no such folder (without it the learned methods "
                 f"would be skipped and ssn would run alone)")
@@ -389,12 +396,14 @@ def _auc(ctx, records) -> None:
 
 def _mn(ctx, records) -> None:
     figures.plot_match_numbers(records, ctx["out"] / "match_number.png",
-                               f"Match Number — {ctx['set'].name} ({len(ctx['pairs'])} pairs)")
+                               f"Match Number — {ctx['set'].name} ({len(ctx['pairs'])} pairs)",
+                               ctx["protocol"].correct_threshold)
     ctx["outputs"].append("match_number.png")
 
 
 def _oxford(ctx, records) -> None:
-    print(report.oxford_report(records, ctx["skipped"], ctx["out"]))
+    print(report.oxford_report(records, ctx["skipped"], ctx["out"],
+                               ctx["protocol"].correct_threshold))
     ctx["outputs"] += ["oxford.md", "oxford.csv", "oxford.json"]
 
 
@@ -424,7 +433,8 @@ def _latency(ctx, records) -> None:
     ctx["tables"]["latency"] = rows
     ctx["failures"] += [f"the latency run of {r['method']} failed ({r['error']})"
                         for r in rows if "error" in r]
-    print(report.latency_report(rows, pair.name, ctx["device"], ctx["skipped"], ctx["out"]))
+    print(report.latency_report(rows, pair.name, ctx["device"], ctx["skipped"], ctx["out"],
+                                ctx["protocol"].correct_threshold))
     ctx["outputs"] += ["latency.md", "latency.csv", "latency.json"]
 
 

@@ -50,12 +50,13 @@ def _save(fig: Figure, path: Path) -> Path:
     return path
 
 
-def plot_match_numbers(records: dict, path: Path, title: str) -> Path:
+def plot_match_numbers(records: dict, path: Path, title: str,
+                       correct_threshold: float = 3.0) -> Path:
     """records: method -> list of PairRecord. Per-pair counts sorted ascending, one line each."""
     fig = Figure(figsize=(11, 4.2))
     axes = fig.subplots(1, 2)
     for ax, key, name in ((axes[0], "inliers", "match number (RANSAC inliers)"),
-                          (axes[1], "correct", "GT-correct matches (< 3 px)")):
+                          (axes[1], "correct", f"GT-correct matches (< {correct_threshold:g} px)")):
         for method, recs in records.items():
             values = np.sort([getattr(r, key) for r in recs])
             ax.plot(np.arange(1, len(values) + 1), values, marker="." if len(values) < 40 else None,

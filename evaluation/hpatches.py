@@ -25,6 +25,7 @@ HPATCHES_URL = "https://github.com/hpatches/hpatches-dataset"
 # Left out by glue-factory's protocol: their images are much larger than the others'.
 HPATCHES_SKIPPED = ("i_contruction", "i_crownnight", "i_dc", "i_pencils", "i_whitebuilding",
                     "v_artisans", "v_astronautis", "v_talent")
+HPATCHES_SEQUENCES = 116      # in the release: 57 illumination, 59 viewpoint
 HPATCHES_SHORT_SIDE = 480
 IMAGE_SUFFIXES = (".ppm", ".png", ".jpg")
 

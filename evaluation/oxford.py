@@ -30,8 +30,9 @@ IMAGE_SUFFIXES = (".ppm", ".pgm", ".png")
 OPENCV_SAMPLES_DIR = Path("/usr/share/doc/opencv-doc/examples/data")
 
 _LAYOUT = (f"Download the sequences ({', '.join(OXFORD_SCENES)}) from {OXFORD_URL} and unpack "
-           "them as <root>/<scene>/img1.ppm ... img6.ppm (boat: .pgm) with the homography files "
-           "<root>/<scene>/H1to2p ... H1to6p.")
+           "them as <folder>/<scene>/img1.ppm ... img6.ppm (boat: .pgm) with the homography "
+           "files <folder>/<scene>/H1to2p ... H1to6p (evaluate.py --set oxford-affine: <folder> "
+           "is <data root>/oxford-affine).")
 
 
 @dataclass

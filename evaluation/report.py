@@ -246,13 +246,14 @@ def per_pair_csv(records: dict, path: Path) -> None:
 
 
 # --- Table "Valid Matching in Oxford-Affine" --------------------------------------------------
-def oxford_report(records: dict, skipped: dict, out_dir: Path) -> str:
+def oxford_report(records: dict, skipped: dict, out_dir: Path,
+                  correct_threshold: float = 3.0) -> str:
     """records: method -> PairRecords of an Oxford-style set (scene, k)."""
     scenes = list(dict.fromkeys(r.scene for recs in records.values() for r in recs))
     md = ["# Valid Matching in Oxford-Affine", "",
           "Image 1 of each scene against images 2..6 at native resolution. Cells: RANSAC inliers "
-          "(the paper's match number) / GT-correct matches (< 3 px under the dataset's H); "
-          "'(paper)' rows are the paper's match numbers.", ""]
+          f"(the paper's match number) / GT-correct matches (< {correct_threshold:g} px under the "
+          "dataset's H); '(paper)' rows are the paper's match numbers.", ""]
     csv_rows = []
     for scene in scenes:
         ks = sorted({r.k for recs in records.values() for r in recs if r.scene == scene})
@@ -289,7 +290,7 @@ LATENCY_HEAD = ["KD1", "PG1", "DG1", "GC1", "KD2", "PG2", "DG2", "GC2", "Matchin
 
 
 def latency_report(rows: list[dict], pair_name: str, device: str, skipped: dict,
-                   out_dir: Path) -> str:
+                   out_dir: Path, correct_threshold: float = 3.0) -> str:
     head = ["method"] + LATENCY_HEAD + ["matches", "inliers", "GT-correct", "peak RSS MiB",
                                         "match ΔRSS MiB", "peak CUDA GiB"]
     table = []
@@ -310,7 +311,8 @@ def latency_report(rows: list[dict], pair_name: str, device: str, skipped: dict,
     md = [f"# Latency — pair {pair_name}, device {device}", "",
           "Seconds per stage (KD keypoint detection, PG patch generation, DG descriptor "
           "generation, GC graph construction; 1/2 = image 0/1), keypoints, matches, RANSAC "
-          "inliers, GT-correct matches (< 3 px). Memory: peak resident set size (getrusage "
+          f"inliers, GT-correct matches (< {correct_threshold:g} px). Memory: peak resident set "
+          "size (getrusage "
           f"ru_maxrss, including Python, torch and the weights) of {whose}; ΔRSS = its rise "
           "during the match; CUDA = torch.cuda.max_memory_allocated (GPU runs only).", "",
           md_table(head, table), ""]

@@ -38,7 +38,8 @@ from datasets.errors import DatasetError
 from datasets.homographies import TEST_PRESET, sample_homography
 from datasets.images import list_images, read_image
 from datasets.pairs import ImagePair, resize_short_side, warp_and_resize
-from evaluation.hpatches import HPATCHES_SHORT_SIDE, HPATCHES_SKIPPED, hpatches_pairs
+from evaluation.hpatches import (HPATCHES_SEQUENCES, HPATCHES_SHORT_SIDE, HPATCHES_SKIPPED,
+                                hpatches_pairs)
 from evaluation.oxford import (OPENCV_SAMPLES_DIR, OXFORD_SCENES, OXFORD_URL, opencv_graf_pair,
                                scene_pairs)
 from evaluation.pairlists import (EVAL_SIZE, PairEntry, generate_pair_list, load_eval_pair,
@@ -209,18 +210,33 @@ def list_set(name: str, data_root: Path | None, seed: int, pairs_file: Path | No
     notes = []
     list_path = pairs_file or next((root / f for f in lay.lists if (root / f).is_file()), None)
     if list_path is not None:
+        if count is not None:   # it was ignored: the list ran whole
+            raise DatasetError(f"{name}: --num_pairs draws a pair list, and {list_path} is one; "
+                               f"it is used whole (--limit N evaluates its first N)")
         entries = read_pair_list(list_path)
         notes.append(f"pair list {list_path}")
     else:
-        available = len(list_images(folder).paths)
-        n = min(count or lay.default_count, available)
+        listing = list_images(folder)
+        wanted = count or lay.default_count
+        n = min(wanted, len(listing.paths))
         entries = generate_pair_list(folder, n, seed)
         notes.append(f"no pair list: drew {n} pairs from {folder} (seed {seed}, TEST preset)")
+        if n < wanted:    # beside the paper's 1,000-pair figures, a short set must say so
+            notes.append(f"{wanted} pairs asked for, and {folder} holds {len(listing.paths)} "
+                         f"readable images: {n} pairs")
+        if listing.skipped:
+            shown = ", ".join(p.name for p in listing.skipped[:3])
+            more = f" and {len(listing.skipped) - 3} more" if len(listing.skipped) > 3 else ""
+            notes.append(f"{len(listing.skipped)} unreadable files left out: {shown}{more}")
         if output_dir is not None:
             out = Path(output_dir) / f"pairs_{name}_seed{seed}.txt"
             out.parent.mkdir(parents=True, exist_ok=True)
             write_pair_list(out, entries)
             notes.append(f"pair list written to {out}")
+    outside = [e.name for e in entries if Path(e.name).is_absolute() or ".." in Path(e.name).parts]
+    if outside:     # folder / "/abs/x.jpg" is /abs/x.jpg: an image from outside the set
+        raise DatasetError(f"{name}: pair list names must be file names in {folder}, got "
+                           f"{outside[0]!r}")
     missing = [e.name for e in entries if not (folder / e.name).is_file()]
     if missing:
         raise DatasetError(f"{name}: {len(missing)} images of the pair list are not in {folder} "
@@ -281,6 +297,10 @@ def hpatches_set(data_root: Path | None) -> EvalSet:
     views = sum(s.startswith("v_") for s in sequences)
     notes = [f"left out, as glue-factory does (oversized images): {', '.join(left_out)}"
              ] if left_out else []
+    protocol = HPATCHES_SEQUENCES - len(HPATCHES_SKIPPED)
+    if len(sequences) < protocol:    # a partial download, set beside 540-pair figures
+        notes.append(f"{len(sequences)} of the protocol's {protocol} sequences found: the "
+                     f"release is incomplete")
     return EvalSet("hpatches", pairs, f"HPatches, {len(sequences)} sequences ({views} viewpoint, "
                    f"{len(sequences) - views} illumination) × 5 pairs (1 vs 2..6), each image "
                    f"resized to a short side of {HPATCHES_SHORT_SIDE} px, dataset homographies, "

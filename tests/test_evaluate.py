@@ -500,3 +500,78 @@ def test_sigterm_stops_the_worker_pool_with_the_run(tmp_path):
     while any(map(_running, workers)) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(map(_running, workers))
+
+
+def _photo_folder(root, names):
+    folder = root / "rgbd_indoor"
+    folder.mkdir(parents=True)
+    for i, name in enumerate(names):
+        img = np.random.default_rng(i).integers(0, 256, (90, 120, 3), np.uint8)
+        assert cv2.imwrite(str(folder / name), img)
+    return folder
+
+
+def test_a_short_list_set_says_how_many_pairs_it_drew_and_names_what_it_left_out(tmp_path):
+    """5 images with --num_pairs 50 ran 5 pairs, and an unreadable one was skipped unnamed:
+    beside the paper's 1,000-pair figures, a short set must say so."""
+    from evaluation.sets import resolve_set
+    folder = _photo_folder(tmp_path, [f"img{i}.png" for i in range(5)])
+    (folder / "img9.png").write_bytes(b"")
+    s = resolve_set("rgbd-indoor", tmp_path, seed=0, count=50)
+    assert len(s.pairs) == 5
+    assert f"50 pairs asked for, and {folder} holds 5 readable images: 5 pairs" in s.notes
+    assert "1 unreadable files left out: img9.png" in s.notes
+
+
+def test_a_found_pair_list_with_num_pairs_or_a_path_outside_the_set_is_refused(tmp_path):
+    from datasets.errors import DatasetError
+    from evaluation.pairlists import PairEntry, write_pair_list
+    from evaluation.sets import resolve_set
+    folder = _photo_folder(tmp_path, ["a.png", "b.png"])
+    write_pair_list(tmp_path / "rgbd_indoor_homo.txt", [PairEntry("a.png", np.eye(3))])
+    with pytest.raises(DatasetError, match="--num_pairs draws a pair list, and .*"
+                                           "rgbd_indoor_homo.txt is one; it is used whole"):
+        resolve_set("rgbd-indoor", tmp_path, seed=0, count=2)       # it was ignored
+    assert len(resolve_set("rgbd-indoor", tmp_path, seed=0).pairs) == 1
+    write_pair_list(tmp_path / "rgbd_indoor_homo.txt",
+                    [PairEntry(str(folder / "a.png"), np.eye(3))])   # read from anywhere
+    with pytest.raises(DatasetError, match="pair list names must be file names in"):
+        resolve_set("rgbd-indoor", tmp_path, seed=0)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--set", "samples", "--num_pairs", "3"], "--set samples has its own (--limit N"),
+    (["--set", "hpatches", "--num_pairs", "3"], "--set hpatches has its own"),
+    (["--set", "samples", "--output", "{file}"], "--output {file} is a file, not a folder"),
+    (["--set", "samples", "--cache_dir", "{file}"], "--cache_dir {file} is a file, not a folder")])
+def test_flags_that_would_be_ignored_or_fail_late_are_refused_up_front(tmp_path, capsys, args,
+                                                                       says):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    args = [a.replace("{file}", str(afile)) for a in args]
+    with pytest.raises(SystemExit) as exc:
+        evaluate.parse_args(args + ["--methods", "ssn"])
+    assert exc.value.code == 2
+    assert says.replace("{file}", str(afile)) in capsys.readouterr().err
+
+
+def test_tables_name_the_correct_threshold_they_were_counted_at(tmp_path):
+    """The Oxford and latency tables and the match-number figure said '< 3 px' under
+    --correct_threshold 1."""
+    from evaluation import figures, report
+    rec = PairRecord("bark-1to2", "ssn", "bark", 2, inliers=10, correct=5)
+    text = report.oxford_report({"ssn": [rec]}, {}, tmp_path, correct_threshold=1.0)
+    assert "GT-correct matches (< 1 px under the dataset's H)" in text
+    row = dict(method="ssn", kp1=1, kp2=1, matches=1, inliers=1, correct=1, peak_rss_mib=1.0,
+               match_rss_mib=1.0, memory_scope="own process")
+    assert "GT-correct matches (< 1 px)" in report.latency_report([row], "p", "cpu", {},
+                                                                  tmp_path, 1.0)
+    from matplotlib.axes import Axes
+    labels = []
+    original = Axes.set_ylabel
+    Axes.set_ylabel = lambda ax, text, *a, **k: labels.append(text) or original(ax, text, *a, **k)
+    try:
+        figures.plot_match_numbers({"ssn": [rec]}, tmp_path / "mn.png", "t", correct_threshold=1.0)
+    finally:
+        Axes.set_ylabel = original
+    assert "GT-correct matches (< 1 px)" in labels

@@ -77,6 +77,7 @@ def test_set_and_evaluation_on_the_fake_release(fake_hpatches, tmp_path):
     s = resolve_set("hpatches", fake_hpatches)
     assert len(s.pairs) == 10 and "2 sequences (1 viewpoint, 1 illumination)" in s.description
     assert any("v_talent" in n for n in s.notes)
+    assert "2 of the protocol's 108 sequences found: the release is incomplete" in s.notes
     image0, image1, _ = s.pairs[5].load()
     assert min(image0.shape[:2]) == min(image1.shape[:2]) == 480
     out = tmp_path / "out"

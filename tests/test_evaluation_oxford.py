@@ -35,7 +35,7 @@ def test_loads_pairs_and_normalises(tmp_path):
 def test_missing_data_is_explained(tmp_path):
     with pytest.raises(DatasetError) as err:
         oxford_affine_pairs(tmp_path / "absent")
-    assert OXFORD_URL in str(err.value) and "<root>/<scene>/img1.ppm" in str(err.value)
+    assert OXFORD_URL in str(err.value) and "<folder>/<scene>/img1.ppm" in str(err.value)
     make_scene(tmp_path, "graf", ".png")
     with pytest.raises(DatasetError, match="bark"):
         oxford_affine_pairs(tmp_path)                                # all 8 scenes by default
