@@ -353,14 +353,33 @@ LIST_RANGES = {"val_seeds": at_least(0), "val_ransac_seeds": at_least(0),
                "size": at_least(64)}
 
 
-def prepare_data(args) -> tuple[Path, Path]:
-    """Split the images and fill the caches; returns (train_dir, val_dir)."""
-    from datasets.feature_cache import build_cache, split_images
-    from datasets.images import list_images
+def prepare_data(args, resumed_split: str | None = None) -> tuple[Path, Path]:
+    """Split the images and fill the caches; returns (train_dir, val_dir). ``resumed_split``:
+    the split_digest a resumed run recorded, which the new split must equal."""
+    from datasets.errors import DatasetError
+    from datasets.feature_cache import build_cache, split_digest, split_images
+    from datasets.images import is_readable, list_images
     listing = list_images(args.data)
     if listing.num_skipped:
         print(f"skipped {listing.num_skipped} unreadable image(s) in {args.data}")
     split = split_images(listing.paths, args.heldout, args.val, args.split_seed)
+    if split["duplicates"]:
+        copy, kept = split["duplicates"][0]
+        print(f"note: {len(split['duplicates'])} repeated image(s) left out of the split, so "
+              f"that no copy of a held-out image is trained on ({copy} repeats {kept})")
+    # Header checks list a cut-off JPEG as readable: training skips one with a warning, but
+    # validation stopped on it after the cache build (50 of the images are validation's).
+    broken = [p for p in split["val"] if not is_readable(p, verify=True)]
+    if broken:
+        raise DatasetError(f"{len(broken)} validation image(s) of --data do not decode "
+                           f"(first: {broken[0]}): replace or remove them (removing one changes "
+                           f"the split)")
+    args.split_digest = split_digest(split)
+    if resumed_split not in (None, args.split_digest):
+        raise ValueError(f"--resume: the images of --data {args.data} are not the ones the run "
+                         f"split ({len(listing.paths)} readable now): the split would differ, "
+                         f"and held-out images could be trained on; restore the folder, or "
+                         f"start a new --output (e.g. with --init {args.output}/best.pt)")
     train = split["train"][: args.limit] if args.limit else split["train"]
     photometric = not args.no_photometric
     print(f"images: {len(train)} train, {len(split['val'])} val, {len(split['heldout'])} held out")
@@ -375,6 +394,39 @@ def prepare_data(args) -> tuple[Path, Path]:
     else:
         train_dir = build_cache(train, Path(args.cache) / "train", seed=args.split_seed, **common)
     return train_dir, val_dir
+
+
+def check_used_cache(args) -> None:
+    """Refuse a --use_cache training folder made under other settings, or from images that
+    this run's split holds out: it was trained on as it was (96 keypoints at 160x120 under a
+    400-keypoint run, whose description then re-stamped every file the grower had made), and
+    one grown with --heldout 0 held train.py's validation images."""
+    import json as _json
+    import os
+    from datasets.errors import DatasetError
+    from datasets.feature_cache import split_images
+    from datasets.images import list_images
+    folder = Path(args.use_cache[0])
+    settings_file = folder / "settings.json"
+    if not settings_file.is_file():
+        raise DatasetError(f"--use_cache {folder}: no settings.json, so not a cache folder that "
+                           f"train.py or datasets.grow_pair_cache made")
+    made = _json.loads(settings_file.read_text())
+    asked = {"size": list(args.size), "max_keypoints": args.max_keypoints}
+    other = [f"--{k} {' '.join(map(str, made[k])) if k == 'size' else made[k]}"
+             for k in asked if k in made and made[k] != asked[k]]
+    if other:
+        raise DatasetError(f"--use_cache {folder}: its pairs were made with {', '.join(other)}; "
+                           f"give the same, or train on a cache of this run's settings")
+    if args.data:
+        split = split_images(list_images(args.data).paths, args.heldout, args.val,
+                             args.split_seed)
+        kept_out = {os.path.realpath(p) for p in split["heldout"] + split["val"]}
+        leaked = [name for name in made.get("images", []) if os.path.realpath(name) in kept_out]
+        if leaked:
+            raise DatasetError(f"--use_cache {folder}: {len(leaked)} of its images are held out "
+                               f"or validation images of this run's split (first: {leaked[0]}); "
+                               f"grow it with this run's --heldout/--val/--split_seed")
 
 
 def worker(rank: int, world: int, device: str, args) -> None:
@@ -508,6 +560,7 @@ def main(argv=None) -> int:
         warning = bf16_warning(devices, args.bf16)
         if warning:
             print(warning, file=sys.stderr)
+        resumed_split = None     # a run that recorded no split (older runs) is not checked
         if args.resume and not (Path(args.output) / "last.pt").is_file():
             raise CheckpointError(f"--resume: no checkpoint at {Path(args.output) / 'last.pt'}")
         if not args.resume:
@@ -526,6 +579,7 @@ def main(argv=None) -> int:
             from training.loop import check_resume_flags
             ckpt = load_checkpoint(Path(args.output) / "last.pt", args.model)
             check_resume_flags(args, ckpt.get("args"))
+            resumed_split = (ckpt.get("args") or {}).get("split_digest")
             note = world_change_note(ckpt.get("args") or {}, len(devices))
             if note:
                 print(note)
@@ -534,10 +588,11 @@ def main(argv=None) -> int:
             from datasets.feature_cache import carhynet_fingerprint
             carhynet_fingerprint(args.carhynet_weights)     # a missing file stops here
         if args.use_cache:
+            check_used_cache(args)
             args.train_dir, args.val_dir = (Path(d) for d in args.use_cache)
             args.pairs = "cache"
         else:
-            args.train_dir, args.val_dir = prepare_data(args)
+            args.train_dir, args.val_dir = prepare_data(args, resumed_split)
         from training.tasks import TASKS
         task = TASKS[args.model](args, args.train_dir, args.val_dir)  # a cache without pairs stops here
         if args.model == "gims":

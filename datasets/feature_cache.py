@@ -23,6 +23,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -32,9 +33,14 @@ from datasets.errors import DatasetError
 CACHE_VERSION = 2     # 2: SIFT descriptors stored
 
 
-def split_images(paths: list[Path], heldout: int, val: int, seed: int = 0) -> dict[str, list[Path]]:
-    """Seeded split of a sorted listing into heldout (never trained on), val and train."""
-    paths = sorted(paths)
+def split_images(paths: list[Path], heldout: int, val: int, seed: int = 0) -> dict[str, list]:
+    """Seeded split of a sorted listing into heldout (never trained on), val and train.
+
+    Repeats of an image (datasets.images.unique_images) are left out first and listed under
+    "duplicates" as (left out, kept) pairs, so that no copy of a held-out or validation image
+    is trained on; a listing without repeats splits as it always did."""
+    from datasets.images import unique_images
+    paths, duplicates = unique_images(sorted(paths))
     order = np.random.default_rng(seed).permutation(len(paths))
     if heldout + val >= len(paths):
         raise DatasetError(f"{len(paths)} readable image(s) cannot give {heldout} held out + "
@@ -42,7 +48,14 @@ def split_images(paths: list[Path], heldout: int, val: int, seed: int = 0) -> di
                            f"train.py --heldout/--val)")
     pick = [paths[i] for i in order]
     return {"heldout": pick[:heldout], "val": pick[heldout:heldout + val],
-            "train": pick[heldout + val:]}
+            "train": pick[heldout + val:], "duplicates": duplicates}
+
+
+def split_digest(split: dict) -> str:
+    """First 12 hex digits of a sha1 over the split's parts: a resume compares it with the
+    run's, since one image added to the folder reshuffles every part."""
+    blob = json.dumps({part: [str(p) for p in split[part]] for part in ("heldout", "val", "train")})
+    return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
 def pair_record(dataset, index: int, max_keypoints: int) -> dict:
@@ -78,8 +91,8 @@ def _worker(args):
     done = 0
     for i in indices:
         target = Path(folder) / f"{i:06d}.npz"
-        if target.exists():
-            continue
+        if target.exists() and readable_record(target):
+            continue     # a truncated one (a full disk, a killed copy) is made again
         save_record(pair_record(ds, i, max_keypoints), target)
         done += 1
     return done
@@ -94,11 +107,15 @@ def cache_key(paths: list[Path], seed: int, size, max_keypoints: int, photometri
 
 def write_settings(target: Path, paths: list[Path], seed: int, size, max_keypoints: int,
                    photometric: bool) -> None:
-    """Create a cache folder and record what its pairs were made from."""
+    """Create a cache folder and record what its pairs were made from (left as it is when it
+    says so already: a complete cache on a read-only disk was refused, Errno 13)."""
+    text = json.dumps({"seed": seed, "size": list(size), "max_keypoints": max_keypoints,
+                       "photometric": photometric, "images": [str(p) for p in paths]}, indent=1)
+    settings = target / "settings.json"
+    if settings.is_file() and settings.read_text() == text:
+        return
     target.mkdir(parents=True, exist_ok=True)
-    (target / "settings.json").write_text(json.dumps(
-        {"seed": seed, "size": list(size), "max_keypoints": max_keypoints,
-         "photometric": photometric, "images": [str(p) for p in paths]}, indent=1))
+    settings.write_text(text)
 
 
 def build_cache(paths: list[Path], folder: str | Path, seed: int = 0, size=(640, 480),
@@ -154,6 +171,32 @@ def describe_record(record: dict, model, fingerprint: str, device: str = "cpu",
     return record
 
 
+# What np.load raises for a cached pair that is not a whole .npz (truncated, empty, other).
+UNREADABLE_RECORD = (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError)
+
+
+def readable_record(path: Path) -> bool:
+    """Does ``path`` open as an .npz? Its directory is at the end of the file, so a truncated
+    one fails here, without reading the arrays (megabytes of patches per pair)."""
+    try:
+        with np.load(path) as z:
+            return bool(z.files)
+    except UNREADABLE_RECORD:
+        return False
+
+
+def read_record(path: Path, keys: tuple[str, ...] | None = None) -> dict:
+    """A cached pair's arrays (only ``keys``, when given); a DatasetError naming the file when
+    they do not read."""
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in (z.files if keys is None else keys)}
+    except UNREADABLE_RECORD as exc:
+        raise DatasetError(f"cached pair {path} is unreadable ({type(exc).__name__}: truncated "
+                           f"or not an .npz): delete it, and the cache build makes it again"
+                           ) from None
+
+
 def has_descriptors(path: Path, fingerprint: str, max_keypoints: int, tag: str = "desc") -> bool:
     """Does this cached pair hold descriptors of that network for that many keypoints? An
     unreadable file, or one described before the stamp existed, answers False."""
@@ -164,7 +207,7 @@ def has_descriptors(path: Path, fingerprint: str, max_keypoints: int, tag: str =
                 return False
             return str(z[f"{tag}_carhynet"]) == fingerprint and \
                 int(z[f"{tag}_keypoints"]) == max_keypoints
-    except (OSError, ValueError, EOFError):
+    except UNREADABLE_RECORD:
         return False
 
 
@@ -188,8 +231,7 @@ def _describe_files(job) -> int:
     model = load_carhynet(weights_dir, device)
     fingerprint = carhynet_fingerprint(weights_dir)
     for path in files:
-        with np.load(path) as z:
-            record = dict(z)
+        record = read_record(path)
         save_record(describe_record(record, model, fingerprint, device, tag, max_keypoints), path)
     return len(files)
 

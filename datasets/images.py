@@ -13,6 +13,8 @@ or fully with `verify=True`) are skipped and counted instead of crashing a long 
 """
 from __future__ import annotations
 
+import filecmp
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -59,7 +61,9 @@ def _candidates(root: Path) -> list[Path]:
                 for p in (Path(ln) for ln in lines if ln and not ln.startswith("#"))]
     if (root / COCO_SUBFOLDER).is_dir():
         root = root / COCO_SUBFOLDER
-    return sorted(p for p in root.iterdir() if p.is_file() and _is_image_name(p))
+    # Broken or looping links are listed too, so that they are counted as skipped.
+    return sorted(p for p in root.iterdir()
+                  if (p.is_file() or p.is_symlink()) and _is_image_name(p))
 
 
 def is_readable(path: Path, verify: bool = False) -> bool:
@@ -99,16 +103,48 @@ def list_images(root: str | Path, verify: bool = False) -> ImageListing:
     return ImageListing(paths=paths, skipped=skipped)
 
 
+def unique_images(paths: list[Path]) -> tuple[list[Path], list[tuple[Path, Path]]]:
+    """(``paths`` without repeats, in their order; [(left out, the kept path it repeats)]).
+
+    A repeat is the same file named again (a list's repeated line, a symlink) or a
+    byte-identical copy under another name: split as separate images, a copy of a held-out
+    image would be trained on. Only files of equal size are compared, so a listing without
+    copies costs one stat per file."""
+    kept, repeats = [], []
+    by_file, by_size = {}, {}
+    for path in paths:
+        real = os.path.realpath(path)
+        size = os.path.getsize(real)
+        twin = by_file.get(real) or next(
+            (q for q in by_size.get(size, []) if filecmp.cmp(q, path, shallow=False)), None)
+        if twin is not None:
+            repeats.append((path, twin))
+            continue
+        by_file[real] = path
+        by_size.setdefault(size, []).append(path)
+        kept.append(path)
+    return kept, repeats
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """Read an image as colour BGR (H, W, 3) uint8; grey files are expanded to 3 channels.
 
     Raises:
         DatasetError: the file is missing or cannot be decoded.
     """
-    image = _decode(Path(path), cv2.IMREAD_COLOR)
+    # Colour at the file's own depth, then to 8 bits as match.py reads it (matching.io): a
+    # 12-bit PNG came out as 0..15 here (IMREAD_COLOR keeps the top 8 of 16 bits) and
+    # stretched in match.py, so training and inference saw other pixels.
+    image = _decode(Path(path), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
     if image is None:
         raise DatasetError(f"cannot read image {path}")
-    return image
+    if image.dtype == np.uint8:
+        return image
+    from matching.io import ImageError, to_bgr_uint8
+    try:
+        return to_bgr_uint8(image, str(path))
+    except ImageError as exc:
+        raise DatasetError(str(exc)) from None
 
 
 def _decode(path: Path, flags: int) -> np.ndarray | None:

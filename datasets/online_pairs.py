@@ -177,9 +177,10 @@ def online_loader(dataset: torch.utils.data.IterableDataset, workers: int = 1,
 
 def _start_worker(worker_id: int) -> None:
     from matching.cli import one_line_warnings
-    from training.interrupt import leave_process_group
+    from training.interrupt import die_with_parent, leave_process_group
     one_line_warnings()                  # a skipped image: one line, not two
     leave_process_group()                # the trainer's Ctrl-C / SIGTERM are for it alone
+    die_with_parent()                    # ... and a trainer killed outright takes it along
 
 
 def _iterate_with_a_quiet_worker(loader) -> Iterator:
@@ -189,7 +190,24 @@ def _iterate_with_a_quiet_worker(loader) -> Iterator:
     from training.interrupt import signals_ignored
     with signals_ignored(signal.SIGINT, signal.SIGTERM):
         items = iter(loader)             # the worker process starts here
-    yield from items
+    try:
+        yield from items
+    except Exception as exc:             # noqa: BLE001 - re-raised, as its own type
+        raise worker_error(exc) from None
+
+
+def worker_error(exc: Exception) -> Exception:
+    """The worker's own error, as one line: torch re-raises it in the trainer as its type
+    with "Caught X in DataLoader worker process 0." and the worker's whole traceback as the
+    message, which train.py's one-line report printed, 20 lines of it."""
+    lines = [line for line in str(exc).splitlines() if line.strip()]
+    if "Original Traceback (most recent call last):" not in lines:
+        return exc
+    message = lines[-1].partition(": ")[2] or lines[-1]     # "module.Type: message"
+    try:
+        return type(exc)(f"{message} (in the pair worker)")
+    except Exception:                    # noqa: BLE001 - a type that takes other arguments
+        return exc
 
 
 def _as_is(item):

@@ -145,14 +145,14 @@ class HomographyPairDataset(torch.utils.data.Dataset):
 
     def _read(self, index: int) -> tuple[np.ndarray, Path]:
         """Read image `index`; an unreadable file falls through to the next ones, in order."""
-        for k in range(min(MAX_UNREADABLE_RETRIES + 1, len(self.paths))):
+        tries = min(MAX_UNREADABLE_RETRIES + 1, len(self.paths))
+        for k in range(tries):
             path = self.paths[(index + k) % len(self.paths)]
             try:
                 return read_image(path), path
             except DatasetError:
                 warnings.warn(f"skipping unreadable image {path}", RuntimeWarning, stacklevel=3)
-        raise DatasetError(f"no readable image among the {MAX_UNREADABLE_RETRIES + 1} "
-                           f"starting at index {index}")
+        raise DatasetError(f"no readable image among the {tries} starting at index {index}")
 
     def __getitem__(self, index: int) -> dict:
         rng = np.random.default_rng([self.seed, self.epoch, int(index)])

@@ -320,10 +320,11 @@ def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
     ``pairs_file`` (a `name h00 ... h22` list) gives the pairs instead of the seeded draw; every
     image it names must be one of the part's, so that a list cannot bring training images in."""
     from datasets.feature_cache import split_images
-    if data_root is None or not Path(data_root).is_dir():
-        raise DatasetError(f"{part}: give --data_root as the image folder the weights were "
-                           "trained from (e.g. ../shared/data/train-photos); its images are "
-                           "train.py's default split (200 held out, 50 validation, split seed 0)")
+    if data_root is None or not Path(data_root).exists():   # a folder, COCO root or list file
+        raise DatasetError(f"{part}: give --data_root as the images the weights were trained "
+                           "from (e.g. ../shared/data/train-photos; a folder, COCO root or list "
+                           "file, as train.py --data); they are train.py's default split (200 "
+                           "held out, 50 validation, split seed 0)")
     if part not in ("heldout", "val"):
         raise ValueError(f"part must be 'heldout' or 'val', got {part!r}")
     held = split_images(list_images(data_root).paths, heldout=heldout, val=val,

@@ -166,3 +166,86 @@ def test_read_image_refuses_a_truncated_jpeg_without_libjpegs_own_line(tmp_path,
     with pytest.raises(DatasetError, match="cannot read image .*cut.ppm"):
         read_image(tmp_path / "cut.ppm")
     assert capfd.readouterr().err == ""
+
+
+def _distinct_images(folder: Path, names, size=(64, 48)):
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, name in enumerate(names):
+        img = np.random.default_rng(i).integers(0, 255, (size[1], size[0], 3), dtype=np.uint8)
+        assert cv2.imwrite(str(folder / name), img)
+
+
+def test_repeated_images_are_left_out_of_the_split_before_it_is_drawn(tmp_path):
+    """A copy of an image under another name, a symlink to it and a list's repeated line were
+    split as separate images: the held-out image's copy was trained on."""
+    from datasets.feature_cache import split_images
+    _distinct_images(tmp_path, [f"{c}.png" for c in "abcdef"])
+    plain = split_images(list_images(tmp_path).paths, heldout=2, val=1, seed=0)
+    assert plain["duplicates"] == []
+    order = np.random.default_rng(0).permutation(6)          # the split as it always was
+    names = [sorted(p.name for p in tmp_path.iterdir())[i] for i in order]
+    assert [p.name for p in plain["heldout"] + plain["val"] + plain["train"]] == names
+    (tmp_path / "z_copy.png").write_bytes((tmp_path / "a.png").read_bytes())
+    (tmp_path / "z_link.png").symlink_to(tmp_path / "b.png")
+    listed = list_images(tmp_path).paths + [tmp_path / "c.png"]       # a repeated list line
+    split = split_images(listed, heldout=2, val=1, seed=0)
+    assert [p.name for p in split["heldout"] + split["val"] + split["train"]] == names
+    assert sorted((a.name, b.name) for a, b in split["duplicates"]) == [
+        ("c.png", "c.png"), ("z_copy.png", "a.png"), ("z_link.png", "b.png")]
+
+
+def test_a_broken_link_is_counted_as_skipped(tmp_path):
+    _distinct_images(tmp_path, ["a.png"])
+    (tmp_path / "gone.png").symlink_to(tmp_path / "nowhere.png")
+    (tmp_path / "loop.png").symlink_to(tmp_path / "loop.png")
+    listing = list_images(tmp_path)
+    assert [p.name for p in listing.paths] == ["a.png"]
+    assert sorted(p.name for p in listing.skipped) == ["gone.png", "loop.png"]
+
+
+def test_a_12_bit_png_is_read_for_training_as_match_py_reads_it(tmp_path):
+    """IMREAD_COLOR kept the top 8 of 16 bits (0..15 for 12-bit values) while match.py
+    stretches the file to 0..255: training and inference saw other pixels."""
+    from datasets.images import read_image
+    from matching.io import BitDepthWarning, load_image, to_bgr_uint8
+    values = np.random.default_rng(0).integers(0, 4096, (80, 100, 3)).astype(np.uint16)
+    assert cv2.imwrite(str(tmp_path / "raw.png"), values)
+    with pytest.warns(BitDepthWarning):
+        want = to_bgr_uint8(load_image(tmp_path / "raw.png"))
+    with pytest.warns(BitDepthWarning):
+        got = read_image(tmp_path / "raw.png")
+    assert np.array_equal(got, want) and got.max() > 200
+    _distinct_images(tmp_path, ["eight.png"])
+    assert np.array_equal(read_image(tmp_path / "eight.png"),
+                          cv2.imread(str(tmp_path / "eight.png"), cv2.IMREAD_COLOR))
+
+
+def test_a_truncated_cached_pair_is_made_again_and_named_where_it_is_read(tmp_path):
+    from datasets.feature_cache import build_cache, cached_pairs, read_record
+    _distinct_images(tmp_path / "img", ["a.png", "b.png"], size=(96, 72))
+    paths = list_images(tmp_path / "img").paths
+    folder = build_cache(paths, tmp_path / "cache", size=(80, 60), max_keypoints=32, workers=1)
+    files = cached_pairs(folder)
+    whole = files[0].read_bytes()
+    files[0].write_bytes(whole[:len(whole) // 2])              # a full disk, a killed copy
+    with pytest.raises(DatasetError, match=f"cached pair {files[0]} is unreadable"):
+        read_record(files[0])
+    stamp = (folder / "settings.json").stat().st_mtime_ns
+    build_cache(paths, tmp_path / "cache", size=(80, 60), max_keypoints=32, workers=1)
+    assert files[0].read_bytes() == whole
+    # a complete cache is read without a write (a read-only disk refused it, Errno 13)
+    assert (folder / "settings.json").stat().st_mtime_ns == stamp
+
+
+def test_an_error_in_the_pair_worker_reaches_the_trainer_as_one_line(tmp_path):
+    """torch re-raised it with 'Caught DatasetError in DataLoader worker process 0.' and the
+    worker's whole traceback as the message: train.py's one-line report printed 20 lines."""
+    import warnings
+    from datasets.online_pairs import online_loader
+    (tmp_path / "bad.png").write_bytes(b"junk")
+    ds = HomographyPairDataset([tmp_path / "bad.png"], size=(80, 60))
+    with warnings.catch_warnings(), pytest.raises(DatasetError) as info:
+        warnings.simplefilter("ignore")
+        list(online_loader(ds, workers=1, prefetch=1))
+    assert str(info.value) == ("no readable image among the 1 starting at index 0 "
+                               "(in the pair worker)")

@@ -84,3 +84,38 @@ def test_a_process_started_without_sigint_outlives_a_ctrl_c():
     finally:
         child.kill()
         child.wait(timeout=10)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux's")
+def test_a_worker_that_left_the_group_dies_with_a_trainer_killed_outright(tmp_path):
+    """kill -9 (or the OOM killer) on the trainer left its pair worker, in a process group of
+    its own, alive and orphaned for minutes."""
+    pid_file = tmp_path / "child.pid"
+    child = ("import os, sys, time; from training.interrupt import die_with_parent, "
+             "leave_process_group; leave_process_group(); die_with_parent(); "
+             f"open({str(pid_file)!r}, 'w').write(str(os.getpid())); time.sleep(60)")
+    parent = (f"import subprocess, sys, time; subprocess.Popen([sys.executable, '-c', {child!r}]);"
+              " time.sleep(60)")
+    trainer = subprocess.Popen([sys.executable, "-c", parent], cwd=os.path.dirname(
+        os.path.dirname(os.path.abspath(__file__))))
+    deadline = time.monotonic() + 30
+    while not (pid_file.exists() and pid_file.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    worker = int(pid_file.read_text())
+    trainer.kill()
+    trainer.wait()
+    deadline = time.monotonic() + 10
+    while _running(worker) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    alive = _running(worker)
+    if alive:
+        os.kill(worker, signal.SIGKILL)
+    assert not alive
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

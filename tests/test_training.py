@@ -1293,7 +1293,7 @@ def test_paths_that_cannot_work_stop_before_any_file_is_written(photo_folder, tm
         ([*CARHYNET, "--data", str(photo_folder / "img0.jpg")],
          "is not a text file of image paths"),
         ([*CARHYNET, "--data", str(photo_folder), "--use_cache", str(tmp_path), str(tmp_path)],
-         "no cached pairs in"),
+         "no settings.json, so not a cache folder"),
     ]
     for argv, message in cases:
         assert run([*argv, *TINY, "--output", str(out), "--max_steps", "1"], tmp_path) == 2
@@ -1332,3 +1332,67 @@ def test_an_export_of_a_run_that_never_validates_is_refused_before_training(caps
     args = train.parse_args(["--data", "x", "--val_every", "0", "--export", "w",
                              "--export_checkpoint", "last.pt"])
     assert args.export_checkpoint == "last.pt"
+
+
+# --- the images a run splits, and the caches it is given ----------------------------------------
+def _copy_photos(photo_folder, folder):
+    import shutil
+    shutil.copytree(photo_folder, folder)
+    return folder
+
+
+def test_a_list_file_trains_the_matcher_and_a_resume_on_other_images_is_refused(
+        photo_folder, random_carhynet_dir, tmp_path, capsys):
+    """--data LIST stopped at the matcher's step-0 validation ('give --data_root as the image
+    folder'); a resume after the listing changed reshuffled every part of the split, so a
+    held-out image was trained on, without a word."""
+    listing = tmp_path / "photos.txt"
+    names = sorted(p.name for p in photo_folder.iterdir())
+    listing.write_text("".join(f"{photo_folder / n}\n" for n in names[:-1]))
+    common = [*GIMS, "--data", str(listing), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "100", *TINY, "--output", str(tmp_path / "run")]
+    assert run([*common, "--max_steps", "1"], tmp_path) == 0
+    listing.write_text(listing.read_text() + f"{photo_folder / names[-1]}\n")
+    assert run([*common, "--max_steps", "2", "--resume"], tmp_path) == 2
+    err = capsys.readouterr().err
+    assert "--resume: the images of --data" in err and "the split would differ" in err
+    assert checkpoint.load(tmp_path / "run" / "last.pt", "gims")["step"] == 1
+
+
+def test_a_validation_image_that_does_not_decode_is_refused_before_the_caches(
+        photo_folder, tmp_path, capsys):
+    """A cut-off JPEG passes the header check: validation stopped on it after the cache build."""
+    from datasets.feature_cache import split_images
+    from datasets.images import list_images
+    folder = _copy_photos(photo_folder, tmp_path / "photos")
+    val = split_images(list_images(folder).paths, 1, 1, 0)["val"][0]
+    val.write_bytes(val.read_bytes()[:2000])
+    assert run([*CARHYNET, "--data", str(folder), *TINY, "--output", str(tmp_path / "run"),
+                "--max_steps", "1"], tmp_path) == 2
+    assert f"1 validation image(s) of --data do not decode (first: {val})" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "cache").exists()
+
+
+def test_a_used_cache_of_other_settings_or_of_held_out_images_is_refused(photo_folder, tmp_path):
+    """It was trained on as it was: 96 keypoints at 160x120 under a 400-keypoint run."""
+    import argparse
+    from datasets.errors import DatasetError
+    from datasets.feature_cache import split_images, write_settings
+    from datasets.images import list_images
+    split = split_images(list_images(photo_folder).paths, 1, 1, 0)
+    cache = tmp_path / "grown"
+    args = argparse.Namespace(use_cache=[str(cache), str(cache)], size=[160, 120],
+                              max_keypoints=96, data=str(photo_folder), heldout=1, val=1,
+                              split_seed=0)
+    with pytest.raises(DatasetError, match="no settings.json"):
+        train.check_used_cache(args)
+    write_settings(cache, split["train"], 0, (160, 120), 96, True)
+    train.check_used_cache(args)                                       # the run's own
+    for key, value, says in (("max_keypoints", 400, "--max_keypoints 96"),
+                             ("size", [640, 480], "--size 160 120")):
+        with pytest.raises(DatasetError, match=f"its pairs were made with {says}"):
+            train.check_used_cache(argparse.Namespace(**{**vars(args), key: value}))
+    write_settings(cache, split["train"] + split["val"], 0, (160, 120), 96, True)
+    with pytest.raises(DatasetError, match="1 of its images are held out or validation images"):
+        train.check_used_cache(args)

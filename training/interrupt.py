@@ -114,6 +114,23 @@ def signals_ignored(*signals: int):
             signal.signal(s, handler)
 
 
+PR_SET_PDEATHSIG = 1    # linux/prctl.h
+
+
+def die_with_parent() -> None:
+    """Have the kernel kill this process when the process that started it dies (Linux; a
+    no-op elsewhere). For a worker that has left its trainer's process group: a trainer killed
+    outright (kill -9, the OOM killer) can stop nothing, and the worker, blocked on a queue no
+    one reads, stayed alive, orphaned, for minutes."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    parent = os.getppid()
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:      # it died before the request was in place
+        os._exit(1)
+
+
 def leave_process_group(*_ignored) -> None:
     """Move this process into a process group of its own, out of reach of signals sent to
     the trainer's group. For a DataLoader worker (a ``worker_init_fn``): torch sets its own

@@ -14,7 +14,7 @@ import torch
 
 from datasets.errors import DatasetError
 from datasets.feature_cache import (add_descriptors, cached_pairs, carhynet_fingerprint,
-                                    has_descriptors)
+                                    has_descriptors, read_record)
 from datasets.online_pairs import shard_indices
 
 
@@ -25,13 +25,11 @@ def _shard(items: list, epoch: int, seed: int, rank: int, world: int) -> list:
 
 
 def _load(path: Path) -> dict:
-    with np.load(path) as z:
-        return dict(z)
+    return read_record(path)
 
 
 def _load_gt0(path: Path) -> np.ndarray:
-    with np.load(path) as z:
-        return z["gt0"]
+    return read_record(path, ("gt0",))["gt0"]
 
 
 class CARHyNetTask:
