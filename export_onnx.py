@@ -1,7 +1,7 @@
 """Export the GNN matcher to ONNX and check the file with onnxruntime.
 
     python export_onnx.py                                  # weights/ -> weights/gims_matcher.onnx
-    python export_onnx.py --weights runs/x --output m.onnx
+    python export_onnx.py --weights runs/x/export --output m.onnx   # train.py --export's folder
 
 The file takes one pair's keypoints, CAR-HyNet descriptors and graph edges (any sizes) and a
 match threshold, and returns the log-assignment, matches0 and matching_scores0

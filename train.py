@@ -7,7 +7,9 @@
 
 Images: a COCO root (train2017/), a flat folder or a list file. A seeded split keeps
 ``--heldout`` images out of training entirely (for evaluation) and ``--val`` images for the
-periodic validation. The frozen front end (SIFT, patches) runs once per image into ``--cache``.
+periodic validation. Training pairs are made fresh at every visit (``--pairs online``, the
+default) or read from a cache of fixed pairs (``--pairs cache``, built into ``--cache``, which
+also holds CAR-HyNet's validation pairs).
 """
 from __future__ import annotations
 
