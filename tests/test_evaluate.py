@@ -19,6 +19,7 @@ from matching.pipeline import MatchOptions
 from models.carhynet import CARHyNet
 from models.gnn_matcher import GNNMatcher, save_gnn_matcher
 from models.weights import save_carhynet
+from processes import children, running
 
 FAST = ["--max_keypoints", "256", "--no_progress"]
 
@@ -459,22 +460,6 @@ def test_the_latency_child_reads_relative_paths_and_trusted_weights_as_the_paren
     assert request["trust_checkpoint"] is True and request["weights_dir"] == str(tmp_path / "w")
 
 
-def _children(pid: int) -> set[int]:
-    try:
-        with open(f"/proc/{pid}/task/{pid}/children") as f:
-            return {int(p) for p in f.read().split()}
-    except OSError:
-        return set()
-
-
-def _running(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_sigterm_stops_the_worker_pool_with_the_run(tmp_path):
     """kill -TERM (timeout's, a scheduler's) killed the main process at once: its pool workers
@@ -488,18 +473,18 @@ def test_sigterm_stops_the_worker_pool_with_the_run(tmp_path):
                             stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 60
-    while len(_children(proc.pid)) < 3 and proc.poll() is None and time.monotonic() < deadline:
+    while len(children(proc.pid)) < 3 and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)          # the pool's two workers and multiprocessing's resource tracker
-    workers = _children(proc.pid)
+    workers = children(proc.pid)
     assert len(workers) >= 3, "the pool never started"
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and err.strip().splitlines()[-1] == "interrupted", err
     assert "Traceback" not in err
     deadline = time.monotonic() + 10
-    while any(map(_running, workers)) and time.monotonic() < deadline:
+    while any(map(running, workers)) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not any(map(_running, workers))
+    assert not any(map(running, workers))
 
 
 def _photo_folder(root, names):

@@ -8,6 +8,7 @@ import time
 
 import pytest
 
+from processes import running
 from training.interrupt import StopRequest, interrupts_deferred, signals_ignored
 
 
@@ -105,17 +106,10 @@ def test_a_worker_that_left_the_group_dies_with_a_trainer_killed_outright(tmp_pa
     trainer.kill()
     trainer.wait()
     deadline = time.monotonic() + 10
-    while _running(worker) and time.monotonic() < deadline:
+    while running(worker) and time.monotonic() < deadline:
         time.sleep(0.05)
-    alive = _running(worker)
+    alive = running(worker)
     if alive:
         os.kill(worker, signal.SIGKILL)
     assert not alive
 
-
-def _running(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
