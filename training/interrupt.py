@@ -15,6 +15,7 @@ import signal
 import sys
 import threading
 from contextlib import contextmanager
+from types import SimpleNamespace
 
 
 class StoppedAtStep(KeyboardInterrupt):
@@ -71,7 +72,7 @@ def interrupts_deferred():
     caller acts on it after the block. For work that must not be cut in the middle: a
     KeyboardInterrupt while a Pool writes a spawned worker's start-up data to its pipe leaves
     the worker unpickling half of it, and it dies with a traceback of its own."""
-    state = type("Deferred", (), {"requested": False})()
+    state = SimpleNamespace(requested=False)
 
     def note(signum, frame):
         state.requested = True
