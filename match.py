@@ -293,8 +293,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.warp_viz}")
     if args.graph_viz and result.graph0 is not None:
         from graph.draw import draw_graph
-        draw_graph(image0, result.keypoints0, result.graph0, args.graph_viz,
-                   title=f"{method} graph of image0")
+        g = result.graph0
+        draw_graph(image0, result.keypoints0, g, args.graph_viz,
+                   title=f"{method} graph of image0: {g.num_kept} of {g.num_points} keypoints "
+                         f"kept (red; removed: white rings), {g.num_edges} edges (cyan)")
         print(f"wrote {args.graph_viz}")
     return 0
 

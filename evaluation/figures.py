@@ -74,7 +74,9 @@ def plot_corner_errors(records: dict, path: Path, title: str,
                        thresholds=(5.0, 10.0, 25.0)) -> Path:
     """records: method -> list of PairRecord. The share of pairs (%) whose corner error is at
     most x px, for x up to the largest threshold; a failed pair never gets below any x, and a
-    pair whose method raised is left out, as in the AUC table."""
+    pair whose method raised is left out, as in the AUC table. Drawn as the AUC integrates
+    it (metrics.pose_auc): straight between the sorted errors from (0, 0); a step drawing
+    held a smaller area (SSN's AUC@10 48.9 drawn against 63.5 in the table, on 3 pairs)."""
     top = max(thresholds)
     x = np.linspace(0.0, top, 501)
     fig = Figure(figsize=(6.4, 4.4))
@@ -83,7 +85,9 @@ def plot_corner_errors(records: dict, path: Path, title: str,
         errors = np.sort([r.corner_error for r in recs if not r.error])
         if not len(errors):
             continue
-        share = 100.0 * np.searchsorted(errors, x, side="right") / len(errors)
+        finite = errors[np.isfinite(errors)]
+        share = 100.0 * np.interp(x, np.concatenate([[0.0], finite]),
+                                  np.arange(len(finite) + 1) / len(errors))
         ax.plot(x, share, label=f"{label(method)} ({len(errors)} pairs)")
     for t in thresholds:
         ax.axvline(t, color="0.6", linestyle=":", linewidth=1)

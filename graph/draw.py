@@ -52,8 +52,9 @@ def plot_graph(
                 LineCollection(segments, colors=EDGE_COLOR, linewidths=0.4, alpha=0.8)
             )
         removed = points[graph.removed]
-        faint = dict(s=size, c=REMOVED_COLOR, alpha=0.35, linewidths=0)
-        ax.scatter(removed[:, 0], removed[:, 1], **faint)
+        # white rings: faint filled dots of the dots' size could not be seen on a photograph
+        ring = dict(s=4 * size, facecolors="none", edgecolors=REMOVED_COLOR, linewidths=0.6)
+        ax.scatter(removed[:, 0], removed[:, 1], **ring)
         kept = points[graph.kept]
         ax.scatter(kept[:, 0], kept[:, 1], s=size, c=KEPT_COLOR, linewidths=0)
     ax.set_xlim(-0.5, image.shape[1] - 0.5)

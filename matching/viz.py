@@ -22,10 +22,15 @@ def side_by_side(image0: np.ndarray, image1: np.ndarray, gap: int = 10) -> tuple
 
 def _spread(idx: np.ndarray, max_lines: int) -> np.ndarray:
     """At most ``max_lines`` of ``idx``, evenly spread over it: the picture stays readable and
-    its label gives the counts."""
+    its label gives the counts (``_drawn_note`` says when lines were left out)."""
     if len(idx) > max_lines:
         idx = idx[np.linspace(0, len(idx) - 1, max_lines).astype(int)]
     return idx
+
+
+def _drawn_note(shown: int, total: int) -> list[str]:
+    """A label line when fewer lines are drawn than there are matches, else none."""
+    return [f"{shown} of {total} lines drawn, evenly spread"] if shown < total else []
 
 
 def _ends(p0, p1, off: int) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -42,12 +47,14 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kpts
     kpts0 (N,2), kpts1 (M,2) in the images' pixels; lines: text rows for the label box.
     """
     canvas, off = side_by_side(image0, image1)
-    for i in _spread(np.flatnonzero(inliers & (matches >= 0)), max_lines):
+    every = np.flatnonzero(inliers & (matches >= 0))
+    shown = _spread(every, max_lines)
+    for i in shown:
         p, q = _ends(kpts0[i], kpts1[matches[i]], off)
         cv2.line(canvas, p, q, RED, 1, cv2.LINE_AA)
         cv2.circle(canvas, p, 2, GREEN, -1, cv2.LINE_AA)
         cv2.circle(canvas, q, 2, BLUE, -1, cv2.LINE_AA)
-    _label(canvas, lines)
+    _label(canvas, lines + _drawn_note(len(shown), len(every)))
     return canvas
 
 
@@ -66,12 +73,16 @@ def draw_match_errors(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
     groups = ((RED, matched & (errors >= bands[1])),
               (ORANGE, matched & (errors >= bands[0]) & (errors < bands[1])),
               (GREEN, matched & (errors < bands[0])))
+    drawn = 0
     for colour, mask in groups:
-        for i in _spread(np.flatnonzero(mask), max_lines):
+        shown = _spread(np.flatnonzero(mask), max_lines)
+        drawn += len(shown)
+        for i in shown:
             cv2.line(canvas, *_ends(kpts0[i], ends1[i], off), colour, 1, cv2.LINE_AA)
     counts = [int(m.sum()) for _, m in groups]
     _label(canvas, lines + [f"< {bands[0]:g} px {counts[2]}, {bands[0]:g}-{bands[1]:g} px "
-                            f"{counts[1]}, >= {bands[1]:g} px {counts[0]} (green/orange/red)"])
+                            f"{counts[1]}, >= {bands[1]:g} px {counts[0]} (green/orange/red)"]
+           + _drawn_note(drawn, sum(counts)))
     return canvas
 
 
@@ -83,15 +94,17 @@ def draw_confidence(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray,
     top, and at most ``max_lines`` spread evenly over the ranks. kpts0 (N,2); ends1 (N,2), NaN
     where unmatched; confidence (N,) in [0, 1]."""
     canvas, off = side_by_side(image0, image1)
-    idx = np.flatnonzero(np.isfinite(ends1).all(axis=1))
+    every = np.flatnonzero(np.isfinite(ends1).all(axis=1))
     # evenly by rank, so that every confidence stays in view
-    idx = _spread(idx[np.argsort(confidence[idx], kind="stable")], max_lines)
-    levels = np.clip(np.round(255 * confidence[idx]), 0, 255).astype(np.uint8)
-    colours = cv2.applyColorMap(levels.reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
-    for i, colour in zip(idx, colours):
-        cv2.line(canvas, *_ends(kpts0[i], ends1[i], off), tuple(int(c) for c in colour), 1,
-                 cv2.LINE_AA)
-    _label(canvas, lines + ["colour: confidence, blue 0 to red 1"])
+    idx = _spread(every[np.argsort(confidence[every], kind="stable")], max_lines)
+    if len(idx):     # applyColorMap returns None for no pixels (no match: a blank frame)
+        levels = np.clip(np.round(255 * confidence[idx]), 0, 255).astype(np.uint8)
+        colours = cv2.applyColorMap(levels.reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
+        for i, colour in zip(idx, colours):
+            cv2.line(canvas, *_ends(kpts0[i], ends1[i], off), tuple(int(c) for c in colour), 1,
+                     cv2.LINE_AA)
+    _label(canvas, lines + ["colour: confidence, blue 0 to red 1"]
+           + _drawn_note(len(idx), len(every)))
     return canvas
 
 
@@ -134,8 +147,26 @@ def draw_result(result, image0: np.ndarray, image1: np.ndarray, lines: list[str]
     raise ValueError(f"unknown picture style {style!r}; choose one of {', '.join(VIZ_STYLES)}")
 
 
+LABEL_MIN_SCALE = 0.3     # OpenCV's Hershey font stays readable down to about this
+
+
+def label_scale(canvas_shape: tuple, lines: list[str]) -> float:
+    """Font scale of the label box: grows with the picture's height (0.5 up to 900 px), and
+    shrinks so that the box fits the picture's width and a third of its height (from the
+    height alone it covered 40 % of a 160x120 pair and ran off a narrow warp picture)."""
+    h, w = canvas_shape[:2]
+    scale = max(0.5, h / 900)
+    width_at_1 = max((cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, 1.0, 1)[0][0] for t in lines),
+                     default=0)
+    if width_at_1:    # (text width is not quite linear in the scale: 3 % to spare)
+        scale = min(scale, 0.97 * (w - 20) / width_at_1)
+    if lines:
+        scale = min(scale, (h / 3 - 10) / (30 * len(lines)))
+    return max(LABEL_MIN_SCALE, scale)
+
+
 def _label(canvas: np.ndarray, lines: list[str]) -> None:
-    scale = max(0.5, canvas.shape[0] / 900)
+    scale = label_scale(canvas.shape, lines)
     thick = max(1, int(round(scale * 1.5)))
     step = int(30 * scale)
     width = max((cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)[0][0] for t in lines),

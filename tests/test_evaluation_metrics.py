@@ -784,3 +784,21 @@ def test_cached_pair_probes_refuse_an_unreadable_prediction_with_their_key_error
     for name in ("cut.npz", "other.npz"):
         with pytest.raises(KeyError, match="unreadable or not a cached prediction"):
             cached_pairs.pair_features(tmp_path / name, {})
+
+
+def test_the_corner_error_figure_draws_the_curve_the_auc_integrates(tmp_path, monkeypatch):
+    """It drew a step curve, whose area is not the table's (SSN's AUC@10 48.9 against 63.5)."""
+    from matplotlib.axes import Axes
+    from evaluation.figures import plot_corner_errors
+    from evaluation.harness import PairRecord
+    from evaluation.metrics import pose_auc
+    errors = [1.0, 3.0, 5.0, 10.0, float("inf")]
+    drawn = []
+    original = Axes.plot
+    monkeypatch.setattr(Axes, "plot", lambda ax, x, y, *a, **k: drawn.append((x, y)) or
+                        original(ax, x, y, *a, **k))
+    records = {"ssn": [PairRecord(f"p{i}", "ssn", corner_error=e) for i, e in enumerate(errors)]}
+    plot_corner_errors(records, tmp_path / "ce.png", "t", thresholds=(5.0, 25.0))
+    x, share = drawn[0]
+    area = np.trapz(share, x) / 25.0
+    assert area == pytest.approx(pose_auc(errors, [25.0])[0], abs=0.05)

@@ -55,3 +55,14 @@ def test_an_empty_log_is_an_error_not_an_empty_picture(tmp_path):
     with pytest.raises(ValueError, match="nothing|no logged"):
         curves.plot_curves(tmp_path / "log.jsonl", tmp_path / "c.png")
     assert not (tmp_path / "c.png").exists()
+
+
+def test_a_flat_score_gets_an_axis_of_its_own_and_steps_are_whole():
+    """Every score 0 gave a ±1e-17 axis under a '1e-17' offset, and steps read 1.25, 1.75."""
+    from matplotlib.figure import Figure
+    ax = Figure().subplots()
+    ax.plot([0, 1, 2, 3], [0.0, 0.0, 0.0, 0.0])
+    curves._axes(ax, "score")
+    assert ax.get_ylim() == pytest.approx((-0.01, 0.01))
+    ticks = ax.xaxis.get_major_locator().tick_values(0, 3)
+    assert all(float(t).is_integer() for t in ticks)

@@ -75,3 +75,45 @@ def test_warp_overlay_blends_where_image0_lands_and_says_when_there_is_no_h():
     for missing in (None, np.full((3, 3), np.nan)):
         plain = warp_overlay(image0, image1, missing)
         assert plain.shape == image1.shape and plain[70:, :].max() == 0
+
+
+def test_a_pair_without_matches_is_drawn_in_either_style():
+    """applyColorMap returns None for no pixels: a blank frame crashed --viz_by confidence,
+    and with it a whole --pairs batch or --video."""
+    image = np.zeros((100, 120, 3), np.uint8)
+    none = np.full((3, 2), np.nan)
+    kpts = np.array([[10.0, 50.0], [40.0, 40.0], [70.0, 60.0]])
+    assert draw_confidence(image, image, kpts, none, np.zeros(3), ["0 matches"]).shape == \
+        (100, 250, 3)
+    assert draw_confidence(image, image, kpts[:0], none[:0], np.zeros(0), []).shape == \
+        (100, 250, 3)
+
+
+def test_a_picture_that_leaves_lines_out_says_so(monkeypatch):
+    import matching.viz as viz
+    labels = []
+    monkeypatch.setattr(viz, "_label", lambda canvas, lines: labels.append(lines))
+    image = np.zeros((100, 120, 3), np.uint8)
+    kpts = np.array([[10.0, 50.0], [40.0, 40.0], [70.0, 60.0]])
+    draw_matches(image, image, kpts, kpts, np.arange(3), np.ones(3, bool), ["3 inliers"],
+                 max_lines=2)
+    draw_matches(image, image, kpts, kpts, np.arange(3), np.ones(3, bool), ["3 inliers"])
+    draw_confidence(image, image, kpts, kpts, np.array([0.1, 0.5, 0.9]), [], max_lines=1)
+    assert labels[0] == ["3 inliers", "2 of 3 lines drawn, evenly spread"]
+    assert labels[1] == ["3 inliers"]
+    assert labels[2][-1] == "1 of 3 lines drawn, evenly spread"
+
+
+@pytest.mark.parametrize("shape", [(120, 330), (1600, 300), (96, 128), (300, 3570)])
+def test_the_label_fits_the_picture(shape):
+    """Sized from the height alone, it covered 40 % of a 160x120 pair and ran off a narrow
+    warp picture ('image 0 w')."""
+    import cv2
+    from matching.viz import LABEL_MIN_SCALE, label_scale
+    lines = ["gims: 1,234 keypoints / 1,100 keypoints", "1,076 inliers / 1,200 matches",
+             "image 0 warped by H onto image 1"]
+    scale = label_scale(shape, lines)
+    width = max(cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] for t in lines)
+    assert scale == LABEL_MIN_SCALE or (width <= shape[1] - 20
+                                        and 10 + 30 * scale * len(lines) <= shape[0] / 3 + 1)
+    assert label_scale((1800, 3000), lines) == 2.0               # large pictures: large text

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 MEDIAN_WINDOW = 10     # logged steps in the loss's running median
 
@@ -77,9 +78,7 @@ def _loss_panel(ax, losses: dict[int, float]) -> None:
         ax.plot(steps, running_median(values), color="C0",
                 label=f"running median of {MEDIAN_WINDOW}")
         ax.legend(fontsize=8)
-    ax.set_xlabel("step")
-    ax.set_ylabel("training loss")
-    ax.grid(alpha=0.3)
+    _axes(ax, "training loss")
 
 
 def _validation_panel(ax, validations: dict[int, dict]) -> None:
@@ -98,8 +97,22 @@ def _validation_panel(ax, validations: dict[int, dict]) -> None:
         if sift is not None:
             ax.axhline(float(sift), color="0.4", linestyle=":", label=f"SIFT top-1: {sift:.4g}")
         ax.legend(fontsize=8)
+    _axes(ax, "validation score (matcher: AUC@5, %; CAR-HyNet: top-1)")
+
+
+def _axes(ax, ylabel: str) -> None:
+    """Whole steps on x; a y range of its own for a flat curve, where matplotlib's autoscale
+    gave a ±1e-17 axis under a "1e-17" offset for a run whose every score was 0."""
     ax.set_xlabel("step")
-    ax.set_ylabel("validation score (AUC@5 or top-1)")
+    ax.set_ylabel(ylabel)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.ticklabel_format(axis="y", useOffset=False)
+    ys = np.concatenate([np.asarray(line.get_ydata(), float) for line in ax.get_lines()]
+                        or [np.zeros(0)])
+    ys = ys[np.isfinite(ys)]
+    if len(ys) and np.ptp(ys) < 1e-9:
+        pad = max(0.05 * abs(float(ys[0])), 0.01)
+        ax.set_ylim(float(ys[0]) - pad, float(ys[0]) + pad)
     ax.grid(alpha=0.3)
 
 
