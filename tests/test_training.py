@@ -1396,3 +1396,79 @@ def test_a_used_cache_of_other_settings_or_of_held_out_images_is_refused(photo_f
     write_settings(cache, split["train"] + split["val"], 0, (160, 120), 96, True)
     with pytest.raises(DatasetError, match="1 of its images are held out or validation images"):
         train.check_used_cache(args)
+
+
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="reads /proc")
+def test_a_sigterm_to_a_ddp_launcher_stops_every_process_after_one_step_and_saves_it(
+        photo_folder, random_carhynet_dir, tmp_path):
+    """kill PID reached the launcher alone: its processes trained on, and it said 'interrupted
+    before the run saved a step' at once. A terminal's Ctrl-C stopped them without a save."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from processes import children, running
+    out = tmp_path / "run"
+    cmd = [sys.executable, "train.py", *GIMS, "--data", str(photo_folder), "--carhynet_weights",
+           str(random_carhynet_dir), *TINY, "--val_every", "1000", "--save_every", "1000",
+           "--max_steps", "500", "--procs", "2", "--threads", "1", "--output", str(out),
+           "--cache", str(tmp_path / "cache")]
+    proc = subprocess.Popen(cmd, cwd=train.__file__.rsplit("/", 1)[0], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    log = out / "log.jsonl"
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline and not (
+            log.is_file() and sum('"loss"' in line for line in log.read_text().splitlines()) >= 2):
+        time.sleep(0.1)
+    ranks = children(proc.pid)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("interrupted: step ") and last.endswith(
+        f"is saved in {out / 'last.pt'}; continue with --resume"), err
+    saved = checkpoint.load(out / "last.pt", "gims")["step"]
+    assert f"step {saved} is saved" in last and 2 <= saved < 500
+    assert "Traceback" not in err and err.count("interrupt: the run stops after this step") == 1
+    assert not any(map(running, ranks))
+
+
+def _ddp_command(photo_folder, random_carhynet_dir, tmp_path, steps: int) -> list[str]:
+    import sys
+    return [sys.executable, "train.py", *GIMS, "--data", str(photo_folder), "--carhynet_weights",
+            str(random_carhynet_dir), *TINY, "--val_every", "1000", "--max_steps", str(steps),
+            "--procs", "2", "--threads", "1", "--output", str(tmp_path / "run"), "--cache",
+            str(tmp_path / "cache")]
+
+
+def test_a_ddp_port_in_use_or_a_process_killed_outright_is_one_line(
+        photo_folder, random_carhynet_dir, tmp_path):
+    """Both gave torch's tracebacks (40 lines for the port, 20 for the kill), exit 1."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import time
+    from processes import children
+    cwd = train.__file__.rsplit("/", 1)[0]
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        env = dict(os.environ, MASTER_PORT=str(taken.getsockname()[1]))
+        proc = subprocess.run(_ddp_command(photo_folder, random_carhynet_dir, tmp_path, 2),
+                              cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith(
+        "error: process 0 could not join the process group at 127.0.0.1:")
+    proc = subprocess.Popen(_ddp_command(photo_folder, random_carhynet_dir, tmp_path / "k", 500),
+                            cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while len(children(proc.pid)) < 2 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(3)                                 # the processes are in their group by now
+    rank = max(children(proc.pid) - {p for p in children(proc.pid)
+                                     if "resource_tracker" in open(f"/proc/{p}/cmdline").read()})
+    os.kill(rank, signal.SIGKILL)                 # as the OOM killer does
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in err, err
+    assert "was killed by SIGKILL (out of memory?); the others were stopped" in err

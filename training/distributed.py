@@ -7,7 +7,11 @@ variables (MASTER_ADDR, MASTER_PORT, WORLD_SIZE, NODE_RANK); by default everythi
 from __future__ import annotations
 
 import os
+import signal
 import socket
+import threading
+from contextlib import contextmanager
+from pathlib import Path
 
 import torch
 import torch.distributed as dist
@@ -88,7 +92,12 @@ class WorkerError(ValueError):
 
 
 def _entry(local_rank: int, fn, devices: list[str], args, port: int, expected=(),
-           errors=None) -> None:
+           reports=None) -> None:
+    from matching.cli import one_line_warnings
+    from training.interrupt import FORWARDED_STOP, StoppedAtStep, _raise_interrupt
+    one_line_warnings()          # as the single process's: one line each, not two
+    if FORWARDED_STOP is not None:   # a stop before training starts: at once, nothing to save
+        signal.signal(FORWARDED_STOP, _raise_interrupt)
     nodes = int(os.environ.get("NNODES", "1"))
     node_rank = int(os.environ.get("NODE_RANK", "0"))
     world = len(devices) * nodes
@@ -101,13 +110,23 @@ def _entry(local_rank: int, fn, devices: list[str], args, port: int, expected=()
         torch.cuda.set_device(device)
     # Each CPU process gets its share of the cores instead of all of them.
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // len(devices)))
-    dist.init_process_group(backend, rank=rank, world_size=world)
+    try:
+        dist.init_process_group(backend, rank=rank, world_size=world)
+    except RuntimeError as exc:      # torch's DistNetworkError: 40 lines of traceback
+        reports.put(("error", f"process {rank} could not join the process group at "
+                              f"{os.environ['MASTER_ADDR']}:{os.environ['MASTER_PORT']} "
+                              f"({str(exc).splitlines()[0]}); is another run using that "
+                              f"MASTER_PORT?"))
+        raise SystemExit(2) from None
     try:
         fn(rank, world, device, args)
+    except StoppedAtStep as exc:     # every process stops at the same step; the first saved it
+        if rank == 0:
+            reports.put(("stopped", exc.step, str(exc.path)))
     except expected as exc:
         # Hand the message to the parent (which prints one line) instead of a traceback;
         # the non-zero exit makes spawn stop the other processes.
-        errors.put(f"{exc} (process {rank})")
+        reports.put(("error", f"{exc} (process {rank})"))
         raise SystemExit(2) from None
     finally:
         dist.destroy_process_group()
@@ -116,20 +135,77 @@ def _entry(local_rank: int, fn, devices: list[str], args, port: int, expected=()
 def launch(fn, devices: list[str], args, expected: tuple[type[BaseException], ...] = ()) -> None:
     """Run ``fn`` on every device. An error of the ``expected`` types in any process is raised
     here as a WorkerError with that error's message (the first process's to fail, where several
-    did); a single process raises it itself."""
+    did); a single process raises it itself.
+
+    A Ctrl-C or SIGTERM that reaches this process (a terminal's reaches the others too;
+    ``kill PID`` only this one) is passed on as a stop request: every process stops after the
+    same step, the first saves it, and StoppedAtStep is raised here, as a single process
+    raises it. A second one stops them at once."""
     nodes = int(os.environ.get("NNODES", "1"))
     if len(devices) == 1 and nodes == 1:
         fn(0, 1, devices[0], args)
         return
     port = int(os.environ.get("MASTER_PORT", 0)) or _free_port()
-    errors = mp.get_context("spawn").SimpleQueue()
+    reports = mp.get_context("spawn").SimpleQueue()
+    context = mp.start_processes(_entry, args=(fn, devices, args, port, tuple(expected),
+                                               reports),
+                                 nprocs=len(devices), join=False, start_method="spawn")
     try:
-        mp.spawn(_entry, args=(fn, devices, args, port, tuple(expected), errors),
-                 nprocs=len(devices), join=True)
-    except mp.ProcessExitedException:
-        if errors.empty():
-            raise
-        raise WorkerError(errors.get()) from None
+        with _passing_on_stops(context.processes) as stops:
+            while not context.join(timeout=0.5):
+                pass
+    except mp.ProcessExitedException as exc:
+        messages = [m for m in _drain(reports) if m[0] == "error"]
+        if messages:
+            raise WorkerError(messages[0][1]) from None
+        if exc.signal_name:          # killed outright (the OOM killer, kill -9)
+            raise WorkerError(f"process {exc.error_index} was killed by {exc.signal_name} "
+                              f"(out of memory?); the others were stopped") from None
+        raise
+    from training.interrupt import StoppedAtStep
+    for report in _drain(reports):
+        if report[0] == "stopped":
+            raise StoppedAtStep(report[1], Path(report[2]))
+    if stops:       # stopped before a step could be saved: the processes simply ended
+        raise KeyboardInterrupt
+
+
+def _drain(queue) -> list[tuple]:
+    items = []
+    while not queue.empty():
+        items.append(queue.get())
+    return items
+
+
+@contextmanager
+def _passing_on_stops(processes):
+    """While inside, this process's first SIGINT or SIGTERM is sent on to ``processes`` as
+    training.interrupt.FORWARDED_STOP; the second kills them and raises KeyboardInterrupt.
+    Yields the list of the signals received."""
+    from training.interrupt import FORWARDED_STOP
+    seen = []           # the signals received, yielded
+    if FORWARDED_STOP is None or threading.current_thread() is not threading.main_thread():
+        yield seen
+        return
+
+    def on_signal(signum, frame):
+        seen.append(signum)
+        for process in processes:
+            if process.is_alive():
+                if len(seen) == 1:
+                    os.kill(process.pid, FORWARDED_STOP)
+                else:
+                    process.kill()
+        if len(seen) > 1:
+            raise KeyboardInterrupt
+    stops = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.signal(s, on_signal) for s in stops
+                if signal.getsignal(s) is not signal.SIG_IGN}
+    try:
+        yield seen
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def is_main(rank: int) -> bool:

@@ -27,6 +27,10 @@ class StoppedAtStep(KeyboardInterrupt):
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# What a DDP launcher sends its processes to pass on a stop request it received: a request
+# like the first Ctrl-C, never the second (after a terminal's Ctrl-C the processes have had
+# their own SIGINT already, and the forwarded one must not stop them without saving).
+FORWARDED_STOP = getattr(signal, "SIGUSR1", None)
 
 
 def _main_thread() -> bool:
@@ -35,26 +39,38 @@ def _main_thread() -> bool:
 
 class StopRequest:
     """Context manager: while inside, the first SIGINT or SIGTERM only sets ``requested`` (the
-    loop checks it between steps); a second raises KeyboardInterrupt. Outside the main thread,
-    where no handler can be set, ``requested`` stays False and the signals work as usual."""
+    loop checks it between steps); a second raises KeyboardInterrupt. FORWARDED_STOP (a DDP
+    launcher's) only ever sets ``requested``. ``announce``: say so on stderr (one DDP process
+    does). Outside the main thread, where no handler can be set, ``requested`` stays False and
+    the signals work as usual."""
 
-    def __init__(self, enabled: bool = True):
-        self.enabled, self.requested, self._previous = enabled, False, {}
+    def __init__(self, enabled: bool = True, announce: bool = True):
+        self.enabled, self.announce, self.requested, self._previous = enabled, announce, False, {}
+        self._direct = 0     # SIGINTs and SIGTERMs seen (a forwarded stop may come first)
 
     def __enter__(self) -> "StopRequest":
         if self.enabled and _main_thread():
             # A signal the process was started ignoring (``cmd &`` in a script) stays ignored.
             self._previous = {s: signal.signal(s, self._on_signal) for s in STOP_SIGNALS
                               if signal.getsignal(s) is not signal.SIG_IGN}
+            if FORWARDED_STOP is not None:
+                self._previous[FORWARDED_STOP] = signal.signal(FORWARDED_STOP, self._on_forwarded)
         return self
 
     def _on_signal(self, signum, frame) -> None:
-        if self.requested:
+        self._direct += 1
+        if self._direct > 1:
             raise KeyboardInterrupt
+        self._on_forwarded(signum, frame)
+
+    def _on_forwarded(self, signum, frame) -> None:
+        if self.requested:
+            return
         self.requested = True
-        sys.stderr.write("\ninterrupt: the run stops after this step and saves it "
-                         "(Ctrl-C again stops now, without saving)\n")
-        sys.stderr.flush()
+        if self.announce:
+            sys.stderr.write("\ninterrupt: the run stops after this step and saves it "
+                             "(Ctrl-C again stops now, without saving)\n")
+            sys.stderr.flush()
 
     def __exit__(self, *exc) -> bool:
         for s, previous in self._previous.items():

@@ -100,11 +100,23 @@ def total_steps(args, task, world: int, resumed: dict | None = None) -> int:
 def train(rank: int, world: int, device: str, args, task):
     """Run (or resume) training; returns (model, last validation metrics on the main process).
 
-    In a single process the first Ctrl-C stops the run after its step and saves it
-    (training/interrupt.py: StoppedAtStep); DDP processes stop on KeyboardInterrupt as it comes.
+    The first Ctrl-C stops the run after its step and saves it (training/interrupt.py:
+    StoppedAtStep); DDP processes agree on the step (``_stop_agreed``), so that they stop
+    together and the first one's save holds the weights they all have.
     """
-    with StopRequest(enabled=world == 1) as stop:
+    with StopRequest(announce=is_main(rank)) as stop:
         return _train(rank, world, device, args, task, stop)
+
+
+def _stop_agreed(stop: StopRequest, world: int, device: str) -> bool:
+    """Has any process been asked to stop? One scalar all-reduce a step under DDP: a signal
+    reaches the processes at different points, and one that stopped alone would leave the
+    others waiting in the next step's gradient all-reduce."""
+    if world == 1:
+        return stop.requested
+    flag = torch.tensor([1.0 if stop.requested else 0.0], device=device)
+    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+    return bool(flag.item())
 
 
 def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
@@ -164,7 +176,7 @@ def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
             # The starting point is a candidate too: training never ships worse than its start.
             metrics, best = _validate(model, task, device, main, step, best, log, out,
                                       (opt, sched, total, epoch, args, drawn, average), world)
-        if stop.requested:
+        if _stop_agreed(stop, world, device):
             raise KeyboardInterrupt       # during the start's validation: no step to save
         while step < total:
             # Every rank gets as many batches as the others (the task's shards), so the ranks step
@@ -194,12 +206,13 @@ def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
                 if args.val_every and (step % args.val_every == 0 or step == total):
                     metrics, best = _validate(model, task, device, main, step, best, log, out,
                                               (opt, sched, total, epoch, args, drawn, average), world)
-                if main and (step % args.save_every == 0 or step == total or stop.requested):
+                stopping = _stop_agreed(stop, world, device)
+                if main and (step % args.save_every == 0 or step == total or stopping):
                     checkpoint.atomic_save(
                         _state(model, opt, sched, step, total, epoch, best, args, task, drawn,
                                average),
                         out / "last.pt")
-                if stop.requested and step < total:     # at the end the run is simply done
+                if stopping and step < total:     # at the end the run is simply done
                     raise StoppedAtStep(step, out / "last.pt")
                 if step >= total:
                     break
