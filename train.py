@@ -617,9 +617,8 @@ def world_change_note(recorded: dict, world: int) -> str | None:
     """A note when a resume runs on another number of processes than the run did: each
     process's share of the epoch is cut anew, so the run continues but no longer equals an
     uninterrupted one (and --gpus/--procs are the session's to choose, not refused)."""
-    gpus = recorded.get("gpus")
-    before = (len([g for g in str(gpus).split(",") if g.strip()]) if gpus
-              else int(recorded.get("procs") or 1))
+    from training.loop import recorded_world
+    before = recorded_world(recorded)
     if before == world:
         return None
     return (f"note: the run trained on {before} process(es), this resume on {world}: the rest "

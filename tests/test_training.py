@@ -1472,3 +1472,18 @@ def test_a_ddp_port_in_use_or_a_process_killed_outright_is_one_line(
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 2 and "Traceback" not in err, err
     assert "was killed by SIGKILL (out of memory?); the others were stopped" in err
+
+
+def test_a_resume_on_more_processes_continues_the_epoch_where_it_stood(
+        photo_folder, random_carhynet_dir, tmp_path):
+    """The position counts each process's batches: 2 of 5 on one process read as 2 of 2 on
+    two, which skipped to the next epoch (and 2 -> 1 trained half an epoch again)."""
+    common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
+              "--val_every", "100", *TINY, "--output", str(tmp_path / "run")]
+    assert run([*common, "--max_steps", "2"], tmp_path) == 0          # 5 training images
+    ckpt = checkpoint.load(tmp_path / "run" / "last.pt", "gims")
+    assert (ckpt["epoch"], ckpt["batch_in_epoch"]) == (0, 2)
+    assert run([*common, "--max_steps", "3", "--resume", "--procs", "2", "--threads", "1"],
+               tmp_path) == 0
+    ckpt = checkpoint.load(tmp_path / "run" / "last.pt", "gims")
+    assert (ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]) == (3, 0, 2)

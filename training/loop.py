@@ -151,6 +151,10 @@ def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
         # Checkpoints from before the position was stored: infer it from the step count
         # (exact unless the cache grew since the epoch began).
         drawn = ckpt.get("batch_in_epoch", step - sum_steps_before(epoch, task, world))
+        # The position counts each process's batches: on another number of processes the
+        # same share of the epoch is drawn (1 -> 2 skipped half of it, 2 -> 1 trained half
+        # of it again).
+        drawn = drawn * recorded_world(recorded or {}) // world
         checkpoint.set_rng_state(ckpt["rng"])
     # The matcher's keypoint normalisation: --keypoint_normalization, else what --init's source
     # (the authors': 'reference') or the resumed run used; it is recorded with the run's args.
@@ -307,6 +311,14 @@ def _accumulated_step(ddp, model, opt, task, group, device, args, world):
 
 def sum_steps_before(epoch: int, task, world: int) -> int:
     return epoch * task.steps_per_epoch(world)
+
+
+def recorded_world(recorded: dict) -> int:
+    """The number of processes a run's recorded args trained on (--gpus, else --procs)."""
+    gpus = recorded.get("gpus")
+    if gpus and str(gpus) != "None":
+        return len([g for g in str(gpus).split(",") if g.strip()])
+    return int(recorded.get("procs") or 1)
 
 
 def check_resume_flags(args, recorded: dict | None) -> None:
