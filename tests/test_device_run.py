@@ -389,3 +389,40 @@ def test_waiting_for_a_pair_ends_at_the_deadline():
     pipe = device_run.PairPipeline(_DeadPool(), count=3, depth=2, seed=0)
     with pytest.raises(device_run.PairError, match="deadline"):
         pipe.ready(block=True, deadline=time.perf_counter() + 0.05)
+
+
+def test_join_refuses_parts_of_two_runs_and_never_writes_over_its_carhynet(
+        parts, random_carhynet_dir, tmp_path, capsys):
+    """Parts of two runs saved at the same step joined into one matcher; a --carhynet_weights
+    folder that was also the --output had its gims_matcher.pt replaced before the copy failed."""
+    from models.gnn_matcher import GNNMatcher
+    other = tmp_path / "other"
+    device_run.save_parts(GNNMatcher({"sage_backend": "torch"}), other, "final",
+                          {"step": 3, "command": "another run"})
+    mixed = tmp_path / "mixed"
+    shutil.copytree(parts, mixed)
+    shutil.copy2(other / "matcher_final.part1.pt", mixed / "matcher_final.part1.pt")
+    out = tmp_path / "joined"
+    assert device_run.main(["join", str(mixed), "--output", str(out), "--carhynet_weights",
+                            str(random_carhynet_dir)]) == 2
+    assert "incomplete or from different saves" in one_line_error(capsys) and not out.exists()
+    weights = tmp_path / "weights"
+    shutil.copytree(random_carhynet_dir, weights)
+    assert device_run.main(["join", str(parts), "--output", str(weights),
+                            "--carhynet_weights", str(weights)]) == 0
+    assert (weights / "gims_matcher.pt").is_file() and (weights / "car_hynet.pt").is_file()
+
+
+def test_a_run_that_stopped_on_an_error_saves_its_steps_and_exits_2(
+        photos, random_carhynet_dir, tmp_path, monkeypatch, capsys):
+    def failing(*args, **kwargs):
+        raise RuntimeError("CUDA error: an illegal memory access")
+    monkeypatch.setattr(device_run, "train_steps", failing)
+    out = tmp_path / "out"
+    rc = device_run.main(train_argv(photos, out, "--carhynet_weights", str(random_carhynet_dir),
+                                    "--size", "160", "120", "--max_keypoints", "64"))
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("error: training stopped at step 0 (RuntimeError(") and \
+        f"saved in {out}" in err
+    assert list(out.glob("matcher_final.part*.pt"))

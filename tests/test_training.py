@@ -167,6 +167,8 @@ def test_bad_inputs_are_clear_errors(tmp_path, capsys, photo_folder):
     assert "unreadable" in err and "GPU" in err
     with pytest.raises(DeviceError):
         parse_devices("0,0", 1)
+    with pytest.raises(DeviceError, match="--gpus is empty"):     # it trained on the CPU
+        parse_devices(" ", 1)
 
 
 AVX2_CPU = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu sse avx2 fma\n"
@@ -1233,7 +1235,8 @@ def test_an_error_in_a_ddp_process_is_one_line_and_a_nonzero_exit(photo_folder, 
                 "--pairs_per_batch", "1", *TINY], tmp_path)
     err = capfd.readouterr().err
     assert code == 2
-    assert "error: an epoch holds fewer than --accumulate 50 batches per process" in err
+    assert ("error: an epoch holds fewer than --accumulate 50 batches of --pairs_per_batch 1 "
+            "images per process (2 processes)") in err
     assert "Traceback" not in err and "ProcessRaisedException" not in err
 
 

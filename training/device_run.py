@@ -432,10 +432,14 @@ def train(args) -> dict:
         save_parts(model, out, tag, dict(meta, step=step))
         log.write(event="saved", tag=tag, step=step)
 
+    from training.interrupt import signals_ignored
     ctx = mp.get_context("spawn")          # CUDA in the workers needs spawned processes
-    with ctx.Pool(workers, _init_worker,
-                  (paths, tuple(args.size), args.max_keypoints, args.carhynet_weights,
-                   args.pair_device, args.graph, graph_params, args.seed)) as pool:
+    with signals_ignored():                # a Ctrl-C is this process's to act on, not theirs
+        pool = ctx.Pool(workers, _init_worker,
+                        (paths, tuple(args.size), args.max_keypoints, args.carhynet_weights,
+                         args.pair_device, args.graph, graph_params, args.seed))
+    interrupted = False
+    with pool:
         pipe = PairPipeline(pool, len(paths), depth=2 * workers, seed=args.seed)
         probe = []
         while len(probe) < args.probe_pairs:   # PairError if the pool makes none in time
@@ -450,6 +454,9 @@ def train(args) -> dict:
         except Exception as exc:          # keep what was trained: see the docstring
             error = repr(exc)
             log.write(event="error", error=error)
+        except KeyboardInterrupt:         # Ctrl-C or SIGTERM: the same, then say so
+            interrupted, error = True, "interrupted"
+            log.write(event="error", error=error)
         pool.terminate()
     summary = {**counts, "pairs_made": pipe.made, "pairs_failed": pipe.failed,
                "error": error, "probe_loss_final": probe_loss(model, probe, args.device, weights)}
@@ -458,6 +465,8 @@ def train(args) -> dict:
     log.write(event="end", **summary)
     log.file.close()
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    if interrupted:
+        raise KeyboardInterrupt
     return summary
 
 
@@ -479,9 +488,11 @@ def join(parts_dir: Path, tag: str, output: Path, carhynet_weights: str | None) 
         raise FileNotFoundError(f"no matcher_{tag}.part*.pt in {parts_dir}")
     loaded = [load_part(f) for f in files]
     expected = loaded[0]["parts"]
+    first = loaded[0]["meta"]
+    # The same step of the same command: two runs saved at equal step counts mixed otherwise.
     if sorted(p["part"] for p in loaded) != list(range(expected)) or \
-            any(p["parts"] != expected or p["meta"].get("step") != loaded[0]["meta"].get("step")
-                for p in loaded):
+            any(p["parts"] != expected or p["meta"].get("step") != first.get("step")
+                or p["meta"].get("command") != first.get("command") for p in loaded):
         raise ValueError(f"{parts_dir}: matcher_{tag} parts are incomplete or from different "
                          f"saves ({[f.name for f in files]})")
     state = {k: v for p in loaded for k, v in p["model"].items()}
@@ -489,9 +500,12 @@ def join(parts_dir: Path, tag: str, output: Path, carhynet_weights: str | None) 
         raise ValueError(f"{parts_dir}: matcher_{tag} parts hold {len(state)} of "
                          f"{loaded[0]['keys']} tensors")
     model = matcher_from_parts(loaded[0]["config"], state, f"{parts_dir}: matcher_{tag} parts")
-    output.mkdir(parents=True, exist_ok=True)
     target = output / "gims_matcher.pt"
+    if carhynet is not None and (output / "car_hynet.pt").exists() and \
+            (output / "car_hynet.pt").samefile(carhynet):
+        carhynet = None      # already beside it (it failed after writing the matcher)
     meta = loaded[0]["meta"]
+    output.mkdir(parents=True, exist_ok=True)
     save_gnn_matcher(model, target, {"device_run": {"step": meta.get("step"),
                                                     "command": meta.get("command")}}, half=True)
     if carhynet is not None:
@@ -633,6 +647,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     from datasets.errors import DatasetError
+    from training.interrupt import sigterm_as_interrupt
+    sigterm_as_interrupt()           # the device's time limit ends a run with a SIGTERM
     try:
         if args.verb == "pack":
             m = pack(args.data, Path(args.out), args.max_mib, args.seed, args.heldout, args.val,
@@ -640,7 +656,13 @@ def main(argv=None) -> int:
             print(f"packed {m['packed']} of {m['train_images']} training images, "
                   f"{m['bytes'] / 2 ** 20:.1f} MiB, into {args.out}")
         elif args.verb == "train":
-            print(json.dumps(train(args)))
+            summary = train(args)
+            print(json.dumps(summary))
+            if summary["error"]:        # the weights up to it are saved, but it did stop
+                print(f"error: training stopped at step {summary['steps']} "
+                      f"({summary['error']}); the steps before it are saved in {args.out}",
+                      file=sys.stderr)
+                return 2
         else:
             target = join(Path(args.parts_dir), args.tag, Path(args.output),
                           args.carhynet_weights)
@@ -649,7 +671,8 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:            # pack and save_parts have removed their partial files
-        print("interrupted", file=sys.stderr)
+        saved = " (train saved the steps before it)" if args.verb == "train" else ""
+        print(f"interrupted{saved}", file=sys.stderr)
         return 130
     return 0
 

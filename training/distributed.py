@@ -63,7 +63,10 @@ def bf16_warning(devices: list[str], bf16: bool, cpuinfo: str | None = None) -> 
 
 def parse_devices(gpus: str | None, procs: int) -> list[str]:
     """--gpus '0,1,2,3' -> ['cuda:0', ...]; no --gpus -> ``procs`` CPU processes."""
-    if gpus is None or gpus.strip() == "":
+    if gpus is not None and gpus.strip() == "":    # (it trained on the CPU without a word)
+        raise DeviceError("--gpus is empty: give GPU ids (--gpus 0,1), or leave it out to "
+                          "train on the CPU")
+    if gpus is None:
         if procs < 1:
             raise DeviceError("--procs must be at least 1")
         return ["cpu"] * procs

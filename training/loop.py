@@ -222,8 +222,12 @@ def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
                     break
             else:
                 if step == step_before:     # a whole epoch without a step would loop for ever
-                    raise ValueError(f"an epoch holds fewer than --accumulate {k} batches per "
-                                     "process: use more training images or a smaller --accumulate")
+                    per_batch = (f" of --pairs_per_batch {args.pairs_per_batch} images"
+                                 if task.model_name == "carhynet" else "")
+                    raise ValueError(f"an epoch holds fewer than --accumulate {k} batches"
+                                     f"{per_batch} per process ({world} processes): use more "
+                                     f"training images, fewer processes, a smaller "
+                                     f"{'--pairs_per_batch or ' if per_batch else ''}--accumulate")
                 epoch += 1
                 drawn = 0
                 continue
