@@ -9,7 +9,6 @@ from __future__ import annotations
 import os
 import signal
 import socket
-import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -185,9 +184,9 @@ def _passing_on_stops(processes):
     """While inside, this process's first SIGINT or SIGTERM is sent on to ``processes`` as
     training.interrupt.FORWARDED_STOP; the second kills them and raises KeyboardInterrupt.
     Yields the list of the signals received."""
-    from training.interrupt import FORWARDED_STOP
+    from training.interrupt import FORWARDED_STOP, stop_signals_to
     seen = []           # the signals received, yielded
-    if FORWARDED_STOP is None or threading.current_thread() is not threading.main_thread():
+    if FORWARDED_STOP is None:
         yield seen
         return
 
@@ -201,14 +200,8 @@ def _passing_on_stops(processes):
                     process.kill()
         if len(seen) > 1:
             raise KeyboardInterrupt
-    stops = (signal.SIGINT, signal.SIGTERM)
-    previous = {s: signal.signal(s, on_signal) for s in stops
-                if signal.getsignal(s) is not signal.SIG_IGN}
-    try:
+    with stop_signals_to(on_signal):
         yield seen
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
 
 
 def is_main(rank: int) -> bool:

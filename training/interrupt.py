@@ -92,15 +92,23 @@ def interrupts_deferred():
 
     def note(signum, frame):
         state.requested = True
+    with stop_signals_to(note):
+        yield state
+
+
+@contextmanager
+def stop_signals_to(handler):
+    """While inside, SIGINT and SIGTERM call ``handler(signum, frame)`` (in the main thread;
+    elsewhere nothing changes). A signal the process was started ignoring stays ignored."""
     previous = {}
     if _main_thread():
-        previous = {s: signal.signal(s, note) for s in STOP_SIGNALS
+        previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS
                     if signal.getsignal(s) is not signal.SIG_IGN}
     try:
-        yield state
+        yield
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        for s, old in previous.items():
+            signal.signal(s, old)
 
 
 def sigterm_as_interrupt() -> None:
