@@ -47,7 +47,24 @@ def test_pack_takes_only_training_images_and_never_upsamples(photos, tmp_path):
     assert small["packed"] < 6 and len(list(out.glob("*.jpg"))) == small["packed"]
 
 
-def test_dry_run_on_cpu_trains_probes_and_joins(photos, random_carhynet_dir, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def packed(photos, tmp_path_factory):
+    """The training images of ``photos`` packed for a device run (the only --data it takes)."""
+    out = tmp_path_factory.mktemp("pack") / "pack"
+    device_run.pack(str(photos), out, max_mib=30, seed=0, heldout=1, val=1, split_seed=0,
+                    quality=90)
+    return out
+
+
+def test_train_takes_a_pack_only(photos, random_carhynet_dir, tmp_path, capsys):
+    """A plain folder trained on every image of it, the held-out and validation ones too."""
+    assert device_run.main(train_argv(photos, tmp_path / "out", "--carhynet_weights",
+                                      str(random_carhynet_dir))) == 2
+    assert "is not a pack (no manifest.json)" in one_line_error(capsys)
+    assert not (tmp_path / "out").exists()
+
+
+def test_dry_run_on_cpu_trains_probes_and_joins(packed, random_carhynet_dir, tmp_path, capsys):
     from models.gnn_matcher import GNNMatcher, save_gnn_matcher
     from models.matcher_init import DEFAULT_SCALE, descriptor_preserving_init_
     start = GNNMatcher({})
@@ -55,7 +72,7 @@ def test_dry_run_on_cpu_trains_probes_and_joins(photos, random_carhynet_dir, tmp
     init = tmp_path / "init.pt"
     save_gnn_matcher(start, init)
     out = tmp_path / "out"
-    rc = device_run.main(["train", "--data", str(photos), "--out", str(out), "--device", "cpu",
+    rc = device_run.main(["train", "--data", str(packed), "--out", str(out), "--device", "cpu",
                           "--workers", "1", "--init", str(init),
                           "--carhynet_weights", str(random_carhynet_dir), "--size", "160", "120",
                           "--max_keypoints", "64", "--max_steps", "4", "--pairs_per_step", "2",
@@ -318,7 +335,7 @@ def train_argv(data, out, *more):
             "--workers", "1", "--minutes", "0.5", "--probe_pairs", "1", "--init", "", *more]
 
 
-def test_train_refuses_bad_input_before_the_log_and_the_pool(photos, random_carhynet_dir,
+def test_train_refuses_bad_input_before_the_log_and_the_pool(packed, random_carhynet_dir,
                                                              tmp_path, monkeypatch, capsys):
     import multiprocessing
 
@@ -334,18 +351,18 @@ def test_train_refuses_bad_input_before_the_log_and_the_pool(photos, random_carh
     for more, says in ((["--carhynet_weights", str(empty)], "car_hynet.pt"),
                        ([*carhynet, "--group_lr", "foo"], "--group_lr"),
                        ([*carhynet, "--init", str(tmp_path / "missing.pt")], "--init")):
-        assert device_run.main(train_argv(photos, out, *more)) == 2
+        assert device_run.main(train_argv(packed, out, *more)) == 2
         assert says in one_line_error(capsys)
     assert device_run.main(train_argv(tmp_path / "nothing", tmp_path / "new", *carhynet)) == 2
     assert "not found" in one_line_error(capsys) and not (tmp_path / "new").exists()
     assert (out / "log.jsonl").read_text() == "an earlier run's log\n"
     afile = tmp_path / "afile"
     afile.write_text("keep")
-    assert device_run.main(train_argv(photos, afile, *carhynet)) == 2
+    assert device_run.main(train_argv(packed, afile, *carhynet)) == 2
     assert "is a file" in one_line_error(capsys) and afile.read_text() == "keep"
     for flag in ("--device", "--pair_device"):           # refused by the parser: exit 2
         with pytest.raises(SystemExit) as exc:
-            device_run.main(train_argv(photos, out, flag, "bogus"))
+            device_run.main(train_argv(packed, out, flag, "bogus"))
         assert exc.value.code == 2
         assert "not a device name" in one_line_error(capsys)
 
@@ -414,12 +431,12 @@ def test_join_refuses_parts_of_two_runs_and_never_writes_over_its_carhynet(
 
 
 def test_a_run_that_stopped_on_an_error_saves_its_steps_and_exits_2(
-        photos, random_carhynet_dir, tmp_path, monkeypatch, capsys):
+        packed, random_carhynet_dir, tmp_path, monkeypatch, capsys):
     def failing(*args, **kwargs):
         raise RuntimeError("CUDA error: an illegal memory access")
     monkeypatch.setattr(device_run, "train_steps", failing)
     out = tmp_path / "out"
-    rc = device_run.main(train_argv(photos, out, "--carhynet_weights", str(random_carhynet_dir),
+    rc = device_run.main(train_argv(packed, out, "--carhynet_weights", str(random_carhynet_dir),
                                     "--size", "160", "120", "--max_keypoints", "64"))
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]

@@ -387,10 +387,15 @@ def prepare_run(args) -> tuple[list[str], torch.nn.Module, torch.optim.Optimizer
     all checked before --out is touched (a refused run must not truncate an earlier run's
     log.jsonl) and before the pool starts (a worker that cannot start costs a device start).
     --device / --pair_device were checked by parse_args."""
+    from datasets.errors import DatasetError
     from datasets.images import list_images
     from models.weights import load_carhynet
     from training.optim import make_optimizer, parse_group_lrs
     paths = [str(p) for p in list_images(args.data).paths]
+    if not (Path(args.data) / "manifest.json").is_file():   # a plain folder: its held-out too
+        raise DatasetError(f"--data {args.data} is not a pack (no manifest.json): make one with "
+                           f"`python -m training.device_run pack --data FOLDER --out PACK`, "
+                           f"which leaves out the held-out and validation images")
     check_output_dir(Path(args.out), "--out")
     group_lrs = parse_group_lrs(args.group_lr)
     try:                                           # what every worker loads: there, readable
