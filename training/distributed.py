@@ -122,6 +122,8 @@ def _entry(local_rank: int, fn, devices: list[str], args, port: int, expected=()
         raise SystemExit(2) from None
     try:
         fn(rank, world, device, args)
+        if rank == 0:                # (a stop asked for in the last step lets the run finish)
+            reports.put(("finished",))
     except StoppedAtStep as exc:     # every process stops at the same step; the first saved it
         if rank == 0:
             reports.put(("stopped", exc.step, str(exc.path)))
@@ -165,10 +167,11 @@ def launch(fn, devices: list[str], args, expected: tuple[type[BaseException], ..
                               f"(out of memory?); the others were stopped") from None
         raise
     from training.interrupt import StoppedAtStep
-    for report in _drain(reports):
+    reported = _drain(reports)
+    for report in reported:
         if report[0] == "stopped":
             raise StoppedAtStep(report[1], Path(report[2]))
-    if stops:       # stopped before a step could be saved: the processes simply ended
+    if stops and ("finished",) not in reported:   # stopped before a step could be saved
         raise KeyboardInterrupt
 
 
