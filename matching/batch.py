@@ -10,8 +10,10 @@ For each pair ``OUT/<stem0>_<stem1>_matches.npz`` holds what ``match.py --output
 with ``--pictures`` ``OUT/<stem0>_<stem1>_matches.png`` shows the matches. A pair whose .npz
 exists is skipped (rerun the same command to finish an interrupted batch; ``--overwrite`` redoes
 it), unless --pictures asks for a picture it lacks. Each .npz records the matcher's settings
-(``Matcher.settings``): a rerun with other settings is refused before any work, since skipping
-would leave results of the old settings under the new command. A pair that fails (an
+(``Matcher.settings``) and the two image files it was made from: a rerun with other settings,
+or into a folder where an .npz of the same name holds another pair (the same file stems in
+other folders), is refused before any work, since skipping would pass those results off as
+this command's; a pair whose image changed since is matched again. A pair that fails (an
 unreadable image, say) is reported in one line, any earlier output of it is removed, and the
 batch goes on. ``OUT/matches.csv`` lists every pair with its counts or its error.
 """
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import json
 import time
+import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +47,18 @@ class PairJob:
     @property
     def npz_name(self) -> str:
         return f"{self.stem}_matches.npz"
+
+    def sources_json(self) -> str:
+        """The two images as files: resolved path, size and modification time (recorded in
+        the .npz, so that a rerun can tell its pair from another of the same stems)."""
+        files = []
+        for path in (self.image0, self.image1):
+            try:
+                stat = path.stat()
+                files.append([str(path.resolve()), stat.st_size, stat.st_mtime_ns])
+            except OSError:                  # it fails when read; nothing to compare
+                files.append([str(path.resolve()), None, None])
+        return json.dumps(files)
 
     @property
     def picture_name(self) -> str:
@@ -147,7 +162,8 @@ def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: 
                        draw_result(result, image0, image1, label, picture_style))
         # The .npz last: a rerun skips a pair whose .npz exists, so it must mean "done" (an
         # interrupt between the two writes would otherwise leave a pair without its picture).
-        save_npz(npz, **result.arrays(), settings=np.array(settings))
+        save_npz(npz, **result.arrays(), settings=np.array(settings),
+                 sources=np.array(job.sources_json()))
         summary.matched += 1
         for name, image in ((job.name0, image0), (job.name1, image1)):
             summary.image_sizes[name] = (image.shape[1], image.shape[0])
@@ -167,7 +183,7 @@ def finished_pairs(jobs: list[PairJob], out: Path, settings: str, pictures: bool
     """stem -> matches.csv counts of each pair whose .npz in ``out`` a rerun can keep: made with
     these ``settings`` (a JSON string) and, when ``pictures``, with its picture beside it.
     Raises ValueError (one line) when any .npz holds results of other settings."""
-    finished, other = {}, []
+    finished, other, foreign = {}, [], []
     for job in jobs:
         npz = out / job.npz_name
         if not npz.is_file():
@@ -175,16 +191,27 @@ def finished_pairs(jobs: list[PairJob], out: Path, settings: str, pictures: bool
         try:
             with np.load(npz) as z:
                 stored = str(z["settings"]) if "settings" in z.files else None
+                sources = json.loads(str(z["sources"])) if "sources" in z.files else None
                 counts = dict(keypoints0=len(z["keypoints0"]), keypoints1=len(z["keypoints1"]),
                               matches=int((z["matches"] >= 0).sum()),
                               inliers=int(np.asarray(z["inliers"]).sum()))
-        except (OSError, ValueError, KeyError, EOFError) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
             raise ValueError(f"{npz} is unreadable ({type(exc).__name__}): delete it, or redo "
                              f"the batch with --overwrite") from None
-        if stored != settings:
+        now = json.loads(job.sources_json())
+        if sources is not None and [f[0] for f in sources] != [f[0] for f in now]:
+            foreign.append((npz, sources))       # another pair of the same file stems
+        elif stored != settings:
             other.append((npz, stored))
+        elif sources is not None and sources != now:
+            continue                             # an image changed since: matched again
         elif not pictures or (out / job.picture_name).is_file():
             finished[job.stem] = counts
+    if foreign:
+        npz, sources = foreign[0]
+        raise ValueError(f"{npz} holds the pair {sources[0][0]} {sources[1][0]}, another pair "
+                         f"than this pairs file's of the same names: give another "
+                         f"--output_dir, or --overwrite replaces it")
     if other:
         npz, stored = other[0]
         raise ValueError(f"{out} holds {len(other)} pair(s) matched with other settings "

@@ -302,6 +302,10 @@ class Matcher:
         out = dict(descriptor=kind, max_keypoints=self.opts.max_keypoints)
         if kind == "carhynet":
             out["initial_blur"] = self.opts.initial_blur
+            if str(self.opts.device).split(":")[0] != "cpu":
+                # patches cut by grid_sample, not OpenCV: up to 0.008 apart, so a cache must
+                # keep them apart (CPU keys stay as they were)
+                out["patch_sampler"] = "torch"
         return out
 
     def _describe(self, work: np.ndarray, timings: dict) -> tuple[Keypoints, np.ndarray]:

@@ -560,3 +560,15 @@ def test_tables_name_the_correct_threshold_they_were_counted_at(tmp_path):
     finally:
         Axes.set_ylabel = original
     assert "GT-correct matches (< 1 px)" in labels
+
+
+def test_features_described_off_the_cpu_have_cache_keys_of_their_own():
+    """On a GPU the patches are cut by grid_sample (up to 0.008 from OpenCV's): a CPU run's
+    cached CAR-HyNet features were read by a CUDA run, and the reverse."""
+    from dataclasses import replace as with_
+    from matching.pipeline import Matcher
+    matcher = Matcher(MatchOptions(method="scn"), carhynet=CARHyNet())
+    cpu = matcher.descriptor_settings()
+    assert "patch_sampler" not in cpu                     # CPU keys as they always were
+    matcher.opts = with_(matcher.opts, device="cuda:0")
+    assert matcher.descriptor_settings() == {**cpu, "patch_sampler": "torch"}

@@ -57,7 +57,7 @@ def test_batch_writes_each_pair_reports_the_failed_one_and_resumes(image_dir, tm
     assert run_cli("--image0", image_dir / "a.png", "--image1", image_dir / "b.png",
                    "--output", single, *FAST) == 0
     with np.load(single) as a, np.load(out / "a_b_matches.npz") as b:
-        assert set(a.files) == set(b.files)
+        assert set(a.files) | {"sources"} == set(b.files)       # a batch's names its images
         for key in a.files:
             np.testing.assert_array_equal(a[key], b[key])
 
@@ -248,3 +248,30 @@ def test_a_repeated_line_is_matched_once(image_dir, tmp_path, capsys):
     jobs = read_pairs_file(image_dir / "pairs.txt")
     assert [job.stem for job in jobs] == ["a_b", "a_c"]
     assert "pairs.txt:3 repeats the pair of line 1; matched once" in capsys.readouterr().out
+
+
+def test_an_npz_of_another_pair_of_the_same_names_is_refused_and_a_changed_image_redone(
+        image_dir, tmp_path, capsys):
+    """other/a.png other/b.png write a_b_matches.npz too: the rerun skipped the pair as done
+    and exported the first folder's keypoints under the new names (--hloc)."""
+    import os
+    import shutil
+    out = tmp_path / "out"
+    (image_dir / "pairs.txt").write_text("a.png b.png\n")
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, *FAST) == 0
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy2(image_dir / "c.png", other / "a.png")
+    shutil.copy2(image_dir / "b.png", other / "b.png")
+    (other / "pairs.txt").write_text("a.png b.png\n")
+    capsys.readouterr()
+    assert run_cli("--pairs", other / "pairs.txt", "--output_dir", out, *FAST) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "another pair than this pairs file's" in err
+    assert f"{image_dir / 'a.png'} {image_dir / 'b.png'}" in err
+    # the same pair, with image 0 changed since: matched again, not skipped
+    stamp = (out / "a_b_matches.npz").stat().st_mtime_ns
+    shutil.copy2(image_dir / "c.png", image_dir / "a.png")
+    os.utime(image_dir / "a.png", ns=(stamp + 10**9, stamp + 10**9))
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, *FAST) == 0
+    assert [r["status"] for r in read_rows(out / "matches.csv")] == ["matched"]
