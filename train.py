@@ -194,7 +194,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         # the run's own model (--resume takes it with the other flags): the default, gims,
         # failed on a CAR-HyNet run as "not a gims training checkpoint"
         from training.checkpoint import recorded_args
-        checkpoint = Path(args.output or f"runs/{args.model}") / args.export_checkpoint
+        checkpoint = run_folder(args) / args.export_checkpoint
         args.model = (recorded_args(checkpoint) or {}).get("model", args.model)
     if args.model == "gims" and descriptor_lineage(args):
         for key, value in DESCRIPTOR_INIT_DEFAULTS.items():
@@ -286,6 +286,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def run_folder(args) -> Path:
+    """--output, or the default runs/<model> (read before parse_args has settled it)."""
+    return Path(args.output or f"runs/{args.model}")
+
+
 def descriptor_lineage(args) -> bool:
     """Whether a matcher run starts from the descriptor-preserving start, whose optimiser
     defaults are DESCRIPTOR_INIT_DEFAULTS: from scratch with --matcher_init descriptor, or
@@ -314,7 +319,7 @@ def take_run_flags(p: argparse.ArgumentParser, args, typed: set[str]) -> dict | 
     last.pt recorded; returns that record, or None when there is no readable last.pt (main()
     then says so)."""
     from training.checkpoint import recorded_args
-    recorded = recorded_args(Path(args.output or f"runs/{args.model}") / "last.pt")
+    recorded = recorded_args(run_folder(args) / "last.pt")
     if recorded is None:
         return None
     for action in p._actions:
@@ -403,8 +408,6 @@ def check_used_cache(args) -> None:
     this run's split holds out: it was trained on as it was (96 keypoints at 160x120 under a
     400-keypoint run, whose description then re-stamped every file the grower had made), and
     one grown with --heldout 0 held train.py's validation images."""
-    import json as _json
-    import os
     from datasets.errors import DatasetError
     from datasets.feature_cache import split_images
     from datasets.images import list_images
@@ -413,7 +416,7 @@ def check_used_cache(args) -> None:
     if not settings_file.is_file():
         raise DatasetError(f"--use_cache {folder}: no settings.json, so not a cache folder that "
                            f"train.py or datasets.grow_pair_cache made")
-    made = _json.loads(settings_file.read_text())
+    made = json.loads(settings_file.read_text())
     asked = {"size": list(args.size), "max_keypoints": args.max_keypoints}
     other = [f"--{k} {' '.join(map(str, made[k])) if k == 'size' else made[k]}"
              for k in asked if k in made and made[k] != asked[k]]

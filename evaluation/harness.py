@@ -320,7 +320,8 @@ def summarize(records: list[PairRecord], protocol: Protocol = Protocol()) -> dic
                 time=float(np.mean(times)) if times else float("nan"),
                 # pairs whose features came from the feature cache (another method's, or an
                 # earlier run's): their time has no detection or descriptor stage in it
-                features_reused=sum(1 for r in records if r.timings and "detection" not in r.timings),
+                features_reused=sum(1 for r in records
+                                    if r.timings and "detection" not in r.timings),
                 errors=errors,
                 cached=sum(r.cached for r in records),
                 precision=_mean_share(records, "matches"),

@@ -99,8 +99,8 @@ def _request(pair, spec, options, warmup: int, correct_threshold: float) -> str:
     weights_dir = str(Path(spec.weights_dir).absolute()) if spec.weights_dir else None
     return json.dumps(dict(pair=pair, method=spec.name, weights_dir=weights_dir,
                            weights_fingerprint=spec.weights_fingerprint,
-                           trust_checkpoint=spec.trust_checkpoint, options=asdict(options), warmup=warmup,
-                           correct_threshold=correct_threshold))
+                           trust_checkpoint=spec.trust_checkpoint, options=asdict(options),
+                           warmup=warmup, correct_threshold=correct_threshold))
 
 
 def _from_request(req: dict):

@@ -187,7 +187,7 @@ def _passing_on_stops(processes):
     """While inside, this process's first SIGINT or SIGTERM is sent on to ``processes`` as
     training.interrupt.FORWARDED_STOP; the second kills them and raises KeyboardInterrupt.
     Yields the list of the signals received."""
-    from training.interrupt import FORWARDED_STOP, stop_signals_to
+    from training.interrupt import FORWARDED_STOP, signals_to
     seen = []           # the signals received, yielded
     if FORWARDED_STOP is None:
         yield seen
@@ -203,7 +203,7 @@ def _passing_on_stops(processes):
                     process.kill()
         if len(seen) > 1:
             raise KeyboardInterrupt
-    with stop_signals_to(on_signal):
+    with signals_to(on_signal):
         yield seen
 
 

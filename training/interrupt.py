@@ -14,7 +14,7 @@ import os
 import signal
 import sys
 import threading
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from types import SimpleNamespace
 
 
@@ -45,16 +45,15 @@ class StopRequest:
     the signals work as usual."""
 
     def __init__(self, enabled: bool = True, announce: bool = True):
-        self.enabled, self.announce, self.requested, self._previous = enabled, announce, False, {}
+        self.enabled, self.announce, self.requested = enabled, announce, False
         self._direct = 0     # SIGINTs and SIGTERMs seen (a forwarded stop may come first)
+        self._handlers = ExitStack()
 
     def __enter__(self) -> "StopRequest":
-        if self.enabled and _main_thread():
-            # A signal the process was started ignoring (``cmd &`` in a script) stays ignored.
-            self._previous = {s: signal.signal(s, self._on_signal) for s in STOP_SIGNALS
-                              if signal.getsignal(s) is not signal.SIG_IGN}
+        if self.enabled:
+            self._handlers.enter_context(signals_to(self._on_signal))
             if FORWARDED_STOP is not None:
-                self._previous[FORWARDED_STOP] = signal.signal(FORWARDED_STOP, self._on_forwarded)
+                self._handlers.enter_context(signals_to(self._on_forwarded, (FORWARDED_STOP,)))
         return self
 
     def _on_signal(self, signum, frame) -> None:
@@ -73,8 +72,7 @@ class StopRequest:
             sys.stderr.flush()
 
     def __exit__(self, *exc) -> bool:
-        for s, previous in self._previous.items():
-            signal.signal(s, previous)
+        self._handlers.close()
         return False
 
 
@@ -92,17 +90,18 @@ def interrupts_deferred():
 
     def note(signum, frame):
         state.requested = True
-    with stop_signals_to(note):
+    with signals_to(note):
         yield state
 
 
 @contextmanager
-def stop_signals_to(handler):
-    """While inside, SIGINT and SIGTERM call ``handler(signum, frame)`` (in the main thread;
-    elsewhere nothing changes). A signal the process was started ignoring stays ignored."""
+def signals_to(handler, signals: tuple[int, ...] = STOP_SIGNALS):
+    """While inside, ``signals`` (SIGINT and SIGTERM) go to ``handler`` (a function of
+    (signum, frame), or signal.SIG_IGN), in the main thread; elsewhere nothing changes. A
+    signal the process was started ignoring (``cmd &`` in a script) stays ignored."""
     previous = {}
     if _main_thread():
-        previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS
+        previous = {s: signal.signal(s, handler) for s in signals
                     if signal.getsignal(s) is not signal.SIG_IGN}
     try:
         yield
@@ -127,16 +126,8 @@ def signals_ignored(*signals: int):
     SIGTERM, to the whole process group; the process that starts these stops them (a DataLoader
     or a Pool does, when it is closed). Only SIGINT for a Pool: it stops its workers by SIGTERM.
     """
-    signals = signals or (signal.SIGINT,)
-    if not _main_thread():
+    with signals_to(signal.SIG_IGN, signals or (signal.SIGINT,)):
         yield
-        return
-    previous = {s: signal.signal(s, signal.SIG_IGN) for s in signals}
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
 
 
 PR_SET_PDEATHSIG = 1    # linux/prctl.h
