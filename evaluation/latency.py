@@ -155,7 +155,18 @@ def run_latency(pair, specs, options, warmup: int = 0, correct_threshold: float 
 
 def main() -> int:
     os.environ.setdefault("DGLBACKEND", "pytorch")
-    req = json.loads(sys.stdin.read())
+    if sys.argv[1:] or sys.stdin.isatty():
+        # The child of evaluate.py's latency table, not a command: say so rather than wait
+        # on a terminal or print a JSON traceback.
+        print("evaluation.latency is run by evaluate.py (--tables latency), which sends it one JSON "
+              "request on standard input; it takes no arguments", file=sys.stderr)
+        return 2
+    try:
+        req = json.loads(sys.stdin.read())
+    except json.JSONDecodeError as exc:
+        print(f"evaluation.latency: the request on standard input is not JSON ({exc})",
+              file=sys.stderr)
+        return 2
     pair, spec, options = _from_request(req)
     row = measure(pair, spec, options, req.get("warmup", 0), req.get("correct_threshold", 3.0))
     plain = lambda v: v.item() if isinstance(v, np.generic) else str(v)  # noqa: E731

@@ -311,6 +311,18 @@ def test_latency_table_has_every_stage_column(tmp_path):
     md = (out / "latency.md").read_text()
     assert "| KD1 | PG1 | DG1 | GC1 | KD2 |" in md and "| GIMS | 0.172 |" in md
 
+@pytest.mark.parametrize("args, stdin, says", [
+    (["--help"], "", "run by evaluate.py"),
+    ([], "not json", "is not JSON"),
+])
+def test_the_latency_child_run_by_hand_is_one_line(args, stdin, says):
+    proc = subprocess.run([sys.executable, "-m", "evaluation.latency", *args], input=stdin,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert says in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in proc.stderr
+
+
 
 def test_parameter_grid_on_a_tiny_grid(tmp_path, random_weights):
     out = tmp_path / "out"

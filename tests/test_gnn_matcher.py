@@ -12,6 +12,7 @@ from models.gnn_matcher import (GNNMatcher, GNNMatcherConfig, load_gnn_matcher,
                                 normalize_keypoints, save_gnn_matcher)
 from models.losses import IGNORE, UNMATCHED, assignment_nll, near_miss_nll
 from models.weights import WeightsNotFoundError
+from test_sage import count_dgl_layer_calls
 
 SIZE = (640, 480)
 
@@ -94,13 +95,14 @@ def test_outputs_and_shapes(model):
     assert torch.equal(out["matches1"][out["matches0"][valid]], valid.nonzero().squeeze(1))
 
 
-def test_dgl_and_torch_backends_give_the_same_matcher_output(model):
-    pytest.importorskip("dgl")
+def test_dgl_and_torch_backends_give_the_same_matcher_output(model, monkeypatch):
+    dgl_calls = count_dgl_layer_calls(monkeypatch)
     torch_model = GNNMatcher({"sage_backend": "torch"}).eval()
     torch_model.load_state_dict(model.state_dict())
     data, _, _ = synthetic_pair(40, 25, seed=2)
     with torch.no_grad():
         a, b = model(data), torch_model(data)
+    assert len(dgl_calls) == 6   # the default model's 3 SAGE layers ran in DGL, per image
     assert torch.allclose(a["log_assignment"], b["log_assignment"], atol=1e-4)
 
 

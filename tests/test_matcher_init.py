@@ -1,30 +1,49 @@
 """The descriptor-preserving initialisation: an untrained matcher is log-Sinkhorn over scaled
 cosine similarities of its input descriptors, with either SAGE backend, and it can still learn."""
 
+import math
+
 import pytest
 import torch
 
 from models.gnn_matcher import GNNMatcher
 from models.losses import assignment_nll
 from models.matcher_init import descriptor_preserving_init_, init_score_factor
-from models.sage import dgl_available
 from models.sinkhorn import log_optimal_transport, sinkhorn_log
 from test_gnn_matcher import image, pair_data, synthetic_pair
+from test_sage import count_dgl_layer_calls
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-BACKENDS = ["torch", pytest.param("dgl", marks=pytest.mark.skipif(
-    not dgl_available(), reason="dgl not installed"))]
+def direct_log_sinkhorn(scores: torch.Tensor, bin_score: float, iterations: int) -> torch.Tensor:
+    """The expected value written out apart from models.sinkhorn, in float64: scores (N, M)
+    plus a dustbin row and column of bin_score; row marginals 1 per keypoint and M for the
+    dustbin, columns 1 and N, over N + M; u then v per iteration from zero; returns
+    log P + log(N + M), (N+1, M+1)."""
+    n, m = scores.shape
+    z = torch.full((n + 1, m + 1), float(bin_score), dtype=torch.float64)
+    z[:n, :m] = scores.double()
+    total = float(n + m)
+    log_rows = torch.log(torch.tensor([1.0] * n + [float(m)], dtype=torch.float64) / total)
+    log_cols = torch.log(torch.tensor([1.0] * m + [float(n)], dtype=torch.float64) / total)
+    u = torch.zeros(n + 1, dtype=torch.float64)
+    v = torch.zeros(m + 1, dtype=torch.float64)
+    for _ in range(iterations):
+        u = log_rows - torch.logsumexp(z + v[None, :], dim=1)
+        v = log_cols - torch.logsumexp(z + u[:, None], dim=0)
+    return z + u[:, None] + v[None, :] + math.log(total)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", ["torch", "dgl"])
 @pytest.mark.parametrize("train", [True, False])
 @pytest.mark.parametrize("scale,bin_score", [(10.0, 1.0), (7.0, 4.0)])
-def test_untrained_matcher_is_log_sinkhorn_over_scaled_cosine(backend, train, scale, bin_score):
+def test_untrained_matcher_is_log_sinkhorn_over_scaled_cosine(backend, train, scale, bin_score,
+                                                              monkeypatch):
     torch.manual_seed(0)
     model = descriptor_preserving_init_(GNNMatcher({"sage_backend": backend}), scale, bin_score)
+    dgl_calls = count_dgl_layer_calls(monkeypatch)
     if backend == "dgl":
         assert model.sage.resolve_backend(torch.device("cpu")) == "dgl"
     model.train(train)
@@ -32,11 +51,12 @@ def test_untrained_matcher_is_log_sinkhorn_over_scaled_cosine(backend, train, sc
     data = pair_data(image(120, gen), image(90, gen))
     with torch.no_grad():
         out = model(data)
+    assert len(dgl_calls) == (6 if backend == "dgl" else 0)   # 3 layers x 2 images
     cos = data["descriptors0"] @ data["descriptors1"].t()
     factor = init_score_factor(model.config, scale)
     assert factor == pytest.approx(scale * scale / 8)
-    expected = log_optimal_transport(factor * cos, torch.tensor(bin_score), model.sinkhorn_steps())
-    torch.testing.assert_close(out["log_assignment"], expected, rtol=0, atol=1e-4)
+    expected = direct_log_sinkhorn(factor * cos, bin_score, model.sinkhorn_steps())
+    torch.testing.assert_close(out["log_assignment"].double(), expected, rtol=0, atol=1e-4)
 
 
 def test_size_dustbin_raises_the_dustbin_score_of_large_keypoints():

@@ -1,5 +1,6 @@
 """GraphSAGE encoder: pure-torch SAGEConv against DGL's, and backend switching."""
 
+import dgl.nn as dgl_nn   # a requirement: a broken install fails this file rather than skipping
 import pytest
 import torch
 
@@ -15,6 +16,16 @@ def random_edges(num_nodes: int, num_edges: int, isolated: int, seed: int) -> to
     pairs = torch.sort(pairs, dim=1).values
     pairs = pairs[pairs[:, 0] < pairs[:, 1]]
     return torch.unique(pairs, dim=0)
+
+
+def count_dgl_layer_calls(monkeypatch) -> list:
+    """Counts the calls of DGL's SAGEConv.forward from now on (one entry per call), so a test
+    that says "with DGL" can show DGL computed its result."""
+    calls = []
+    forward = dgl_nn.SAGEConv.forward
+    monkeypatch.setattr(dgl_nn.SAGEConv, "forward",
+                        lambda self, *a, **k: calls.append(1) or forward(self, *a, **k))
+    return calls
 
 
 def test_torch_layer_matches_hand_computed_mean_and_gcn():
@@ -41,7 +52,6 @@ def test_torch_layer_matches_hand_computed_mean_and_gcn():
 @pytest.mark.parametrize("aggregator", ["mean", "gcn"])
 @pytest.mark.parametrize("dims", [(256, 128), (128, 128), (128, 256)])
 def test_torch_layer_equals_dgl_layer(aggregator, dims):
-    dgl_nn = pytest.importorskip("dgl.nn")
     torch.manual_seed(0)
     num_nodes = 60
     edges = random_edges(num_nodes, 150, isolated=7, seed=1)
@@ -62,7 +72,6 @@ def test_torch_layer_equals_dgl_layer(aggregator, dims):
 
 @pytest.mark.parametrize("aggregator", ["mean", "gcn"])
 def test_graph_without_edges_matches_dgl(aggregator):
-    dgl_nn = pytest.importorskip("dgl.nn")
     reference = dgl_nn.SAGEConv(256, 128, aggregator)
     feat = torch.randn(5, 256)
     edges = torch.zeros(0, 2, dtype=torch.long)
@@ -71,8 +80,8 @@ def test_graph_without_edges_matches_dgl(aggregator):
                           expected, atol=1e-5)
 
 
-def test_encoder_backends_agree_and_share_state_dict_keys():
-    pytest.importorskip("dgl")
+def test_encoder_backends_agree_and_share_state_dict_keys(monkeypatch):
+    dgl_calls = count_dgl_layer_calls(monkeypatch)
     torch.manual_seed(0)
     dgl_encoder = GraphSAGEEncoder(backend="auto")
     torch_encoder = GraphSAGEEncoder(backend="torch")
@@ -82,7 +91,7 @@ def test_encoder_backends_agree_and_share_state_dict_keys():
     edges = random_edges(80, 300, isolated=5, seed=2)
     feat = torch.randn(80, 256)
     expected = dgl_encoder(feat, edges=edges)
-    assert dgl_encoder.resolve_backend(feat.device) == "dgl"
+    assert dgl_encoder.resolve_backend(feat.device) == "dgl" and len(dgl_calls) == 3
     assert torch.allclose(torch_encoder(feat, edges=edges), expected, atol=1e-5)
     graph = to_dgl_graph(edges, 80)
     assert torch.allclose(dgl_encoder(feat, graph=graph), expected, atol=1e-5)
