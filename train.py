@@ -71,10 +71,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                                   "weights/ file, or the authors' gims_minloss_L.pt / "
                                   "car_hynet.pth); optimiser and step start fresh")
     p.add_argument("--trust_checkpoint", action="store_true",
-                   help="allow a full unpickle of an --init file the safe loader refuses (the "
-                        "authors' checkpoint when it holds NumPy values; a run's own best.pt/"
-                        "last.pt load without it; it can run code from the file: only for "
-                        "files you trust)")
+                   help="allow a full unpickle of an --init file, or of a resumed or exported run's "
+                        "checkpoint, that the safe loader refuses (the authors' checkpoint when "
+                        "it holds NumPy values; a run's own best.pt/last.pt load without it; it "
+                        "can run code from the file: only for files you trust)")
     p.add_argument("--keypoint_normalization", choices=["center", "reference"],
                    help="gims: the position encoder's keypoint normalisation (default: "
                         "'reference' when --init is the authors' checkpoint, what the resumed "
@@ -195,7 +195,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         # failed on a CAR-HyNet run as "not a gims training checkpoint"
         from training.checkpoint import recorded_args
         checkpoint = run_folder(args) / args.export_checkpoint
-        args.model = (recorded_args(checkpoint) or {}).get("model", args.model)
+        recorded = recorded_args(checkpoint, args.trust_checkpoint) or {}
+        args.model = recorded.get("model", args.model)
     if args.model == "gims" and descriptor_lineage(args):
         for key, value in DESCRIPTOR_INIT_DEFAULTS.items():
             if getattr(args, key) is None:
@@ -319,7 +320,7 @@ def take_run_flags(p: argparse.ArgumentParser, args, typed: set[str]) -> dict | 
     last.pt recorded; returns that record, or None when there is no readable last.pt (main()
     then says so)."""
     from training.checkpoint import recorded_args
-    recorded = recorded_args(run_folder(args) / "last.pt")
+    recorded = recorded_args(run_folder(args) / "last.pt", args.trust_checkpoint)
     if recorded is None:
         return None
     for action in p._actions:
@@ -470,7 +471,7 @@ def export_best(args, task, metrics=None, ckpt: dict | None = None) -> None:
     from training.checkpoint import load as load_checkpoint, model_state, plain_args
     path = Path(args.output) / args.export_checkpoint
     if ckpt is None:
-        ckpt = load_checkpoint(path, args.model)
+        ckpt = load_checkpoint(path, args.model, args.trust_checkpoint)
     model = task.build_model()
     # With --ema the average is what validation scored (training/ema.py).
     model.load_state_dict(model_state(ckpt, path, average=True))
@@ -480,6 +481,8 @@ def export_best(args, task, metrics=None, ckpt: dict | None = None) -> None:
     meta = {"command": " ".join(sys.argv), "run_args": run_args, "step": ckpt["step"],
             "best_val_score": ckpt["best"],
             "checkpoint_entry": "ema" if ckpt.get("ema") is not None else "model"}
+    if args.model == "gims" and run_args.get("carhynet_sha1"):
+        meta["carhynet_sha1"] = run_args["carhynet_sha1"]     # the network it trained on
     validation = ckpt.get("validation") or {}
     if validation:
         meta["validation"] = {k: v for k, v in validation.items()
@@ -557,7 +560,8 @@ def main(argv=None) -> int:
         if args.export_only:
             from training.checkpoint import load as load_checkpoint
             from training.tasks import TASKS
-            ckpt = load_checkpoint(Path(args.output) / args.export_checkpoint, args.model)
+            ckpt = load_checkpoint(Path(args.output) / args.export_checkpoint, args.model,
+                                   args.trust_checkpoint)
             adopt_run_model_flags(args, ckpt.get("args") or {})
             export_best(args, TASKS[args.model](args), ckpt=ckpt)
             return 0
@@ -566,6 +570,7 @@ def main(argv=None) -> int:
         if warning:
             print(warning, file=sys.stderr)
         resumed_split = None     # a run that recorded no split (older runs) is not checked
+        resumed_carhynet = None  # nor one that recorded no CAR-HyNet
         if args.resume and not (Path(args.output) / "last.pt").is_file():
             raise CheckpointError(f"--resume: no checkpoint at {Path(args.output) / 'last.pt'}")
         if not args.resume:
@@ -582,16 +587,17 @@ def main(argv=None) -> int:
             # any data work and before args.json is rewritten.
             from training.checkpoint import load as load_checkpoint
             from training.loop import check_resume_flags
-            ckpt = load_checkpoint(Path(args.output) / "last.pt", args.model)
+            ckpt = load_checkpoint(Path(args.output) / "last.pt", args.model,
+                                   args.trust_checkpoint)
             check_resume_flags(args, ckpt.get("args"))
             resumed_split = (ckpt.get("args") or {}).get("split_digest")
+            resumed_carhynet = (ckpt.get("args") or {}).get("carhynet_sha1")
             note = world_change_note(ckpt.get("args") or {}, len(devices))
             if note:
                 print(note)
             del ckpt
         if args.model == "gims":
-            from datasets.feature_cache import carhynet_fingerprint
-            carhynet_fingerprint(args.carhynet_weights)     # a missing file stops here
+            args.carhynet_sha1 = trained_carhynet(args, resumed_carhynet)
         if args.use_cache:
             check_used_cache(args)
             args.train_dir, args.val_dir = (Path(d) for d in args.use_cache)
@@ -614,6 +620,22 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 130
     return 0
+
+
+def trained_carhynet(args, resumed: str | None) -> str:
+    """sha1 of the --carhynet_weights car_hynet.pt the matcher trains on, recorded with the
+    run (the export names it, not whatever file is there at export time); a resume on another
+    one is refused: its pairs and validation would be another network's descriptors."""
+    from datasets.feature_cache import carhynet_fingerprint
+    from evaluation.cache import file_sha1
+    carhynet_fingerprint(args.carhynet_weights)     # a missing file stops here, in one line
+    now = file_sha1(Path(args.carhynet_weights) / "car_hynet.pt")
+    if resumed not in (None, now):
+        raise ValueError(f"--resume: {Path(args.carhynet_weights) / 'car_hynet.pt'} is not the "
+                         f"CAR-HyNet the run trained on ({resumed[:12]}, now {now[:12]}): "
+                         f"restore it or pass --carhynet_weights its folder, or start a new "
+                         f"--output with --init {args.output}/best.pt")
+    return now
 
 
 def world_change_note(recorded: dict, world: int) -> str | None:

@@ -232,17 +232,23 @@ def load_reference_matcher(ckpt: Any, path):
 
 def carhynet_state(ckpt: Any, path) -> tuple[dict, str, list[str]]:
     """(state_dict, format, notes) of a CAR-HyNet file: the authors' bare state_dict, or this
-    project's {'model': state_dict (fp16), 'meta': ...} (a training checkpoint has 'model' too).
+    project's {'model': state_dict (fp16), 'meta': ...} (a training checkpoint has 'model' too,
+    and with --ema the weight average 'ema', which validation scored: taken first, as the
+    matcher's loaders do).
     """
+    notes = []
     if _is_state_dict(ckpt):
         fmt, state = FORMAT_REFERENCE, ckpt
     elif isinstance(ckpt, Mapping) and _is_state_dict(ckpt.get("model")):
         fmt, state = FORMAT_PROJECT, ckpt["model"]
+        if _is_state_dict(ckpt.get("ema")):
+            state = ckpt["ema"]
+            notes.append("its weight average 'ema'")
     else:
         raise CheckpointFormatError(
             f"{path}: not a CAR-HyNet weight file (neither a state_dict nor a dict with 'model')")
     state, stripped = strip_wrapper_prefix(state)
-    return state, fmt, [f"'{p}' prefix stripped" for p in stripped]
+    return state, fmt, notes + [f"'{p}' prefix stripped" for p in stripped]
 
 
 def _carhynet_description(path, fmt: str, notes: list[str]) -> str:

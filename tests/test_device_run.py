@@ -65,9 +65,12 @@ def test_train_takes_a_pack_only(photos, random_carhynet_dir, tmp_path, capsys):
 
 
 def test_dry_run_on_cpu_trains_probes_and_joins(packed, random_carhynet_dir, tmp_path, capsys):
+    from evaluation.cache import file_sha1
+    from models.carhynet import CARHyNet
     from models.gnn_matcher import GNNMatcher, save_gnn_matcher
     from models.matcher_init import DEFAULT_SCALE, descriptor_preserving_init_
-    start = GNNMatcher({})
+    from models.weights import save_carhynet
+    start = GNNMatcher({"match_threshold": 0.02})    # the shipped start's threshold
     descriptor_preserving_init_(start, DEFAULT_SCALE)
     init = tmp_path / "init.pt"
     save_gnn_matcher(start, init)
@@ -93,6 +96,18 @@ def test_dry_run_on_cpu_trains_probes_and_joins(packed, random_carhynet_dir, tmp
     assert (tmp_path / "joined" / "car_hynet.pt").is_file()
     trained = load_gnn_matcher(target)
     assert trained.meta["device_run"]["step"] == 4
+    # the start's threshold and the CAR-HyNet it trained on travel with the joined file (it
+    # had the config's 0.2 and no CAR-HyNet to check the one beside it against)
+    assert trained.config.match_threshold == 0.02
+    assert trained.meta["carhynet_sha1"] == file_sha1(random_carhynet_dir / "car_hynet.pt")
+    other = tmp_path / "other_carhynet"
+    other.mkdir()
+    torch.manual_seed(1)
+    save_carhynet(CARHyNet(), other / "car_hynet.pt")
+    assert device_run.main(["join", str(out), "--output", str(tmp_path / "mixed"),
+                            "--carhynet_weights", str(other)]) == 2
+    assert "trained on another CAR-HyNet" in one_line_error(capsys)
+    assert not (tmp_path / "mixed").exists()
     before = dict(start.named_parameters())
     after = dict(trained.named_parameters())
     # the default groups: attention and dustbin train, SAGE / position encoder / final_proj stay

@@ -386,6 +386,19 @@ def test_ema_model_and_bare_state_dict_entries():
                        model_sd["gnn_encoder.layers.2.fc_self.bias"])
 
 
+def test_a_carhynet_run_checkpoint_gives_its_weight_average_to_init():
+    """train.py --model carhynet --init RUN/best.pt of an --ema run starts from the average
+    validation scored, as the matcher's --init does (it took the raw weights)."""
+    from models.reference_checkpoints import init_state
+    torch.manual_seed(0)
+    raw, average = CARHyNet().state_dict(), CARHyNet().state_dict()
+    state, _, _, said = init_state({"model": raw, "ema": average, "model_name": "carhynet"},
+                                   "best.pt", "carhynet")
+    assert all(torch.equal(state[k], average[k]) for k in average) and "'ema'" in said
+    state, _, _, said = init_state({"model": raw, "ema": None}, "best.pt", "carhynet")
+    assert all(torch.equal(state[k], raw[k]) for k in raw) and "'ema'" not in said
+
+
 def test_older_dgl_sageconv_names_convert_to_the_same_model():
     sd = authors_gmatcher_state()
     want = load_reference_matcher(sd, "x.pt").state_dict()

@@ -1,5 +1,7 @@
 """train.py: tiny end-to-end runs, resume, 2-process CPU DDP, and bad input."""
 import json
+from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -543,12 +545,74 @@ def test_export_only_builds_the_model_the_run_trained(photo_folder, random_carhy
     assert model.meta["carhynet_sha1"] == file_sha1(random_carhynet_dir / "car_hynet.pt")
 
 
+def test_a_matcher_run_keeps_the_carhynet_it_trained_on(photo_folder, random_carhynet_dir,
+                                                        tmp_path, capsys):
+    """The run records its CAR-HyNet's sha1: an export after car_hynet.pt was replaced names
+    the one the matcher trained on (so loading the two together still warns), and a resume on
+    the replaced one is refused."""
+    import shutil
+    from evaluation.cache import file_sha1
+    from models.gnn_matcher import load_gnn_matcher
+    from models.weights import save_carhynet
+    carhynet = tmp_path / "carhynet"
+    shutil.copytree(random_carhynet_dir, carhynet)
+    trained_on = file_sha1(carhynet / "car_hynet.pt")
+    out = tmp_path / "run"
+    assert run([*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(carhynet),
+                "--val_every", "100", *TINY, "--max_steps", "1", "--output", str(out)],
+               tmp_path) == 0
+    torch.manual_seed(5)
+    save_carhynet(CARHyNet(), carhynet / "car_hynet.pt")     # retrained since
+    capsys.readouterr()
+    assert run(["--output", str(out), "--export", str(tmp_path / "w"), "--export_only",
+                "--export_checkpoint", "last.pt"], tmp_path) == 0
+    assert "trained on another CAR-HyNet" in capsys.readouterr().out
+    assert load_gnn_matcher(tmp_path / "w" / "gims_matcher.pt").meta["carhynet_sha1"] \
+        == trained_on
+    assert run(["--output", str(out), "--resume", "--max_steps", "2"], tmp_path) == 2
+    err = capsys.readouterr().err
+    assert "is not the CAR-HyNet the run trained on" in err and err.count("\n") == 1
+    assert checkpoint.load(out / "last.pt", "gims")["step"] == 1
+
+
 def test_a_checkpoint_without_its_model_state_is_one_line(tmp_path, capsys):
     torch.save({"model_name": "gims", "args": {}, "step": 1, "best": 0.0}, tmp_path / "best.pt")
     assert train.main(["--model", "gims", "--output", str(tmp_path), "--export",
                        str(tmp_path / "w"), "--export_only"]) == 2
     assert capsys.readouterr().err == f"error: checkpoint {tmp_path / 'best.pt'} holds no " \
                                       f"model state\n"
+
+
+class _Payload:
+    """Unpickling this calls marker.touch(): the code a checkpoint can carry."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+@pytest.mark.parametrize("command", [["--export_only"], ["--resume", "--max_steps", "2"]])
+def test_a_run_checkpoint_holding_code_is_refused_unread(tmp_path, capsys, command):
+    """last.pt / best.pt are plain data: the safe loader reads them, as it does --init files;
+    one with other objects is refused in one line before anything in it runs, unless
+    --trust_checkpoint."""
+    marker = tmp_path / "ran"
+    ckpt = {"model_name": "gims", "args": {"model": "gims"}, "step": 1, "best": 0.0,
+            "extra": _Payload(marker)}
+    for name in ("best.pt", "last.pt"):
+        torch.save(ckpt, tmp_path / name)
+    assert train.main(["--model", "gims", "--output", str(tmp_path), "--export",
+                       str(tmp_path / "w"), *command]) == 2
+    err = capsys.readouterr().err
+    assert not marker.exists()
+    assert err.startswith(f"error: checkpoint {tmp_path}") and "--trust_checkpoint" in err
+    assert len(err.strip().splitlines()) == 1
+    # Trusted, it is unpickled (and then refused for what it lacks).
+    assert train.main(["--model", "gims", "--output", str(tmp_path), "--export",
+                       str(tmp_path / "w"), "--export_only", "--trust_checkpoint"]) == 2
+    assert marker.exists() and "holds no model state" in capsys.readouterr().err
 
 
 def test_temporaries_of_a_killed_save_are_removed_when_the_run_starts_again(tmp_path):
@@ -575,7 +639,6 @@ def test_cached_carhynet_batches_resume_at_the_same_batch(photo_folder, tmp_path
 def test_a_carhynet_batch_without_two_positives_is_a_zero_step_not_a_crash():
     """Blank or tiny images give batches of 0 or 1 true correspondences, where HyNet's loss
     has no in-batch negative: a zero loss that still reaches every parameter (DDP)."""
-    from types import SimpleNamespace
     from models.carhynet import CARHyNet
     from training.tasks import CARHyNetTask
     task = CARHyNetTask(SimpleNamespace(pairs_per_batch=1, margin=1.2))
@@ -665,6 +728,57 @@ def test_a_run_that_wrecks_the_matcher_still_exports_its_start(full_size_folder,
     cos = data["descriptors0"] @ data["descriptors1"].t()
     want = log_optimal_transport(12.5 * cos, torch.tensor(1.0), exported.sinkhorn_steps())
     torch.testing.assert_close(got, want, atol=0.05, rtol=0)
+
+
+def test_a_step_on_the_matcher_task_loss_lowers_it():
+    """The loss train.py minimises has the right sign and reaches the parameters: one small
+    SGD step along MatcherTask.loss's gradient lowers that loss on the same pair (a task
+    returning the loss with its gradient reversed passed every run-level test)."""
+    from models.gnn_matcher import GNNMatcher
+    from models.matcher_init import descriptor_preserving_init_
+    from datasets.online_pairs import build_training_pair
+    from training.tasks import MatcherTask
+    gen = np.random.default_rng(0)
+    kpts0 = gen.uniform(10, 140, (60, 2)).astype(np.float32)
+    desc0 = gen.normal(size=(60, 128)).astype(np.float32)
+    shift = np.array([5.0, 3.0], np.float32)
+    record = dict(H=np.array([[1, 0, 5], [0, 1, 3], [0, 0, 1]], np.float64), size=(160, 120),
+                  kpts0=kpts0, desc0=desc0, kpts1=np.flipud(kpts0 + shift).copy(),
+                  desc1=np.flipud(desc0 + gen.normal(scale=0.8, size=desc0.shape)).copy())
+    pair = build_training_pair(record, 60, "delaunay", {})
+    assert (pair["gt0"] >= 0).sum() > 30          # mutual partners within 3 px
+    torch.manual_seed(0)
+    model = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"})).train()
+    task = MatcherTask.__new__(MatcherTask)   # loss() reads only the loss options of args
+    task.args = SimpleNamespace()
+    before, _ = task.loss(model, pair, "cpu")
+    before.backward()
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.grad is not None:
+                p -= 1e-5 * p.grad
+        after, _ = task.loss(model, pair, "cpu")
+    assert float(after) < float(before) - 0.05, (float(before), float(after))   # 2.52 -> 2.29
+
+
+def test_a_short_run_from_the_start_keeps_its_validation_score(full_size_folder, tmp_path):
+    """Issue #10's property: from the descriptor-preserving start, under its own defaults
+    (Adam 1e-5, no decay, DEVIATIONS M15), a short run trains (the weights move) and no
+    validation after step 0 scores below step 0's. Its counterpart, a learning rate that
+    wrecks the start, is the test above: there the score does fall."""
+    from models.weights import WEIGHTS_DIR
+    out = tmp_path / "run"
+    assert run([*GIMS, "--data", str(full_size_folder), "--carhynet_weights", str(WEIGHTS_DIR),
+                "--output", str(out), "--max_steps", "4", "--val_every", "2",
+                "--val_keypoints", "1024", *TINY], tmp_path) == 0
+    val = {json.loads(line)["step"]: json.loads(line)["validation"]
+           for line in open(out / "log.jsonl") if "validation" in line}
+    assert sorted(val) == [0, 2, 4]
+    assert val[0]["correct"] > 50          # a start worth keeping on this pair
+    for step in (2, 4):
+        assert val[step]["score"] >= val[0]["score"], (step, val[step], val[0])
+    last = checkpoint.load(out / "last.pt", "gims")
+    assert last["step"] == 4 and float(last["model"]["bin_score"]) != 1.0   # it did train
 
 
 def test_optimisers_and_the_fan_in_rule():
@@ -910,7 +1024,6 @@ class _SquareTask:
 
 
 def test_an_accumulated_step_follows_the_mean_gradient_of_its_batches():
-    from types import SimpleNamespace
     from training.loop import _accumulated_step
     torch.manual_seed(0)
     model = torch.nn.Linear(3, 1, bias=False)
@@ -950,7 +1063,6 @@ class _GrowingTask(_SquareTask):
 
 
 def _toy_args(out, **overrides):
-    from types import SimpleNamespace
     args = dict(output=str(out), seed=0, lr=1e-3, weight_decay=0.0, optimizer="sgd",
                 group_lr=None, warmup=0, schedule="cosine", resume=False, init=None,
                 val_every=0, log_every=1, save_every=1, max_steps=0, epochs=2, accumulate=1,

@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.weights import UntrustedCheckpointError
 from models.weights import atomic_torch_save as atomic_save  # noqa: F401 (re-exported)
+from models.weights import load_checkpoint as load_weight_file
 
 
 class CheckpointError(ValueError):
@@ -54,26 +56,38 @@ def remove_stale_temporaries(folder: str | Path) -> list[Path]:
     return stale
 
 
-def load(path: str | Path, model_name: str) -> dict:
+def _read(path: Path, trust: bool):
+    """The file's object, through the weights' safe loader: a run checkpoint is tensors and
+    plain data (rng_state, plain_args), so a file holding other objects is refused unless
+    ``trust`` (--trust_checkpoint), as an --init file is; unpickling it fully could run its
+    code. Raises CheckpointError in one line."""
+    try:
+        return load_weight_file(path, "cpu", trust_checkpoint=trust)
+    except UntrustedCheckpointError as exc:
+        raise CheckpointError(f"checkpoint {exc}") from None
+    except (ValueError, OSError) as exc:
+        raise CheckpointError(f"checkpoint {path} is unreadable ({exc}); delete it or resume "
+                              f"from another one") from None
+
+
+def load(path: str | Path, model_name: str, trust: bool = False) -> dict:
+    """A run checkpoint (last.pt / best.pt) of ``model_name``; CheckpointError otherwise."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise CheckpointError(f"checkpoint {path} is unreadable ({exc.__class__.__name__}); "
-                              f"delete it or resume from another one") from None
+    ckpt = _read(path, trust)
     if not isinstance(ckpt, dict) or ckpt.get("model_name") != model_name:
         raise CheckpointError(f"checkpoint {path} is not a {model_name} training checkpoint")
     return ckpt
 
 
-def recorded_args(path: str | Path) -> dict | None:
+def recorded_args(path: str | Path, trust: bool = False) -> dict | None:
     """The run arguments a checkpoint recorded, with its ``model_name`` as ``model``; None
-    when the file is absent, unreadable or records none (``load`` then says which)."""
+    when the file is absent, unreadable, refused by the safe loader or records none (``load``
+    then says which)."""
     try:
-        ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
-    except Exception:
+        ckpt = _read(Path(path), trust)
+    except CheckpointError:
         return None
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("args"), dict):
         return None

@@ -265,9 +265,35 @@ def build_matcher(init: str | None, device: str):
     if init:
         print(load_init_weights(model, init, "gims", argparse.Namespace(
             keypoint_normalization=None, trust_checkpoint=False)), flush=True)
+        threshold = init_match_threshold(init)
+        if threshold is not None:
+            # The start's own threshold (the shipped file's was picked on validation) travels
+            # with the returned weights, as it would through train.py's export.
+            model.config.match_threshold = threshold
     else:
         descriptor_preserving_init_(model, DEFAULT_SCALE)
     return model.to(device)
+
+
+def carhynet_sha1(weights_dir: str) -> str | None:
+    """sha1 of the folder's car_hynet.pt, recorded with the parts (None for the authors'
+    car_hynet.pth, which load_carhynet also takes)."""
+    from evaluation.cache import file_sha1
+    path = Path(weights_dir) / "car_hynet.pt"
+    return file_sha1(path) if path.is_file() else None
+
+
+def init_match_threshold(init: str) -> float | None:
+    """The match threshold an --init file holds: a weight file's config, or the threshold a
+    run checkpoint's validation picked; None when it holds neither."""
+    from models.weights import load_checkpoint
+    ckpt = load_checkpoint(init)
+    if not isinstance(ckpt, dict):
+        return None
+    for source in (ckpt.get("config"), ckpt.get("validation")):
+        if isinstance(source, dict) and isinstance(source.get("match_threshold"), (int, float)):
+            return float(source["match_threshold"])
+    return None
 
 
 def loss_weights(args) -> dict:
@@ -429,7 +455,7 @@ def train(args) -> dict:
     graph_params = dict(beta=args.beta, alpha=args.alpha, theta=args.theta) \
         if args.graph == "agc" else {}
     meta = {"command": " ".join(sys.argv), "args": dict(vars(args)),
-            "images": len(paths)}
+            "images": len(paths), "carhynet_sha1": carhynet_sha1(args.carhynet_weights)}
     log.write(event="start", images=len(paths), workers=workers, device=args.device,
               gpu=torch.cuda.get_device_name(0) if torch.cuda.is_available() else None)
 
@@ -505,17 +531,33 @@ def join(parts_dir: Path, tag: str, output: Path, carhynet_weights: str | None) 
         raise ValueError(f"{parts_dir}: matcher_{tag} parts hold {len(state)} of "
                          f"{loaded[0]['keys']} tensors")
     model = matcher_from_parts(loaded[0]["config"], state, f"{parts_dir}: matcher_{tag} parts")
+    extra = joined_meta(loaded[0]["meta"], carhynet, f"{parts_dir}: matcher_{tag}")
     target = output / "gims_matcher.pt"
     if carhynet is not None and (output / "car_hynet.pt").exists() and \
             (output / "car_hynet.pt").samefile(carhynet):
         carhynet = None      # already beside it (it failed after writing the matcher)
-    meta = loaded[0]["meta"]
     output.mkdir(parents=True, exist_ok=True)
-    save_gnn_matcher(model, target, {"device_run": {"step": meta.get("step"),
-                                                    "command": meta.get("command")}}, half=True)
+    save_gnn_matcher(model, target, extra, half=True)
     if carhynet is not None:
         shutil.copy2(carhynet, output / "car_hynet.pt")
     return target
+
+
+def joined_meta(meta: dict, carhynet: Path | None, what: str) -> dict:
+    """The joined file's meta: the run's step and command, and the sha1 of the CAR-HyNet the
+    parts were trained on (match.py and evaluate.py check the one beside the matcher against
+    it). ValueError when ``carhynet``, the file to be copied beside it, is another one."""
+    from evaluation.cache import file_sha1
+    extra = {"device_run": {"step": meta.get("step"), "command": meta.get("command")}}
+    trained_on = meta.get("carhynet_sha1")      # parts saved before it was recorded: unknown
+    beside = file_sha1(carhynet) if carhynet is not None else None
+    if trained_on and beside and beside != trained_on:
+        raise ValueError(f"{what} was trained on another CAR-HyNet ({trained_on[:12]}) than "
+                         f"{carhynet} ({beside[:12]}): pass --carhynet_weights the folder it "
+                         f"was trained with")
+    if trained_on or beside:
+        extra["carhynet_sha1"] = trained_on or beside
+    return extra
 
 
 # What save_parts writes in each part, and the type join relies on.

@@ -129,7 +129,8 @@ def _train(rank: int, world: int, device: str, args, task, stop: StopRequest):
     model = task.build_model().to(device)
     opt = make_optimizer(model, args.lr, args.weight_decay, getattr(args, "optimizer", "adam"),
                          parse_group_lrs(getattr(args, "group_lr", None)))
-    ckpt = checkpoint.load(out / "last.pt", task.model_name) if args.resume else {}
+    trust = getattr(args, "trust_checkpoint", False)
+    ckpt = checkpoint.load(out / "last.pt", task.model_name, trust) if args.resume else {}
     total = total_steps(args, task, world, ckpt)
     sched = make_scheduler(opt, args.warmup, total, args.schedule)
     step, epoch, best = 0, 0, -math.inf

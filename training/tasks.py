@@ -349,8 +349,14 @@ class MatcherTask:
     def export(self, model, path: Path, meta: dict) -> None:
         from evaluation.cache import file_sha1
         from models.gnn_matcher import save_gnn_matcher
-        meta = dict(meta, carhynet_sha1=file_sha1(Path(self.args.carhynet_weights) /
-                                                  "car_hynet.pt"))
+        current = Path(self.args.carhynet_weights) / "car_hynet.pt"
+        meta = dict(meta)
+        if "carhynet_sha1" not in meta:        # a run from before the runs recorded theirs
+            meta["carhynet_sha1"] = file_sha1(current)
+        elif current.is_file() and file_sha1(current) != meta["carhynet_sha1"]:
+            print(f"note: the run trained on another CAR-HyNet ({meta['carhynet_sha1'][:12]}) "
+                  f"than {current} holds now; {path} records the one it trained on, so loading "
+                  f"it beside this one warns")
         save_gnn_matcher(model, path, meta, half=True)
 
 
