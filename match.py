@@ -213,8 +213,11 @@ def demo_method(weights_dir) -> tuple[str, str]:
     project's or the authors') are in the weights folder; else scn when CAR-HyNet's is; else
     ssn. ``why`` is printed, so a demo that could not run gims says so instead of quietly
     showing another method."""
-    from models.weights import WEIGHT_FILES, WEIGHTS_DIR
-    folder = Path(weights_dir or WEIGHTS_DIR)
+    from models.weights import WEIGHT_FILES, WeightsNotFoundError, weights_folder
+    folder = weights_folder(weights_dir)
+    if not folder.is_dir():
+        # a mistyped --weights ran SIFT and exited 0, as if the folder held no weights
+        raise WeightsNotFoundError(f"--weights {folder}: no such folder")
     for kind, method, what in (("carhynet", "ssn", "SIFT"), ("gnn", "scn", "CAR-HyNet")):
         if not any((folder / name).is_file() for name in WEIGHT_FILES[kind]):
             return method, f"no {WEIGHT_FILES[kind][0]} in {folder}, so {what} + ratio test"

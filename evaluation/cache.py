@@ -70,8 +70,13 @@ def file_sha1(path: str | Path) -> str:
 
 
 def state_fingerprint(module) -> str:
-    """sha1 of a torch module's state dict (names, dtypes, shapes and values)."""
+    """sha1 of a torch module's state dict (names, dtypes, shapes and values) and of its
+    ``config`` when it has one (the matcher's: match threshold, normalisation, Sinkhorn
+    iterations change its output as much as its weights; a weight file's sha1 holds them)."""
     h = hashlib.sha1()
+    config = getattr(module, "config", None)
+    if hasattr(config, "to_dict"):
+        h.update(json.dumps(config.to_dict(), sort_keys=True, default=str).encode())
     for name, tensor in sorted(module.state_dict().items()):
         t = tensor.detach().cpu().contiguous()
         h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())

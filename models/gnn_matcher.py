@@ -370,11 +370,23 @@ def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.dev
     if not (isinstance(ckpt, dict) and "config" in ckpt):
         from models.reference_checkpoints import load_reference_matcher
         return load_reference_matcher(ckpt, path).to(device).eval()
-    model = GNNMatcher(ckpt["config"])
+    for key, kind in (("config", dict), ("meta", dict), ("ema", (dict, type(None)))):
+        if key in ckpt and not isinstance(ckpt[key], kind):
+            # a None config built the default matcher (threshold 0.2, not the file's)
+            raise ValueError(f"{path}: not a GNN matcher weight file ('{key}' is a "
+                             f"{type(ckpt[key]).__name__})")
+    try:
+        model = GNNMatcher(ckpt["config"])
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{path}: {exc}") from None
     state = ckpt.get("ema") or ckpt.get("model")
     if not isinstance(state, dict):
         raise ValueError(f"{path}: not a GNN matcher weight file (no 'model' state_dict)")
     load_matcher_state(model, state, path)
+    broken = next((k for k, v in model.state_dict().items()
+                   if v.is_floating_point() and not torch.isfinite(v).all()), None)
+    if broken is not None:   # e.g. an fp16 export that overflowed: it would match nothing
+        raise ValueError(f"{path}: key {broken} holds NaN or infinite values")
     model.meta = dict(ckpt.get("meta", {}))
     model.meta.update(source=path, weights=f"GNN matcher {path} (this project's format)")
     return model.to(device).eval()

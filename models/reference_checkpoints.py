@@ -162,36 +162,41 @@ def convert_matcher_state(state: Mapping[str, torch.Tensor], path="the file"
 
 
 def check_state(state: Mapping[str, Any], expected: Mapping[str, torch.Tensor], what: str,
-                source: Mapping[str, str] | None = None) -> dict:
-    """Strict key/shape check of ``state`` against ``expected`` (a model's state_dict).
+                source: Mapping[str, str] | None = None, path=None) -> dict:
+    """Strict key/shape check of ``state`` against ``expected`` (a model's state_dict), and
+    no NaN or infinite value (an fp16 export can overflow; such a network matches nothing).
 
     Returns the state with floating tensors in the model's dtype (fp32). Raises
-    CheckpointFormatError naming the first offending key; ``source`` maps our names to the
-    file's, so that a message uses the spelling the user finds in their file.
+    CheckpointFormatError naming ``path`` (a folder holds two networks) and the first
+    offending key; ``source`` maps our names to the file's, so that a message uses the
+    spelling the user finds in their file.
     """
     source = dict(source or {})
+    at = f"{path}: " if path is not None else ""
 
     def name(key: str) -> str:                          # the file's spelling of a key
         return source.get(key, key)
 
     for key in state:
         if key not in expected:
-            raise CheckpointFormatError(f"unexpected key {name(key)} in the {what} state_dict")
+            raise CheckpointFormatError(f"{at}unexpected key {name(key)} in the {what} state_dict")
     for key in expected:
         if key not in state:
             theirs = _their_name(key) if source else key
-            raise CheckpointFormatError(f"missing key {theirs} in the {what} state_dict")
+            raise CheckpointFormatError(f"{at}missing key {theirs} in the {what} state_dict")
     out = OrderedDict()
     for key, want in expected.items():
         value = state[key]
         if not isinstance(value, torch.Tensor):
             raise CheckpointFormatError(
-                f"key {name(key)} holds a {type(value).__name__}, not a tensor")
+                f"{at}key {name(key)} holds a {type(value).__name__}, not a tensor")
         if tuple(value.shape) != tuple(want.shape):
             raise CheckpointFormatError(
-                f"key {name(key)} has shape {tuple(value.shape)}, expected {tuple(want.shape)}")
+                f"{at}key {name(key)} has shape {tuple(value.shape)}, expected {tuple(want.shape)}")
         both_float = value.is_floating_point() and want.is_floating_point()
         out[key] = value.to(want.dtype) if both_float else value
+        if out[key].is_floating_point() and not torch.isfinite(out[key]).all():
+            raise CheckpointFormatError(f"{at}key {name(key)} holds NaN or infinite values")
     return out
 
 
@@ -220,7 +225,7 @@ def load_reference_matcher(ckpt: Any, path):
     raw, entry = select_matcher_state(ckpt, path)
     state, source, notes = convert_matcher_state(raw, path)
     model = GNNMatcher(reference_matcher_config())
-    model.load_state_dict(check_state(state, model.state_dict(), "GMatcher", source))
+    model.load_state_dict(check_state(state, model.state_dict(), "GMatcher", source, path))
     meta = {"format": FORMAT_REFERENCE, "source": str(path), "entry": entry,
             "conversions": notes}
     if isinstance(ckpt, Mapping):
@@ -266,7 +271,7 @@ def load_carhynet_file(path, ckpt: Any):
     from models.carhynet import CARHyNet
     state, fmt, notes = carhynet_state(ckpt, path)
     model = CARHyNet()
-    model.load_state_dict(check_state(state, model.state_dict(), "CAR-HyNet"))
+    model.load_state_dict(check_state(state, model.state_dict(), "CAR-HyNet", path=path))
     model.meta = {"format": fmt, "source": str(path), "conversions": notes,
                   "weights": _carhynet_description(path, fmt, notes)}
     return model.eval()
@@ -334,6 +339,11 @@ def init_state(ckpt: Any, path, model_name: str) -> tuple[dict, dict, str | None
         state, fmt, notes = carhynet_state(ckpt, path)
         return state, {}, None, _carhynet_description(path, fmt, notes)
     if isinstance(ckpt, Mapping) and "config" in ckpt and _is_state_dict(ckpt.get("model")):
+        for key, ok in (("config", isinstance(ckpt["config"], Mapping)),
+                        ("ema", ckpt.get("ema") is None or _is_state_dict(ckpt["ema"]))):
+            if not ok:
+                raise CheckpointFormatError(f"{path}: not a GNN matcher weight file ('{key}' is "
+                                            f"a {type(ckpt[key]).__name__})")
         norm = dict(ckpt["config"]).get("keypoint_normalization")   # this project's weight file
         return dict(ckpt.get("ema") or ckpt["model"]), {}, norm, f"GNN matcher {path}"
     raw, entry = select_matcher_state(ckpt, path)
@@ -385,7 +395,7 @@ def load_init_weights(model, path, model_name: str, args) -> str:
     if model_name != "carhynet":
         from models.gnn_matcher import widen_keypoint_encoder
         state = widen_keypoint_encoder(state, model.state_dict())   # (x, y) start -> xy_scale
-    model.load_state_dict(check_state(state, model.state_dict(), what, source))
+    model.load_state_dict(check_state(state, model.state_dict(), what, source, path))
     line = f"init: {description}"
     if model_name != "carhynet":
         if getattr(args, "keypoint_normalization", None) is None and norm:

@@ -254,6 +254,20 @@ def test_prediction_key_follows_the_settings_a_method_uses():
     assert key("gims", opts) != key("gims", replace(opts, refine=True))
 
 
+def test_an_in_process_matchers_fingerprint_holds_its_config():
+    """evaluate.main(argv, nets): two matchers with the same weights and another match
+    threshold got one prediction-cache key, so the second reused the first's matches."""
+    from evaluation.cache import state_fingerprint
+    torch.manual_seed(0)
+    a = GNNMatcher({"attention_layers": ["self", "cross"]})
+    b = GNNMatcher({"attention_layers": ["self", "cross"]})
+    b.load_state_dict(a.state_dict())
+    assert state_fingerprint(a) == state_fingerprint(b)
+    b.config.match_threshold = 0.02
+    assert state_fingerprint(a) != state_fingerprint(b)
+    assert state_fingerprint(CARHyNet()) != state_fingerprint(CARHyNet())   # random weights
+
+
 @pytest.fixture
 def fake_oxford(tmp_path):
     """<root>/oxford-affine/graf: a textured 320x240 photograph and five known warps of it."""

@@ -357,6 +357,12 @@ def test_demo_method_says_why_it_is_not_gims(tmp_path):
     assert match.demo_method(tmp_path)[0] == "scn"
 
 
+def test_a_demo_with_a_mistyped_weights_folder_is_refused(tmp_path, capsys):
+    assert match.main(["--weights", str(tmp_path / "wieghts")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: --weights {tmp_path / 'wieghts'}: no such folder\n"
+
+
 def test_graph_viz_on_a_demo_that_resolves_to_a_non_graph_method_is_an_error(tmp_path, capsys):
     assert match.main(["--weights", str(tmp_path), "--graph_viz", str(tmp_path / "g.png")]) == 2
     err = capsys.readouterr().err

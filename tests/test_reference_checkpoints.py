@@ -482,6 +482,53 @@ def test_carhynet_is_loaded_strictly_too(tmp_path):
         load_carhynet(tmp_path)
 
 
+def _project_matcher_file(path, **changes):
+    """A small matcher file in this project's format, with some entries replaced."""
+    model = GNNMatcher({"attention_layers": ["self", "cross"], "match_threshold": 0.02})
+    save_gnn_matcher(model, path)
+    ckpt = torch.load(path, weights_only=True)
+    ckpt.update(changes)
+    torch.save(ckpt, path)
+
+
+@pytest.mark.parametrize("changes, words", [
+    (dict(meta=None), "'meta' is a NoneType"),
+    (dict(meta="notes"), "'meta' is a str"),
+    (dict(config=None), "'config' is a NoneType"),   # it loaded with the default threshold
+    (dict(ema=torch.zeros(3)), "'ema' is a Tensor"),
+    (dict(config={"num_heads": 3}), "not divisible by num_heads 3"),
+    (dict(config={"newkey": 1}), "unknown GNNMatcher config keys: ['newkey']"),
+])
+def test_a_malformed_matcher_file_is_one_line_naming_it(tmp_path, capsys, changes, words):
+    path = tmp_path / MATCHER
+    _project_matcher_file(path, **changes)
+    with pytest.raises(ValueError) as info:
+        load_gnn_matcher(path)
+    assert str(info.value).startswith(f"{path}: ") and words in str(info.value)
+    if changes.get("config", {}) is None or "ema" in changes:   # train.py --init's reader
+        from models.reference_checkpoints import init_state
+        with pytest.raises(CheckpointFormatError, match=f"^{path}: .*{words}"):
+            init_state(torch.load(path, weights_only=True), path, "gims")
+
+
+def test_weights_with_nan_or_inf_are_refused_naming_file_and_key(tmp_path):
+    path = tmp_path / MATCHER
+    model = GNNMatcher({"attention_layers": ["self", "cross"]})
+    with torch.no_grad():
+        model.final_proj.weight[0, 0] = float("inf")
+    save_gnn_matcher(model, path, half=True)
+    with pytest.raises(ValueError, match=rf"^{path}: key final_proj.weight holds NaN or inf"):
+        load_gnn_matcher(path)
+    torch.manual_seed(0)
+    net = CARHyNet()
+    with torch.no_grad():
+        next(net.parameters())[0] = float("nan")
+    save_carhynet(net, tmp_path / "car_hynet.pt")
+    with pytest.raises(CheckpointFormatError, match=rf"^{tmp_path / 'car_hynet.pt'}: key "
+                                                     rf"\S+ holds NaN or infinite values"):
+        load_carhynet(tmp_path)
+
+
 def test_truncated_file_is_a_clear_error(tmp_path, authors_dir, capsys):
     data = (authors_dir / MATCHER).read_bytes()
     (tmp_path / MATCHER).write_bytes(data[: len(data) // 2])

@@ -18,6 +18,8 @@ from training.distributed import (DeviceError, bf16_warning, launch, native_cpu_
 TINY = ["--size", "160", "120", "--max_keypoints", "96", "--heldout", "1", "--val", "1",
         "--val_pairs", "1", "--cache_workers", "1", "--log_every", "1", "--save_every", "1"]
 CARHYNET = ["--model", "carhynet", "--batch_size", "16", "--pairs_per_batch", "2"]
+# BatchNorm buffers follow the data in train mode, also at --lr 0.
+BATCHNORM_STATISTICS = ("running_mean", "running_var", "num_batches_tracked")
 
 
 @pytest.fixture(scope="module")
@@ -110,9 +112,10 @@ def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_
                 "--init", str(weights / "gims_matcher.pt"), "--lr", "0", *TINY], tmp_path) == 0
     shipped = torch.load(weights / "gims_matcher.pt", weights_only=True)["model"]
     tuned = checkpoint.load(out_i / "last.pt", "gims")["model"]
-    for k, v in shipped.items():
-        if k.endswith("weight") and v.is_floating_point():
-            torch.testing.assert_close(tuned[k], v.float())   # lr 0: nothing moved
+    assert set(tuned) == set(shipped)
+    for k, v in shipped.items():     # lr 0: no parameter moved (biases and bin_score too)
+        if not k.endswith(BATCHNORM_STATISTICS):   # which train mode updates from the data
+            torch.testing.assert_close(tuned[k], v.float() if v.is_floating_point() else v)
     # a new car_hynet.pt written beside the matcher fitted to the old one is said at once
     capsys.readouterr()
     # (--export_only takes the run's --model, as --resume does)
@@ -120,6 +123,39 @@ def test_carhynet_then_gims_train_on_a_tiny_folder_and_resume(photo_folder, tmp_
                 "--export_checkpoint", "last.pt"], tmp_path) == 0
     assert f"note: {weights / 'gims_matcher.pt'} was trained on another CAR-HyNet" in \
         capsys.readouterr().out
+
+
+def test_rng_state_round_trips_through_a_safe_load(tmp_path):
+    """The three generators come back from a checkpoint read with weights_only=True."""
+    import random
+    from training.checkpoint import rng_state, set_rng_state
+
+    def draw():
+        return torch.rand(3).tolist(), np.random.rand(3).tolist(), random.random()
+
+    torch.manual_seed(1), np.random.seed(2), random.seed(3)
+    draw()
+    torch.save({"rng": rng_state()}, tmp_path / "c.pt")
+    first = draw()
+    draw()
+    set_rng_state(torch.load(tmp_path / "c.pt", weights_only=True)["rng"])
+    assert draw() == first
+
+
+def test_resumed_carhynet_run_equals_an_uninterrupted_one(photo_folder, tmp_path):
+    """CAR-HyNet draws from the global generator (dropout): a resume equals the whole run
+    only when last.pt gives the generators back."""
+    common = [*CARHYNET, "--pairs", "cache", "--data", str(photo_folder), "--val_every", "100",
+              *TINY]
+    assert run([*common, "--output", str(tmp_path / "whole"), "--max_steps", "3"], tmp_path) == 0
+    assert run([*common, "--output", str(tmp_path / "cut"), "--max_steps", "2"], tmp_path) == 0
+    assert run(["--output", str(tmp_path / "cut"), "--max_steps", "3", "--resume"],
+               tmp_path) == 0
+    whole = checkpoint.load(tmp_path / "whole" / "last.pt", "carhynet")["model"]
+    cut = checkpoint.load(tmp_path / "cut" / "last.pt", "carhynet")["model"]
+    assert set(whole) == set(cut)
+    for k, v in whole.items():
+        assert torch.equal(v, cut[k]), k
 
 
 def _train_and_save(rank, world, device, args):
@@ -679,8 +715,9 @@ def test_resumed_matcher_run_equals_an_uninterrupted_one(photo_folder, random_ca
     assert run([*common, "--output", str(tmp_path / "again"), "--max_steps", "1", "--lr", "0",
                 "--init", str(tmp_path / "whole" / "last.pt")], tmp_path) == 0
     again = checkpoint.load(tmp_path / "again" / "last.pt", "gims")
+    assert set(again["model"]) == set(whole["model"])
     for k, v in whole["model"].items():
-        if k.endswith("weight"):
+        if not k.endswith(BATCHNORM_STATISTICS):
             assert torch.equal(v, again["model"][k]), k
 
 
@@ -858,7 +895,7 @@ def test_a_run_that_trains_only_the_bin_score(photo_folder, random_carhynet_dir,
     last = checkpoint.load(tmp_path / "bin" / "last.pt", "gims")["model"]
     assert float(last["bin_score"]) != float(start["bin_score"])
     assert all(torch.equal(v, start[k]) for k, v in last.items() if k != "bin_score"
-               and not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
+               and not k.endswith(BATCHNORM_STATISTICS))
     assert run([*common, "--output", str(tmp_path / "typo"), "--group_lr", "bin=1"],
                tmp_path) == 2
     err = capsys.readouterr().err
@@ -897,7 +934,8 @@ def test_matcher_validation_over_several_warp_seeds(photo_folder, random_carhyne
 
 
 def test_matcher_validation_with_the_refinement_scores_refined_ends(photo_folder,
-                                                                     random_carhynet_dir, tmp_path):
+                                                                     random_carhynet_dir, tmp_path,
+                                                                     monkeypatch):
     """--val_refine: the validation keeps each image in grey and scores the refined matches;
     a run validated one way cannot be resumed under the other."""
     from models.gnn_matcher import GNNMatcher
@@ -911,9 +949,17 @@ def test_matcher_validation_with_the_refinement_scores_refined_ends(photo_folder
     plain = MatcherValidation(photo_folder, carhynet, "fp", **common)
     refined = MatcherValidation(photo_folder, carhynet, "fp", refine=True, **common)
     assert plain.items[0][1].gray is None and refined.items[0][1].gray is not None
+    import matching.pipeline as pipeline
+    calls = []
+    refine = pipeline.refine_matches
+    monkeypatch.setattr(pipeline, "refine_matches",
+                        lambda *a, **k: calls.append(len(a[2])) or refine(*a, **k))
     net = descriptor_preserving_init_(GNNMatcher())
-    a, b = plain(net)["by_threshold"]["t0.02"], refined(net)["by_threshold"]["t0.02"]
-    assert np.isfinite([a["auc5"], b["auc5"]]).all() and b["correct"] >= 0
+    a = plain(net)["by_threshold"]["t0.02"]
+    assert calls == []
+    b = refined(net)["by_threshold"]["t0.02"]
+    assert calls and max(calls) > 0            # the scored ends are the refined ones
+    assert np.isfinite([a["auc5"], b["auc5"]]).all()
     args = train.parse_args([*GIMS, "--data", str(photo_folder), "--val_refine"])
     with pytest.raises(ValueError, match="val_refine False -> True"):
         check_same_validation(args, {})                  # a run from before the flag: unrefined
