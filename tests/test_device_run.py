@@ -125,6 +125,25 @@ def test_dry_run_on_cpu_trains_probes_and_joins(packed, random_carhynet_dir, tmp
     assert not (tmp_path / "bad" / "gims_matcher.pt").exists()
 
 
+def test_an_untrusted_init_names_the_flag_device_run_takes(tmp_path, capsys):
+    """The safe loader's refusal names --trust_checkpoint, which device_run train now has."""
+    import numpy as np
+    from models.gnn_matcher import GNNMatcher, save_gnn_matcher
+    init = tmp_path / "init.pt"
+    save_gnn_matcher(GNNMatcher({"match_threshold": 0.05}), init)
+    ckpt = torch.load(init, weights_only=True)
+    ckpt["meta"]["lr"] = np.float64(1e-4)        # a NumPy value: refused by the safe loader
+    torch.save(ckpt, init)
+    from models.weights import UntrustedCheckpointError
+    with pytest.raises(UntrustedCheckpointError, match="--trust_checkpoint"):
+        device_run.build_matcher(str(init), "cpu")
+    model = device_run.build_matcher(str(init), "cpu", trust_checkpoint=True)
+    assert model.config.match_threshold == 0.05
+    args = device_run.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
+                                  "--device", "cpu", "--trust_checkpoint"])
+    assert args.trust_checkpoint
+
+
 def test_bad_flags_are_one_line_errors(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         device_run.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path),

@@ -255,7 +255,7 @@ class PairPipeline:
 
 # --------------------------------------------------------------------------- train (device)
 
-def build_matcher(init: str | None, device: str):
+def build_matcher(init: str | None, device: str, trust_checkpoint: bool = False):
     """The matcher with the pure-torch SAGE, from ``init`` (a weight file or run checkpoint)
     or, without one, in the descriptor-preserving initialisation."""
     from models.gnn_matcher import GNNMatcher
@@ -264,8 +264,8 @@ def build_matcher(init: str | None, device: str):
     model = GNNMatcher({"sage_backend": "torch"})
     if init:
         print(load_init_weights(model, init, "gims", argparse.Namespace(
-            keypoint_normalization=None, trust_checkpoint=False)), flush=True)
-        threshold = init_match_threshold(init)
+            keypoint_normalization=None, trust_checkpoint=trust_checkpoint)), flush=True)
+        threshold = init_match_threshold(init, trust_checkpoint)
         if threshold is not None:
             # The start's own threshold (the shipped file's was picked on validation) travels
             # with the returned weights, as it would through train.py's export.
@@ -283,11 +283,11 @@ def carhynet_sha1(weights_dir: str) -> str | None:
     return file_sha1(path) if path.is_file() else None
 
 
-def init_match_threshold(init: str) -> float | None:
+def init_match_threshold(init: str, trust_checkpoint: bool = False) -> float | None:
     """The match threshold an --init file holds: a weight file's config, or the threshold a
     run checkpoint's validation picked; None when it holds neither."""
     from models.weights import load_checkpoint
-    ckpt = load_checkpoint(init)
+    ckpt = load_checkpoint(init, "cpu", trust_checkpoint)
     if not isinstance(ckpt, dict):
         return None
     for source in (ckpt.get("config"), ckpt.get("validation")):
@@ -430,7 +430,7 @@ def prepare_run(args) -> tuple[list[str], torch.nn.Module, torch.optim.Optimizer
         raise type(exc)(f"--carhynet_weights: {exc}") from None
     torch.manual_seed(args.seed)                   # after CAR-HyNet's own random init
     random.seed(args.seed)
-    model = build_matcher(args.init, args.device)
+    model = build_matcher(args.init, args.device, args.trust_checkpoint)
     model.train()
     opt = make_optimizer(model, args.lr, args.weight_decay, args.optimizer, group_lrs)
     return paths, model, opt
@@ -640,6 +640,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="patches + CAR-HyNet in the pair workers (default: --device)")
     t.add_argument("--workers", type=int, default=0, help="pair processes (0: cores - 1)")
     t.add_argument("--init", default="weights/gims_matcher.pt")
+    t.add_argument("--trust_checkpoint", action="store_true",
+                   help="allow a full unpickle of an --init file the safe loader refuses (the "
+                        "authors' checkpoint when it holds NumPy values): only for files you "
+                        "trust")
     t.add_argument("--carhynet_weights", default="weights")
     t.add_argument("--optimizer", choices=["adam", "adam_fanin", "sgd"], default="sgd")
     t.add_argument("--lr", type=float, default=1e-4)
