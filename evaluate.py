@@ -44,7 +44,7 @@ from evaluation import figures, report  # noqa: E402
 from evaluation.harness import (Protocol, check_weights, find_pair,  # noqa: E402
                                 load_networks, paired_differences, parse_grid,
                                 read_prediction, resolve_methods, run_method, run_param_grid,
-                                summarize)
+                                on_common_pairs, summarize)
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
 from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least,  # noqa: E402
@@ -117,7 +117,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--theta", type=int, default=7, help="AGC minimum subgraph size θ")
     g.add_argument("--match_threshold", type=float, help="GNN confidence (default: the weights')")
     g.add_argument("--size_dustbin", type=float, nargs=2, metavar=("SLOPE", "FROM"),
-                   help="GNN: keypoint i's dustbin score + SLOPE x max(0, log2(size_i / FROM)) for its SIFT size in px (default: the weights' own; 0 8 is the paper's single dustbin score)")
+                   help="GNN: keypoint i's dustbin score + SLOPE x max(0, log2(size_i / "
+                        "FROM)) for its SIFT size in px (default: the weights' own; 0 8 is the "
+                        "paper's single dustbin score)")
     g.add_argument("--ratio", type=float, default=0.8, help="NNDR ratio (ssn, scn)")
     g.add_argument("--mutual", action="store_true", help="NNDR: mutual nearest neighbours only")
     g.add_argument("--refit_px", type=float,
@@ -160,7 +162,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--debug", action="store_true", help="show full tracebacks")
     p.add_argument("--keep_going", action="store_true",
                    help="tabulate even when some pairs raised an exception (they are listed as "
-                        "errors and left out of the numbers); without it such a run exits 1")
+                        "errors and left out of every method's numbers); without it such a run "
+                        "exits 1")
     args = p.parse_args(argv)
     _check(p, args)
     return args
@@ -360,6 +363,7 @@ def _predict(ctx) -> dict:
 
 
 def _auc(ctx, records) -> None:
+    records, left_out = on_common_pairs(records)
     summaries = {m: summarize(recs, ctx["protocol"]) for m, recs in records.items()}
     ctx["tables"]["auc"] = summaries
     differences = paired_differences(records, "ssn", ctx["protocol"].thresholds[0])
@@ -382,6 +386,10 @@ def _auc(ctx, records) -> None:
     if ctx["options"].ransac_seed != RANSAC_SEED:
         description += (f". RANSAC seeded with {ctx['options'].ransac_seed} instead of the "
                         f"protocol's {RANSAC_SEED} (--ransac_seed)")
+    if left_out:
+        description += (f". {len(left_out)} pair(s) on which a method raised an exception "
+                        f"(--keep_going; per_pair.csv) are left out of every method's figures, "
+                        f"so all are compared on the same pairs")
     groups = {label: {m: summarize([r for r in recs if r.scene.startswith(prefix)],
                                    ctx["protocol"]) for m, recs in records.items()}
               for label, prefix in ctx["set"].scene_groups}
@@ -395,6 +403,7 @@ def _auc(ctx, records) -> None:
 
 
 def _mn(ctx, records) -> None:
+    records, _ = on_common_pairs(records)     # the same pairs for every method (--keep_going)
     figures.plot_match_numbers(records, ctx["out"] / "match_number.png",
                                f"Match Number — {ctx['set'].name} ({len(ctx['pairs'])} pairs)",
                                ctx["protocol"].correct_threshold)
@@ -402,6 +411,7 @@ def _mn(ctx, records) -> None:
 
 
 def _oxford(ctx, records) -> None:
+    records, _ = on_common_pairs(records)     # the same pairs for every method (--keep_going)
     print(report.oxford_report(records, ctx["skipped"], ctx["out"],
                                ctx["protocol"].correct_threshold))
     ctx["outputs"] += ["oxford.md", "oxford.csv", "oxford.json"]

@@ -322,6 +322,11 @@ def main(argv=None) -> int:
         c = out["correct"]
         print(f"{method} ({out['pairs']} pairs{seeds}): " + "  ".join(cells) +
               f"  GT-correct {c[0]:+.1f} [{c[1]:+.1f}, {c[2]:+.1f}]")
+        only_a, only_b = len(set(a) - set(b)), len(set(b) - set(a))
+        if only_a or only_b:
+            # e.g. a pair that raised in one run: left out of both sides, which can favour it
+            print(f"  note: {only_a} pair(s) only in A and {only_b} only in B are left out (a "
+                  f"pair whose method raised, or --limit / another pair list)")
     return 0
 
 

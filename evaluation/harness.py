@@ -301,9 +301,24 @@ def run_method(spec: MethodSpec, pairs: list[PairSpec], options: MatchOptions, c
                      overwrite, progress=progress)
 
 
+def on_common_pairs(records: dict[str, list[PairRecord]]
+                    ) -> tuple[dict[str, list[PairRecord]], list[str]]:
+    """(each method's records without the pairs another method raised on, those pairs): with
+    --keep_going, every method's figures are then over the same pairs (a method that crashed
+    on its hardest pairs otherwise scored over the easier rest). A method's own errored
+    records stay, for ``summarize``'s ``errors``; a method that ran no pair at all leaves the
+    others' pairs alone (it has no figure to compare)."""
+    left_out = {r.pair for recs in records.values() if any(not r.error for r in recs)
+                for r in recs if r.error}
+    kept = {m: [r for r in recs if r.error or r.pair not in left_out]
+            for m, recs in records.items()}
+    return kept, sorted(left_out)
+
+
 def summarize(records: list[PairRecord], protocol: Protocol = Protocol()) -> dict:
     """Per-method numbers of the AUC table: means over the pairs that ran (failures count as
-    infinite error); pairs whose method raised are counted in ``errors`` and left out."""
+    infinite error); pairs whose method raised are counted in ``errors`` and left out (and,
+    through ``on_common_pairs``, out of every other method's figures too)."""
     errors = sum(bool(r.error) for r in records)
     records = [r for r in records if not r.error]
     t = auc_table([r.corner_error for r in records], protocol.thresholds)

@@ -98,8 +98,11 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
                      f"{fmt(s['keypoints0'], 0)}/{fmt(s['keypoints1'], 0)}",
                      fmt(s["time"], 2) + ("†" if s.get("features_reused") else "")])
         p = paper.get(_label(m))
-        csv_rows.append(dict(method=m, label=_label(m), status="ok", pairs=s["pairs"],
-                             failed=s["failed"], errors=s["errors"], amn=s["amn"], correct=s["correct"],
+        # a method that raised on every pair has no figure: not "ok"
+        status = "errored" if s["errors"] and not s["pairs"] else "ok"
+        csv_rows.append(dict(method=m, label=_label(m), status=status, pairs=s["pairs"],
+                             failed=s["failed"], errors=s["errors"], amn=s["amn"],
+                             correct=s["correct"],
                              matches=s["matches"], keypoints0=s["keypoints0"],
                              keypoints1=s["keypoints1"], time_s=s["time"], cached=s["cached"],
                              features_reused=s.get("features_reused", 0),
@@ -120,7 +123,7 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
           f"fails. AMN = mean RANSAC inliers per pair; GT-correct = matches with reprojection "
           f"< {protocol.correct_threshold:g} px under the true H. errors = pairs whose method "
           f"raised an exception (listed in per_pair.csv): they are left out of every column, "
-          f"never counted as failures.", "",
+          f"never counted as failures, and out of every other method's figures too.", "",
           "Failures counted as infinite error:", "", md_table(head, rows), "",
           *([_REUSED_NOTE, ""] if any(s.get("features_reused") for s in summaries.values())
             else []),
@@ -182,12 +185,14 @@ def _signed(value: float) -> str:
 def _differences_block(differences: dict, baseline: str) -> str:
     """How sure each AUC difference against the baseline is, as a markdown paragraph + table."""
     first = next(iter(differences.values()))
+    # the resample count of a method with pairs (one that shares none with the baseline has 0)
+    samples = max(d.samples for d in differences.values())
     t = f"{first.threshold:g}"
     rows = [[_label(m), _signed(d.difference), f"[{_signed(d.low)}, {_signed(d.high)}]",
              d.n_pairs] for m, d in differences.items()]
     return "\n".join([
         f"AUC@{t} of each method minus {_label(baseline)}'s on the same pairs, with a 95 % "
-        f"paired-bootstrap interval ({first.samples:,} resamples of the pairs): an interval "
+        f"paired-bootstrap interval ({samples:,} resamples of the pairs): an interval "
         f"that holds 0 means the difference is within chance on this many pairs.", "",
         md_table(["method", f"AUC@{t} − {_label(baseline)}", "95 % interval", "pairs"], rows)])
 

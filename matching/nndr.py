@@ -45,6 +45,10 @@ def nndr_match(desc0: np.ndarray, desc1: np.ndarray, ratio: float = DEFAULT_RATI
     d1 = torch.from_numpy(np.ascontiguousarray(desc1, np.float32))
     dist, idx = _two_nearest(d0, d1)
     r = dist[:, 0] / dist[:, 1].clamp_min(1e-12)
+    # Two candidates with the same descriptor (a repeated pattern: tiles, screenshots) are a
+    # tie, ratio 1; their distances are equal but not exactly 0 in the expanded form, so 0/0
+    # scored some as perfect matches (confidence 1) to an arbitrary copy.
+    r[(d1[idx[:, 0]] == d1[idx[:, 1]]).all(dim=1)] = 1.0
     ok = r < ratio
     if mutual:
         _, back = _two_nearest(d1, d0)

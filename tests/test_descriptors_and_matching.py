@@ -69,6 +69,18 @@ def test_nndr_on_hand_made_descriptors():
     assert nndr_match(d0[:0], d1)[0].shape == (0,)
 
 
+def test_nndr_rejects_a_descriptor_that_image_1_holds_twice():
+    """A repeated pattern gives identical descriptors: the two nearest are a tie (ratio 1),
+    not a perfect match to one copy (0 / 0 read as ratio 0, confidence 1)."""
+    gen = np.random.default_rng(0)
+    d0 = gen.normal(size=(20, 128)).astype(np.float32)
+    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
+    d1 = np.concatenate([d0, d0[:5]])         # rows 0-4 twice, 5-19 once
+    m, conf = nndr_match(d0, d1, ratio=0.8)
+    assert (m[:5] == -1).all() and (conf[:5] == 0).all()
+    assert m[5:].tolist() == list(range(5, 20)) and (conf[5:] > 0.99).all()
+
+
 @pytest.mark.parametrize("desc0, desc1, says", [
     (np.zeros((3, 128)), np.zeros((4, 64)), "descriptors of different widths: desc0 has 128, "
                                            "desc1 64"),

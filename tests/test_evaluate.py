@@ -143,6 +143,42 @@ def test_a_crash_is_an_error_not_a_failed_pair(tmp_path, capsys, random_weights)
     rows = {r["method"]: r for r in read_csv(tmp_path / "b" / "auc.csv")}
     assert rows["dgims"]["errors"] == "2" and rows["dgims"]["failed"] == "0"
     assert rows["dgims"]["pairs"] == "0" and rows["ssn"]["errors"] == "0"
+    assert rows["ssn"]["pairs"] == "2"      # a method that ran nothing leaves ssn's pairs
+    assert rows["dgims"]["status"] == "errored" and rows["ssn"]["status"] == "ok"
+
+
+class FirstCallExplodes(torch.nn.Module):
+    """A GNN matcher that raises on its first pair only, and matches nothing after."""
+
+    def __init__(self):
+        super().__init__()
+        self.config = GNNMatcher(dict(attention_layers=[])).config
+        self.weight = torch.nn.Parameter(torch.zeros(1))
+        self.calls = 0
+
+    def forward(self, data, match_threshold=None, size_dustbin=None):
+        self.calls += 1
+        if self.calls == 1:
+            raise IndexError("index 7 is out of bounds")
+        n, m = len(data["keypoints0"]), len(data["keypoints1"])
+        none = torch.full((n,), -1), torch.full((m,), -1)
+        return {"matches0": none[0], "matches1": none[1], "matching_scores0": torch.zeros(n),
+                "matching_scores1": torch.zeros(m),
+                "log_assignment": torch.full((n + 1, m + 1), -1e9)}
+
+
+def test_keep_going_compares_every_method_on_the_same_pairs(tmp_path, random_weights):
+    """A pair one method raised on is left out of every method's figures: dgims crashed on
+    its first pair, so ssn's AUC is over the second pair only, like dgims'."""
+    nets = {"carhynet": None, "gnn": FirstCallExplodes()}
+    assert evaluate.main([str(a) for a in [
+        "--set", "samples", "--methods", "ssn,dgims", "--weights", random_weights, "--limit", 2,
+        "--tables", "auc", *FAST, "--output", tmp_path / "o", "--keep_going"]], nets) == 0
+    rows = {r["method"]: r for r in read_csv(tmp_path / "o" / "auc.csv")}
+    assert rows["dgims"]["errors"] == "1" and rows["dgims"]["pairs"] == "1"
+    assert rows["ssn"]["errors"] == "0" and rows["ssn"]["pairs"] == "1"
+    assert "1 pair(s) on which a method raised" in (tmp_path / "o" / "auc.md").read_text()
+    assert len(read_csv(tmp_path / "o" / "per_pair.csv")) == 4     # every record is kept
 
 
 def test_asking_only_for_methods_without_weights_is_an_error(tmp_path, capsys):

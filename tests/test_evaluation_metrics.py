@@ -136,6 +136,7 @@ def test_compare_evaluations_pairs_two_runs_by_pair_name(tmp_path, capsys):
                      "dgims"]) == 0
     text = capsys.readouterr().out
     assert "gims (2 pairs): AUC@5 +45.00" in text and "dgims: not in both runs" in text
+    assert "note: 2 pair(s) only in A and 0 only in B are left out" in text   # r, and s raised
     assert cmp.main([str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
     # comma lists pool folders position by position: the same pair name in two folders counts
     # twice
