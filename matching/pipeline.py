@@ -100,6 +100,8 @@ def check_agc_settings(beta: float, alpha: float, theta: int) -> None:
         ok, what = AGC_RANGES[name]
         if not ok(value):
             raise ValueError(f"AGC's {name} must be {what}, got {value:g}")
+    if not float(theta).is_integer():    # a component size (the CLI takes integers only)
+        raise ValueError(f"AGC's theta must be a whole number of vertices, got {theta:g}")
 
 
 def network_fingerprint(net) -> str | None:
@@ -203,9 +205,11 @@ def _working_image(image: np.ndarray, opts: MatchOptions, notices: list, name: s
     h, w = image.shape[:2]
     if opts.resize is not None:
         tw, th = opts.resize
-    elif opts.max_side and max(w, h) > opts.max_side:
-        s = opts.max_side / max(w, h)
-        tw, th = max(64, int(round(w * s))), max(64, int(round(h * s)))
+    elif opts.max_side and max(w, h) > opts.max_side and min(w, h) > MIN_SIDE:
+        # One scale for both sides (a 2000x64 strip was matched at 1600x64, stretched), but
+        # never a short side under MIN_SIDE: a long strip stays longer than max_side instead.
+        s = max(opts.max_side / max(w, h), MIN_SIDE / min(w, h))
+        tw, th = int(round(w * s)), int(round(h * s))
         notices.append(f"{name} is {w}x{h}: matched at {tw}x{th}, coordinates reported in {w}x{h}")
     else:
         return image, (1.0, 1.0)
@@ -448,6 +452,14 @@ class Matcher:
         return pts1, refined1, votes
 
     def _check_descriptors(self, feats: ImageFeatures, name: str) -> None:
+        """Features built by hand, checked alike for every method (ssn matched 40 descriptor
+        rows against 50 keypoints without a word, dgims raised an IndexError)."""
+        desc, xy = np.asarray(feats.descriptors), np.asarray(feats.kpts.xy)
+        if desc.ndim != 2 or len(desc) != len(xy):
+            raise ValueError(f"{name}: descriptors of shape {desc.shape} for {len(xy)} "
+                             f"keypoints: one row per keypoint")
+        if not np.isfinite(desc).all() or not np.isfinite(xy).all():
+            raise ValueError(f"{name}: its descriptors or keypoints hold NaN or inf")
         mine = self.descriptor_settings()["descriptor"]
         if feats.descriptor is not None and feats.descriptor != mine:
             raise ValueError(f"{name}: its features hold {feats.descriptor} descriptors, and "

@@ -252,9 +252,12 @@ def test_device_error_names_the_cuda_devices_there_are(monkeypatch):
         MatchOptions(method="ssn", device="cuda:3").validate()
 
 
-@pytest.mark.parametrize("setting, says", [(dict(beta=float("nan")), "beta must be > 0 and finite, got nan"),
-                                           (dict(alpha=101.0), "alpha must be in [0, 100]"),
-                                           (dict(theta=-1), "theta must be >= 0")])
+@pytest.mark.parametrize("setting, says", [
+    (dict(beta=float("nan")), "beta must be > 0 and finite, got nan"),
+    (dict(alpha=101.0), "alpha must be in [0, 100]"),
+    (dict(theta=-1), "theta must be >= 0"),
+    (dict(theta=2.5), "theta must be a whole number of vertices, got 2.5"),
+])
 def test_agc_settings_out_of_range_are_refused_by_the_matcher(setting, says):
     """The same AGC_RANGES as the scripts' --beta/--alpha/--theta; NaN fails every test."""
     with pytest.raises(ValueError, match=re.escape(says)):

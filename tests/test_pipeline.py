@@ -301,3 +301,41 @@ def test_features_masked_after_their_graph_was_built_get_a_graph_that_fits(warpe
     with pytest.raises(ValueError, match=f"graph was built on {len(f0.kpts)} keypoints and "
                                          f"they hold {len(keep)}"):
         matcher.match_features(replace(masked, graph_settings=None), f1)
+
+
+@pytest.mark.parametrize("method", ["ssn", "scn", "dgims", "gims"])
+@pytest.mark.parametrize("break_it, says", [
+    (lambda xy, d: (xy, d[:-10]), "descriptors of shape (30, 128) for 40 keypoints"),
+    (lambda xy, d: (xy, np.where(np.arange(40)[:, None] == 3, np.nan, d)), "NaN or inf"),
+    (lambda xy, d: (np.where(np.arange(40)[:, None] == 3, np.inf, xy), d), "NaN or inf"),
+])
+def test_hand_made_features_are_checked_alike_by_every_method(method, break_it, says):
+    """Before: ssn/scn matched 30 descriptor rows for 40 keypoints (and NaN ones) silently,
+    dgims raised an IndexError, gims one line."""
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 640, (40, 2))
+    desc = F.normalize(torch.randn(40, 128, generator=torch.Generator().manual_seed(1)),
+                       dim=1).numpy()
+    good = _features(xy, desc, np.arange(40))
+    bad_xy, bad_desc = break_it(xy, desc)
+    bad = _features(bad_xy, bad_desc, np.arange(40))
+    gnn = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"}))
+    matcher = Matcher(MatchOptions(method=method), carhynet=CARHyNet(), gnn=gnn)
+    for f0, f1, name in ((bad, good, "image0"), (good, bad, "image1")):
+        with pytest.raises(ValueError) as info:
+            matcher.raw_matches(f0, f1)
+        assert str(info.value).startswith(f"{name}: ") and says in str(info.value)
+
+
+@pytest.mark.parametrize("size, working", [((2400, 1800), (1600, 1200)),
+                                           ((2000, 70), (1829, 64)),    # short side kept at 64
+                                           ((2000, 64), (2000, 64))])   # cannot shrink at all
+def test_the_size_cap_keeps_the_aspect_ratio(size, working):
+    """The 1600 px cap scales both sides alike (a 2000x64 strip was matched at 1600x64)."""
+    from matching.pipeline import _working_image
+    image = np.zeros((size[1], size[0], 3), np.uint8)
+    notices = []
+    out, scale = _working_image(image, MatchOptions(method="ssn"), notices, "image0")
+    assert (out.shape[1], out.shape[0]) == working
+    assert scale == pytest.approx((size[0] / working[0], size[1] / working[1]))
+    assert abs(scale[0] / scale[1] - 1) < 0.01 and bool(notices) == (working != size)
