@@ -71,10 +71,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                                   "weights/ file, or the authors' gims_minloss_L.pt / "
                                   "car_hynet.pth); optimiser and step start fresh")
     p.add_argument("--trust_checkpoint", action="store_true",
-                   help="allow a full unpickle of an --init file, or of a resumed or exported run's "
-                        "checkpoint, that the safe loader refuses (the authors' checkpoint when "
-                        "it holds NumPy values; a run's own best.pt/last.pt load without it; it "
-                        "can run code from the file: only for files you trust)")
+                   help="allow a full unpickle of an --init file, or of a resumed or exported "
+                        "run's checkpoint, that the safe loader refuses (the authors' checkpoint "
+                        "when it holds NumPy values; a run's own best.pt/last.pt load without "
+                        "it; it can run code from the file: only for files you trust)")
     p.add_argument("--keypoint_normalization", choices=["center", "reference"],
                    help="gims: the position encoder's keypoint normalisation (default: "
                         "'reference' when --init is the authors' checkpoint, what the resumed "

@@ -158,8 +158,8 @@ def main() -> int:
     if sys.argv[1:] or sys.stdin.isatty():
         # The child of evaluate.py's latency table, not a command: say so rather than wait
         # on a terminal or print a JSON traceback.
-        print("evaluation.latency is run by evaluate.py (--tables latency), which sends it one JSON "
-              "request on standard input; it takes no arguments", file=sys.stderr)
+        print("evaluation.latency is run by evaluate.py (--tables latency), which sends it one "
+              "JSON request on standard input; it takes no arguments", file=sys.stderr)
         return 2
     try:
         req = json.loads(sys.stdin.read())

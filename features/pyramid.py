@@ -5,7 +5,8 @@ a keypoint's (octave, layer) names the very image it was detected on:
 
 * first octave -1: the input is upsampled 2x (INTER_LINEAR_EXACT) and blurred with
   sqrt(sigma^2 - (2*0.5)^2) ~= 1.249, since the camera is assumed to have blurred by 0.5.
-  The reference implementation skips this blur (docs/DEVIATIONS.md, `MatchOptions(initial_blur=False)`).
+  The reference implementation skips this blur (docs/DEVIATIONS.md F1;
+  `MatchOptions(initial_blur=False)` does too).
 * each octave has nOctaveLayers+3 levels; level i>0 is level i-1 blurred by the incremental
   sigma sqrt((k^i s)^2 - (k^(i-1) s)^2), k = 2^(1/3).
 * level 0 of octave o>0 is level nOctaveLayers of octave o-1, decimated by 2 (INTER_NEAREST).

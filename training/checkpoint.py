@@ -66,7 +66,8 @@ def _read(path: Path, trust: bool):
     except UntrustedCheckpointError as exc:
         raise CheckpointError(f"checkpoint {exc}") from None
     except (ValueError, OSError) as exc:
-        raise CheckpointError(f"checkpoint {path} is unreadable ({exc}); delete it or resume "
+        reason = str(exc).split(f"{path}: ", 1)[-1]     # the loader's words name the file too
+        raise CheckpointError(f"checkpoint {path} is unreadable ({reason}); delete it or resume "
                               f"from another one") from None
 
 
