@@ -201,7 +201,7 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     check_ranges(p, args, RANGES, LIST_RANGES)
     # A file where a folder goes is refused here, not later: --weights (every learned method
     # was "skipped"), --output (a bare Errno 17), --cache_dir (after every pair had run).
-    check_folder_flags(p, args, ("weights", "output", "cache_dir"))
+    check_folder_flags(p, args, ("weights", "output", "cache_dir"), written=("output",))
     if args.weights and not Path(args.weights).is_dir():
         p.error(f"--weights {args.weights}: no such folder (without it the learned methods "
                 f"would be skipped and ssn would run alone)")

@@ -217,7 +217,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     except ValueError as exc:
         p.error(str(exc))
     check_ranges(p, args, RANGES, LIST_RANGES)
-    check_folder_flags(p, args, ("output", "cache", "export", "carhynet_weights"))
+    check_folder_flags(p, args, ("output", "cache", "export", "carhynet_weights"),
+                       written=("output", "export"))
     if args.accumulate < 1:
         p.error("--accumulate must be >= 1")
     if args.warmup < 0:
@@ -530,8 +531,10 @@ def check_fresh_output(out: Path, overwrite: bool) -> None:
     from training.checkpoint import CheckpointError
     held = [out / name for name in RUN_FILES if (out / name).is_file()]
     if held and not overwrite:
+        # a run that stopped before its first checkpoint cannot be continued
+        how = "continue it with --resume, or " if (out / "last.pt").is_file() else ""
         raise CheckpointError(f"{out} holds a run ({', '.join(p.name for p in held)}): "
-                              f"continue it with --resume, or start over with --overwrite")
+                              f"{how}start over with --overwrite")
     for path in held:
         path.unlink()
 
@@ -554,8 +557,7 @@ def main(argv=None) -> int:
     from training.interrupt import sigterm_as_interrupt
     sigterm_as_interrupt()
     one_line_errors = _one_line_errors()
-    from training.checkpoint import CheckpointError
-    from training.distributed import bf16_warning, launch, parse_devices
+    from training.distributed import bf16_warning, parse_devices
     try:
         if args.export_only:
             from training.checkpoint import load as load_checkpoint
@@ -569,49 +571,9 @@ def main(argv=None) -> int:
         warning = bf16_warning(devices, args.bf16)
         if warning:
             print(warning, file=sys.stderr)
-        resumed_split = None     # a run that recorded no split (older runs) is not checked
-        resumed_carhynet = None  # nor one that recorded no CAR-HyNet
-        if args.resume and not (Path(args.output) / "last.pt").is_file():
-            raise CheckpointError(f"--resume: no checkpoint at {Path(args.output) / 'last.pt'}")
-        if not args.resume:
-            check_fresh_output(Path(args.output), args.overwrite)
-        if args.init and not args.resume:
-            # Read and convert --init once before any data work: a bad or untrusted file
-            # stops here with one line; this also settles --keypoint_normalization.
-            from models.reference_checkpoints import load_init_weights
-            from training.tasks import TASKS
-            print(load_init_weights(TASKS[args.model](args).build_model(), args.init,
-                                    args.model, args))
-        if args.resume:
-            # Read last.pt now: a broken one, or a flag the run cannot take, stops here, before
-            # any data work and before args.json is rewritten.
-            from training.checkpoint import load as load_checkpoint
-            from training.loop import check_resume_flags
-            ckpt = load_checkpoint(Path(args.output) / "last.pt", args.model,
-                                   args.trust_checkpoint)
-            check_resume_flags(args, ckpt.get("args"))
-            resumed_split = (ckpt.get("args") or {}).get("split_digest")
-            resumed_carhynet = (ckpt.get("args") or {}).get("carhynet_sha1")
-            note = world_change_note(ckpt.get("args") or {}, len(devices))
-            if note:
-                print(note)
-            del ckpt
-        if args.model == "gims":
-            args.carhynet_sha1 = trained_carhynet(args, resumed_carhynet)
-        if args.use_cache:
-            check_used_cache(args)
-            args.train_dir, args.val_dir = (Path(d) for d in args.use_cache)
-            args.pairs = "cache"
-        else:
-            args.train_dir, args.val_dir = prepare_data(args, resumed_split)
-        from training.tasks import TASKS
-        task = TASKS[args.model](args, args.train_dir, args.val_dir)  # a cache without pairs stops here
-        if args.model == "gims":
-            task.prepare(devices[0])
-        Path(args.output).mkdir(parents=True, exist_ok=True)
-        (Path(args.output) / "args.json").write_text(json.dumps(
-            {k: str(v) for k, v in vars(args).items()}, indent=1))
-        launch(worker, devices, args, expected=one_line_errors)
+        from training.run_lock import run_folder_lock
+        with run_folder_lock(args.output):     # one train.py per run folder
+            start_run(args, devices, one_line_errors)
     except one_line_errors as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -620,6 +582,56 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 130
     return 0
+
+
+def start_run(args, devices: list, one_line_errors: tuple) -> None:
+    """Check the run folder and the inputs, prepare the data, and launch the training
+    processes (train.py's main, under the run folder's lock)."""
+    from training.checkpoint import CheckpointError
+    from training.distributed import launch
+    resumed_split = None     # a run that recorded no split (older runs) is not checked
+    resumed_carhynet = None  # nor one that recorded no CAR-HyNet
+    if args.resume and not (Path(args.output) / "last.pt").is_file():
+        raise CheckpointError(f"--resume: no checkpoint at {Path(args.output) / 'last.pt'}")
+    if not args.resume:
+        check_fresh_output(Path(args.output), args.overwrite)
+    if args.init and not args.resume:
+        # Read and convert --init once before any data work: a bad or untrusted file
+        # stops here with one line; this also settles --keypoint_normalization.
+        from models.reference_checkpoints import load_init_weights
+        from training.tasks import TASKS
+        print(load_init_weights(TASKS[args.model](args).build_model(), args.init,
+                                args.model, args))
+    if args.resume:
+        # Read last.pt now: a broken one, or a flag the run cannot take, stops here, before
+        # any data work and before args.json is rewritten.
+        from training.checkpoint import load as load_checkpoint
+        from training.loop import check_resume_flags
+        ckpt = load_checkpoint(Path(args.output) / "last.pt", args.model,
+                               args.trust_checkpoint)
+        check_resume_flags(args, ckpt.get("args"))
+        resumed_split = (ckpt.get("args") or {}).get("split_digest")
+        resumed_carhynet = (ckpt.get("args") or {}).get("carhynet_sha1")
+        note = world_change_note(ckpt.get("args") or {}, len(devices))
+        if note:
+            print(note)
+        del ckpt
+    if args.model == "gims":
+        args.carhynet_sha1 = trained_carhynet(args, resumed_carhynet)
+    if args.use_cache:
+        check_used_cache(args)
+        args.train_dir, args.val_dir = (Path(d) for d in args.use_cache)
+        args.pairs = "cache"
+    else:
+        args.train_dir, args.val_dir = prepare_data(args, resumed_split)
+    from training.tasks import TASKS
+    task = TASKS[args.model](args, args.train_dir, args.val_dir)  # a cache without pairs stops here
+    if args.model == "gims":
+        task.prepare(devices[0])
+    Path(args.output).mkdir(parents=True, exist_ok=True)
+    (Path(args.output) / "args.json").write_text(json.dumps(
+        {k: str(v) for k, v in vars(args).items()}, indent=1))
+    launch(worker, devices, args, expected=one_line_errors)
 
 
 def trained_carhynet(args, resumed: str | None) -> str:

@@ -22,7 +22,6 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing as mp
-import os
 import zipfile
 from pathlib import Path
 
@@ -140,7 +139,9 @@ def build_cache(paths: list[Path], folder: str | Path, seed: int = 0, size=(640,
 
 
 def cached_pairs(folder: str | Path) -> list[Path]:
-    files = sorted(p for p in Path(folder).glob("*.npz") if not p.name.endswith(".tmp.npz"))
+    # Hidden names are writers' temporaries (atomic_write); '.tmp.npz' the older writers' ones.
+    files = sorted(p for p in Path(folder).glob("*.npz")
+                   if not p.name.startswith(".") and not p.name.endswith(".tmp.npz"))
     if not files:
         raise DatasetError(f"no cached pairs in {folder}")
     return files
@@ -212,14 +213,11 @@ def has_descriptors(path: Path, fingerprint: str, max_keypoints: int, tag: str =
 
 
 def save_record(record: dict, target: Path) -> None:
-    """Write a pair record atomically (a reader never sees half a file)."""
-    tmp = Path(target).with_suffix(".tmp.npz")
-    try:
-        np.savez(tmp, **record)
-        os.replace(tmp, target)
-    except BaseException:            # Ctrl-C or a full disk: no half-written .tmp.npz stays
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write a pair record atomically (a reader never sees half a file), through a temporary
+    file of this writer's own: two processes filling one cache (grow_pair_cache beside a
+    train.py) shared one 'NNNNNN.tmp.npz', and the second rename failed."""
+    from matching.io import atomic_write, npz_writer
+    atomic_write(target, npz_writer(**record))
 
 
 def _describe_files(job) -> int:

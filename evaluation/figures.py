@@ -22,6 +22,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from evaluation.paper_numbers import PAPER_LABEL
+from matching.io import atomic_write
 
 CGM_TITLES = {
     "a": "SIFT keypoints",
@@ -46,7 +47,8 @@ def _save(fig: Figure, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    # whole or not at all, as the tables (the temporary keeps the suffix savefig reads)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130))
     return path
 
 

@@ -17,6 +17,7 @@ from evaluation.latency import COLUMNS as LATENCY_COLUMNS
 from evaluation.latency import STAGES
 from evaluation.paper_numbers import (AUC_SET_TITLE, LABEL_ORDER, LATENCY_NOTE, LATENCY_TABLE,
                                       OTHER_LABELS, PAPER_LABEL, paper_auc, paper_oxford)
+from matching.io import atomic_write
 
 
 def fmt(value, digits: int = 2) -> str:
@@ -38,12 +39,20 @@ def md_table(headers: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
+# Every table file is written whole or not at all (matching.io.atomic_write): a run killed,
+# or out of disk, mid-table left per_pair.csv cut inside a row and auc.md inside its table.
+def write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
 def write_csv(path: Path, headers: list[str], rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=headers, extrasaction="ignore")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in headers})
+    def write(tmp):
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=headers, extrasaction="ignore")
+            writer.writeheader()
+            for row in rows:
+                writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in headers})
+    atomic_write(path, write)
 
 
 def write_json(path: Path, data) -> None:
@@ -51,7 +60,7 @@ def write_json(path: Path, data) -> None:
         if isinstance(v, float) and not math.isfinite(v):
             return None if math.isnan(v) else "inf"
         return v
-    Path(path).write_text(json.dumps(_walk(data, plain), indent=2, default=str) + "\n")
+    write_text(path, json.dumps(_walk(data, plain), indent=2, default=str) + "\n")
 
 
 def _walk(data, leaf):
@@ -141,7 +150,7 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
     if paper:
         md += ["", _paper_auc_block(set_name, summaries, paper, th)]
     text = "\n".join(md) + "\n"
-    (out_dir / "auc.md").write_text(text)
+    write_text(out_dir / "auc.md", text)
     headers = ["method", "label", "status", "pairs", "failed", "errors"] + \
         [f"auc@{t}" for t in th] + \
         [f"auc_dropped@{t}" for t in th] + \
@@ -279,7 +288,7 @@ def oxford_report(records: dict, skipped: dict, out_dir: Path,
     if skipped:
         md += _skipped_lines(skipped)
     text = "\n".join(md) + "\n"
-    (out_dir / "oxford.md").write_text(text)
+    write_text(out_dir / "oxford.md", text)
     headers = ["scene", "k", "method", "label", "inliers", "correct", "matches", "keypoints0",
                "keypoints1", "corner_error", "paper", "error"]
     write_csv(out_dir / "oxford.csv", headers, csv_rows)
@@ -326,7 +335,7 @@ def latency_report(rows: list[dict], pair_name: str, device: str, skipped: dict,
     md += [f"Paper ({LATENCY_NOTE}):", "",
            md_table(["method"] + LATENCY_HEAD + ["correct", "peak memory"], paper_rows)]
     text = "\n".join(md) + "\n"
-    (out_dir / "latency.md").write_text(text)
+    write_text(out_dir / "latency.md", text)
     write_csv(out_dir / "latency.csv", ["method"] + list(LATENCY_COLUMNS) +
               ["memory_scope", "device", "torch_threads", "error"], rows)
     write_json(out_dir / "latency.json", dict(pair=pair_name, device=device, rows=rows,
@@ -355,7 +364,7 @@ def params_report(rows: list[dict], pair_name: str, out_dir: Path, defaults=(15.
         md += ["Default:", "", md_table(head, [row(default[0])]), ""]
     md += ["Best 10 by inliers:", "", md_table(head, [row(r) for r in best])]
     text = "\n".join(md) + "\n"
-    (out_dir / "params.md").write_text(text)
+    write_text(out_dir / "params.md", text)
     return text
 
 
@@ -370,5 +379,5 @@ def cgm_report(panels: list[dict], image_name: str, descriptor_note: str, out_di
                       descriptor_note, "",
                       md_table(["panel", "construction", "vertices", "removed", "edges",
                                 "isolated", "components", "largest", "mean degree", "s"], rows)])
-    (out_dir / "cgm.md").write_text(text + "\n")
+    write_text(out_dir / "cgm.md", text + "\n")
     return text + "\n"

@@ -148,10 +148,12 @@ def check_file_flags(p: argparse.ArgumentParser, args: argparse.Namespace, flags
             p.error(problem)
 
 
-def check_folder_flags(p: argparse.ArgumentParser, args: argparse.Namespace, flags) -> None:
+def check_folder_flags(p: argparse.ArgumentParser, args: argparse.Namespace, flags,
+                       written=()) -> None:
     """p.error (one line, exit 2) when a folder flag names an existing file, or a folder below
-    one: its mkdir would fail only later, after the data work (train.py --export: after the
-    training). Unset flags are skipped."""
+    one, or, for the ``written`` flags, a folder nothing can be written in (read-only): its
+    mkdir or first file would fail only later, after the data work (train.py --export: after
+    the training; evaluate.py --output: after every pair). Unset flags are skipped."""
     for flag in flags:
         value = getattr(args, flag)
         if value and Path(value).exists() and not Path(value).is_dir():
@@ -159,6 +161,9 @@ def check_folder_flags(p: argparse.ArgumentParser, args: argparse.Namespace, fla
         parent = nearest_existing(value) if value else None
         if parent is not None and not parent.is_dir():
             p.error(f"--{flag} {value}: a parent of it is a file ({parent})")
+        problem = unwritable_folder_error(flag, value, parent) if flag in written else None
+        if problem:
+            p.error(problem)
 
 
 def device_error(flag: str, value: str) -> str | None:

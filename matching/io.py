@@ -188,7 +188,13 @@ def atomic_write_together(outputs) -> None:
         for path, write in outputs:
             path = Path(path)
             temps.append((_temp_beside(path), path))
-            write(temps[-1][0])
+            try:
+                write(temps[-1][0])
+            except OSError as exc:
+                if exc.filename is not None or isinstance(exc, BlockingIOError):
+                    raise
+                # e.g. numpy's "135887 requested and 106496 written" on a full disk
+                raise OSError(f"cannot write {path}: {exc.strerror or exc}") from exc
             os.chmod(temps[-1][0], 0o644)  # mkstemp makes 0600 files; outputs are ordinary files
         for tmp, path in temps:
             os.replace(tmp, path)

@@ -163,7 +163,15 @@ def pairing_warning(carhynet, gnn) -> str | None:
 def atomic_torch_save(obj, path: str | Path) -> None:
     """torch.save without ever leaving a half-written file (temporary file, then rename)."""
     from matching.io import atomic_write
-    atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+    def save(tmp):
+        try:
+            torch.save(obj, tmp)
+        except RuntimeError as exc:   # its zip writer's words for a full disk or a lost file
+            if "write" not in str(exc).lower():
+                raise
+            raise OSError(f"cannot write {path}: {_one_line(exc)} (is the disk full?)") from exc
+    atomic_write(path, save)
 
 
 def half_state(state: dict) -> dict:

@@ -634,3 +634,10 @@ def test_features_described_off_the_cpu_have_cache_keys_of_their_own():
     assert "patch_sampler" not in cpu                     # CPU keys as they always were
     matcher.opts = with_(matcher.opts, device="cuda:0")
     assert matcher.descriptor_settings() == {**cpu, "patch_sampler": "torch"}
+
+
+def test_an_output_folder_nothing_can_be_written_in_is_refused_before_any_pair(capsys):
+    """/proc takes no new file, for root too: per_pair.csv failed after every pair had run."""
+    with pytest.raises(SystemExit) as exc:
+        evaluate.parse_args(["--set", "samples", "--output", "/proc/gims_test"])
+    assert exc.value.code == 2 and "cannot write in /proc" in capsys.readouterr().err

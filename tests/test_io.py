@@ -27,6 +27,27 @@ def test_a_write_that_fails_leaves_the_old_file_and_no_temporary(tmp_path):
     assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["a.txt"]
 
 
+def test_a_full_disk_names_the_file_it_could_not_write(tmp_path, monkeypatch):
+    """numpy's and torch's words for a full disk named neither file nor disk ("135887
+    requested and 106496 written"; torch's a RuntimeError, a traceback in train.py)."""
+    from matching.io import save_npz
+    from models.weights import atomic_torch_save
+
+    def numpy_full(file, **arrays):
+        raise OSError("135887 requested and 106496 written")
+    monkeypatch.setattr(np, "savez", numpy_full)
+    with pytest.raises(OSError, match=rf"^cannot write {tmp_path / 'a.npz'}: 135887 requested"):
+        save_npz(tmp_path / "a.npz", x=np.zeros(3))
+
+    def torch_full(obj, f):
+        raise RuntimeError("[enforce fail at inline_container.cc:595] . PytorchStreamWriter "
+                           "failed writing file data/0: file write failed")
+    monkeypatch.setattr(torch, "save", torch_full)
+    with pytest.raises(OSError, match=rf"^cannot write {tmp_path / 'last.pt'}: .*disk full"):
+        atomic_torch_save({"x": 1}, tmp_path / "last.pt")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_files_written_together_change_together_or_not_at_all(tmp_path):
     first, second = tmp_path / "video.mp4", tmp_path / "video_frames.csv"
     atomic_write_together([(first, _write("v1")), (second, _write("t1"))])

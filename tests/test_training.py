@@ -1,5 +1,6 @@
 """train.py: tiny end-to-end runs, resume, 2-process CPU DDP, and bad input."""
 import json
+import os
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -1050,13 +1051,33 @@ def test_grow_pair_cache_bad_input(tmp_path, capsys):
 def test_an_interrupted_record_write_leaves_no_temporary_file(tmp_path, monkeypatch):
     from datasets import feature_cache
 
-    def interrupted(path, **arrays):
-        open(path, "wb").write(b"half")
+    def interrupted(file, **arrays):
+        file.write(b"half")
         raise KeyboardInterrupt
-    monkeypatch.setattr(feature_cache.np, "savez", interrupted)
+    monkeypatch.setattr(np, "savez", interrupted)
     with pytest.raises(KeyboardInterrupt):
         feature_cache.save_record({"a": np.zeros(3)}, tmp_path / "000000.npz")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_two_writers_of_one_cached_pair_do_not_share_a_temporary_file(tmp_path, monkeypatch):
+    """A second writer that finishes while the first is mid-write (grow_pair_cache beside a
+    train.py on one cache): both succeed, the file reads back whole, no temporary is left.
+    They shared 'NNNNNN.tmp.npz' and the first one's rename failed."""
+    from datasets import feature_cache
+    target = tmp_path / "000003.npz"
+    savez = np.savez
+    nested = []
+
+    def with_another_writer(file, **arrays):
+        if not nested:
+            nested.append(1)
+            feature_cache.save_record({"a": np.ones(3)}, target)     # the other process
+        savez(file, **arrays)
+    monkeypatch.setattr(np, "savez", with_another_writer)
+    feature_cache.save_record({"a": np.zeros(3)}, target)
+    assert [p.name for p in tmp_path.iterdir()] == ["000003.npz"]
+    assert feature_cache.read_record(target)["a"].tolist() == [0, 0, 0]
 
 
 # --- gradient accumulation (--accumulate K) ---------------------------------------------------
@@ -1470,6 +1491,36 @@ def test_paths_that_cannot_work_stop_before_any_file_is_written(photo_folder, tm
     assert (out / "args.json").read_text() == "the run's own"
 
 
+def test_a_second_run_on_a_busy_run_folder_is_refused(photo_folder, tmp_path, capsys):
+    """While one train.py holds RUN (here: this process, through the lock), another on the
+    same --output is refused before it reads or writes anything there, --resume and
+    --overwrite alike; the lock dies with its holder, and a refused run leaves no folder."""
+    import subprocess
+    import sys
+    from training.run_lock import RunFolderBusy, run_folder_lock
+    out = tmp_path / "run"
+    with run_folder_lock(out):
+        for extra in ([], ["--resume"], ["--overwrite"]):
+            assert run([*CARHYNET, "--data", str(photo_folder), *TINY, "--output", str(out),
+                        "--max_steps", "1", *extra], tmp_path) == 2
+            err = capsys.readouterr().err
+            assert err == (f"error: --output {out}: another train.py is running there (pid "
+                           f"{os.getpid()}); wait for it to end, or pick another --output\n")
+        code = (f"from training.run_lock import run_folder_lock\n"
+                f"with run_folder_lock({str(out)!r}): pass")
+        other = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                               cwd=Path(train.__file__).parent)
+        assert other.returncode == 1 and "RunFolderBusy" in other.stderr
+    assert not out.exists()                  # made by the lock, left with nothing in it
+    with pytest.raises(RunFolderBusy):       # held in this process: flock is per open file
+        with run_folder_lock(out), run_folder_lock(out):
+            pass
+    (tmp_path / "a_file").write_text("x")       # a folder that cannot be made: one line
+    with pytest.raises(OSError, match="a_file/run: cannot write there"):
+        with run_folder_lock(tmp_path / "a_file" / "run"):
+            pass
+
+
 def test_the_model_defaults_to_the_matcher_as_the_briefs_multi_gpu_command_runs_it(capsys):
     """``python train.py --data DIR --gpus 0,1,2,3`` trains the GIMS matcher on the shipped
     CAR-HyNet, with the matcher's defaults (its start's learning rate, run folder runs/gims)."""
@@ -1648,3 +1699,24 @@ def test_a_resume_on_more_processes_continues_the_epoch_where_it_stood(
                tmp_path) == 0
     ckpt = checkpoint.load(tmp_path / "run" / "last.pt", "gims")
     assert (ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]) == (3, 0, 2)
+
+
+def test_a_log_cut_mid_record_is_mended_when_the_run_goes_on(tmp_path):
+    """A run killed (or out of disk) in the middle of a log record: the resumed run's first
+    record was glued onto the cut line, and every later read of log.jsonl failed on it."""
+    from training.loop import Logger
+    log = tmp_path / "log.jsonl"
+    log.write_text('{"step": 1, "loss": 2.0}\n{"step": 2, "lo')
+    Logger(log, enabled=True).write(step=3, loss=1.0)
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [1, 3]
+    Logger(log, enabled=True).write(step=4, loss=0.5)        # a whole log is left as it is
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [1, 3, 4]
+    Logger(tmp_path / "new.jsonl", enabled=True)               # none yet: nothing to mend
+    assert not (tmp_path / "new.jsonl").exists()
+
+
+@pytest.mark.parametrize("flag", ["--export", "--output"])
+def test_a_run_folder_or_export_nothing_can_be_written_in_is_refused_at_once(flag, capsys):
+    """/proc takes no new file, for root too: --export failed after the whole training,
+    --output after the data preparation."""
+    assert_refused(["--data", "x", flag, "/proc/gims_test"], "cannot write in /proc", capsys)

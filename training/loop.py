@@ -58,13 +58,35 @@ def make_average(args, model, ckpt: dict) -> WeightAverage | None:
 
 
 class Logger:
+    """Appends one JSON record per line to log.jsonl (rank 0 only)."""
+
     def __init__(self, path: Path, enabled: bool):
         self.path, self.enabled = path, enabled
+        if enabled:
+            drop_cut_last_line(path)
 
     def write(self, **record) -> None:
         if self.enabled:
             with open(self.path, "a") as f:
                 f.write(json.dumps(record) + "\n")
+
+
+def drop_cut_last_line(path: Path) -> None:
+    """Cut a last line that lacks its newline (a run killed, or out of disk, mid-record) off
+    the log: the next record was glued onto it, and every later read of the log (curves.png,
+    benchmarks/compare_evaluations.py) stopped at the line that was neither."""
+    try:
+        with open(path, "rb+") as f:
+            size = f.seek(0, 2)                   # from the end
+            if size == 0:
+                return
+            f.seek(size - 1)
+            if f.read(1) == b"\n":
+                return
+            f.seek(0)
+            f.truncate(f.read().rfind(b"\n") + 1)
+    except FileNotFoundError:
+        pass
 
 
 def accumulation(args) -> int:
