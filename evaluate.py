@@ -52,7 +52,7 @@ from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least,  # no
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings  # noqa: E402
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
-                             RANSAC_SEED)
+                             RANSAC_SEED, RANSAC_THRESHOLD)
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
 from training.interrupt import sigterm_as_interrupt  # noqa: E402
@@ -131,6 +131,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=tuple(ESTIMATORS),
                    help="robust homography fit (default ransac: OpenCV's RANSAC, the paper's "
                         "protocol; lo-ransac, gc-ransac, magsac: OpenCV's USAC estimators)")
+    g.add_argument("--ransac_threshold", type=float, default=RANSAC_THRESHOLD, metavar="PX",
+                   help=f"inlier threshold of the homography fit in px (default "
+                        f"{RANSAC_THRESHOLD:g}, the paper's protocol; glue-factory's HPatches "
+                        f"rows use others)")
     g.add_argument("--ransac_seed", type=int, default=RANSAC_SEED,
                    help="0 (the protocol's): RANSAC fits the matches in their given order; S: "
                         "in an order shuffled with S (OpenCV's own generator has a fixed state), "
@@ -233,7 +237,7 @@ def _options(args, device: str) -> MatchOptions:
                         device=device, ratio=args.ratio, mutual=args.mutual, beta=args.beta,
                         alpha=args.alpha, theta=args.theta, match_threshold=args.match_threshold,
                         refit_px=args.refit_px, refine=args.refine, estimator=args.estimator,
-                        ransac_seed=args.ransac_seed,
+                        ransac_seed=args.ransac_seed, ransac_threshold=args.ransac_threshold,
                         size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     opts.validate()
     return opts
@@ -383,6 +387,10 @@ def _auc(ctx, records) -> None:
     if ctx["options"].estimator != DEFAULT_ESTIMATOR:
         description += (f". Not the paper's protocol: H estimated by {estimator} instead of "
                         f"RANSAC (--estimator)")
+    if ctx["options"].ransac_threshold != RANSAC_THRESHOLD:
+        description += (f". Not the paper's protocol: inlier threshold "
+                        f"{ctx['options'].ransac_threshold:g} px instead of "
+                        f"{RANSAC_THRESHOLD:g} (--ransac_threshold)")
     if ctx["options"].ransac_seed != RANSAC_SEED:
         description += (f". RANSAC seeded with {ctx['options'].ransac_seed} instead of the "
                         f"protocol's {RANSAC_SEED} (--ransac_seed)")
@@ -395,7 +403,8 @@ def _auc(ctx, records) -> None:
               for label, prefix in ctx["set"].scene_groups}
     print(report.auc_report(ctx["set"].name, description, summaries, ctx["skipped"],
                             ctx["protocol"], ctx["out"], differences, agc_difference=agc,
-                            groups=groups, estimator=estimator))
+                            groups=groups, estimator=estimator,
+                            ransac_px=ctx["options"].ransac_threshold))
     figures.plot_corner_errors(records, ctx["out"] / "corner_error.png",
                                f"Corner error — {ctx['set'].name} ({len(ctx['pairs'])} pairs)",
                                ctx["protocol"].thresholds)

@@ -36,7 +36,7 @@ from matching.cli import (OneLineErrorParser, check_file_flags, check_folder_fla
                           unwritable_folder_error)
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
-from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS  # noqa: E402
+from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS, RANSAC_THRESHOLD  # noqa: E402
 from matching.viz import VIZ_STYLES, draw_result, warp_overlay  # noqa: E402
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import PairingWarning  # noqa: E402
@@ -106,12 +106,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=tuple(ESTIMATORS),
                    help="robust homography fit (default ransac, OpenCV's RANSAC as the paper; "
                         "lo-ransac, gc-ransac, magsac: OpenCV's USAC estimators)")
+    p.add_argument("--ransac_threshold", type=float, default=RANSAC_THRESHOLD, metavar="PX",
+                   help=f"inlier threshold of the homography fit in px (default "
+                        f"{RANSAC_THRESHOLD:g}, the paper's)")
     p.add_argument("--beta", type=float, default=15.0, help="AGC radius in px (default 15)")
     p.add_argument("--alpha", type=float, default=2.0, help="AGC percentile (default 2)")
     p.add_argument("--theta", type=int, default=7, help="AGC minimum subgraph size (default 7)")
     p.add_argument("--match_threshold", type=float, help="GNN match confidence threshold")
     p.add_argument("--size_dustbin", type=float, nargs=2, metavar=("SLOPE", "FROM"),
-                   help="GNN: keypoint i's dustbin score + SLOPE x max(0, log2(size_i / FROM)) for its SIFT size in px (default: the weights' own; 0 8 is the paper's single dustbin score)")
+                   help="GNN: keypoint i's dustbin score + SLOPE x max(0, log2(size_i / "
+                        "FROM)) for its SIFT size in px (default: the weights' own; 0 8 is the "
+                        "paper's single dustbin score)")
     p.add_argument("--graph_viz", help="gims/dgims: write a picture of image0's graph")
     p.add_argument("--warp_viz", help="write image 0 warped by the estimated H onto image 1 "
                                       "(.png/.jpg): a check of H and the fused picture")
@@ -313,6 +318,7 @@ def make_matcher(args: argparse.Namespace, method: str) -> Matcher:
                         mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
                         match_threshold=args.match_threshold, refit_px=args.refit_px,
                         refine=args.refine, estimator=args.estimator,
+                        ransac_threshold=args.ransac_threshold,
                         size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
     with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
         warnings.simplefilter("ignore", PairingWarning)

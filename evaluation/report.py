@@ -89,7 +89,7 @@ _REUSED_NOTE = ("† features of some pairs came from the feature cache (CAR-HyN
 def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, protocol,
                out_dir: Path, differences: dict | None = None, baseline: str = "ssn",
                agc_difference=None, groups: dict | None = None,
-               estimator: str = "RANSAC") -> str:
+               estimator: str = "RANSAC", ransac_px: float = 3.0) -> str:
     """summaries: method -> harness.summarize(...) output; differences: method ->
     metrics.AUCDifference against ``baseline`` (harness.paired_differences); agc_difference:
     gims minus dgims on the same pairs, the paper's claim for AGC over a Delaunay graph;
@@ -127,7 +127,7 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
     dropped = [[_label(m), s["pairs"] - s["failed"]] + [fmt(v) for v in s["auc_dropped"]]
                for m, s in summaries.items()]
     md = [f"# Pose Estimation with AUC — {set_name}", "", description + ".",
-          f"Homography by {estimator} (3 px); error = mean distance of the 4 corners under the "
+          f"Homography by {estimator} ({ransac_px:g} px); error = mean distance of the 4 corners under the "
           f"estimated vs the true H; a pair with no H or fewer than {protocol.min_matches} matches "
           f"fails. AMN = mean RANSAC inliers per pair; GT-correct = matches with reprojection "
           f"< {protocol.correct_threshold:g} px under the true H. errors = pairs whose method "

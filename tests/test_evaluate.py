@@ -641,3 +641,20 @@ def test_an_output_folder_nothing_can_be_written_in_is_refused_before_any_pair(c
     with pytest.raises(SystemExit) as exc:
         evaluate.parse_args(["--set", "samples", "--output", "/proc/gims_test"])
     assert exc.value.code == 2 and "cannot write in /proc" in capsys.readouterr().err
+
+
+def test_the_ransac_threshold_is_a_flag_keyed_and_said(tmp_path, capsys):
+    """--ransac_threshold (glue-factory's HPatches rows use other thresholds than the paper's
+    3 px): the predictions are another cache entry, and auc.md says so."""
+    out = tmp_path / "o"
+    assert run("--set", "samples", "--methods", "ssn", "--limit", 1, "--tables", "auc",
+               "--output", out, "--ransac_threshold", 1, *FAST) == 0
+    md = (out / "auc.md").read_text()
+    assert "Homography by RANSAC (1 px)" in md and "inlier threshold 1 px instead of 3" in md
+    (settings,) = (out / "cache" / "predictions" / "ssn").glob("*/settings.json")
+    assert json.loads(settings.read_text())["options"]["ransac_threshold"] == 1.0
+    capsys.readouterr()
+    assert run("--set", "samples", "--methods", "ssn", "--output", out,
+               "--ransac_threshold", 0, *FAST) == 2
+    err = capsys.readouterr().err
+    assert "ransac_threshold must be" in err and err.count("\n") == 1

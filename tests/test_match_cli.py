@@ -380,3 +380,17 @@ def test_demo_runs_with_explicit_method_and_outputs(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "demo:" in proc.stdout and "correct matches" in proc.stdout
     assert (tmp_path / "d.png").is_file() and (tmp_path / "d.npz").is_file()
+
+
+def test_the_ransac_threshold_reaches_the_fit(pair_files, tmp_path, capsys):
+    p0, p1, _ = pair_files
+    counts = {}
+    for px in (0.5, 8):
+        out = tmp_path / f"m{px}.npz"
+        assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--output", out,
+                       "--max_keypoints", 300, "--ransac_threshold", px) == 0
+        counts[px] = int(np.load(out)["inliers"].sum())
+    assert counts[0.5] < counts[8]
+    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn",
+                   "--ransac_threshold", "nan") == 2
+    assert "ransac_threshold must be" in capsys.readouterr().err
