@@ -54,6 +54,7 @@ from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
                              RANSAC_SEED, RANSAC_THRESHOLD)
 from models.reference_checkpoints import weights_lines  # noqa: E402
+from training.provenance import code_version  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
 from training.interrupt import sigterm_as_interrupt  # noqa: E402
 
@@ -520,7 +521,7 @@ def _write_summary(ctx, records) -> None:
                    skipped=ctx["skipped"], tables=ctx["tables"], workers=args.workers,
                    cache=str(ctx["cache"]),
                    cached={m: sum(r.cached for r in recs) for m, recs in records.items()},
-                   outputs=ctx["outputs"] + ["summary.json"])
+                   code=code_version(), outputs=ctx["outputs"] + ["summary.json"])
     report.write_json(ctx["out"] / "summary.json", summary)
     ctx["outputs"].append("summary.json")
 

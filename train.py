@@ -628,6 +628,8 @@ def start_run(args, devices: list, one_line_errors: tuple) -> None:
     task = TASKS[args.model](args, args.train_dir, args.val_dir)  # a cache without pairs stops here
     if args.model == "gims":
         task.prepare(devices[0])
+    from training.provenance import code_version_text
+    args.code_version = code_version_text()    # this session's code, in every checkpoint
     Path(args.output).mkdir(parents=True, exist_ok=True)
     (Path(args.output) / "args.json").write_text(json.dumps(
         {k: str(v) for k, v in vars(args).items()}, indent=1))

@@ -103,6 +103,8 @@ def test_method_without_weights_is_reported_as_skipped(samples_run):
     assert "GIMS skipped" in (out / "auc.md").read_text()
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["methods"]) == ["ssn"] and "gims" in summary["skipped"]
+    from training.provenance import code_version
+    assert summary["code"] == code_version()        # the commit, or why there is none
 
 
 def test_an_explicitly_requested_method_without_weights_is_an_error(tmp_path, capsys):

@@ -1720,3 +1720,22 @@ def test_a_run_folder_or_export_nothing_can_be_written_in_is_refused_at_once(fla
     """/proc takes no new file, for root too: --export failed after the whole training,
     --output after the data preparation."""
     assert_refused(["--data", "x", flag, "/proc/gims_test"], "cannot write in /proc", capsys)
+
+
+def test_a_run_records_the_code_it_ran(photo_folder, tmp_path, monkeypatch):
+    """Every checkpoint (and so the exported weights' run_args) says which commit trained it,
+    and whether the checkout had uncommitted changes; outside a git checkout it says so."""
+    import subprocess
+    from training import provenance
+    out = tmp_path / "run"
+    assert run([*CARHYNET, "--pairs", "cache", "--data", str(photo_folder), *TINY, "--output",
+                str(out), "--max_steps", "1", "--val_every", "100"], tmp_path) == 0
+    recorded = checkpoint.load(out / "last.pt", "carhynet")["args"]["code_version"]
+    assert recorded == provenance.code_version_text()
+    if (provenance.ROOT / ".git").exists():      # a checkout (CI clones one)
+        head = subprocess.run(["git", "-C", str(provenance.ROOT), "rev-parse", "HEAD"],
+                              capture_output=True, text=True).stdout.strip()
+        assert recorded in (head, head + "+modified") and len(head) == 40
+    monkeypatch.setattr(provenance, "ROOT", tmp_path)          # no git checkout there
+    assert provenance.code_version()["commit"] is None
+    assert provenance.code_version_text().startswith("unknown (not a git checkout")
