@@ -191,8 +191,8 @@ def atomic_write_together(outputs) -> None:
             try:
                 write(temps[-1][0])
             except OSError as exc:
-                if exc.filename is not None or isinstance(exc, BlockingIOError):
-                    raise
+                if exc.filename is not None or str(path) in str(exc):
+                    raise                                   # it names its file already
                 # e.g. numpy's "135887 requested and 106496 written" on a full disk
                 raise OSError(f"cannot write {path}: {exc.strerror or exc}") from exc
             os.chmod(temps[-1][0], 0o644)  # mkstemp makes 0600 files; outputs are ordinary files

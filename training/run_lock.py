@@ -39,6 +39,7 @@ def run_folder_lock(folder: str | Path):
         fd = os.open(folder / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as exc:
         raise OSError(f"--output {folder}: cannot write there ({exc.strerror or exc})") from None
+    locked = False
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -46,14 +47,17 @@ def run_folder_lock(folder: str | Path):
             raise RunFolderBusy(f"--output {folder}: another train.py is running there"
                                 f"{_holder(fd)}; wait for it to end, or pick another "
                                 f"--output") from None
+        locked = True
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())
         yield folder
     finally:
-        os.close(fd)                     # drops the lock
-        if created and _holds_only_the_lock(folder):
+        # only the holder tidies up: a run refused a moment after the holder made the folder
+        # must not take the holder's folder away
+        if locked and created and _holds_only_the_lock(folder):
             (folder / LOCK_NAME).unlink(missing_ok=True)
             folder.rmdir()
+        os.close(fd)                     # drops the lock
 
 
 def _holder(fd: int) -> str:
