@@ -54,9 +54,9 @@ from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
                              RANSAC_SEED, RANSAC_THRESHOLD)
 from models.reference_checkpoints import weights_lines  # noqa: E402
-from training.provenance import code_version  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
 from training.interrupt import sigterm_as_interrupt  # noqa: E402
+from training.provenance import code_version  # noqa: E402
 
 # Sets whose pairs are fixed (a dataset's own, or the samples drawn one per photograph).
 FIXED_PAIR_SETS = ("samples", "oxford-affine", "graf", "hpatches")

@@ -610,12 +610,13 @@ def start_run(args, devices: list, one_line_errors: tuple) -> None:
         ckpt = load_checkpoint(Path(args.output) / "last.pt", args.model,
                                args.trust_checkpoint)
         check_resume_flags(args, ckpt.get("args"))
-        resumed_split = (ckpt.get("args") or {}).get("split_digest")
-        resumed_carhynet = (ckpt.get("args") or {}).get("carhynet_sha1")
-        note = world_change_note(ckpt.get("args") or {}, len(devices))
+        recorded = ckpt.get("args") or {}
+        del ckpt                                 # the weights: the loop reads them again
+        resumed_split = recorded.get("split_digest")
+        resumed_carhynet = recorded.get("carhynet_sha1")
+        note = world_change_note(recorded, len(devices))
         if note:
             print(note)
-        del ckpt
     if args.model == "gims":
         args.carhynet_sha1 = trained_carhynet(args, resumed_carhynet)
     if args.use_cache:

@@ -113,8 +113,8 @@ def write_settings(target: Path, paths: list[Path], seed: int, size, max_keypoin
     settings = target / "settings.json"
     if settings.is_file() and settings.read_text() == text:
         return
-    target.mkdir(parents=True, exist_ok=True)
-    settings.write_text(text)
+    from matching.io import save_text
+    save_text(settings, text)          # makes the folder; a reader never sees half of it
 
 
 def build_cache(paths: list[Path], folder: str | Path, seed: int = 0, size=(640, 480),
@@ -155,7 +155,8 @@ def carhynet_fingerprint(weights_dir) -> str:
     if not path.is_file():
         raise WeightsNotFoundError(f"{path} not found: the matcher trains and validates on "
                                    "this CAR-HyNet's descriptors (--carhynet_weights DIR)")
-    return hashlib.sha1(path.read_bytes()).hexdigest()[:12]
+    from evaluation.cache import file_sha1     # memoised: the run's sha1 reads it once
+    return file_sha1(path)[:12]
 
 
 def describe_record(record: dict, model, fingerprint: str, device: str = "cpu",

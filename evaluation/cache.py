@@ -35,7 +35,7 @@ import torch
 from features import sift as sift_mod
 from features.sift import Keypoints
 from matching import ransac as ransac_mod
-from matching.io import atomic_write, save_npz
+from matching.io import save_npz, save_text
 
 PREDICTION_VERSION = 1   # bump when the pipeline's output changes for the same settings
 FEATURE_VERSION = 1
@@ -137,8 +137,7 @@ class PredictionCache:
         self.folder.mkdir(parents=True, exist_ok=True)
         target = self.folder / "settings.json"
         if not target.is_file():     # whole or not at all: a cut one was never rewritten
-            atomic_write(target, lambda tmp: Path(tmp).write_text(
-                json.dumps(self.settings, indent=2, sort_keys=True)))
+            save_text(target, json.dumps(self.settings, indent=2, sort_keys=True))
 
 
 def load_npz(path: Path) -> dict | None:

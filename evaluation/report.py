@@ -7,7 +7,6 @@ set matches one of the paper's.
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 from dataclasses import asdict
@@ -17,7 +16,7 @@ from evaluation.latency import COLUMNS as LATENCY_COLUMNS
 from evaluation.latency import STAGES
 from evaluation.paper_numbers import (AUC_SET_TITLE, LABEL_ORDER, LATENCY_NOTE, LATENCY_TABLE,
                                       OTHER_LABELS, PAPER_LABEL, paper_auc, paper_oxford)
-from matching.io import atomic_write
+from matching.io import save_csv, save_text
 
 
 def fmt(value, digits: int = 2) -> str:
@@ -39,20 +38,13 @@ def md_table(headers: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
-# Every table file is written whole or not at all (matching.io.atomic_write): a run killed,
-# or out of disk, mid-table left per_pair.csv cut inside a row and auc.md inside its table.
-def write_text(path: Path, text: str) -> None:
-    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+# Every table file is written whole or not at all (matching.io's writers): a run killed, or
+# out of disk, mid-table left per_pair.csv cut inside a row and auc.md inside its table.
+write_text = save_text
 
 
 def write_csv(path: Path, headers: list[str], rows: list[dict]) -> None:
-    def write(tmp):
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=headers, extrasaction="ignore")
-            writer.writeheader()
-            for row in rows:
-                writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in headers})
-    atomic_write(path, write)
+    save_csv(path, headers, [{k: row.get(k) for k in headers} for row in rows])
 
 
 def write_json(path: Path, data) -> None:
@@ -127,7 +119,8 @@ def auc_report(set_name: str, description: str, summaries: dict, skipped: dict, 
     dropped = [[_label(m), s["pairs"] - s["failed"]] + [fmt(v) for v in s["auc_dropped"]]
                for m, s in summaries.items()]
     md = [f"# Pose Estimation with AUC — {set_name}", "", description + ".",
-          f"Homography by {estimator} ({ransac_px:g} px); error = mean distance of the 4 corners under the "
+          f"Homography by {estimator} ({ransac_px:g} px); error = mean distance of the 4 corners "
+          f"under the "
           f"estimated vs the true H; a pair with no H or fewer than {protocol.min_matches} matches "
           f"fails. AMN = mean RANSAC inliers per pair; GT-correct = matches with reprojection "
           f"< {protocol.correct_threshold:g} px under the true H. errors = pairs whose method "

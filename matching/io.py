@@ -239,6 +239,11 @@ def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
     atomic_write(path, write)
 
 
+def save_text(path: str | os.PathLike, text: str) -> None:
+    """``text`` written whole or not at all."""
+    atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text))
+
+
 def save_csv(path: str | os.PathLike, fields, rows: list[dict]) -> None:
     """``rows`` (dicts; missing fields left blank) under a ``fields`` header, written whole."""
     atomic_write(Path(path), csv_writer(fields, rows))

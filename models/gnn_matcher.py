@@ -21,7 +21,8 @@ from matching.cli import is_whole_number
 from models.attention import AttentionalGNN, conv_mlp
 from models.sage import GraphSAGEEncoder
 from models.sinkhorn import dustbin_scores, empty_log_assignment, extract_matches, sinkhorn_log
-from models.weights import WeightsNotFoundError, atomic_torch_save, half_state, load_checkpoint
+from models.weights import (CheckpointFormatError, WeightsNotFoundError, atomic_torch_save,
+                            half_state, load_checkpoint, non_finite_key)
 
 KEYPOINT_NORMALIZATIONS = ("center", "reference")
 # What the position encoder reads per keypoint: the paper's (x, y), or (x, y) plus the SIFT
@@ -350,6 +351,19 @@ def _state_mismatch(model: nn.Module, state: dict, exc: RuntimeError) -> str:
     return f"weights do not fit its config ({detail})"
 
 
+MATCHER_ENTRIES = {"config": dict, "meta": dict, "ema": (dict, type(None))}
+
+
+def check_matcher_entries(ckpt: Mapping, path, entries=tuple(MATCHER_ENTRIES)) -> None:
+    """CheckpointFormatError naming ``path`` when one of ``entries`` of a matcher file is not
+    what save_gnn_matcher writes (a None config built the default matcher, threshold 0.2,
+    not the file's; a None meta or a tensor ema gave tracebacks)."""
+    for key in entries:
+        if key in ckpt and not isinstance(ckpt[key], MATCHER_ENTRIES[key]):
+            raise CheckpointFormatError(f"{path}: not a GNN matcher weight file ('{key}' is a "
+                                        f"{type(ckpt[key]).__name__})")
+
+
 def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.device] = "cpu",
                      trust_checkpoint: bool = False) -> GNNMatcher:
     """Rebuild a matcher from ``save_gnn_matcher`` output, in eval mode on ``device``.
@@ -370,11 +384,7 @@ def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.dev
     if not (isinstance(ckpt, dict) and "config" in ckpt):
         from models.reference_checkpoints import load_reference_matcher
         return load_reference_matcher(ckpt, path).to(device).eval()
-    for key, kind in (("config", dict), ("meta", dict), ("ema", (dict, type(None)))):
-        if key in ckpt and not isinstance(ckpt[key], kind):
-            # a None config built the default matcher (threshold 0.2, not the file's)
-            raise ValueError(f"{path}: not a GNN matcher weight file ('{key}' is a "
-                             f"{type(ckpt[key]).__name__})")
+    check_matcher_entries(ckpt, path)
     try:
         model = GNNMatcher(ckpt["config"])
     except (ValueError, TypeError) as exc:
@@ -383,9 +393,8 @@ def load_gnn_matcher(path: Union[str, os.PathLike], device: Union[str, torch.dev
     if not isinstance(state, dict):
         raise ValueError(f"{path}: not a GNN matcher weight file (no 'model' state_dict)")
     load_matcher_state(model, state, path)
-    broken = next((k for k, v in model.state_dict().items()
-                   if v.is_floating_point() and not torch.isfinite(v).all()), None)
-    if broken is not None:   # e.g. an fp16 export that overflowed: it would match nothing
+    broken = non_finite_key(model.state_dict())
+    if broken is not None:
         raise ValueError(f"{path}: key {broken} holds NaN or infinite values")
     model.meta = dict(ckpt.get("meta", {}))
     model.meta.update(source=path, weights=f"GNN matcher {path} (this project's format)")

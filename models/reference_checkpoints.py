@@ -42,7 +42,7 @@ from typing import Any, Mapping
 
 import torch
 
-from models.weights import CheckpointFormatError
+from models.weights import CheckpointFormatError, non_finite_key
 
 FORMAT_REFERENCE = "reference"
 FORMAT_PROJECT = "project"
@@ -195,8 +195,9 @@ def check_state(state: Mapping[str, Any], expected: Mapping[str, torch.Tensor], 
                 f"{at}key {name(key)} has shape {tuple(value.shape)}, expected {tuple(want.shape)}")
         both_float = value.is_floating_point() and want.is_floating_point()
         out[key] = value.to(want.dtype) if both_float else value
-        if out[key].is_floating_point() and not torch.isfinite(out[key]).all():
-            raise CheckpointFormatError(f"{at}key {name(key)} holds NaN or infinite values")
+    broken = non_finite_key(out)
+    if broken is not None:
+        raise CheckpointFormatError(f"{at}key {name(broken)} holds NaN or infinite values")
     return out
 
 
@@ -339,11 +340,8 @@ def init_state(ckpt: Any, path, model_name: str) -> tuple[dict, dict, str | None
         state, fmt, notes = carhynet_state(ckpt, path)
         return state, {}, None, _carhynet_description(path, fmt, notes)
     if isinstance(ckpt, Mapping) and "config" in ckpt and _is_state_dict(ckpt.get("model")):
-        for key, ok in (("config", isinstance(ckpt["config"], Mapping)),
-                        ("ema", ckpt.get("ema") is None or _is_state_dict(ckpt["ema"]))):
-            if not ok:
-                raise CheckpointFormatError(f"{path}: not a GNN matcher weight file ('{key}' is "
-                                            f"a {type(ckpt[key]).__name__})")
+        from models.gnn_matcher import check_matcher_entries
+        check_matcher_entries(ckpt, path, ("config", "ema"))    # --init reads no meta
         norm = dict(ckpt["config"]).get("keypoint_normalization")   # this project's weight file
         return dict(ckpt.get("ema") or ckpt["model"]), {}, norm, f"GNN matcher {path}"
     raw, entry = select_matcher_state(ckpt, path)
@@ -378,18 +376,26 @@ def continues_descriptor_start(path, trust_checkpoint: bool = False) -> bool:
     return not (isinstance(recorded, Mapping) and recorded.get("matcher_init") == "random")
 
 
-def load_init_weights(model, path, model_name: str, args) -> str:
-    """Load ``path`` into ``model`` strictly (train.py --init); returns a line to print.
-
-    Reads with weights_only=True unless ``args.trust_checkpoint``. For the matcher, the source's
-    keypoint normalisation (the authors': 'reference') becomes ``args.keypoint_normalization``
-    unless that was given, so the run's checkpoints record it (``apply_keypoint_normalization``).
-    """
+def read_init_file(path, trust_checkpoint: bool = False) -> Any:
+    """The object in an --init file (weights_only=True unless ``trust_checkpoint``)."""
     from models.weights import load_checkpoint
     path = Path(path)
     if not path.is_file():
         raise CheckpointFormatError(f"--init: no file at {path}")
-    ckpt = load_checkpoint(path, "cpu", getattr(args, "trust_checkpoint", False))
+    return load_checkpoint(path, "cpu", trust_checkpoint)
+
+
+def load_init_weights(model, path, model_name: str, args, ckpt: Any = None) -> str:
+    """Load ``path`` into ``model`` strictly (train.py --init); returns a line to print.
+
+    ``ckpt``: the file's object when the caller has read it already (``read_init_file``).
+    Reads with weights_only=True unless ``args.trust_checkpoint``. For the matcher, the source's
+    keypoint normalisation (the authors': 'reference') becomes ``args.keypoint_normalization``
+    unless that was given, so the run's checkpoints record it (``apply_keypoint_normalization``).
+    """
+    path = Path(path)
+    if ckpt is None:
+        ckpt = read_init_file(path, getattr(args, "trust_checkpoint", False))
     state, source, norm, description = init_state(ckpt, path, model_name)
     what = "CAR-HyNet" if model_name == "carhynet" else "GNN matcher"
     if model_name != "carhynet":

@@ -160,6 +160,13 @@ def pairing_warning(carhynet, gnn) -> str | None:
             f"its scores are fitted to other descriptors (ship and load the two files together)")
 
 
+def non_finite_key(state) -> str | None:
+    """The first floating tensor of a state_dict holding NaN or inf (an fp16 export that
+    overflowed, say: such a network matches nothing), or None."""
+    return next((k for k, v in state.items() if isinstance(v, torch.Tensor)
+                 and v.is_floating_point() and not torch.isfinite(v).all()), None)
+
+
 def atomic_torch_save(obj, path: str | Path) -> None:
     """torch.save without ever leaving a half-written file (temporary file, then rename)."""
     from matching.io import atomic_write

@@ -260,12 +260,13 @@ def build_matcher(init: str | None, device: str, trust_checkpoint: bool = False)
     or, without one, in the descriptor-preserving initialisation."""
     from models.gnn_matcher import GNNMatcher
     from models.matcher_init import DEFAULT_SCALE, descriptor_preserving_init_
-    from models.reference_checkpoints import load_init_weights
+    from models.reference_checkpoints import load_init_weights, read_init_file
     model = GNNMatcher({"sage_backend": "torch"})
     if init:
+        ckpt = read_init_file(init, trust_checkpoint)      # read once, for both uses
         print(load_init_weights(model, init, "gims", argparse.Namespace(
-            keypoint_normalization=None, trust_checkpoint=trust_checkpoint)), flush=True)
-        threshold = init_match_threshold(init, trust_checkpoint)
+            keypoint_normalization=None, trust_checkpoint=trust_checkpoint), ckpt), flush=True)
+        threshold = init_match_threshold(ckpt)
         if threshold is not None:
             # The start's own threshold (the shipped file's was picked on validation) travels
             # with the returned weights, as it would through train.py's export.
@@ -283,11 +284,9 @@ def carhynet_sha1(weights_dir: str) -> str | None:
     return file_sha1(path) if path.is_file() else None
 
 
-def init_match_threshold(init: str, trust_checkpoint: bool = False) -> float | None:
-    """The match threshold an --init file holds: a weight file's config, or the threshold a
-    run checkpoint's validation picked; None when it holds neither."""
-    from models.weights import load_checkpoint
-    ckpt = load_checkpoint(init, "cpu", trust_checkpoint)
+def init_match_threshold(ckpt) -> float | None:
+    """The match threshold an --init file's object holds: a weight file's config, or the
+    threshold a run checkpoint's validation picked; None when it holds neither."""
     if not isinstance(ckpt, dict):
         return None
     for source in (ckpt.get("config"), ckpt.get("validation")):
