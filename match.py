@@ -36,7 +36,8 @@ from matching.cli import (OneLineErrorParser, check_file_flags, check_folder_fla
                           unwritable_folder_error)
 from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
-from matching.ransac import DEFAULT_ESTIMATOR, ESTIMATORS, RANSAC_THRESHOLD  # noqa: E402
+from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATORS, RANSAC_THRESHOLD,  # noqa: E402
+                             THIN_INLIERS, inlier_spread)
 from matching.viz import VIZ_STYLES, draw_result, warp_overlay  # noqa: E402
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import PairingWarning  # noqa: E402
@@ -236,6 +237,12 @@ def demo_method(weights_dir) -> tuple[str, str]:
 FEW_INLIERS = 12
 
 
+def inlier_ends_spread(result: MatchResult) -> float:
+    """matching.ransac.inlier_spread of the inliers' two ends (NaN under four inliers)."""
+    rows = np.flatnonzero(result.inliers)
+    return inlier_spread(result.keypoints0[rows], result.endpoints1[rows])
+
+
 def summary(result: MatchResult, true_H=None, size0=None) -> list[str]:
     """Printed lines; with the true H (the demo) also the GT-correct matches and, given image
     0's (W, H), the estimate's mean corner error."""
@@ -246,6 +253,9 @@ def summary(result: MatchResult, true_H=None, size0=None) -> list[str]:
     elif result.num_inliers < FEW_INLIERS:
         lines.append(f"homography: from only {result.num_inliers} inliers, likely wrong "
                      f"(do the images overlap?)")
+    elif (spread := inlier_ends_spread(result)) < THIN_INLIERS:
+        lines.append(f"homography: its inliers lie near one line (width {spread:.3f} of their "
+                     f"length), so it is ill-determined across that line")
     if true_H is not None:
         correct = correct_ends(result.keypoints0, result.endpoints1, true_H)
         lines.append(f"correct matches under the true homography (<3 px): {int(correct.sum())}")

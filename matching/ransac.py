@@ -19,6 +19,11 @@ RANSAC_ITERATIONS = 3000
 RANSAC_CONFIDENCE = 0.995
 RANSAC_SEED = 0
 MIN_HOMOGRAPHY_MATCHES = 4  # a homography needs four correspondences
+# Inliers in a band this thin (its width over its length, inlier_spread) fix H along the band
+# only: four points on a line are degenerate for a homography, and across a thin band its tilt
+# is left to the noise. 200 matches within 2 px of a 600 px line (ratio 0.01) gave 165 inliers
+# and a mean corner error of 10 px on an 800x600 image.
+THIN_INLIERS = 0.05
 DEFAULT_ESTIMATOR = "ransac"
 ESTIMATORS = {"ransac": cv2.RANSAC, "lo-ransac": cv2.USAC_DEFAULT,
               "gc-ransac": cv2.USAC_ACCURATE, "magsac": cv2.USAC_MAGSAC}
@@ -83,6 +88,20 @@ def ransac_homography(pts0: np.ndarray, pts1: np.ndarray, threshold: float = RAN
     inliers = np.zeros(k, bool)
     inliers[order] = mask.ravel().astype(bool)
     return RansacResult(H, inliers)
+
+
+def inlier_spread(pts0: np.ndarray, pts1: np.ndarray) -> float:
+    """How far the matched points stray from one line, in the image where they stray least:
+    the smaller over the larger singular value of the centred (K,2) points (0 on a line, 1 for
+    a round cloud). NaN under MIN_HOMOGRAPHY_MATCHES points; 0 when they share one location."""
+    ratios = []
+    for pts in (pts0, pts1):
+        p = np.asarray(pts, np.float64).reshape(-1, 2)
+        if len(p) < MIN_HOMOGRAPHY_MATCHES:
+            return math.nan
+        s = np.linalg.svd(p - p.mean(0), compute_uv=False)
+        ratios.append(s[1] / s[0] if s[0] > 0 else 0.0)
+    return min(ratios)
 
 
 def refine_homography(pts0: np.ndarray, pts1: np.ndarray, H: np.ndarray, inliers: np.ndarray,

@@ -152,16 +152,39 @@ def test_blank_image_gives_a_valid_empty_result(tmp_path, pair_files):
 
 
 def test_the_summary_says_when_there_is_no_homography_or_a_doubtful_one():
-    """Unrelated photographs give RANSAC a handful of chance inliers and an H all the same:
-    the summary says so, so that nobody trusts its --warp_viz picture."""
-    from types import SimpleNamespace
-    result = SimpleNamespace(method="ssn", keypoints0=np.zeros((50, 2)), keypoints1=np.zeros((40, 2)),
-                             num_matches=30, num_inliers=7, H=np.eye(3), graph0=None, timings={})
+    """Unrelated photographs give RANSAC a handful of chance inliers and an H all the same, and
+    inliers along one line fix H along that line only: the summary says so, so that nobody
+    trusts its --warp_viz picture."""
+    from matching.pipeline import MatchResult
+    rng = np.random.default_rng(0)
+    k0 = rng.uniform(0, 500, (50, 2))
+    matches = np.where(np.arange(50) < 30, np.arange(50), -1)
+    inliers = np.arange(50) < 7
+    result = MatchResult("ssn", k0, k0.copy(), matches, np.ones(50), np.eye(3), inliers)
     assert "from only 7 inliers, likely wrong" in "\n".join(match.summary(result))
-    result.num_inliers = match.FEW_INLIERS
+    result.inliers = np.arange(50) < match.FEW_INLIERS
     assert "homography:" not in "\n".join(match.summary(result))
+    # the same inliers squeezed into a band 1 px wide and 500 px long, in image 1 only
+    k1 = k0.copy()
+    k1[:, 1] = 200 + rng.uniform(0, 1, 50)
+    result.keypoints1 = k1
+    assert "inliers lie near one line" in "\n".join(match.summary(result))
     result.H = None
     assert "homography: none" in "\n".join(match.summary(result))
+
+
+def test_inlier_spread_is_a_band_s_width_over_its_length():
+    from matching.ransac import inlier_spread
+    t = np.linspace(0, 100, 21)
+    line = np.stack([t, 2 * t], 1)
+    square = np.stack(np.meshgrid(t, t), -1).reshape(-1, 2)
+    assert inlier_spread(line, line) == pytest.approx(0, abs=1e-12)
+    assert inlier_spread(square, square) == pytest.approx(1)
+    band = np.stack([t, np.tile([0.0, 10.0], 11)[:21]], 1)   # 100 px long, 10 px wide
+    # spread across (std 5) over spread along (std 30.3): the thinner image decides
+    assert inlier_spread(band, square) == pytest.approx(5 / t.std(), rel=0.02)
+    assert np.isnan(inlier_spread(line[:3], line[:3]))
+    assert inlier_spread(np.ones((5, 2)), square) == 0
 
 
 def test_single_keypoint_gives_a_valid_result(tmp_path, pair_files, random_carhynet_dir):
