@@ -353,21 +353,29 @@ def onnx_matcher(path: str | None, method: str):
 
 
 def run_pairs(args: argparse.Namespace) -> int:
-    """Every pair of --pairs into --output_dir; exit 2 when a pair failed (the others are
-    written), 0 otherwise."""
+    """Every pair of --pairs into --output_dir; exit 1 when a pair raised an exception (a bug),
+    else 2 when a pair failed for its input (the others are written either way), else 0."""
     from matching.batch import match_batch, read_pairs_file
     jobs = read_pairs_file(args.pairs, args.input_dir)
     matcher = make_matcher(args, args.method or "gims")
     done = match_batch(matcher, jobs, args.output_dir, args.pictures, args.overwrite,
                        hloc=args.hloc, picture_style=args.viz_by)
     print(f"{len(jobs)} pairs: {done.matched} matched, {done.skipped} skipped (their .npz "
-          f"exists), {done.failed} failed; wrote {Path(args.output_dir) / 'matches.csv'}")
+          f"exists), {done.failed} failed" + (f", {done.errors} raised an exception"
+                                               if done.errors else "")
+          + f"; wrote {Path(args.output_dir) / 'matches.csv'}")
     if done.hloc_pairs is not None:
         print(f"wrote {Path(args.output_dir) / 'features.h5'} and matches.h5 "
               f"({done.hloc_pairs} pairs, hloc's layout)")
+    listed = Path(args.output_dir) / 'matches.csv'
+    if done.errors:
+        print(f"error: {done.errors} of {len(jobs)} pairs raised an exception, a bug to report "
+              f"(listed in {listed}, status 'error'); the other pairs were written",
+              file=sys.stderr)
+        return 1
     if done.failed:
-        print(f"error: {done.failed} of {len(jobs)} pairs failed (listed in "
-              f"{Path(args.output_dir) / 'matches.csv'})", file=sys.stderr)
+        print(f"error: {done.failed} of {len(jobs)} pairs failed (listed in {listed})",
+              file=sys.stderr)
         return 2
     return 0
 

@@ -69,7 +69,8 @@ class PairJob:
 class BatchSummary:
     matched: int = 0
     skipped: int = 0
-    failed: int = 0
+    failed: int = 0     # pairs refused for their input (an unreadable image, ...)
+    errors: int = 0     # pairs that raised anything else: a bug, which must not stop the rest
     rows: list = field(default_factory=list)
     image_sizes: dict = field(default_factory=dict)   # pairs-file name -> (W, H) of images read
     hloc_pairs: int | None = None                     # pairs written to the h5 files (--hloc)
@@ -147,10 +148,13 @@ def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: 
             continue
         try:
             result, image0, image1, seconds = _match_one(matcher, memory, job)
-        except (ImageError, ValueError, RuntimeError, OSError) as exc:
-            summary.failed += 1
-            summary.rows.append(dict(row, status="failed", error=str(exc)))
-            log(f"pair {i}/{len(jobs)} {job.image0.name} {job.image1.name}: error: {exc}")
+        except Exception as exc:
+            refused = isinstance(exc, (ImageError, ValueError, RuntimeError, OSError))
+            summary.failed += refused
+            summary.errors += not refused
+            error = str(exc) if refused else f"{type(exc).__name__}: {exc}"
+            summary.rows.append(dict(row, status="failed" if refused else "error", error=error))
+            log(f"pair {i}/{len(jobs)} {job.image0.name} {job.image1.name}: error: {error}")
             # an earlier run's output of this pair would read as this run's (and --hloc's)
             for stale in (npz, out / job.picture_name):
                 stale.unlink(missing_ok=True)

@@ -275,3 +275,29 @@ def test_an_npz_of_another_pair_of_the_same_names_is_refused_and_a_changed_image
     os.utime(image_dir / "a.png", ns=(stamp + 10**9, stamp + 10**9))
     assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, *FAST) == 0
     assert [r["status"] for r in read_rows(out / "matches.csv")] == ["matched"]
+
+
+def test_a_pair_that_raises_is_an_error_and_the_others_still_run(image_dir, tmp_path, capsys,
+                                                                 monkeypatch):
+    """A bug met by one pair (here an IndexError in its matching) is listed with its type and
+    exits 1, a crash rather than a refused input; the pairs after it are still written."""
+    from matching.pipeline import Matcher as RealMatcher
+    real = RealMatcher.match_features
+    calls = []
+
+    def flaky(self, *args):
+        calls.append(1)
+        if len(calls) == 1:
+            raise IndexError("index 7 is out of bounds")
+        return real(self, *args)
+    monkeypatch.setattr(RealMatcher, "match_features", flaky)
+    (image_dir / "pairs.txt").write_text("a.png b.png\na.png c.png\n")
+    out = tmp_path / "out"
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, *FAST) == 1
+    captured = capsys.readouterr()
+    assert "1 matched, 0 skipped (their .npz exists), 0 failed, 1 raised an exception" in captured.out
+    assert len(captured.err.strip().splitlines()) == 1 and "a bug to report" in captured.err
+    rows = read_rows(out / "matches.csv")
+    assert [r["status"] for r in rows] == ["error", "matched"]
+    assert rows[0]["error"] == "IndexError: index 7 is out of bounds"
+    assert not (out / "a_b_matches.npz").exists() and (out / "a_c_matches.npz").exists()
