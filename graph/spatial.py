@@ -18,6 +18,12 @@ from scipy.spatial import cKDTree
 # sq_dist round differently, by about 1e-16 relative.
 _TIE_SLACK = 1e-7
 
+# The most pairs a radius may link. The paper's β = 15 px gives about 73,000 at its 10,000
+# keypoints on 800x600 (the reference's training β = 25 about 200,000); a radius near the
+# image's size would give all N(N-1)/2 = 50 million, gigabytes in the neighbour search, AGC's
+# similarities and the GNN's messages, and the process would be killed for memory instead.
+MAX_RADIUS_PAIRS = 5_000_000
+
 
 def sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Squared Euclidean distance dx·dx + dy·dy, elementwise with broadcasting.
@@ -54,12 +60,26 @@ def candidate_pairs(
     if points.shape[0] < 2:
         return np.zeros((0, 2), dtype=np.int64)
     tree = cKDTree(points) if tree is None else tree
+    check_pair_count(tree, radius)
     pairs = tree.query_pairs(r=float(radius), output_type="ndarray")
     pairs = pairs.astype(np.int64).reshape(-1, 2)  # rows (i, j) with i < j
     # One int64 key per pair sorts faster than a two-key lexsort.
     n = points.shape[0]
     keys = np.sort(pairs[:, 0] * n + pairs[:, 1])
     return np.stack([keys // n, keys % n], axis=1)
+
+
+def check_pair_count(tree: cKDTree, radius: float) -> None:
+    """ValueError when more than MAX_RADIUS_PAIRS pairs of the tree's points lie within
+    ``radius``; counting them (a few ms at 10,000 points) allocates nothing."""
+    n = tree.n
+    if n * (n - 1) // 2 <= MAX_RADIUS_PAIRS:
+        return
+    pairs = (int(tree.count_neighbors(tree, float(radius))) - n) // 2   # less the self-pairs
+    if pairs > MAX_RADIUS_PAIRS:
+        raise ValueError(f"a radius of {radius:g} px links {pairs:,} pairs of the {n:,} "
+                         f"keypoints, more than {MAX_RADIUS_PAIRS:,}: lower it (the paper's "
+                         f"beta is 15 px at 800x600) or the number of keypoints")
 
 
 def flatten_ball_lists(lists: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -449,3 +449,17 @@ def test_bad_arguments_raise(bad):
 def test_unit_descriptors_keep_zero_rows_zero():
     unit = unit_descriptors(np.array([[3.0, 4.0], [0.0, 0.0]])).numpy()
     np.testing.assert_allclose(unit, [[0.6, 0.8], [0.0, 0.0]], rtol=1e-6)
+
+
+def test_a_radius_that_links_too_many_pairs_is_refused_before_the_search(monkeypatch):
+    """β near the image's size would link all N(N-1)/2 pairs; the count decides, exactly."""
+    import graph.spatial as spatial
+    pts, desc = random_scene(4, 300, "grid")
+    exact = len(candidate_pairs(pts, 5.0))
+    monkeypatch.setattr(spatial, "MAX_RADIUS_PAIRS", exact)
+    assert len(candidate_pairs(pts, 5.0)) == exact          # at the cap: allowed
+    monkeypatch.setattr(spatial, "MAX_RADIUS_PAIRS", exact - 1)
+    with pytest.raises(ValueError, match=f"links {exact:,} pairs of the 300 keypoints"):
+        candidate_pairs(pts, 5.0)
+    with pytest.raises(ValueError, match="lower it"):
+        adaptive_graph(pts, desc, beta=5.0)
