@@ -33,19 +33,19 @@ import argparse
 import json
 import os
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from itertools import product
 from pathlib import Path
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
 from evaluation import figures, report  # noqa: E402
-from evaluation.harness import (Protocol, check_weights, find_pair,  # noqa: E402
+from evaluation.harness import (MethodSpec, Protocol, check_weights, find_pair,  # noqa: E402
                                 load_networks, paired_differences, parse_grid,
                                 read_prediction, resolve_methods, run_method, run_param_grid,
                                 on_common_pairs, summarize)
 from evaluation.latency import run_latency  # noqa: E402
-from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, resolve_set  # noqa: E402
+from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, EvalSet, PairSpec, resolve_set  # noqa: E402
 from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least,  # noqa: E402
                           check_folder_flags, check_ranges, report_errors)
 from matching.io import ImageError  # noqa: E402
@@ -244,6 +244,26 @@ def _options(args, device: str) -> MatchOptions:
     return opts
 
 
+@dataclass
+class EvalRun:
+    """One evaluate.py run, as every table writer reads it; the writers fill the last three."""
+
+    args: argparse.Namespace
+    options: MatchOptions          # the settings every method matches with
+    cache: Path                    # --cache_dir: predictions and features (evaluation/cache.py)
+    out: Path                      # --output
+    eval_set: EvalSet
+    pairs: list[PairSpec]          # eval_set's pairs, or the first --limit of them
+    specs: list[MethodSpec]        # the methods that run
+    skipped: dict[str, str]        # method -> why it does not run
+    protocol: Protocol
+    nets: dict | None              # in-process networks (main's ``nets``), else None
+    device: str                    # "cpu" or "cuda"
+    outputs: list[str] = field(default_factory=list)  # names written under out, in order
+    tables: dict = field(default_factory=dict)        # table name -> its figures, for summary.json
+    failures: list[str] = field(default_factory=list)  # one line per failed row (latency)
+
+
 def main(argv=None, nets: dict | None = None) -> int:
     """CLI entry; ``nets`` ({"carhynet": module, "gnn": module}) runs in-process networks."""
     args = parse_args(argv)
@@ -286,9 +306,9 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
         print(f"{m}: skipped ({reason})" + ("" if not explicit else " [requested]"))
     for line in weights_lines(*loaded, args.match_threshold, args.beta, args.alpha, args.theta):
         print(line)
-    ctx = dict(args=args, options=options, cache=cache, out=out, set=eval_set, pairs=pairs,
-               specs=specs, skipped=skipped, protocol=protocol, nets=nets, device=device,
-               outputs=[], tables={}, failures=[])
+    ctx = EvalRun(args=args, options=options, cache=cache, out=out, eval_set=eval_set,
+                  pairs=pairs, specs=specs, skipped=skipped, protocol=protocol, nets=nets,
+                  device=device)
     records = {}
     if PREDICTION_TABLES & set(args.tables):
         remove_previous_predictions(out)
@@ -304,10 +324,10 @@ def run(args: argparse.Namespace, nets: dict | None = None) -> int:
     for table in args.tables:
         TABLE_WRITERS[table](ctx, records)
     _write_summary(ctx, records)
-    print(f"wrote {len(ctx['outputs'])} outputs to {out}")
-    if ctx["failures"]:      # written into the tables too; the exit status says it as well
-        more = f" (and {len(ctx['failures']) - 1} more)" if len(ctx["failures"]) > 1 else ""
-        print(f"error: {ctx['failures'][0]}{more}", file=sys.stderr)
+    print(f"wrote {len(ctx.outputs)} outputs to {out}")
+    if ctx.failures:      # written into the tables too; the exit status says it as well
+        more = f" (and {len(ctx.failures) - 1} more)" if len(ctx.failures) > 1 else ""
+        print(f"error: {ctx.failures[0]}{more}", file=sys.stderr)
         return 2
     return 0
 
@@ -339,11 +359,11 @@ def _check_named_pairs(args: argparse.Namespace, pairs: list) -> None:
         find_pair(pairs, name)
 
 
-def _predict(ctx) -> dict:
+def _predict(ctx: EvalRun) -> dict:
     records = {}
-    args = ctx["args"]
-    for spec in ctx["specs"]:
-        recs = run_method(spec, ctx["pairs"], ctx["options"], ctx["cache"], ctx["protocol"],
+    args = ctx.args
+    for spec in ctx.specs:
+        recs = run_method(spec, ctx.pairs, ctx.options, ctx.cache, ctx.protocol,
                           args.workers, args.overwrite, progress=not args.no_progress)
         records[spec.name] = recs
         errors = [r for r in recs if r.error]
@@ -351,113 +371,113 @@ def _predict(ctx) -> dict:
               f"{sum(r.failed and not r.error for r in recs)} failed" +
               (f", {len(errors)} errors (first: {errors[0].pair}: {errors[0].error})"
                if errors else ""))
-    report.per_pair_csv(records, ctx["out"] / "per_pair.csv")
-    ctx["outputs"].append("per_pair.csv")
+    report.per_pair_csv(records, ctx.out / "per_pair.csv")
+    ctx.outputs.append("per_pair.csv")
     return records
 
 
-def _auc(ctx, records) -> None:
+def _auc(ctx: EvalRun, records: dict) -> None:
     records, left_out = on_common_pairs(records)
-    summaries = {m: summarize(recs, ctx["protocol"]) for m, recs in records.items()}
-    ctx["tables"]["auc"] = summaries
-    differences = paired_differences(records, "ssn", ctx["protocol"].thresholds[0])
+    summaries = {m: summarize(recs, ctx.protocol) for m, recs in records.items()}
+    ctx.tables["auc"] = summaries
+    differences = paired_differences(records, "ssn", ctx.protocol.thresholds[0])
     graphs = {m: records[m] for m in ("dgims", "gims") if m in records}
-    agc = paired_differences(graphs, "dgims", ctx["protocol"].thresholds[0]).get("gims")
-    description = ctx["set"].description
-    if len(ctx["pairs"]) < len(ctx["set"].pairs):
-        description += f"; the first {len(ctx['pairs'])} of its pairs (--limit)"
-    if ctx["options"].refit_px is not None:
+    agc = paired_differences(graphs, "dgims", ctx.protocol.thresholds[0]).get("gims")
+    description = ctx.eval_set.description
+    if len(ctx.pairs) < len(ctx.eval_set.pairs):
+        description += f"; the first {len(ctx.pairs)} of its pairs (--limit)"
+    if ctx.options.refit_px is not None:
         description += (f". Not the paper's protocol: after RANSAC, H refitted twice on its "
-                        f"inliers within {ctx['options'].refit_px:g} px of the estimate "
+                        f"inliers within {ctx.options.refit_px:g} px of the estimate "
                         f"(--refit_px)")
-    if ctx["options"].refine:
+    if ctx.options.refine:
         description += (". Not the paper's pipeline: matched points refined to sub-pixel fits "
                         "and RANSAC run again (--refine)")
-    estimator = ESTIMATOR_LABELS[ctx["options"].estimator]
-    if ctx["options"].estimator != DEFAULT_ESTIMATOR:
+    estimator = ESTIMATOR_LABELS[ctx.options.estimator]
+    if ctx.options.estimator != DEFAULT_ESTIMATOR:
         description += (f". Not the paper's protocol: H estimated by {estimator} instead of "
                         f"RANSAC (--estimator)")
-    if ctx["options"].ransac_threshold != RANSAC_THRESHOLD:
+    if ctx.options.ransac_threshold != RANSAC_THRESHOLD:
         description += (f". Not the paper's protocol: inlier threshold "
-                        f"{ctx['options'].ransac_threshold:g} px instead of "
+                        f"{ctx.options.ransac_threshold:g} px instead of "
                         f"{RANSAC_THRESHOLD:g} (--ransac_threshold)")
-    if ctx["options"].ransac_seed != RANSAC_SEED:
-        description += (f". RANSAC seeded with {ctx['options'].ransac_seed} instead of the "
+    if ctx.options.ransac_seed != RANSAC_SEED:
+        description += (f". RANSAC seeded with {ctx.options.ransac_seed} instead of the "
                         f"protocol's {RANSAC_SEED} (--ransac_seed)")
     if left_out:
         description += (f". {len(left_out)} pair(s) on which a method raised an exception "
                         f"(--keep_going; per_pair.csv) are left out of every method's figures, "
                         f"so all are compared on the same pairs")
     groups = {label: {m: summarize([r for r in recs if r.scene.startswith(prefix)],
-                                   ctx["protocol"]) for m, recs in records.items()}
-              for label, prefix in ctx["set"].scene_groups}
-    print(report.auc_report(ctx["set"].name, description, summaries, ctx["skipped"],
-                            ctx["protocol"], ctx["out"], differences, agc_difference=agc,
+                                   ctx.protocol) for m, recs in records.items()}
+              for label, prefix in ctx.eval_set.scene_groups}
+    print(report.auc_report(ctx.eval_set.name, description, summaries, ctx.skipped,
+                            ctx.protocol, ctx.out, differences, agc_difference=agc,
                             groups=groups, estimator=estimator,
-                            ransac_px=ctx["options"].ransac_threshold))
-    figures.plot_corner_errors(records, ctx["out"] / "corner_error.png",
-                               f"Corner error — {ctx['set'].name} ({len(ctx['pairs'])} pairs)",
-                               ctx["protocol"].thresholds)
-    ctx["outputs"] += ["auc.md", "auc.csv", "auc.json", "corner_error.png"]
+                            ransac_px=ctx.options.ransac_threshold))
+    figures.plot_corner_errors(records, ctx.out / "corner_error.png",
+                               f"Corner error — {ctx.eval_set.name} ({len(ctx.pairs)} pairs)",
+                               ctx.protocol.thresholds)
+    ctx.outputs += ["auc.md", "auc.csv", "auc.json", "corner_error.png"]
 
 
-def _mn(ctx, records) -> None:
+def _mn(ctx: EvalRun, records: dict) -> None:
     records, _ = on_common_pairs(records)     # the same pairs for every method (--keep_going)
-    figures.plot_match_numbers(records, ctx["out"] / "match_number.png",
-                               f"Match Number — {ctx['set'].name} ({len(ctx['pairs'])} pairs)",
-                               ctx["protocol"].correct_threshold)
-    ctx["outputs"].append("match_number.png")
+    figures.plot_match_numbers(records, ctx.out / "match_number.png",
+                               f"Match Number — {ctx.eval_set.name} ({len(ctx.pairs)} pairs)",
+                               ctx.protocol.correct_threshold)
+    ctx.outputs.append("match_number.png")
 
 
-def _oxford(ctx, records) -> None:
+def _oxford(ctx: EvalRun, records: dict) -> None:
     records, _ = on_common_pairs(records)     # the same pairs for every method (--keep_going)
-    print(report.oxford_report(records, ctx["skipped"], ctx["out"],
-                               ctx["protocol"].correct_threshold))
-    ctx["outputs"] += ["oxford.md", "oxford.csv", "oxford.json"]
+    print(report.oxford_report(records, ctx.skipped, ctx.out,
+                               ctx.protocol.correct_threshold))
+    ctx.outputs += ["oxford.md", "oxford.csv", "oxford.json"]
 
 
-def _pictures(ctx, records) -> None:
-    args = ctx["args"]
-    names = args.picture_pairs or [p.name for p in ctx["pairs"][:args.pictures]]
+def _pictures(ctx: EvalRun, records: dict) -> None:
+    args = ctx.args
+    names = args.picture_pairs or [p.name for p in ctx.pairs[:args.pictures]]
     written = []
     for name in names:
-        pair = find_pair(ctx["pairs"], name)
+        pair = find_pair(ctx.pairs, name)
         preds = {}
         for m, recs in records.items():
             rec = next(r for r in recs if r.pair == pair.name)
             z = read_prediction(rec)
             if z is not None:
                 preds[m] = (rec, z)
-        written += figures.draw_pair_pictures(pair, preds, ctx["out"] / "pictures")
-    ctx["outputs"] += [str(p.relative_to(ctx["out"])) for p in written]
+        written += figures.draw_pair_pictures(pair, preds, ctx.out / "pictures")
+    ctx.outputs += [str(p.relative_to(ctx.out)) for p in written]
 
 
-def _latency(ctx, records) -> None:
-    args = ctx["args"]
-    pair = find_pair(ctx["pairs"], args.latency_pair)
-    print(f"latency: {len(ctx['specs'])} methods on {pair.name} "
+def _latency(ctx: EvalRun, records: dict) -> None:
+    args = ctx.args
+    pair = find_pair(ctx.pairs, args.latency_pair)
+    print(f"latency: {len(ctx.specs)} methods on {pair.name} "
           f"({'in process' if args.latency_inprocess else 'one process each'})")
-    rows = run_latency(pair, ctx["specs"], ctx["options"], args.latency_warmup,
-                       ctx["protocol"].correct_threshold, args.latency_inprocess)
-    ctx["tables"]["latency"] = rows
-    ctx["failures"] += [f"the latency run of {r['method']} failed ({r['error']})"
+    rows = run_latency(pair, ctx.specs, ctx.options, args.latency_warmup,
+                       ctx.protocol.correct_threshold, args.latency_inprocess)
+    ctx.tables["latency"] = rows
+    ctx.failures += [f"the latency run of {r['method']} failed ({r['error']})"
                         for r in rows if "error" in r]
-    print(report.latency_report(rows, pair.name, ctx["device"], ctx["skipped"], ctx["out"],
-                                ctx["protocol"].correct_threshold))
-    ctx["outputs"] += ["latency.md", "latency.csv", "latency.json"]
+    print(report.latency_report(rows, pair.name, ctx.device, ctx.skipped, ctx.out,
+                                ctx.protocol.correct_threshold))
+    ctx.outputs += ["latency.md", "latency.csv", "latency.json"]
 
 
-def _cgm(ctx, records) -> None:
-    args = ctx["args"]
-    pair = find_pair(ctx["pairs"], args.cgm_pair)
+def _cgm(ctx: EvalRun, records: dict) -> None:
+    args = ctx.args
+    pair = find_pair(ctx.pairs, args.cgm_pair)
     image0 = pair.load().image0
-    learned = [s for s in ctx["specs"] if s.carhynet_fingerprint]
+    learned = [s for s in ctx.specs if s.carhynet_fingerprint]
     if not learned:
-        learned, _ = resolve_methods(["scn"], args.weights, ctx["nets"], args.trust_checkpoint)
+        learned, _ = resolve_methods(["scn"], args.weights, ctx.nets, args.trust_checkpoint)
     spec = learned[0] if learned else None
     method = "scn" if spec else "ssn"
-    carhynet = load_networks(spec, ctx["device"])[0] if spec else None
-    opts = MatchOptions(method=method, max_keypoints=args.cgm_keypoints, device=ctx["device"])
+    carhynet = load_networks(spec, ctx.device)[0] if spec else None
+    opts = MatchOptions(method=method, max_keypoints=args.cgm_keypoints, device=ctx.device)
     feats = Matcher(opts, carhynet=carhynet).features(image0, {}, [], "image0")
     note = ("AGC on CAR-HyNet descriptors." if spec else
             "AGC on SIFT descriptors: CAR-HyNet weights are missing (the paper uses CAR-HyNet).")
@@ -465,54 +485,54 @@ def _cgm(ctx, records) -> None:
             f"θ={args.theta}."
     panels = figures.compare_graphs(feats.kpts.xy, feats.descriptors, feats.kpts.size,
                                     feats.kpts.response, args.beta, args.alpha, args.theta)
-    figures.draw_graph_comparison(image0, feats.kpts.xy, panels, ctx["out"] / "cgm.png")
+    figures.draw_graph_comparison(image0, feats.kpts.xy, panels, ctx.out / "cgm.png")
     for p in panels:
         p.pop("graph")
-    ctx["tables"]["cgm"] = dict(pair=pair.name, descriptors=method, panels=panels)
-    print(report.cgm_report(panels, pair.name, note, ctx["out"]))
-    ctx["outputs"] += ["cgm.png", "cgm.md", "cgm.csv"]
+    ctx.tables["cgm"] = dict(pair=pair.name, descriptors=method, panels=panels)
+    print(report.cgm_report(panels, pair.name, note, ctx.out))
+    ctx.outputs += ["cgm.png", "cgm.md", "cgm.csv"]
 
 
-def _params(ctx, records) -> None:
-    args = ctx["args"]
-    gims = [s for s in ctx["specs"] if s.name == "gims"]
+def _params(ctx: EvalRun, records: dict) -> None:
+    args = ctx.args
+    gims = [s for s in ctx.specs if s.name == "gims"]
     if not gims:
-        gims, why = resolve_methods(["gims"], args.weights, ctx["nets"],
+        gims, why = resolve_methods(["gims"], args.weights, ctx.nets,
                                     args.trust_checkpoint)
         if not gims:
             message = f"parameter analysis needs gims: {why['gims']}"
             if args.tables == ["params"]:
                 raise UsageError(message)
             print(f"params: skipped ({message})")
-            ctx["tables"]["params"] = dict(skipped=message)
+            ctx.tables["params"] = dict(skipped=message)
             return
-    pair = find_pair(ctx["pairs"], args.params_pair)
+    pair = find_pair(ctx.pairs, args.params_pair)
     grid = parse_grid(args.grid, args.grid_beta, args.grid_alpha, args.grid_theta)
-    rows = run_param_grid(gims[0], pair, ctx["options"], grid, ctx["cache"], ctx["protocol"],
+    rows = run_param_grid(gims[0], pair, ctx.options, grid, ctx.cache, ctx.protocol,
                           args.workers, args.overwrite, progress=not args.no_progress)
-    ctx["tables"]["params"] = dict(pair=pair.name, grid=grid, settings=len(rows))
-    print(report.params_report(rows, pair.name, ctx["out"]))
-    figures.plot_param_grid(rows, ctx["out"] / "params.png",
+    ctx.tables["params"] = dict(pair=pair.name, grid=grid, settings=len(rows))
+    print(report.params_report(rows, pair.name, ctx.out))
+    figures.plot_param_grid(rows, ctx.out / "params.png",
                             title=f"GIMS parameter analysis — {pair.name}")
-    ctx["outputs"] += ["params.csv", "params.md", "params.png"]
+    ctx.outputs += ["params.csv", "params.md", "params.png"]
 
 
 TABLE_WRITERS = {"auc": _auc, "mn": _mn, "oxford": _oxford, "pictures": _pictures,
                  "latency": _latency, "cgm": _cgm, "params": _params}
 
 
-def _write_summary(ctx, records) -> None:
-    args = ctx["args"]
-    summary = dict(set=ctx["set"].name, description=ctx["set"].description,
-                   notes=ctx["set"].notes, pairs=len(ctx["pairs"]), device=ctx["device"],
-                   options=asdict(ctx["options"]), protocol=asdict(ctx["protocol"]),
-                   methods={s.name: dict(weights=s.weights_fingerprint) for s in ctx["specs"]},
-                   skipped=ctx["skipped"], tables=ctx["tables"], workers=args.workers,
-                   cache=str(ctx["cache"]),
+def _write_summary(ctx: EvalRun, records: dict) -> None:
+    args = ctx.args
+    summary = dict(set=ctx.eval_set.name, description=ctx.eval_set.description,
+                   notes=ctx.eval_set.notes, pairs=len(ctx.pairs), device=ctx.device,
+                   options=asdict(ctx.options), protocol=asdict(ctx.protocol),
+                   methods={s.name: dict(weights=s.weights_fingerprint) for s in ctx.specs},
+                   skipped=ctx.skipped, tables=ctx.tables, workers=args.workers,
+                   cache=str(ctx.cache),
                    cached={m: sum(r.cached for r in recs) for m, recs in records.items()},
-                   code=code_version(), outputs=ctx["outputs"] + ["summary.json"])
-    report.write_json(ctx["out"] / "summary.json", summary)
-    ctx["outputs"].append("summary.json")
+                   code=code_version(), outputs=ctx.outputs + ["summary.json"])
+    report.write_json(ctx.out / "summary.json", summary)
+    ctx.outputs.append("summary.json")
 
 
 if __name__ == "__main__":
