@@ -21,8 +21,8 @@ RANSAC_SEED = 0
 MIN_HOMOGRAPHY_MATCHES = 4  # a homography needs four correspondences
 # Inliers in a band this thin (its width over its length, inlier_spread) fix H along the band
 # only: four points on a line are degenerate for a homography, and across a thin band its tilt
-# is left to the noise. 200 matches within 2 px of a 600 px line (ratio 0.01) gave 165 inliers
-# and a mean corner error of 10 px on an 800x600 image.
+# is left to the noise. 200 matches scattered 2 px (std) about a 630 px line (ratio 0.01) gave
+# 165 inliers and a mean corner error of 10 px on an 800x600 image.
 THIN_INLIERS = 0.05
 DEFAULT_ESTIMATOR = "ransac"
 ESTIMATORS = {"ransac": cv2.RANSAC, "lo-ransac": cv2.USAC_DEFAULT,
