@@ -10,6 +10,8 @@ from datasets.split import split_images
 from datasets.images import list_images
 from models.gnn_matcher import load_gnn_matcher
 from training import device_run
+from training.device import pack as device_pack, pairs as device_pairs, parts as device_parts
+from training.device import steps as device_steps
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +30,7 @@ def photos(tmp_path_factory):
 
 def test_pack_takes_only_training_images_and_never_upsamples(photos, tmp_path):
     out = tmp_path / "packed"
-    manifest = device_run.pack(str(photos), out, max_mib=50, seed=0, heldout=1, val=1,
+    manifest = device_pack.pack(str(photos), out, max_mib=50, seed=0, heldout=1, val=1,
                                split_seed=0, quality=90)
     split = split_images(list_images(photos).paths, 1, 1, 0)
     sources = {f["source"] for f in manifest["files"]}
@@ -42,7 +44,7 @@ def test_pack_takes_only_training_images_and_never_upsamples(photos, tmp_path):
         else:
             assert (w, h) == (200, 150)      # small images are never enlarged
     # a byte budget stops the packing; a second pack replaces the folder
-    small = device_run.pack(str(photos), out, max_mib=0.02, seed=0, heldout=1, val=1,
+    small = device_pack.pack(str(photos), out, max_mib=0.02, seed=0, heldout=1, val=1,
                             split_seed=0, quality=90)
     assert small["packed"] < 6 and len(list(out.glob("*.jpg"))) == small["packed"]
 
@@ -51,7 +53,7 @@ def test_pack_takes_only_training_images_and_never_upsamples(photos, tmp_path):
 def packed(photos, tmp_path_factory):
     """The training images of ``photos`` packed for a device run (the only --data it takes)."""
     out = tmp_path_factory.mktemp("pack") / "pack"
-    device_run.pack(str(photos), out, max_mib=30, seed=0, heldout=1, val=1, split_seed=0,
+    device_pack.pack(str(photos), out, max_mib=30, seed=0, heldout=1, val=1, split_seed=0,
                     quality=90)
     return out
 
@@ -92,7 +94,7 @@ def test_dry_run_on_cpu_trains_probes_and_joins(packed, random_carhynet_dir, tmp
     parts = sorted(out.glob("matcher_final.part*.pt"))
     assert len(parts) >= 2 and all(p.stat().st_size < 16 * 2 ** 20 for p in parts)
 
-    target = device_run.join(out, "final", tmp_path / "joined", str(random_carhynet_dir))
+    target = device_parts.join(out, "final", tmp_path / "joined", str(random_carhynet_dir))
     assert (tmp_path / "joined" / "car_hynet.pt").is_file()
     trained = load_gnn_matcher(target)
     assert trained.meta["device_run"]["step"] == 4
@@ -136,8 +138,8 @@ def test_an_untrusted_init_names_the_flag_device_run_takes(tmp_path, capsys):
     torch.save(ckpt, init)
     from models.weights import UntrustedCheckpointError
     with pytest.raises(UntrustedCheckpointError, match="--trust_checkpoint"):
-        device_run.build_matcher(str(init), "cpu")
-    model = device_run.build_matcher(str(init), "cpu", trust_checkpoint=True)
+        device_steps.build_matcher(str(init), "cpu")
+    model = device_steps.build_matcher(str(init), "cpu", trust_checkpoint=True)
     assert model.config.match_threshold == 0.05
     args = device_run.parse_args(["train", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
                                   "--device", "cpu", "--trust_checkpoint"])
@@ -189,18 +191,18 @@ class _Pool:
 
 
 def test_pair_pipeline_visits_every_image_with_new_warps_and_survives_bad_ones():
-    pipe = device_run.PairPipeline(_Pool(bad=set()), count=5, depth=3, seed=0)
+    pipe = device_pairs.PairPipeline(_Pool(bad=set()), count=5, depth=3, seed=0)
     got = []
     while len(got) < 10:
         got += pipe.ready(block=True)
     assert sorted(got[:5]) == [(i, 0) for i in range(5)]        # pass 0: each image once
     assert sorted(got[5:10]) == [(i, 1) for i in range(5)]      # pass 1: new warps
-    pipe = device_run.PairPipeline(_Pool(bad={2}), count=5, depth=3, seed=0)
+    pipe = device_pairs.PairPipeline(_Pool(bad={2}), count=5, depth=3, seed=0)
     got = []
     while len(got) < 8:
         got += pipe.ready(block=True)
     assert pipe.failed >= 1 and "image 2" in pipe.last_error and (2, 0) not in got
-    broken = device_run.PairPipeline(_Pool(bad=set(range(5))), count=5, depth=3, seed=0)
+    broken = device_pairs.PairPipeline(_Pool(bad=set(range(5))), count=5, depth=3, seed=0)
     with pytest.raises(RuntimeError, match="pairs failed"):     # nothing works: stop
         for _ in range(10):
             broken.ready()
@@ -216,8 +218,8 @@ def test_probing_leaves_the_model_as_it_was(photos, random_carhynet_dir):
     model = GNNMatcher({"sage_backend": "torch"}).train()
     before = {k: v.clone() for k, v in model.state_dict().items()}
     defaults = {"pos_weight": None, "neg_weight": None}
-    first = device_run.probe_loss(model, pairs, "cpu", defaults)
-    assert first > 0 and device_run.probe_loss(model, pairs, "cpu", defaults) == first
+    first = device_steps.probe_loss(model, pairs, "cpu", defaults)
+    assert first > 0 and device_steps.probe_loss(model, pairs, "cpu", defaults) == first
     for k, v in model.state_dict().items():
         assert torch.equal(v, before[k]), k
 
@@ -235,7 +237,7 @@ def test_probe_loss_weighs_its_terms_as_training_does(photos, random_carhynet_di
     model = GNNMatcher({"sage_backend": "torch"}).train()
 
     def probe(pos, neg):
-        return device_run.probe_loss(model, pairs, "cpu", {"pos_weight": pos, "neg_weight": neg})
+        return device_steps.probe_loss(model, pairs, "cpu", {"pos_weight": pos, "neg_weight": neg})
 
     pos, neg = probe(1.0, 0.0), probe(0.0, 1.0)
     assert pos > 0 and neg > 0
@@ -318,7 +320,7 @@ def parts(tmp_path_factory):
     """A complete set of matcher_final parts, as a device run returns them."""
     from models.gnn_matcher import GNNMatcher
     folder = tmp_path_factory.mktemp("parts")
-    names = device_run.save_parts(GNNMatcher({"sage_backend": "torch"}), folder, "final",
+    names = device_parts.save_parts(GNNMatcher({"sage_backend": "torch"}), folder, "final",
                                   {"step": 3, "command": "test"})
     assert len(names) >= 2
     return folder
@@ -414,10 +416,10 @@ def test_a_pair_worker_that_cannot_start_fails_its_jobs(monkeypatch):
     monkeypatch.setattr(online_pairs, "make_front_end", missing)
     monkeypatch.setattr(signals, "signal", lambda *args: None)     # this is no worker
     monkeypatch.setattr(torch, "set_num_threads", lambda n: None)
-    monkeypatch.setattr(device_run, "_WORKER", {})
-    device_run._init_worker([], (160, 120), 64, "x", "cpu", "agc", {}, 0)
+    monkeypatch.setattr(device_pairs, "_WORKER", {})
+    device_pairs._init_worker([], (160, 120), 64, "x", "cpu", "agc", {}, 0)
     with pytest.raises(RuntimeError, match="could not start: WeightsNotFoundError"):
-        device_run._make_pair((0, 0))
+        device_pairs._make_pair((0, 0))
 
 
 class _Lost:
@@ -437,8 +439,8 @@ class _DeadPool:
 
 def test_waiting_for_a_pair_ends_at_the_deadline():
     import time
-    pipe = device_run.PairPipeline(_DeadPool(), count=3, depth=2, seed=0)
-    with pytest.raises(device_run.PairError, match="deadline"):
+    pipe = device_pairs.PairPipeline(_DeadPool(), count=3, depth=2, seed=0)
+    with pytest.raises(device_pairs.PairError, match="deadline"):
         pipe.ready(block=True, deadline=time.perf_counter() + 0.05)
 
 
@@ -448,7 +450,7 @@ def test_join_refuses_parts_of_two_runs_and_never_writes_over_its_carhynet(
     folder that was also the --output had its gims_matcher.pt replaced before the copy failed."""
     from models.gnn_matcher import GNNMatcher
     other = tmp_path / "other"
-    device_run.save_parts(GNNMatcher({"sage_backend": "torch"}), other, "final",
+    device_parts.save_parts(GNNMatcher({"sage_backend": "torch"}), other, "final",
                           {"step": 3, "command": "another run"})
     mixed = tmp_path / "mixed"
     shutil.copytree(parts, mixed)
@@ -468,7 +470,7 @@ def test_a_run_that_stopped_on_an_error_saves_its_steps_and_exits_2(
         packed, random_carhynet_dir, tmp_path, monkeypatch, capsys):
     def failing(*args, **kwargs):
         raise RuntimeError("CUDA error: an illegal memory access")
-    monkeypatch.setattr(device_run, "train_steps", failing)
+    monkeypatch.setattr(device_steps, "train_steps", failing)
     out = tmp_path / "out"
     rc = device_run.main(train_argv(packed, out, "--carhynet_weights", str(random_carhynet_dir),
                                     "--size", "160", "120", "--max_keypoints", "64"))
