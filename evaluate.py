@@ -54,7 +54,7 @@ from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  #
                              RANSAC_SEED, RANSAC_THRESHOLD)
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
-from training.interrupt import sigterm_as_interrupt  # noqa: E402
+from common.interrupt import sigterm_as_interrupt  # noqa: E402
 from training.provenance import code_version  # noqa: E402
 
 # Sets whose pairs are fixed (a dataset's own, or the samples drawn one per photograph).

@@ -34,7 +34,8 @@ from evaluation.metrics import corner_error  # noqa: E402
 from matching.cli import (OneLineErrorParser, check_file_flags, check_folder_flags,  # noqa: E402
                           device_error, nearest_existing, report_errors, same_file_error,
                           unwritable_folder_error)
-from matching.io import ImageError, load_image, save_image, save_npz  # noqa: E402
+from common.atomic_files import save_npz  # noqa: E402
+from matching.io import ImageError, load_image, save_image  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATORS, RANSAC_THRESHOLD,  # noqa: E402
                              THIN_INLIERS, inlier_spread)
@@ -401,7 +402,7 @@ def run_video(args: argparse.Namespace) -> int:
 def main(argv=None) -> int:
     args = parse_args(argv)
     # timeout's or a scheduler's SIGTERM takes the Ctrl-C path, which removes temporaries
-    from training.interrupt import sigterm_as_interrupt
+    from common.interrupt import sigterm_as_interrupt
     sigterm_as_interrupt()
     return report_errors(lambda: run(args), (ImageError, RuntimeError), debug=args.debug)
 

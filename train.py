@@ -592,7 +592,7 @@ def _one_line_errors() -> tuple[type[BaseException], ...]:
 def main(argv=None) -> int:
     args = parse_args(argv)
     one_line_warnings()
-    from training.interrupt import sigterm_as_interrupt
+    from common.interrupt import sigterm_as_interrupt
     sigterm_as_interrupt()
     one_line_errors = _one_line_errors()
     from training.distributed import bf16_warning, parse_devices
@@ -705,7 +705,7 @@ def world_change_note(recorded: dict, world: int) -> str | None:
 
 def interrupted_message(exc: KeyboardInterrupt, out: Path | None) -> str:
     """What a Ctrl-C left: the step it saved, or the checkpoint there is, or none."""
-    from training.interrupt import StoppedAtStep
+    from common.interrupt import StoppedAtStep
     if isinstance(exc, StoppedAtStep):
         return f"interrupted: step {exc.step} is saved in {exc.path}; continue with --resume"
     if out is not None and (out / "last.pt").is_file():

@@ -198,7 +198,7 @@ def _run(args: argparse.Namespace) -> int:
             print(f"{n:>6} + {n:<6} kpts | start without / with the skip: "
                   f"{timed['start_noskip'] / timed['start']:.2f}x", flush=True)
     if args.json:
-        from matching.io import atomic_write  # not at the top: OpenCV would swell workers' RSS
+        from common.atomic_files import atomic_write  # not at the top: OpenCV would swell workers' RSS
         atomic_write(args.json, lambda tmp: Path(tmp).write_text(json.dumps(results, indent=2)))
     return 0
 

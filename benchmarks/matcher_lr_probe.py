@@ -62,7 +62,7 @@ def probe_pairs(data: str, count: int, keypoints: int) -> list[dict]:
 def cached_pairs(path: str | None, make, needed: int, keypoints: int) -> list[dict]:
     """make() once; with a path, keep the pairs there for the next probe (they take minutes).
     A kept file must hold ``needed`` pairs drawn with ``keypoints`` (ValueError if not)."""
-    from matching.io import atomic_write
+    from common.atomic_files import atomic_write
     if path and Path(path).is_file():
         return load_pair_cache(path, needed, keypoints)
     pairs = make()

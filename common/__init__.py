@@ -1,1 +1,2 @@
-"""Helpers every package uses (fingerprints), below models/, datasets/ and evaluation/."""
+"""Helpers every package uses, below models/, datasets/, evaluation/, matching/ and training/:
+fingerprints, files written whole (atomic_files), Ctrl-C and SIGTERM handling (interrupt)."""

@@ -177,7 +177,7 @@ def online_loader(dataset: torch.utils.data.IterableDataset, workers: int = 1,
 
 def _start_worker(worker_id: int) -> None:
     from matching.cli import one_line_warnings
-    from training.interrupt import die_with_parent, leave_process_group
+    from common.interrupt import die_with_parent, leave_process_group
     one_line_warnings()                  # a skipped image: one line, not two
     leave_process_group()                # the trainer's Ctrl-C / SIGTERM are for it alone
     die_with_parent()                    # ... and a trainer killed outright takes it along
@@ -185,9 +185,9 @@ def _start_worker(worker_id: int) -> None:
 
 def _iterate_with_a_quiet_worker(loader) -> Iterator:
     """``loader``'s items. Its worker ignores Ctrl-C and SIGTERM from its start until it has
-    left the trainer's process group (training/interrupt.py): the trainer stops it, saves its
+    left the trainer's process group (common/interrupt.py): the trainer stops it, saves its
     step, and the worker prints nothing."""
-    from training.interrupt import signals_ignored
+    from common.interrupt import signals_ignored
     with signals_ignored(signal.SIGINT, signal.SIGTERM):
         items = iter(loader)             # the worker process starts here
     try:

@@ -88,7 +88,7 @@ def write_settings(target: Path, paths: list[Path], seed: int, size, max_keypoin
     settings = target / "settings.json"
     if settings.is_file() and settings.read_text() == text:
         return
-    from matching.io import save_text
+    from common.atomic_files import save_text
     save_text(settings, text)          # makes the folder; a reader never sees half of it
 
 
@@ -105,7 +105,7 @@ def build_cache(paths: list[Path], folder: str | Path, seed: int = 0, size=(640,
         _worker(jobs[0])
     else:
         from matching.cli import one_line_warnings   # a skipped image: one line, not two
-        from training.interrupt import signals_ignored  # Ctrl-C stops the pool, not each worker
+        from common.interrupt import signals_ignored  # Ctrl-C stops the pool, not each worker
         with signals_ignored():
             pool = mp.get_context("spawn").Pool(workers, initializer=one_line_warnings)
         with pool:
@@ -193,7 +193,7 @@ def save_record(record: dict, target: Path) -> None:
     """Write a pair record atomically (a reader never sees half a file), through a temporary
     file of this writer's own: two processes filling one cache (grow_pair_cache beside a
     train.py) shared one 'NNNNNN.tmp.npz', and the second rename failed."""
-    from matching.io import atomic_write, npz_writer
+    from common.atomic_files import atomic_write, npz_writer
     atomic_write(target, npz_writer(**record))
 
 

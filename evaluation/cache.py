@@ -17,8 +17,8 @@ and a parameter sweep reuses them for every graph setting. A CAR-HyNet entry als
 fingerprint (field ``carhynet``): readers that walk the folder without the images (the
 benchmarks) cannot recompute keys, and one image has one entry per network it was described by.
 
-All writes are atomic (matching/io.save_npz), so parallel workers and interrupted runs never
-leave half-written files.
+All writes are atomic (common.atomic_files.save_npz), so parallel workers and interrupted runs
+never leave half-written files.
 """
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ from features import sift as sift_mod
 from common.fingerprints import array_digest, sha1_text
 from features.sift import Keypoints
 from matching import ransac as ransac_mod
-from matching.io import save_npz, save_text
+from common.atomic_files import save_npz, save_text
 
 PREDICTION_VERSION = 1   # bump when the pipeline's output changes for the same settings
 FEATURE_VERSION = 1

@@ -23,7 +23,7 @@ from scipy.sparse.csgraph import connected_components
 
 from evaluation.paper_numbers import label
 from graph.agc import ALPHA, BETA, THETA
-from matching.io import atomic_write
+from common.atomic_files import atomic_write
 
 CGM_TITLES = {
     "a": "SIFT keypoints",

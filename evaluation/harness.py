@@ -36,10 +36,10 @@ from evaluation.cache import FeatureCache, PredictionCache, load_npz, prediction
 from evaluation.metrics import (AUC_THRESHOLDS, auc_table, average_match_number, corner_error,
                                 paired_auc_difference)
 from evaluation.sets import PairSpec
-from matching.io import save_npz
+from common.atomic_files import save_npz
 from matching.pipeline import GRAPH_METHODS, METHODS, MatchOptions, Matcher, match_endpoints
 from models.weights import WeightsNotFoundError, resolve_weight_file
-from training.interrupt import interrupts_deferred
+from common.interrupt import interrupts_deferred
 
 PROTOCOL_MIN_MATCHES = 12          # the reference's --min_matches
 CORRECT_THRESHOLD = 3.0   # px, GT-correct matches

@@ -17,7 +17,7 @@ from evaluation.latency import STAGES
 from evaluation.paper_numbers import (AUC_SET_TITLE, LABEL_ORDER, LATENCY_NOTE, LATENCY_TABLE,
                                       OTHER_LABELS, label, paper_auc, paper_oxford)
 from graph.agc import ALPHA, BETA, THETA
-from matching.io import save_csv, save_text
+from common.atomic_files import save_csv, save_text
 
 
 def fmt(value, digits: int = 2) -> str:
@@ -39,7 +39,7 @@ def md_table(headers: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
-# Every table file is written whole or not at all (matching.io's writers): a run killed, or
+# Every table file is written whole or not at all (common.atomic_files): a run killed, or
 # out of disk, mid-table left per_pair.csv cut inside a row and auc.md inside its table.
 
 

@@ -100,7 +100,7 @@ def draw_graph_grid(
 
 def _save(fig: Figure, path: str | Path) -> Path:
     """Write the figure whole or not at all (an interrupted savefig left a cut-off file)."""
-    from matching.io import atomic_write
+    from common.atomic_files import atomic_write
     path = Path(path)
     fig.tight_layout()
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=150))

@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from matching.io import ImageError, load_image, save_csv, save_image, save_npz
+from common.atomic_files import save_csv, save_npz
+from matching.io import ImageError, load_image, save_image
 from matching.viz import draw_result
 
 FEATURE_MEMORY = 8        # images whose features are kept: consecutive pairs often share one

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matching.io import atomic_write_together
+from common.atomic_files import atomic_write_together
 
 FEATURES_FILE = "features.h5"
 MATCHES_FILE = "matches.h5"

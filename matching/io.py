@@ -3,20 +3,20 @@
 Every image becomes BGR uint8 (H,W,3): grey is expanded, alpha dropped, 16-bit scaled to 8-bit
 (over the smaller bit depth its values fit in, for 10-, 12- and 14-bit files), float read as
 0..1; any other array is an ImageError that names the image.
-Outputs are written to a temporary file beside the target and renamed into place, so a failed or
-interrupted run never leaves a half-written file.
+save_image writes through common.atomic_files, as every output of this project is written: to a
+temporary file beside the target, renamed into place, so that a failed or interrupted run never
+leaves a half-written file.
 """
 from __future__ import annotations
 
-import csv
-import io
 import os
-import tempfile
 import warnings
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from common.atomic_files import atomic_write
 
 MIN_SIDE = 64        # smaller images hold too little for a 64x64 patch recipe
 MAX_SIDE = 1600      # larger images are downscaled before matching (coordinates stay in input px)
@@ -155,81 +155,6 @@ def quiet_imdecode(data: np.ndarray, flags: int = cv2.IMREAD_UNCHANGED) -> np.nd
         cv2.setLogLevel(level)
 
 
-def _temp_beside(path: Path) -> str:
-    """An empty temporary file in ``path``'s folder (made if missing), named after it."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(
-            dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix
-        )
-    except (FileExistsError, NotADirectoryError) as exc:
-        raise OSError(f"cannot write {path}: a parent of it is a file") from exc
-    except OSError as exc:
-        raise OSError(f"cannot write {path}: {exc.strerror or exc}") from exc
-    os.close(fd)
-    return tmp
-
-
-def atomic_write(path: str | os.PathLike, write) -> None:
-    """Call write(tmp_path) for a temporary file beside ``path``, then rename it into place."""
-    atomic_write_together([(path, write)])
-
-
-def atomic_write_together(outputs) -> None:
-    """Write files that belong together (a video and its frame table, hloc's two h5 files).
-
-    ``outputs``: (path, write) pairs; each write(tmp_path) fills a temporary file beside its
-    path. The renames into place come only after every write has succeeded, so an error or
-    Ctrl-C during any write changes none of the files: the set is never left out of step
-    (but for the moment between two renames).
-    """
-    temps: list[tuple[str, Path]] = []
-    try:
-        for path, write in outputs:
-            path = Path(path)
-            temps.append((_temp_beside(path), path))
-            try:
-                write(temps[-1][0])
-            except OSError as exc:
-                if exc.filename is not None or str(path) in str(exc):
-                    raise                                   # it names its file already
-                # e.g. numpy's "135887 requested and 106496 written" on a full disk
-                raise OSError(f"cannot write {path}: {exc.strerror or exc}") from exc
-            os.chmod(temps[-1][0], 0o644)  # mkstemp makes 0600 files; outputs are ordinary files
-        for _, path in temps:      # before any rename: a later one failing would split the set
-            if path.is_dir():
-                raise OSError(f"cannot write {path}: it is a folder")
-        for tmp, path in temps:
-            os.replace(tmp, path)
-    except BaseException:
-        for tmp, _ in temps:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        raise
-
-
-def npz_writer(**arrays):
-    """write(tmp) for atomic_write: an uncompressed .npz of ``arrays``."""
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-    return write
-
-
-def csv_writer(fields, rows: list[dict]):
-    """write(tmp) for atomic_write: ``rows`` (dicts; missing fields left blank) under a
-    ``fields`` header."""
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=list(fields), restval="")
-    writer.writeheader()
-    writer.writerows(rows)
-    return lambda tmp: Path(tmp).write_text(text.getvalue())
-
-
-def save_npz(path: str | os.PathLike, **arrays) -> None:
-    atomic_write(Path(path), npz_writer(**arrays))
-
-
 def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
     path = Path(path)
     ext = path.suffix.lower() or ".png"
@@ -240,13 +165,3 @@ def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
             raise ImageError(f"cannot encode an image as {ext}")
         buf.tofile(tmp)
     atomic_write(path, write)
-
-
-def save_text(path: str | os.PathLike, text: str) -> None:
-    """``text`` written whole or not at all."""
-    atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text))
-
-
-def save_csv(path: str | os.PathLike, fields, rows: list[dict]) -> None:
-    """``rows`` (dicts; missing fields left blank) under a ``fields`` header, written whole."""
-    atomic_write(Path(path), csv_writer(fields, rows))

@@ -27,8 +27,8 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from matching.io import (ImageError, atomic_write_together, csv_writer, load_image, npz_writer,
-                         to_bgr_uint8)
+from common.atomic_files import atomic_write_together, csv_writer, npz_writer
+from matching.io import ImageError, load_image, to_bgr_uint8
 from matching.viz import draw_result
 
 # Output containers and the codecs OpenCV's FFmpeg build writes into them.

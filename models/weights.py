@@ -180,7 +180,7 @@ def non_finite_key(state) -> str | None:
 
 def atomic_torch_save(obj, path: str | Path) -> None:
     """torch.save without ever leaving a half-written file (temporary file, then rename)."""
-    from matching.io import atomic_write
+    from common.atomic_files import atomic_write
 
     def save(tmp):
         try:

@@ -1,4 +1,4 @@
-"""training/interrupt.py: the first Ctrl-C asks the run to stop, a second stops it; processes
+"""common/interrupt.py: the first Ctrl-C asks the run to stop, a second stops it; processes
 started without SIGINT outlive a Ctrl-C (their starter stops them)."""
 import os
 import signal
@@ -9,7 +9,7 @@ import time
 import pytest
 
 from processes import running
-from training.interrupt import StopRequest, interrupts_deferred, signals_ignored
+from common.interrupt import StopRequest, interrupts_deferred, signals_ignored
 
 
 @pytest.fixture(autouse=True)
@@ -30,7 +30,7 @@ def test_the_first_ctrl_c_is_a_request_and_the_second_stops(capsys):
 
 
 def test_train_py_turns_sigterm_into_its_ctrl_c_path():
-    from training.interrupt import sigterm_as_interrupt
+    from common.interrupt import sigterm_as_interrupt
     sigterm_as_interrupt()
     with pytest.raises(KeyboardInterrupt):
         os.kill(os.getpid(), signal.SIGTERM)
@@ -92,7 +92,7 @@ def test_a_worker_that_left_the_group_dies_with_a_trainer_killed_outright(tmp_pa
     """kill -9 (or the OOM killer) on the trainer left its pair worker, in a process group of
     its own, alive and orphaned for minutes."""
     pid_file = tmp_path / "child.pid"
-    child = ("import os, sys, time; from training.interrupt import die_with_parent, "
+    child = ("import os, sys, time; from common.interrupt import die_with_parent, "
              "leave_process_group; leave_process_group(); die_with_parent(); "
              f"open({str(pid_file)!r}, 'w').write(str(os.getpid())); time.sleep(60)")
     parent = (f"import subprocess, sys, time; subprocess.Popen([sys.executable, '-c', {child!r}]);"

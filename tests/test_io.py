@@ -1,4 +1,4 @@
-"""matching/io.py: an input array becomes BGR uint8 or a one-line error that names it; an
+"""matching/io.py and common/atomic_files.py: an input array becomes BGR uint8 or a one-line error that names it; an
 output is whole or absent, and files that belong together change together."""
 import warnings
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from matching.io import (BitDepthWarning, ImageError, atomic_write, atomic_write_together,
-                         to_bgr_uint8)
+from common.atomic_files import atomic_write, atomic_write_together
+from matching.io import BitDepthWarning, ImageError, to_bgr_uint8
 
 
 def _write(text):
@@ -30,7 +30,7 @@ def test_a_write_that_fails_leaves_the_old_file_and_no_temporary(tmp_path):
 def test_a_full_disk_names_the_file_it_could_not_write(tmp_path, monkeypatch):
     """numpy's and torch's words for a full disk named neither file nor disk ("135887
     requested and 106496 written"; torch's a RuntimeError, a traceback in train.py)."""
-    from matching.io import save_npz
+    from common.atomic_files import save_npz
     from models.weights import atomic_torch_save
 
     def numpy_full(file, **arrays):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import match
-from matching.io import save_npz
+from common.atomic_files import save_npz
 from matching.pipeline import MatchOptions
 
 KEYS = {"keypoints0", "keypoints1", "matches", "match_confidence", "homography", "inliers"}

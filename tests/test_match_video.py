@@ -265,7 +265,7 @@ def test_a_table_name_taken_by_a_folder_is_refused_before_any_work(tmp_path, tak
 
 
 def test_files_written_together_are_not_split_by_a_folder_in_the_way(tmp_path):
-    from matching.io import atomic_write_together
+    from common.atomic_files import atomic_write_together
     (tmp_path / "b").mkdir()
     (tmp_path / "a").write_text("old")
     with pytest.raises(OSError, match="it is a folder"):

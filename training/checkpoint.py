@@ -48,7 +48,7 @@ def set_rng_state(state: dict) -> None:
 
 def remove_stale_temporaries(folder: str | Path) -> list[Path]:
     """Delete the temporaries a killed save left in a run folder (``.last.pt.<random>.pt``;
-    see matching.io.atomic_write) and return them: the run's only writer is starting, so none
+    see common.atomic_files.atomic_write) and return them: the run's only writer is starting, so none
     is in use, and each is a half-written copy of a checkpoint (147 MB for the matcher)."""
     stale = [p for name in ("last.pt", "best.pt") for p in Path(folder).glob(f".{name}.*.pt")]
     for path in stale:

@@ -151,7 +151,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     from datasets.errors import DatasetError
-    from training.interrupt import sigterm_as_interrupt
+    from common.interrupt import sigterm_as_interrupt
     sigterm_as_interrupt()           # the device's time limit ends a run with a SIGTERM
     try:
         if args.verb == "pack":

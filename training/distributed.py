@@ -96,7 +96,7 @@ class WorkerError(ValueError):
 def _entry(local_rank: int, fn, devices: list[str], args, port: int, expected=(),
            reports=None) -> None:
     from matching.cli import one_line_warnings
-    from training.interrupt import FORWARDED_STOP, StoppedAtStep, _raise_interrupt
+    from common.interrupt import FORWARDED_STOP, StoppedAtStep, _raise_interrupt
     one_line_warnings()          # as the single process's: one line each, not two
     if FORWARDED_STOP is not None:   # a stop before training starts: at once, nothing to save
         signal.signal(FORWARDED_STOP, _raise_interrupt)
@@ -166,7 +166,7 @@ def launch(fn, devices: list[str], args, expected: tuple[type[BaseException], ..
             raise WorkerError(f"process {exc.error_index} was killed by {exc.signal_name} "
                               f"(out of memory?); the others were stopped") from None
         raise
-    from training.interrupt import StoppedAtStep
+    from common.interrupt import StoppedAtStep
     reported = _drain(reports)
     for report in reported:
         if report[0] == "stopped":
@@ -185,9 +185,9 @@ def _drain(queue) -> list[tuple]:
 @contextmanager
 def _passing_on_stops(processes):
     """While inside, this process's first SIGINT or SIGTERM is sent on to ``processes`` as
-    training.interrupt.FORWARDED_STOP; the second kills them and raises KeyboardInterrupt.
+    common.interrupt.FORWARDED_STOP; the second kills them and raises KeyboardInterrupt.
     Yields the list of the signals received."""
-    from training.interrupt import FORWARDED_STOP, signals_to
+    from common.interrupt import FORWARDED_STOP, signals_to
     seen = []           # the signals received, yielded
     if FORWARDED_STOP is None:
         yield seen

@@ -30,7 +30,7 @@ from models.weights import atomic_torch_save
 from training import checkpoint
 from training.ema import WeightAverage
 from training.distributed import all_reduce_mean, is_main
-from training.interrupt import StopRequest, StoppedAtStep
+from common.interrupt import StopRequest, StoppedAtStep
 from training.optim import freeze_batchnorm, make_optimizer, make_scheduler, parse_group_lrs
 
 
@@ -123,7 +123,7 @@ def total_steps(args, task, world: int, resumed: dict | None = None) -> int:
 def train(rank: int, world: int, device: str, args, task):
     """Run (or resume) training; returns (model, last validation metrics on the main process).
 
-    The first Ctrl-C stops the run after its step and saves it (training/interrupt.py:
+    The first Ctrl-C stops the run after its step and saves it (common/interrupt.py:
     StoppedAtStep); DDP processes agree on the step (``_stop_agreed``), so that they stop
     together and the first one's save holds the weights they all have.
     """

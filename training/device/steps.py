@@ -197,7 +197,7 @@ def train(args) -> dict:
         save_parts(model, out, tag, dict(meta, step=step))
         log.write(event="saved", tag=tag, step=step)
 
-    from training.interrupt import signals_ignored
+    from common.interrupt import signals_ignored
     ctx = mp.get_context("spawn")          # CUDA in the workers needs spawned processes
     with signals_ignored():                # a Ctrl-C is this process's to act on, not theirs
         pool = ctx.Pool(workers, _init_worker,

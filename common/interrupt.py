@@ -1,4 +1,7 @@
-"""Ctrl-C in training: the first one stops the run after the step it is in and saves that
+"""Ctrl-C and SIGTERM. Every command takes a SIGTERM on its Ctrl-C path (``sigterm_as_interrupt``);
+evaluation defers one while its worker pool starts (``interrupts_deferred``).
+
+Ctrl-C in training: the first one stops the run after the step it is in and saves that
 step; a second one stops at once. A SIGTERM (``kill``, ``timeout``, a job scheduler's notice)
 counts as a Ctrl-C. Processes that serve the run ignore Ctrl-C.
 
