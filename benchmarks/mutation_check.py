@@ -52,6 +52,11 @@ MUTATIONS = (
              "evaluation/harness.py",
              'error=f"{type(exc).__name__}: {exc}")', 'error="")',
              ("tests/test_evaluate.py::test_a_crash_is_an_error_not_a_failed_pair",)),
+    Mutation("a bug in one pair of match.py --pairs stops the batch", "matching/batch.py",
+             "        except Exception as exc:\n",
+             "        except (ImageError, ValueError, RuntimeError, OSError) as exc:\n",
+             ("tests/test_match_batch.py::"
+              "test_a_pair_that_raises_is_an_error_and_the_others_still_run",)),
 )
 
 
