@@ -39,6 +39,7 @@ from pathlib import Path
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
+from common.interrupt import sigterm_as_interrupt  # noqa: E402
 from evaluation import figures, report  # noqa: E402
 from evaluation.harness import (MethodSpec, Protocol, check_weights, find_pair,  # noqa: E402
                                 load_networks, paired_differences, parse_grid,
@@ -54,7 +55,6 @@ from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  #
                              RANSAC_SEED, RANSAC_THRESHOLD)
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
-from common.interrupt import sigterm_as_interrupt  # noqa: E402
 from training.provenance import code_version  # noqa: E402
 
 # Sets whose pairs are fixed (a dataset's own, or the samples drawn one per photograph).

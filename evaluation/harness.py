@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.interrupt import interrupts_deferred
 from datasets.errors import DatasetError
 from datasets.ground_truth import correct_ends, gt_matches
 from common.fingerprints import array_digest, file_sha1, state_fingerprint
@@ -39,7 +40,6 @@ from evaluation.sets import PairSpec
 from common.atomic_files import save_npz
 from matching.pipeline import GRAPH_METHODS, METHODS, MatchOptions, Matcher, match_endpoints
 from models.weights import WeightsNotFoundError, resolve_weight_file
-from common.interrupt import interrupts_deferred
 
 PROTOCOL_MIN_MATCHES = 12          # the reference's --min_matches
 CORRECT_THRESHOLD = 3.0   # px, GT-correct matches

@@ -26,11 +26,11 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
+from common.interrupt import StopRequest, StoppedAtStep
 from models.weights import atomic_torch_save
 from training import checkpoint
 from training.ema import WeightAverage
 from training.distributed import all_reduce_mean, is_main
-from common.interrupt import StopRequest, StoppedAtStep
 from training.optim import freeze_batchnorm, make_optimizer, make_scheduler, parse_group_lrs
 
 
