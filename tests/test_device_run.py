@@ -417,9 +417,9 @@ def test_a_pair_worker_that_cannot_start_fails_its_jobs(monkeypatch):
     monkeypatch.setattr(signals, "signal", lambda *args: None)     # this is no worker
     monkeypatch.setattr(torch, "set_num_threads", lambda n: None)
     monkeypatch.setattr(device_pairs, "_WORKER", {})
-    device_pairs._init_worker([], (160, 120), 64, "x", "cpu", "agc", {}, 0)
+    device_pairs.init_worker([], (160, 120), 64, "x", "cpu", "agc", {}, 0)
     with pytest.raises(RuntimeError, match="could not start: WeightsNotFoundError"):
-        device_pairs._make_pair((0, 0))
+        device_pairs.make_pair((0, 0))
 
 
 class _Lost:

@@ -17,13 +17,13 @@ import torch
 _WORKER: dict = {}
 
 
-def _init_worker(paths: list[str], size, max_keypoints: int, carhynet_dir: str, device: str,
+def init_worker(paths: list[str], size, max_keypoints: int, carhynet_dir: str, device: str,
                  graph: str, graph_params: dict, seed: int) -> None:
     """Per-process front end: the pair maker, SIFT and CAR-HyNet (on ``device``).
 
     A failure is kept, not raised: a Pool replaces a worker whose initialiser raised, again
     and again, and its jobs then wait forever. Kept, it fails this worker's jobs
-    (``_make_pair``), which the pipeline counts and reports."""
+    (``make_pair``), which the pipeline counts and reports."""
     from datasets.online_pairs import make_front_end
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the main process' to handle
     torch.set_num_threads(1)
@@ -36,7 +36,7 @@ def _init_worker(paths: list[str], size, max_keypoints: int, carhynet_dir: str, 
                    max_keypoints=max_keypoints, graph=graph, graph_params=graph_params)
 
 
-def _make_pair(task: tuple[int, int]) -> dict:
+def make_pair(task: tuple[int, int]) -> dict:
     """(image index, visit) -> a training pair: a new homography and photometric change for
     every visit of an image (the visit is the pair maker's epoch)."""
     from datasets.online_pairs import build_training_pair, describe_pair
@@ -77,7 +77,7 @@ class PairPipeline:
 
     def fill(self) -> None:
         while len(self.pending) < self.depth:
-            self.pending.append(self.pool.apply_async(_make_pair, (self._next_task(),)))
+            self.pending.append(self.pool.apply_async(make_pair, (self._next_task(),)))
 
     def ready(self, block: bool = False, deadline: float | None = None) -> list[dict]:
         """Finished pairs, oldest first; with ``block`` waits for at least one, until

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from training.device.pack import check_output_dir
-from training.device.pairs import PairPipeline, _init_worker
+from training.device.pairs import PairPipeline, init_worker
 from training.device.parts import save_parts
 
 
@@ -200,7 +200,7 @@ def train(args) -> dict:
     from common.interrupt import signals_ignored
     ctx = mp.get_context("spawn")          # CUDA in the workers needs spawned processes
     with signals_ignored():                # a Ctrl-C is this process's to act on, not theirs
-        pool = ctx.Pool(workers, _init_worker,
+        pool = ctx.Pool(workers, init_worker,
                         (paths, tuple(args.size), args.max_keypoints, args.carhynet_weights,
                          args.pair_device, args.graph, graph_params, args.seed))
     interrupted = False
