@@ -277,3 +277,26 @@ def test_weight_interpolation_benchmark(tmp_path, capsys):
     assert bench.main(["--start", str(tmp_path / "start.pt"), "--end", str(tmp_path / "other.pt"),
                        "--output", str(tmp_path / "out.jsonl")]) == 2
     assert "different tensors" in capsys.readouterr().err
+
+
+def test_start_variants_reset_only_the_scale_and_the_dustbin():
+    """benchmarks/start_variants.py turns a saved start into the start of another (s, bin):
+    the same as initialising with those values, every other tensor untouched; a matcher whose
+    final_proj is no longer s*I (trained) is refused."""
+    from benchmark_scripts import load_benchmark
+    variants = load_benchmark("start_variants")
+    torch.manual_seed(0)
+    model = descriptor_preserving_init_(GNNMatcher(), 10.0, 1.0)
+    saved = {"config": model.config.to_dict(), "meta": {"step": 0},
+             "model": {k: v.clone() for k, v in model.state_dict().items()}}
+    out = variants.variant(saved, 12.0, 2.0)
+    expected = descriptor_preserving_init_(model, 12.0, 2.0).state_dict()
+    assert out["model"].keys() == expected.keys()
+    for key, value in expected.items():
+        torch.testing.assert_close(out["model"][key], value, rtol=0, atol=0, msg=key)
+    assert out["meta"]["start_variant"] == {"scale": 12.0, "bin_score": 2.0, "from_scale": 10.0}
+    assert variants.start_scale(out["model"]) == 12.0
+    trained = dict(saved["model"])
+    trained["final_proj.weight"] = trained["final_proj.weight"] + 1e-3
+    with pytest.raises(ValueError, match="not the untrained start"):
+        variants.start_scale(trained)
