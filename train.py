@@ -158,6 +158,12 @@ def build_parser() -> OneLineErrorParser:
                    help="carhynet: hybrid-similarity margin of --shift_negatives")
     p.add_argument("--shift_weight", type=float, default=1.0,
                    help="carhynet: weight of the --shift_negatives term in the loss")
+    p.add_argument("--match_weight", type=float, default=0.0,
+                   help="carhynet, online pairs: add W x the assignment NLL of each whole pair "
+                        "under the matcher's untrained start (log-Sinkhorn over 12.5 cos + "
+                        "dustbin; models/hynet_loss.matching_loss); every keypoint of a pair is "
+                        "described, and HyNet's loss takes all of its true pairs (--batch_size "
+                        "is then unused). 0 (default): off")
     p.add_argument("--max_keypoints", type=int, default=1024, help="keypoints per image")
     p.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"),
                    help="training image size (default 640 480, as the paper)")
@@ -292,6 +298,11 @@ def check_objective_flags(p: argparse.ArgumentParser, args: argparse.Namespace,
     shift_tuned = any(getattr(args, k) != p.get_default(k) for k in ("shift_margin", "shift_weight"))
     if shift_tuned and args.shift_negatives is None:
         p.error("--shift_margin and --shift_weight need --shift_negatives LOW HIGH")
+    if args.match_weight > 0:
+        if not (args.model == "carhynet" and args.pairs == "online"):
+            p.error("--match_weight applies to --model carhynet with --pairs online only")
+        if args.shift_negatives is not None:
+            p.error("--match_weight and --shift_negatives cannot be combined")
     if args.shift_negatives is not None:
         if not (args.model == "carhynet" and args.pairs == "online"):
             p.error("--shift_negatives applies to --model carhynet with --pairs online only")
@@ -390,6 +401,7 @@ RANGES = {
     "seed": at_least(0), "lr": at_least(0), "weight_decay": at_least(0),
     "batch_size": at_least(1), "pairs_per_batch": at_least(1), "clip_grad": at_least(0),
     "margin": above(0), "shift_margin": at_least(0), "shift_weight": at_least(0),
+    "match_weight": at_least(0),
     "max_keypoints": at_least(0), "val_keypoints": at_least(0), **AGC_RANGES,
     "match_threshold": (lambda v: 0 <= v < 1, "in [0, 1)"),
     "pair_workers": (lambda v: v in (0, 1), "0 or 1"), "init_scale": above(0),

@@ -18,6 +18,16 @@ B <= images_per_batch * pairs_per_image (an image with fewer correspondences giv
 HyNet's loss takes its negatives from the rest of the batch, so keeping many pairs from one
 image gives the hard, same-scene negatives the validation's nearest-neighbour search meets.
 
+With ``whole_pairs`` an item instead holds every keypoint of each pair, for the matching term
+(``models.hynet_loss.matching_loss``), whose negatives are all the other keypoints of the
+same image pair, the very candidates a nearest-neighbour or Sinkhorn matcher must reject:
+
+    (patches0 (N,3,32,32) uint8, patches1 (M,3,32,32) uint8, gt0 (N,) int64, gt1 (M,) int64,
+     counts (I,2) int64)
+
+rows of the I images one after the other; ``counts[i]`` = (keypoints of image 0, of image 1)
+of pair i; gt0 / gt1 index the partner within the same pair (-1: none).
+
 Order: each (rank, epoch) walks its seeded shard of the image list (``shard_indices``) in
 groups of ``images_per_batch``; ``start`` skips that many batches without computing them.
 """
@@ -67,7 +77,6 @@ def positive_patches(image0: np.ndarray, image1: np.ndarray, H: np.ndarray,
     """
     from datasets.ground_truth import gt_matches
     from datasets.patch_pairs import positive_pair_indices
-    from features.patches import extract_patches
     from features.sift import detect_sift
     size = (image0.shape[1], image0.shape[0])
     kp0 = detect_sift(image0, max_keypoints, sift)
@@ -83,7 +92,33 @@ def positive_patches(image0: np.ndarray, image1: np.ndarray, H: np.ndarray,
     cuts = [(image0, kp0.subset(idx[:, 0])), (image1, kp1.subset(idx[:, 1]))]
     if shift_px is not None:
         cuts.append((image1, shifted_keypoints(kp0, kp1, idx, H, shift_px, rng)))
-    return tuple(np.round(extract_patches(image, kp) * 255).astype(np.uint8) for image, kp in cuts)
+    return tuple(_cut(image, kp) for image, kp in cuts)
+
+
+def pair_patches(image0: np.ndarray, image1: np.ndarray, H: np.ndarray, max_keypoints: int,
+                 sift=None, positive_px: float = 3.0) -> tuple[np.ndarray, ...]:
+    """Every keypoint's patch of one pair, with the ground truth.
+
+    image0/1: (H,W,3) uint8 BGR of the same size; H: (3,3) image 0 -> image 1.
+    Returns patches0 (N,3,32,32) uint8, patches1 (M,3,32,32) uint8, gt0 (N,) and gt1 (M,)
+    int64 (mutual nearest neighbours closer than ``positive_px``; -1: no partner)."""
+    from datasets.ground_truth import gt_matches
+    from features.sift import detect_sift
+    size = (image0.shape[1], image0.shape[0])
+    kp0 = detect_sift(image0, max_keypoints, sift)
+    kp1 = detect_sift(image1, max_keypoints, sift)
+    if len(kp0) == 0 or len(kp1) == 0:
+        none = np.zeros((0, 3, 32, 32), np.uint8)
+        return (none if len(kp0) == 0 else _cut(image0, kp0),
+                none if len(kp1) == 0 else _cut(image1, kp1),
+                np.full(len(kp0), -1, np.int64), np.full(len(kp1), -1, np.int64))
+    gt0, gt1 = gt_matches(kp0.xy, kp1.xy, H, size, size, thresh=positive_px)
+    return _cut(image0, kp0), _cut(image1, kp1), gt0.astype(np.int64), gt1.astype(np.int64)
+
+
+def _cut(image: np.ndarray, kp) -> np.ndarray:
+    from features.patches import extract_patches
+    return np.round(extract_patches(image, kp) * 255).astype(np.uint8)
 
 
 class OnlinePatchPairs(torch.utils.data.IterableDataset):
@@ -92,8 +127,10 @@ class OnlinePatchPairs(torch.utils.data.IterableDataset):
     def __init__(self, paths: Sequence[Path], *, size=(640, 480), max_keypoints: int = 1024,
                  photometric: bool = True, images_per_batch: int = 4, pairs_per_image: int = 64,
                  seed: int = 0, epoch: int = 0, rank: int = 0, world: int = 1, start: int = 0,
-                 positive_px: float = 3.0, shift_px: tuple[float, float] | None = None):
+                 positive_px: float = 3.0, shift_px: tuple[float, float] | None = None,
+                 whole_pairs: bool = False):
         super().__init__()
+        self.whole_pairs = whole_pairs
         self.paths = [Path(p) for p in paths]
         self.size, self.max_keypoints, self.photometric = tuple(size), max_keypoints, photometric
         self.images_per_batch, self.pairs_per_image = images_per_batch, pairs_per_image
@@ -133,9 +170,23 @@ class OnlinePatchPairs(torch.utils.data.IterableDataset):
                                 item["H_0to1"].numpy(), self.max_keypoints,
                                 self.pairs_per_image, rng, sift, self.positive_px, self.shift_px)
 
+    def image_pair(self, index: int) -> tuple[np.ndarray, ...]:
+        """Every keypoint's patch of image ``index``'s pair in this epoch (``pair_patches``)."""
+        if self._front_end is None:
+            self._setup()
+        pairs, sift = self._front_end
+        item = pairs[index]
+        return pair_patches(item["image0"].numpy(), item["image1"].numpy(),
+                            item["H_0to1"].numpy(), self.max_keypoints, sift, self.positive_px)
+
     def __iter__(self) -> Iterator[tuple[torch.Tensor, ...]]:
         order = shard_indices(len(self.paths), self.epoch, self.seed, self.rank, self.world)
         per = self.images_per_batch
+        draw = self.image_pair if self.whole_pairs else self.image_positives
         for number in range(self.start, self.batches_per_epoch()):
-            drawn = [self.image_positives(int(i)) for i in order[number * per:(number + 1) * per]]
-            yield tuple(torch.from_numpy(np.concatenate(part)) for part in zip(*drawn))
+            drawn = [draw(int(i)) for i in order[number * per:(number + 1) * per]]
+            batch = tuple(torch.from_numpy(np.concatenate(part)) for part in zip(*drawn))
+            if self.whole_pairs:
+                counts = np.array([(len(d[0]), len(d[1])) for d in drawn], np.int64)
+                batch = batch + (torch.from_numpy(counts.reshape(-1, 2)),)
+            yield batch

@@ -28,6 +28,13 @@ Two forms (``form``):
 with a third patch per pair, cut a few pixels off the true projection (``datasets.
 online_patches``), it asks s_H(a_i, p_i) to exceed s_H(a_i, shifted_i) by a small margin, so
 that the descriptor tells a precise partner from a near-duplicate 2-5 px off.
+
+``matching_loss`` is another addition (off by default; ``train.py --match_weight``): the
+assignment NLL of one whole image pair under the matcher's untrained start, log-Sinkhorn over
+(s^2 / 8) cos with a dustbin (models/matcher_init.py), taken as a loss of the descriptor.
+Its negatives are every other keypoint of the same pair, the candidates that scn's ratio test
+and dgims's Sinkhorn actually have to reject, where HyNet's are the hardest of a batch of
+random pairs.
 """
 from __future__ import annotations
 
@@ -91,3 +98,23 @@ def shift_loss(raw_a: torch.Tensor, raw_p: torch.Tensor, raw_s: torch.Tensor, ma
             - hybrid_similarity(pos, alpha, "normalised")).clamp_min(0)
     return term.mean(), {"shift": float(term.mean()), "shift_sim": float(off.mean()),
                          "shift_violations": float((off >= pos).float().mean())}
+
+
+def matching_loss(raw0: torch.Tensor, raw1: torch.Tensor, gt0: torch.Tensor, gt1: torch.Tensor,
+                  scale: float, bin_score: float, iterations: int) -> tuple[torch.Tensor, dict]:
+    """Assignment NLL of one pair under log-Sinkhorn over (scale^2 / 8) cos + dustbin.
+
+    raw0: (N,128), raw1: (M,128) raw descriptors of every keypoint of image 0 and image 1;
+    gt0: (N,), gt1: (M,) int64 partner index or -1 (models.losses labels); scale, bin_score:
+    the matcher start's s and dustbin score; iterations: Sinkhorn iterations.
+    Returns (NLL over the true pairs and the unmatched keypoints, as the matcher's loss, with
+    its two terms weighted equally), scalars."""
+    from models.losses import assignment_nll
+    from models.sinkhorn import log_optimal_transport
+    # float32 even under --bf16 autocast: 8 bits of mantissa would blur cos by ~0.004, and the
+    # scores multiply it by 12.5 before the exponentials of the Sinkhorn
+    with torch.autocast(device_type=raw0.device.type, enabled=False):
+        scores = (scale * scale / 8.0) * (_unit(raw0.float()) @ _unit(raw1.float()).t())
+        z = log_optimal_transport(scores, bin_score, iterations)
+        nll = assignment_nll(z, gt0, gt1, pos_weight=1.0, neg_weight=1.0)
+    return nll["total"], {"match_pos": float(nll["pos"]), "match_neg": float(nll["neg"])}

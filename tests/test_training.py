@@ -419,11 +419,111 @@ def test_carhynet_trains_with_shifted_negatives(photo_folder, tmp_path):
     assert steps and {"shift", "shift_sim", "shift_violations"} <= set(steps[0])
 
 
+def test_carhynet_trains_with_the_matching_term(photo_folder, tmp_path):
+    out = tmp_path / "run_match"
+    assert run([*CARHYNET, "--data", str(photo_folder), "--output", str(out), "--max_steps", "1",
+                "--val_every", "1", "--match_weight", "1", *TINY], tmp_path) == 0
+    steps = [json.loads(line) for line in open(out / "log.jsonl") if '"match"' in line]
+    assert steps and {"match", "match_pos", "match_neg", "triplet"} <= set(steps[0])
+
+
+def test_pair_patches_hold_every_keypoint_and_its_partner(photo_bgr):
+    from datasets.online_patches import pair_patches
+    p0, p1, gt0, gt1 = pair_patches(photo_bgr, photo_bgr.copy(), np.eye(3), 150)
+    assert p0.dtype == np.uint8 and p0.shape == p1.shape == (150, 3, 32, 32)
+    # The same view: a keypoint's partner is itself, or (where SIFT put several orientations
+    # on one spot, which are no mutual nearest neighbours) none; the patches then agree.
+    rows = np.flatnonzero(gt0 >= 0)
+    assert len(rows) > 0.6 * 150 and (gt0[rows] == rows).all() and (gt1[rows] == rows).all()
+    np.testing.assert_array_equal(p0[rows], p1[gt0[rows]])
+    blank = np.zeros_like(photo_bgr)
+    p0, p1, gt0, gt1 = pair_patches(photo_bgr, blank, np.eye(3), 150)
+    assert len(p0) == 150 and len(p1) == 0 and (gt0 == -1).all() and len(gt1) == 0
+
+
+def test_whole_pair_batches_index_partners_within_their_pair(photo_folder):
+    dataset = _patch_pairs(photo_folder, whole_pairs=True)
+    p0, p1, gt0, gt1, counts = next(iter(dataset))
+    assert counts.shape == (2, 2) and counts.sum(0).tolist() == [len(p0), len(p1)]
+    assert len(gt0) == len(p0) and len(gt1) == len(p1)
+    first = counts[0].tolist()
+    for labels, own, other in ((gt0, first[0], first[1]), (gt1, first[1], first[0])):
+        assert labels[:own].max() < other and labels.min() >= -1
+    # partners agree both ways inside the first pair
+    g0, g1 = gt0[:first[0]], gt1[:first[1]]
+    rows = (g0 >= 0).nonzero().squeeze(1)
+    assert len(rows) > 0 and (g1[g0[rows]] == rows).all()
+
+
+def test_matching_loss_is_the_untrained_matchers_assignment_nll():
+    """The descriptor's matching term is the NLL (both terms weighted 1) of the very
+    assignment that the matcher's descriptor-preserving start computes in eval mode."""
+    from models.gnn_matcher import GNNMatcher
+    from models.hynet_loss import matching_loss
+    from models.losses import assignment_nll
+    from models.matcher_init import BIN_SCORE, DEFAULT_SCALE, descriptor_preserving_init_
+    from test_gnn_matcher import synthetic_pair
+    from training.tasks import MATCH_SINKHORN_ITERATIONS
+    torch.manual_seed(0)
+    model = descriptor_preserving_init_(GNNMatcher({"sage_backend": "torch"})).eval()
+    data, gt0, gt1 = synthetic_pair(60, 40, seed=1)
+    with torch.no_grad():
+        z = model(data)["log_assignment"]
+    assert model.sinkhorn_steps() == MATCH_SINKHORN_ITERATIONS
+    expected = assignment_nll(z, gt0, gt1, pos_weight=1.0, neg_weight=1.0)["total"]
+    raw0, raw1 = 3.0 * data["descriptors0"], 0.5 * data["descriptors1"]   # norms do not count
+    loss, scalars = matching_loss(raw0, raw1, gt0, gt1, DEFAULT_SCALE, BIN_SCORE,
+                                  MATCH_SINKHORN_ITERATIONS)
+    torch.testing.assert_close(loss, expected, rtol=0, atol=2e-4)
+    assert {"match_pos", "match_neg"} <= set(scalars)
+    wrong = torch.roll(gt0, 1)
+    wrong[gt0 < 0] = -1
+    worse, _ = matching_loss(raw0, raw1, wrong, _inverse(wrong, len(gt1)), DEFAULT_SCALE,
+                             BIN_SCORE, MATCH_SINKHORN_ITERATIONS)
+    assert worse > loss + 1.0
+
+
+def _inverse(gt0: torch.Tensor, m: int) -> torch.Tensor:
+    gt1 = torch.full((m,), -1, dtype=torch.int64)
+    rows = (gt0 >= 0).nonzero().squeeze(1)
+    gt1[gt0[rows]] = rows
+    return gt1
+
+
+def test_whole_pair_loss_pairs_hynet_positives_across_the_batch(photo_folder, tmp_path):
+    """Image 1 of each pair is image 0 again (in another keypoint order): the positives that
+    the loss gathers from the whole batch must be identical patches (similarity 1)."""
+    args = train.parse_args([*CARHYNET, "--data", str(photo_folder), "--match_weight", "1",
+                             "--output", str(tmp_path / "r")])
+    from training.tasks import CARHyNetTask
+    task = CARHyNetTask(args)
+    gen = torch.Generator().manual_seed(0)
+    patches, gt0, gt1, counts = [], [], [], []
+    for n in (7, 5):
+        p0 = torch.randint(0, 256, (n, 3, 32, 32), dtype=torch.uint8, generator=gen)
+        order = torch.randperm(n, generator=gen)
+        patches.append((p0, p0[order]))
+        inverse = torch.argsort(order)
+        gt0.append(inverse)
+        gt1.append(order)
+        counts.append((n, n))
+    batch = (torch.cat([p[0] for p in patches]), torch.cat([p[1] for p in patches]),
+             torch.cat(gt0), torch.cat(gt1), torch.tensor(counts))
+    model = task.build_model().eval()
+    loss, scalars = task.loss(model, batch, "cpu")
+    assert torch.isfinite(loss) and scalars["pos_sim"] > 0.999
+    assert {"match", "match_pos", "match_neg", "triplet"} <= set(scalars)
+
+
 @pytest.mark.parametrize("flags, message", [
     (["--shift_negatives", "5", "2"], "0 < LOW <= HIGH"),
     (["--shift_negatives", "2", "5"], "must exceed --positive_px"),        # 3 px partners
     (["--shift_negatives", "4", "6", "--pairs", "cache"], "online only"),
     (["--shift_margin", "0.2"], "need --shift_negatives"),
+    (["--match_weight", "1", "--pairs", "cache"], "online only"),
+    (["--match_weight", "1", "--shift_negatives", "2", "5", "--positive_px", "1"],
+     "cannot be combined"),
+    (["--match_weight", "-1"], "--match_weight"),
 ])
 def test_shifted_negative_flags_are_checked(photo_folder, flags, message, capsys):
     assert_refused([*CARHYNET, "--data", str(photo_folder), *flags], message, capsys)

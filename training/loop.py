@@ -417,6 +417,7 @@ OBJECTIVE_ARGS = ("lr", "weight_decay", "optimizer", "group_lr", "schedule", "wa
                   "positive_px",
                   "pos_weight", "neg_weight", "near_miss_weight", "near_miss_px",
                   "near_miss_target", "shift_negatives", "shift_margin", "shift_weight",
+                  "match_weight",
                   "bn_frozen", "beta", "alpha", "theta", "size", "no_photometric", "perspective",
                   "ema", "ema_tau", "data", "seed", "pairs", "carhynet_weights",
                   "keypoint_normalization")

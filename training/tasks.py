@@ -63,6 +63,10 @@ def _load_gt0(path: Path) -> np.ndarray:
     return read_record(path, ("gt0",))["gt0"]
 
 
+# Sinkhorn iterations of the matching term: the evaluation's (sinkhorn_iterations_eval)
+MATCH_SINKHORN_ITERATIONS = 20
+
+
 class CARHyNetTask:
     """Positive patch pairs (a keypoint and its true correspondence) with HyNet's loss.
 
@@ -83,6 +87,8 @@ class CARHyNetTask:
         if val_dir is not None:
             cached_pairs(val_dir)            # an empty validation cache stops before training
         self.pairs_per_batch = args.pairs_per_batch
+        # --match_weight: batches of whole pairs, for the matching term (models.hynet_loss)
+        self.whole_pairs = getattr(args, "match_weight", 0.0) > 0
         self._sift_top1 = None
 
     def build_model(self):
@@ -129,13 +135,16 @@ class CARHyNetTask:
             photometric=not a.no_photometric, images_per_batch=self.pairs_per_batch,
             pairs_per_image=a.batch_size // self.pairs_per_batch, seed=a.seed, epoch=epoch,
             rank=rank, world=world, start=start, positive_px=a.positive_px,
-            shift_px=getattr(a, "shift_negatives", None))
+            shift_px=getattr(a, "shift_negatives", None), whole_pairs=self.whole_pairs)
         yield from online_loader(dataset, a.pair_workers)
 
     def loss(self, model, batch, device):
         """HyNet's loss of (anchors, positives[, shifted]) uint8 (B,3,32,32) patches; with the
-        shifted patches (``--shift_negatives``) plus ``shift_weight`` x ``shift_loss``."""
+        shifted patches (``--shift_negatives``) plus ``shift_weight`` x ``shift_loss``; for a
+        batch of whole pairs (``--match_weight``) see ``whole_pair_loss``."""
         from models.hynet_loss import hynet_loss, shift_loss
+        if self.whole_pairs:
+            return self.whole_pair_loss(model, batch, device)
         if len(batch[0]) < 2:
             # Its images gave fewer than 2 true correspondences (blank or tiny images): no
             # in-batch negative exists. As matcher_pair_loss does: a zero loss that touches
@@ -151,6 +160,42 @@ class CARHyNetTask:
             extra, more = shift_loss(raw[0], raw[1], raw[2], self.args.shift_margin)
             loss = loss + self.args.shift_weight * extra
             scalars.update(more)
+        return loss, scalars
+
+    def whole_pair_loss(self, model, batch, device):
+        """HyNet's loss on every true pair of the batch, plus
+        ``match_weight`` x the mean over its image pairs of ``matching_loss``.
+
+        batch: patches0 (N,3,32,32), patches1 (M,3,32,32) uint8, gt0 (N,), gt1 (M,) int64
+        (partner within its own pair), counts (I,2) (datasets.online_patches, whole_pairs)."""
+        from models.hynet_loss import hynet_loss, matching_loss
+        from models.matcher_init import BIN_SCORE, DEFAULT_SCALE
+        patches0, patches1, gt0, gt1, counts = batch
+        n0 = counts[:, 0].tolist()
+        offsets1 = torch.cumsum(counts[:, 1], 0) - counts[:, 1]
+        # partner index within the whole batch, for HyNet's positives
+        owner = torch.repeat_interleave(torch.arange(len(counts)), counts[:, 0])
+        rows = (gt0 >= 0).nonzero().squeeze(1)
+        if len(rows) < 2:
+            zero = sum(p.sum() * 0.0 for p in model.parameters())
+            return zero, {"skipped": 1.0}
+        raw = model(torch.cat([patches0, patches1]).to(device).float() / 255.0, raw=True)
+        raw0, raw1 = raw[:len(patches0)], raw[len(patches0):]
+        partners = gt0[rows] + offsets1[owner[rows]]
+        loss, scalars = hynet_loss(raw0[rows], raw1[partners], self.args.margin,
+                                   form=getattr(self.args, "hynet_form", "reference"))
+        terms = []
+        n1 = counts[:, 1].tolist()
+        for d0, d1, g0, g1 in zip(raw0.split(n0), raw1.split(n1), gt0.to(device).split(n0),
+                                  gt1.to(device).split(n1)):
+            if len(d0) and len(d1):
+                terms.append(matching_loss(d0, d1, g0, g1, DEFAULT_SCALE, BIN_SCORE,
+                                           MATCH_SINKHORN_ITERATIONS))
+        if terms:
+            match = torch.stack([t[0] for t in terms]).mean()
+            loss = loss + self.args.match_weight * match
+            scalars.update(match=float(match),
+                           **{k: float(np.mean([t[1][k] for t in terms])) for k in terms[0][1]})
         return loss, scalars
 
     def _val_queries(self):
