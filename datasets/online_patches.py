@@ -107,17 +107,18 @@ def pair_patches(image0: np.ndarray, image1: np.ndarray, H: np.ndarray, max_keyp
     size = (image0.shape[1], image0.shape[0])
     kp0 = detect_sift(image0, max_keypoints, sift)
     kp1 = detect_sift(image1, max_keypoints, sift)
-    if len(kp0) == 0 or len(kp1) == 0:
-        none = np.zeros((0, 3, 32, 32), np.uint8)
-        return (none if len(kp0) == 0 else _cut(image0, kp0),
-                none if len(kp1) == 0 else _cut(image1, kp1),
-                np.full(len(kp0), -1, np.int64), np.full(len(kp1), -1, np.int64))
-    gt0, gt1 = gt_matches(kp0.xy, kp1.xy, H, size, size, thresh=positive_px)
+    if len(kp0) and len(kp1):
+        gt0, gt1 = gt_matches(kp0.xy, kp1.xy, H, size, size, thresh=positive_px)
+    else:
+        gt0, gt1 = np.full(len(kp0), -1), np.full(len(kp1), -1)
     return _cut(image0, kp0), _cut(image1, kp1), gt0.astype(np.int64), gt1.astype(np.int64)
 
 
 def _cut(image: np.ndarray, kp) -> np.ndarray:
+    """(len(kp),3,32,32) uint8 patches of ``kp`` in ``image`` (none for no keypoints)."""
     from features.patches import extract_patches
+    if len(kp) == 0:
+        return np.zeros((0, 3, 32, 32), np.uint8)
     return np.round(extract_patches(image, kp) * 255).astype(np.uint8)
 
 

@@ -63,6 +63,12 @@ def _load_gt0(path: Path) -> np.ndarray:
     return read_record(path, ("gt0",))["gt0"]
 
 
+def skipped_step(model) -> tuple[torch.Tensor, dict]:
+    """A zero loss that still touches every parameter, for a batch with nothing to learn
+    from: DDP's gradient exchange then stays in step across processes."""
+    return sum(p.sum() * 0.0 for p in model.parameters()), {"skipped": 1.0}
+
+
 # Sinkhorn iterations of the matching term: the evaluation's (sinkhorn_iterations_eval)
 MATCH_SINKHORN_ITERATIONS = 20
 
@@ -147,10 +153,8 @@ class CARHyNetTask:
             return self.whole_pair_loss(model, batch, device)
         if len(batch[0]) < 2:
             # Its images gave fewer than 2 true correspondences (blank or tiny images): no
-            # in-batch negative exists. As matcher_pair_loss does: a zero loss that touches
-            # every parameter, so DDP's gradient exchange stays in step across processes.
-            zero = sum(p.sum() * 0.0 for p in model.parameters())
-            return zero, {"skipped": 1.0}
+            # in-batch negative exists.
+            return skipped_step(model)
         parts = [b.to(device).float() / 255.0 for b in batch]
         raw = model(torch.cat(parts), raw=True)      # through DDP, so gradients are shared
         raw = raw.split(len(parts[0]))
@@ -177,8 +181,7 @@ class CARHyNetTask:
         owner = torch.repeat_interleave(torch.arange(len(counts)), counts[:, 0])
         rows = (gt0 >= 0).nonzero().squeeze(1)
         if len(rows) < 2:
-            zero = sum(p.sum() * 0.0 for p in model.parameters())
-            return zero, {"skipped": 1.0}
+            return skipped_step(model)
         raw = model(torch.cat([patches0, patches1]).to(device).float() / 255.0, raw=True)
         raw0, raw1 = raw[:len(patches0)], raw[len(patches0):]
         partners = gt0[rows] + offsets1[owner[rows]]
@@ -272,10 +275,8 @@ def matcher_pair_loss(model, pair: dict, device: str, near_miss_weight: float = 
     la = out["log_assignment"]
     if min(la.shape) < 3:
         # Fewer than 2 vertices on a side: the matcher returns the all-unmatched assignment
-        # without touching its parameters. A zero loss that still touches every parameter
-        # keeps DDP's gradient exchange in step across processes.
-        zero = sum(p.sum() * 0.0 for p in model.parameters())
-        return zero, {"skipped": 1.0}
+        # without touching its parameters.
+        return skipped_step(model)
     gt0 = torch.from_numpy(pair["gt0"]).to(device)
     gt1 = torch.from_numpy(pair["gt1"]).to(device)
     weights = {k: v for k, v in (("pos_weight", pos_weight), ("neg_weight", neg_weight))
