@@ -11,6 +11,9 @@ in one ``.npz`` per pair:
     sift0 (N,128) float16, sift1 (M,128): OpenCV's SIFT descriptors of the same keypoints (the
     baseline CAR-HyNet's validation reports beside its own figure)
 
+``sources.json`` beside the pairs holds each image's sha1, so that a pair whose image was
+overwritten in place is made again (``drop_stale_pairs``).
+
 ``add_descriptors`` later appends CAR-HyNet descriptors desc0 (N,128) / desc1 (M,128) float16
 computed by a given network, for the matcher's training, with the stamp that says which:
 desc_carhynet (the network file's ``carhynet_fingerprint``) and desc_keypoints (K: only the
@@ -86,10 +89,53 @@ def write_settings(target: Path, paths: list[Path], seed: int, size, max_keypoin
     text = json.dumps({"seed": seed, "size": list(size), "max_keypoints": max_keypoints,
                        "photometric": photometric, "images": [str(p) for p in paths]}, indent=1)
     settings = target / "settings.json"
-    if settings.is_file() and settings.read_text() == text:
-        return
-    from common.atomic_files import save_text
-    save_text(settings, text)          # makes the folder; a reader never sees half of it
+    if not (settings.is_file() and settings.read_text() == text):
+        from common.atomic_files import save_text
+        save_text(settings, text)      # makes the folder; a reader never sees half of it
+    drop_stale_pairs(target, paths)
+
+
+def _image_sha1(path) -> str | None:
+    """The image file's sha1; None when it cannot be read (its pair reports that when made)."""
+    from common.fingerprints import file_sha1
+    try:
+        return file_sha1(path)
+    except OSError:
+        return None
+
+
+def drop_stale_pairs(target: Path, paths: list[Path]) -> int:
+    """Delete the pairs whose image changed since they were made; returns how many.
+
+    The folder's key holds the image paths, not their contents, so an image overwritten in
+    place would otherwise go on training and validating as it was. ``sources.json`` records
+    each image's sha1 (index i's pair is ``i:06d.npz``); a pair whose image now has another
+    digest is removed, and the builder makes it again. A folder from before the record
+    existed gets one from the images as they are now (nothing there to compare with)."""
+    record = target / "sources.json"
+    now = [_image_sha1(p) for p in paths]
+    try:
+        before = json.loads(record.read_text()) if record.is_file() else None
+    except (OSError, ValueError):
+        before = None                  # unreadable: rewritten below, as for an older folder
+    dropped = 0
+    if isinstance(before, list) and len(before) == len(now):
+        for index, (old, new) in enumerate(zip(before, now)):
+            pair = target / f"{index:06d}.npz"
+            if old != new and pair.exists():
+                pair.unlink()
+                dropped += 1
+    if dropped:
+        print(f"note: {dropped} image(s) of {target} changed since their pairs were made; "
+              f"those pairs are made again")
+    if before != now:
+        from common.atomic_files import save_text
+        try:
+            save_text(record, json.dumps(now))
+        except PermissionError:        # a finished cache on a read-only disk still trains
+            print(f"note: {target} is read-only, so its images' digests are not recorded: "
+                  f"an image changed later would not be noticed there")
+    return dropped
 
 
 def build_cache(paths: list[Path], folder: str | Path, seed: int = 0, size=(640, 480),

@@ -237,6 +237,25 @@ def test_a_truncated_cached_pair_is_made_again_and_named_where_it_is_read(tmp_pa
     assert (folder / "settings.json").stat().st_mtime_ns == stamp
 
 
+def test_a_pair_whose_image_was_overwritten_is_made_again(tmp_path, capsys):
+    """The folder's key holds the image paths only: an image replaced in place kept its old
+    pair, and training went on with the old picture."""
+    from datasets.pair_cache import build_cache, cached_pairs, read_record
+    _distinct_images(tmp_path / "img", ["a.png", "b.png"], size=(96, 72))
+    paths = list_images(tmp_path / "img").paths
+    folder = build_cache(paths, tmp_path / "cache", size=(80, 60), max_keypoints=32, workers=1)
+    first = [read_record(f) for f in cached_pairs(folder)]
+    build_cache(paths, tmp_path / "cache", size=(80, 60), max_keypoints=32, workers=1)
+    assert "changed since" not in capsys.readouterr().out        # unchanged images: kept
+    other = np.random.default_rng(9).integers(0, 255, (72, 96, 3), dtype=np.uint8)
+    assert cv2.imwrite(str(paths[1]), other)                     # b.png overwritten
+    build_cache(paths, tmp_path / "cache", size=(80, 60), max_keypoints=32, workers=1)
+    assert "1 image(s)" in capsys.readouterr().out
+    again = [read_record(f) for f in cached_pairs(folder)]
+    assert np.array_equal(again[0]["patches0"], first[0]["patches0"])      # a.png's: kept
+    assert not np.array_equal(again[1]["patches0"], first[1]["patches0"])  # b.png's: remade
+
+
 def test_an_error_in_the_pair_worker_reaches_the_trainer_as_one_line(tmp_path):
     """torch re-raised it with 'Caught DatasetError in DataLoader worker process 0.' and the
     worker's whole traceback as the message: train.py's one-line report printed 20 lines."""
