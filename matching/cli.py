@@ -156,14 +156,24 @@ def check_folder_flags(p: argparse.ArgumentParser, args: argparse.Namespace, fla
     the training; evaluate.py --output: after every pair). Unset flags are skipped."""
     for flag in flags:
         value = getattr(args, flag)
-        if value and Path(value).exists() and not Path(value).is_dir():
-            p.error(f"--{flag} {value} is a file, not a folder")
-        parent = nearest_existing(value) if value else None
-        if parent is not None and not parent.is_dir():
-            p.error(f"--{flag} {value}: a parent of it is a file ({parent})")
-        problem = unwritable_folder_error(flag, value, parent) if flag in written else None
+        if not value:
+            continue
+        problem = folder_error(f"--{flag}", value)
+        if problem is None and flag in written:
+            problem = unwritable_folder_error(flag, value, nearest_existing(value))
         if problem:
             p.error(problem)
+
+
+def folder_error(flag: str, value) -> str | None:
+    """Why ``value`` cannot be (made) a folder, in one line, or None: it is a file, or a
+    parent of it is (its mkdir would fail only later, after other work)."""
+    if Path(value).exists() and not Path(value).is_dir():
+        return f"{flag} {value} is a file, not a folder"
+    parent = nearest_existing(value)
+    if parent is not None and not parent.is_dir():
+        return f"{flag} {value}: a parent of it is a file ({parent})"
+    return None
 
 
 def device_error(flag: str, value: str) -> str | None:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matching.cli import nearest_existing
+from matching.cli import folder_error
 
 PACK_SIZE = (640, 480)             # the matcher's training size (train.py --size)
 
@@ -89,9 +89,9 @@ def pack_images(sources: list[Path], folder: Path, max_mib: float, quality: int
 def check_output_dir(path: Path, flag: str) -> None:
     """ValueError unless ``path`` is a folder or can be made one: no file in the way, neither
     ``path`` itself nor a parent (mkdir would fail half-way, after other work)."""
-    folder = nearest_existing(path)
-    if folder is not None and not folder.is_dir():
-        raise ValueError(f"{flag} {path}: {folder} is a file, not a folder")
+    problem = folder_error(flag, path)
+    if problem:
+        raise ValueError(problem)
 
 
 def _inside(path: Path, folder: Path) -> bool:
