@@ -476,6 +476,12 @@ def check_used_cache(args) -> None:
     if other:
         raise DatasetError(f"--use_cache {folder}: its pairs were made with {', '.join(other)}; "
                            f"give the same, or train on a cache of this run's settings")
+    from datasets.pair_cache import stale_pairs
+    stale, _ = stale_pairs(folder, [Path(name) for name in made.get("images", [])])
+    if stale:
+        raise DatasetError(f"--use_cache {folder}: {len(stale)} of its images changed since "
+                           f"their pairs were made (first: {made['images'][stale[0]]}); run "
+                           f"datasets.grow_pair_cache on it again, which makes those pairs anew")
     if args.data:
         split = split_images(list_images(args.data).paths, args.heldout, args.val,
                              args.split_seed)

@@ -104,6 +104,25 @@ def _image_sha1(path) -> str | None:
         return None
 
 
+def _recorded_sources(target: Path):
+    """The image digests ``sources.json`` recorded, or None (none recorded, or unreadable)."""
+    try:
+        return json.loads((target / "sources.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def stale_pairs(target: Path, paths: list[Path]) -> tuple[list[int], list]:
+    """(indices of the pairs present whose image's sha1 is not the recorded one, the digests
+    now). Nothing is stale in a folder without a record (nothing to compare with)."""
+    now = [_image_sha1(p) for p in paths]
+    before = _recorded_sources(target)
+    if not (isinstance(before, list) and len(before) == len(now)):
+        return [], now
+    return [i for i, (old, new) in enumerate(zip(before, now))
+            if old != new and (target / f"{i:06d}.npz").exists()], now
+
+
 def drop_stale_pairs(target: Path, paths: list[Path]) -> int:
     """Delete the pairs whose image changed since they were made; returns how many.
 
@@ -111,31 +130,21 @@ def drop_stale_pairs(target: Path, paths: list[Path]) -> int:
     place would otherwise go on training and validating as it was. ``sources.json`` records
     each image's sha1 (index i's pair is ``i:06d.npz``); a pair whose image now has another
     digest is removed, and the builder makes it again. A folder from before the record
-    existed gets one from the images as they are now (nothing there to compare with)."""
-    record = target / "sources.json"
-    now = [_image_sha1(p) for p in paths]
-    try:
-        before = json.loads(record.read_text()) if record.is_file() else None
-    except (OSError, ValueError):
-        before = None                  # unreadable: rewritten below, as for an older folder
-    dropped = 0
-    if isinstance(before, list) and len(before) == len(now):
-        for index, (old, new) in enumerate(zip(before, now)):
-            pair = target / f"{index:06d}.npz"
-            if old != new and pair.exists():
-                pair.unlink()
-                dropped += 1
-    if dropped:
-        print(f"note: {dropped} image(s) of {target} changed since their pairs were made; "
+    existed gets one from the images as they are now."""
+    stale, now = stale_pairs(target, paths)
+    for index in stale:
+        (target / f"{index:06d}.npz").unlink()
+    if stale:
+        print(f"note: {len(stale)} image(s) of {target} changed since their pairs were made; "
               f"those pairs are made again")
-    if before != now:
+    if _recorded_sources(target) != now:
         from common.atomic_files import save_text
         try:
-            save_text(record, json.dumps(now))
+            save_text(target / "sources.json", json.dumps(now))
         except PermissionError:        # a finished cache on a read-only disk still trains
             print(f"note: {target} is read-only, so its images' digests are not recorded: "
                   f"an image changed later would not be noticed there")
-    return dropped
+    return len(stale)
 
 
 def build_cache(paths: list[Path], folder: str | Path, seed: int = 0, size=(640, 480),

@@ -1785,6 +1785,30 @@ def test_a_used_cache_of_other_settings_or_of_held_out_images_is_refused(photo_f
         train.check_used_cache(args)
 
 
+def test_a_used_cache_whose_image_was_overwritten_is_refused(photo_folder, tmp_path):
+    """train.py --use_cache reads the pairs as they are: a pair of an image replaced in place
+    would train on the old picture."""
+    import argparse
+    import shutil
+    from datasets.errors import DatasetError
+    from datasets.pair_cache import write_settings
+    images = tmp_path / "images"
+    shutil.copytree(photo_folder, images)
+    paths = sorted(p for p in images.iterdir() if p.suffix in (".jpg", ".png"))[:2]
+    cache = tmp_path / "grown"
+    write_settings(cache, paths, 0, (160, 120), 96, True)
+    (cache / "000001.npz").write_bytes(b"a pair")              # only present pairs count
+    args = argparse.Namespace(use_cache=[str(cache)], size=[160, 120], max_keypoints=96,
+                              data=None)
+    train.check_used_cache(args)
+    paths[0].write_bytes(paths[0].read_bytes() + b"\0")        # its pair is not in the cache
+    train.check_used_cache(args)
+    paths[1].write_bytes(paths[1].read_bytes() + b"\0")
+    with pytest.raises(DatasetError, match=f"1 of its images changed since their pairs were "
+                                           f"made \\(first: {paths[1]}\\)"):
+        train.check_used_cache(args)
+
+
 @pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="reads /proc")
 def test_a_sigterm_to_a_ddp_launcher_stops_every_process_after_one_step_and_saves_it(
         photo_folder, random_carhynet_dir, tmp_path):
