@@ -69,8 +69,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--hloc", action="store_true",
                    help="--pairs: also write OUTPUT_DIR/features.h5 and matches.h5 in hloc's "
                         "layout, for its COLMAP reconstruction")
-    p.add_argument("--video", help="a video file or a folder of frames: match the reference "
-                   "(--image0, default the first frame) against every frame (matching/video.py)")
+    p.add_argument("--video", help="a video file, a folder of frames, a camera's number (0) or "
+                   "a stream's URL: match the reference (--image0, default the first frame) "
+                   "against every frame (matching/video.py); a camera or stream runs until "
+                   "--max_frames or Ctrl-C")
     p.add_argument("--output_video", help="--video: the video of the matches (.mp4/.avi); "
                    "<stem>_frames.csv beside it lists each frame's counts, <stem>_frames.npz "
                    "holds each frame's homography")

@@ -14,6 +14,10 @@ frame's counts (and, for a folder, its file), and ``<output stem>_frames.npz`` h
 frame in their pixels, a resized frame's after resizing; NaN where RANSAC found none) and
 ``inliers`` (F,), for stabilising or fusing. The three files are written whole and together,
 or not at all: an error or Ctrl-C leaves none of them changed.
+
+A live source, a camera's number (``--video 0``) or a stream's URL (``rtsp://...``), has no
+end: it stops at ``--max_frames``, or at Ctrl-C after the frame being matched, and either way
+the frames matched so far are written (a second Ctrl-C stops at once and writes nothing).
 """
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ import cv2
 import numpy as np
 
 from common.atomic_files import atomic_write_together, csv_writer, npz_writer
+from common.interrupt import StopRequest
 from matching.io import ImageError, load_image, to_bgr_uint8
 from matching.viz import draw_result
 
@@ -85,13 +90,38 @@ def frame_files(folder: Path) -> list[Path]:
                   key=natural)
 
 
+def live_source(source: str | Path) -> int | str | None:
+    """What cv2.VideoCapture opens for a live ``source``: a camera's number for a string of
+    digits that names no file or folder, the URL itself for ``scheme://...``; None for a
+    video file or a folder of frames."""
+    text = str(source)
+    if text.isdigit() and not Path(text).exists():
+        return int(text)
+    if re.match(r"^[a-z][a-z0-9+.-]*://", text, re.IGNORECASE):
+        return text
+    return None
+
+
+def _describe_live(live: int | str) -> str:
+    return f"camera {live}" if isinstance(live, int) else f"stream {live}"
+
+
 def open_frames(source: str | Path, every: int = 1, max_frames: int = 0, log=print
                 ) -> tuple[Iterator[tuple[int, np.ndarray | ImageError, str]], float]:
     """(iterator of (frame number, BGR uint8 frame, file name or "" in a video), output frame
-    rate): every ``every``-th frame of a video file or an image folder, at most ``max_frames``
-    of them (0: all); a folder's unreadable image comes as its ImageError and does not count."""
-    source = Path(source)
+    rate): every ``every``-th frame of a video file, an image folder or a live source
+    (``live_source``), at most ``max_frames`` of them (0: all); a folder's unreadable image
+    comes as its ImageError and does not count."""
     check_sampling(every, max_frames)
+    live = live_source(source)
+    if live is not None:
+        capture = cv2.VideoCapture(live)
+        if not capture.isOpened():
+            raise ImageError(f"cannot open {_describe_live(live)}")
+        fps = capture.get(cv2.CAP_PROP_FPS) or FOLDER_FPS
+        return (_video_frames(capture, _describe_live(live), every, max_frames, log),
+                max(fps / every, MIN_FPS))
+    source = Path(source)
     if source.is_dir():
         files = frame_files(source)
         if not files:
@@ -167,38 +197,40 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
     output = Path(output)
     check_video_output(output)
     frames, fps = open_frames(source, every, max_frames, log)
+    live = live_source(source) is not None
     summary = VideoSummary()
 
     def write_video(tmp: str) -> None:
         nonlocal reference
         writer, ref_features, size = None, None, None   # size: (W, H) of the first frame
+        # A live source's first Ctrl-C ends the stream after the frame being matched; a
+        # second one stops at once, and nothing is written
         try:
-            for n, frame, name in frames:
-                if isinstance(frame, ImageError):      # a folder's unreadable image
-                    summary.unreadable.append(n)
-                    log(f"frame {n}: error: {frame}; skipped")
-                    continue
-                if size is None:
-                    size = (frame.shape[1], frame.shape[0])
-                    reference = frame if reference is None else reference
-                    ref_features = matcher.features(reference, name="reference")
-                    if not len(ref_features.kpts):
-                        log("note: the reference has no keypoints: no frame can match it")
-                elif (frame.shape[1], frame.shape[0]) != size:
-                    frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
-                picture, row, H = _match_frame(matcher, ref_features, reference, frame, n, style)
-                row["source"] = name
-                picture = _even_size(picture)
-                if writer is None:
-                    writer = _open_writer(tmp, output, fps, picture)
-                writer.write(picture)
-                summary.frames += 1
-                summary.with_homography += row["homography"]
-                summary.homographies.append(H)
-                summary.rows.append(row)
-                log(f"frame {n}: {row['matches']} matches, {row['inliers']} inliers, "
-                    f"{row['time_s']} s")
+            with StopRequest(enabled=live, announce=False) as stop:
+                for n, frame, name in frames:
+                    if stop.requested:
+                        log("interrupted: the stream ends here; writing the frames matched "
+                            "so far")
+                        break
+                    if isinstance(frame, ImageError):      # a folder's unreadable image
+                        summary.unreadable.append(n)
+                        log(f"frame {n}: error: {frame}; skipped")
+                        continue
+                    if size is None:
+                        size = (frame.shape[1], frame.shape[0])
+                        reference = frame if reference is None else reference
+                        ref_features = matcher.features(reference, name="reference")
+                        if not len(ref_features.kpts):
+                            log("note: the reference has no keypoints: no frame can match it")
+                    elif (frame.shape[1], frame.shape[0]) != size:
+                        frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+                    writer = _write_frame(writer, tmp, output, fps, summary, name, *_match_frame(
+                        matcher, ref_features, reference, frame, n, style))
+                    row = summary.rows[-1]
+                    log(f"frame {n}: {row['matches']} matches, {row['inliers']} inliers, "
+                        f"{row['time_s']} s")
         finally:
+            frames.close()                             # a capture is released
             if writer is not None:
                 writer.release()
         if writer is None:
@@ -217,6 +249,22 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
     atomic_write_together([(output, write_video), (summary.csv_path, write_table),
                            (summary.npz_path, write_homographies)])
     return summary
+
+
+def _write_frame(writer, tmp: str, output: Path, fps: float, summary: VideoSummary,
+                 name: str, picture: np.ndarray, row: dict, H: np.ndarray):
+    """Append one matched frame to the video (opened at the first) and its row and H to the
+    summary; returns the writer."""
+    picture = _even_size(picture)
+    if writer is None:
+        writer = _open_writer(tmp, output, fps, picture)
+    writer.write(picture)
+    row["source"] = name
+    summary.frames += 1
+    summary.with_homography += row["homography"]
+    summary.homographies.append(H)
+    summary.rows.append(row)
+    return writer
 
 
 def _match_frame(matcher, ref_features, reference: np.ndarray, frame: np.ndarray, n: int,

@@ -273,3 +273,91 @@ def test_files_written_together_are_not_split_by_a_folder_in_the_way(tmp_path):
                                (tmp_path / "b", lambda t: open(t, "w").write("new"))])
     assert (tmp_path / "a").read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b"]
+
+
+_REAL_CAPTURE = cv2.VideoCapture
+
+
+class _FakeCamera:
+    """cv2.VideoCapture for camera 0 only: the turning photo's frames without end; on the
+    read numbered ``interrupt_at`` this process gets a SIGINT (a user's Ctrl-C). A file
+    (the test reading the video written) opens in the real class."""
+    frames, interrupt_at, opened = [], None, []
+
+    def __new__(cls, source):
+        return super().__new__(cls) if isinstance(source, int) else _REAL_CAPTURE(source)
+
+    def __init__(self, index):
+        self.index, self.reads = index, 0
+        _FakeCamera.opened.append(index)
+
+    def isOpened(self):
+        return self.index == 0
+
+    def get(self, prop):
+        return 30.0 if prop == cv2.CAP_PROP_FPS else -1.0     # a camera lists no frame count
+
+    def read(self):
+        if self.reads == _FakeCamera.interrupt_at:
+            import os
+            import signal
+            os.kill(os.getpid(), signal.SIGINT)
+        frame = _FakeCamera.frames[self.reads % len(_FakeCamera.frames)]
+        self.reads += 1
+        return True, frame
+
+    def grab(self):
+        self.reads += 1
+        return True
+
+    def release(self):
+        pass
+
+
+@pytest.fixture
+def camera(monkeypatch, photo_bgr):
+    import matching.video as video
+    monkeypatch.setattr(_FakeCamera, "frames", _frames(photo_bgr))
+    monkeypatch.setattr(_FakeCamera, "interrupt_at", None)
+    monkeypatch.setattr(_FakeCamera, "opened", [])
+    monkeypatch.setattr(video.cv2, "VideoCapture", _FakeCamera)
+    return _FakeCamera
+
+
+def test_live_sources_are_cameras_numbers_and_urls_never_an_existing_file(tmp_path,
+                                                                            monkeypatch):
+    from matching.video import live_source
+    monkeypatch.chdir(tmp_path)
+    assert live_source("0") == 0 and live_source("12") == 12
+    assert live_source("rtsp://192.168.1.9:554/live") == "rtsp://192.168.1.9:554/live"
+    assert live_source("clip.mp4") is None and live_source(tmp_path) is None
+    (tmp_path / "0").mkdir()                                   # a folder of frames named 0
+    assert live_source("0") is None
+
+
+def test_a_camera_stops_at_max_frames(tmp_path, camera, capsys):
+    out = tmp_path / "cam.mp4"
+    assert run_cli("--video", "0", "--output_video", out, "--max_frames", 3, *FAST) == 0
+    assert camera.opened == [0] and len(_read_video(out)) == 3
+    z = np.load(tmp_path / "cam_frames.npz")
+    assert z["frames"].tolist() == [0, 1, 2]
+    assert "3 frames matched" in capsys.readouterr().out
+
+
+def test_ctrl_c_ends_a_camera_stream_and_writes_the_frames_matched(tmp_path, camera, capsys):
+    """A camera has no end: Ctrl-C is how it stops, and it kept nothing (every output is
+    written whole or not at all, and an interrupt discarded them)."""
+    camera.interrupt_at = 2                  # during the third read, after two frames matched
+    out = tmp_path / "cam.avi"
+    assert run_cli("--video", "0", "--output_video", out, "--every", 1, *FAST) == 0
+    captured = capsys.readouterr()
+    assert "interrupted: the stream ends here" in captured.out
+    assert len(_read_video(out)) == 2
+    with open(tmp_path / "cam_frames.csv", newline="") as f:
+        assert [int(r["frame"]) for r in csv.DictReader(f)] == [0, 1]
+
+
+def test_a_camera_that_does_not_open_is_one_line(tmp_path, camera, capsys):
+    assert run_cli("--video", "7", "--output_video", tmp_path / "o.mp4", *FAST) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: cannot open camera 7"] and not (tmp_path / "o.mp4").exists()
