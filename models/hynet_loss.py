@@ -101,12 +101,14 @@ def shift_loss(raw_a: torch.Tensor, raw_p: torch.Tensor, raw_s: torch.Tensor, ma
 
 
 def matching_loss(raw0: torch.Tensor, raw1: torch.Tensor, gt0: torch.Tensor, gt1: torch.Tensor,
-                  scale: float, bin_score: float, iterations: int) -> tuple[torch.Tensor, dict]:
-    """Assignment NLL of one pair under log-Sinkhorn over (scale^2 / 8) cos + dustbin.
+                  score_factor: float, bin_score: float, iterations: int
+                  ) -> tuple[torch.Tensor, dict]:
+    """Assignment NLL of one pair under log-Sinkhorn over score_factor x cos + dustbin.
 
     raw0: (N,128), raw1: (M,128) raw descriptors of every keypoint of image 0 and image 1;
-    gt0: (N,), gt1: (M,) int64 partner index or -1 (models.losses labels); scale, bin_score:
-    the matcher start's s and dustbin score; iterations: Sinkhorn iterations.
+    gt0: (N,), gt1: (M,) int64 partner index or -1 (models.losses labels); score_factor,
+    bin_score: the matcher start's factor on cos (models.matcher_init.init_score_factor) and
+    dustbin score; iterations: Sinkhorn iterations.
     Returns (NLL over the true pairs and the unmatched keypoints, as the matcher's loss, with
     its two terms weighted equally), scalars."""
     from models.losses import assignment_nll
@@ -114,7 +116,7 @@ def matching_loss(raw0: torch.Tensor, raw1: torch.Tensor, gt0: torch.Tensor, gt1
     # float32 even under --bf16 autocast: 8 bits of mantissa would blur cos by ~0.004, and the
     # scores multiply it by 12.5 before the exponentials of the Sinkhorn
     with torch.autocast(device_type=raw0.device.type, enabled=False):
-        scores = (scale * scale / 8.0) * (_unit(raw0.float()) @ _unit(raw1.float()).t())
+        scores = score_factor * (_unit(raw0.float()) @ _unit(raw1.float()).t())
         z = log_optimal_transport(scores, bin_score, iterations)
         nll = assignment_nll(z, gt0, gt1, pos_weight=1.0, neg_weight=1.0)
     return nll["total"], {"match_pos": float(nll["pos"]), "match_neg": float(nll["neg"])}

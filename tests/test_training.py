@@ -461,7 +461,8 @@ def test_matching_loss_is_the_untrained_matchers_assignment_nll():
     from models.gnn_matcher import GNNMatcher
     from models.hynet_loss import matching_loss
     from models.losses import assignment_nll
-    from models.matcher_init import BIN_SCORE, DEFAULT_SCALE, descriptor_preserving_init_
+    from models.matcher_init import (BIN_SCORE, DEFAULT_SCALE, descriptor_preserving_init_,
+                                     init_score_factor)
     from test_gnn_matcher import synthetic_pair
     from training.tasks import MATCH_SINKHORN_ITERATIONS
     torch.manual_seed(0)
@@ -472,13 +473,14 @@ def test_matching_loss_is_the_untrained_matchers_assignment_nll():
     assert model.sinkhorn_steps() == MATCH_SINKHORN_ITERATIONS
     expected = assignment_nll(z, gt0, gt1, pos_weight=1.0, neg_weight=1.0)["total"]
     raw0, raw1 = 3.0 * data["descriptors0"], 0.5 * data["descriptors1"]   # norms do not count
-    loss, scalars = matching_loss(raw0, raw1, gt0, gt1, DEFAULT_SCALE, BIN_SCORE,
+    factor = init_score_factor(model.config, DEFAULT_SCALE)
+    loss, scalars = matching_loss(raw0, raw1, gt0, gt1, factor, BIN_SCORE,
                                   MATCH_SINKHORN_ITERATIONS)
     torch.testing.assert_close(loss, expected, rtol=0, atol=2e-4)
     assert {"match_pos", "match_neg"} <= set(scalars)
     wrong = torch.roll(gt0, 1)
     wrong[gt0 < 0] = -1
-    worse, _ = matching_loss(raw0, raw1, wrong, _inverse(wrong, len(gt1)), DEFAULT_SCALE,
+    worse, _ = matching_loss(raw0, raw1, wrong, _inverse(wrong, len(gt1)), factor,
                              BIN_SCORE, MATCH_SINKHORN_ITERATIONS)
     assert worse > loss + 1.0
 

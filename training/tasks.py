@@ -173,7 +173,8 @@ class CARHyNetTask:
         batch: patches0 (N,3,32,32), patches1 (M,3,32,32) uint8, gt0 (N,), gt1 (M,) int64
         (partner within its own pair), counts (I,2) (datasets.online_patches, whole_pairs)."""
         from models.hynet_loss import hynet_loss, matching_loss
-        from models.matcher_init import BIN_SCORE, DEFAULT_SCALE
+        from models.gnn_matcher import GNNMatcherConfig
+        from models.matcher_init import BIN_SCORE, DEFAULT_SCALE, init_score_factor
         patches0, patches1, gt0, gt1, counts = batch
         n0 = counts[:, 0].tolist()
         offsets1 = torch.cumsum(counts[:, 1], 0) - counts[:, 1]
@@ -188,11 +189,12 @@ class CARHyNetTask:
         loss, scalars = hynet_loss(raw0[rows], raw1[partners], self.args.margin,
                                    form=getattr(self.args, "hynet_form", "reference"))
         terms = []
+        factor = init_score_factor(GNNMatcherConfig(), DEFAULT_SCALE)     # the shipped start's
         n1 = counts[:, 1].tolist()
         for d0, d1, g0, g1 in zip(raw0.split(n0), raw1.split(n1), gt0.to(device).split(n0),
                                   gt1.to(device).split(n1)):
             if len(d0) and len(d1):
-                terms.append(matching_loss(d0, d1, g0, g1, DEFAULT_SCALE, BIN_SCORE,
+                terms.append(matching_loss(d0, d1, g0, g1, factor, BIN_SCORE,
                                            MATCH_SINKHORN_ITERATIONS))
         if terms:
             match = torch.stack([t[0] for t in terms]).mean()
