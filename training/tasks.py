@@ -185,8 +185,9 @@ class CARHyNetTask:
             return skipped_step(model)
         raw = model(torch.cat([patches0, patches1]).to(device).float() / 255.0, raw=True)
         raw0, raw1 = raw[:len(patches0)], raw[len(patches0):]
-        partners = gt0[rows] + offsets1[owner[rows]]
-        loss, scalars = hynet_loss(raw0[rows], raw1[partners], self.args.margin,
+        # indices built on the CPU, moved to the descriptors' device before they index them
+        partners = (gt0[rows] + offsets1[owner[rows]]).to(raw.device)
+        loss, scalars = hynet_loss(raw0[rows.to(raw.device)], raw1[partners], self.args.margin,
                                    form=getattr(self.args, "hynet_form", "reference"))
         terms = []
         factor = init_score_factor(GNNMatcherConfig(), DEFAULT_SCALE)     # the shipped start's
