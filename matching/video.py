@@ -24,6 +24,7 @@ from __future__ import annotations
 import os
 import re
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -102,6 +103,17 @@ def live_source(source: str | Path) -> int | str | None:
     return None
 
 
+@contextmanager
+def _opencv_silent():
+    """OpenCV's log off inside (0: LOG_LEVEL_SILENT), back to its level after."""
+    level = cv2.getLogLevel()
+    cv2.setLogLevel(0)
+    try:
+        yield
+    finally:
+        cv2.setLogLevel(level)
+
+
 def _describe_live(live: int | str) -> str:
     return f"camera {live}" if isinstance(live, int) else f"stream {live}"
 
@@ -115,7 +127,11 @@ def open_frames(source: str | Path, every: int = 1, max_frames: int = 0, log=pri
     check_sampling(every, max_frames)
     live = live_source(source)
     if live is not None:
-        capture = cv2.VideoCapture(live)
+        # OpenCV's own lines ("can't open camera by index", FFmpeg's "Connection refused")
+        # came before the one-line error below, which names the source
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")    # AV_LOG_QUIET
+        with _opencv_silent():
+            capture = cv2.VideoCapture(live)
         if not capture.isOpened():
             raise ImageError(f"cannot open {_describe_live(live)}")
         fps = capture.get(cv2.CAP_PROP_FPS) or FOLDER_FPS

@@ -361,3 +361,15 @@ def test_a_camera_that_does_not_open_is_one_line(tmp_path, camera, capsys):
     assert run_cli("--video", "7", "--output_video", tmp_path / "o.mp4", *FAST) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["error: cannot open camera 7"] and not (tmp_path / "o.mp4").exists()
+
+
+def test_a_camera_that_is_absent_is_one_line_without_opencvs_own(tmp_path):
+    """In a fresh process, with the real OpenCV: not its 'can't open camera by index' lines
+    before this project's one."""
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, "match.py", "--video", "63",
+                           "--output_video", str(tmp_path / "o.mp4"), *FAST],
+                          capture_output=True, text=True, cwd=match.__file__.rsplit("/", 1)[0])
+    assert proc.returncode == 2 and not (tmp_path / "o.mp4").exists()
+    assert proc.stderr == "error: cannot open camera 63\n", proc.stderr
