@@ -477,7 +477,7 @@ def check_used_cache(args) -> None:
         raise DatasetError(f"--use_cache {folder}: its pairs were made with {', '.join(other)}; "
                            f"give the same, or train on a cache of this run's settings")
     from datasets.pair_cache import stale_pairs
-    stale, _ = stale_pairs(folder, [Path(name) for name in made.get("images", [])])
+    stale, _, _ = stale_pairs(folder, [Path(name) for name in made.get("images", [])])
     if stale:
         raise DatasetError(f"--use_cache {folder}: {len(stale)} of its images changed since "
                            f"their pairs were made (first: {made['images'][stale[0]]}); run "

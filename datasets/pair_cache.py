@@ -112,15 +112,16 @@ def _recorded_sources(target: Path):
         return None
 
 
-def stale_pairs(target: Path, paths: list[Path]) -> tuple[list[int], list]:
+def stale_pairs(target: Path, paths: list[Path]) -> tuple[list[int], list, list | None]:
     """(indices of the pairs present whose image's sha1 is not the recorded one, the digests
-    now). Nothing is stale in a folder without a record (nothing to compare with)."""
+    now, the digests recorded or None). Nothing is stale in a folder without a record
+    (nothing to compare with)."""
     now = [_image_sha1(p) for p in paths]
     before = _recorded_sources(target)
     if not (isinstance(before, list) and len(before) == len(now)):
-        return [], now
+        return [], now, before
     return [i for i, (old, new) in enumerate(zip(before, now))
-            if old != new and (target / f"{i:06d}.npz").exists()], now
+            if old != new and (target / f"{i:06d}.npz").exists()], now, before
 
 
 def drop_stale_pairs(target: Path, paths: list[Path]) -> int:
@@ -131,13 +132,13 @@ def drop_stale_pairs(target: Path, paths: list[Path]) -> int:
     each image's sha1 (index i's pair is ``i:06d.npz``); a pair whose image now has another
     digest is removed, and the builder makes it again. A folder from before the record
     existed gets one from the images as they are now."""
-    stale, now = stale_pairs(target, paths)
+    stale, now, before = stale_pairs(target, paths)
     for index in stale:
         (target / f"{index:06d}.npz").unlink()
     if stale:
         print(f"note: {len(stale)} image(s) of {target} changed since their pairs were made; "
               f"those pairs are made again")
-    if _recorded_sources(target) != now:
+    if before != now:
         from common.atomic_files import save_text
         try:
             save_text(target / "sources.json", json.dumps(now))

@@ -127,16 +127,8 @@ def open_frames(source: str | Path, every: int = 1, max_frames: int = 0, log=pri
     check_sampling(every, max_frames)
     live = live_source(source)
     if live is not None:
-        # OpenCV's own lines ("can't open camera by index", FFmpeg's "Connection refused")
-        # came before the one-line error below, which names the source
-        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")    # AV_LOG_QUIET
-        with _opencv_silent():
-            capture = cv2.VideoCapture(live)
-        if not capture.isOpened():
-            raise ImageError(f"cannot open {_describe_live(live)}")
-        fps = capture.get(cv2.CAP_PROP_FPS) or FOLDER_FPS
-        return (_video_frames(capture, _describe_live(live), every, max_frames, log),
-                max(fps / every, MIN_FPS))
+        name = _describe_live(live)
+        return _capture_frames(live, name, f"cannot open {name}", every, max_frames, log)
     source = Path(source)
     if source.is_dir():
         files = frame_files(source)
@@ -145,16 +137,26 @@ def open_frames(source: str | Path, every: int = 1, max_frames: int = 0, log=pri
         chosen = [(n, path) for n, path in enumerate(files) if n % every == 0]
         return _folder_frames(chosen, max_frames), max(FOLDER_FPS / every, MIN_FPS)
     elif source.is_file():
-        # FFmpeg prints its own line ("moov atom not found") before the one-line error below
-        # says the same. OpenCV reads this once, at its first use of FFmpeg; a user's own
-        # setting wins.
-        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")    # AV_LOG_QUIET
-        capture = cv2.VideoCapture(str(source))
-        if not capture.isOpened():
-            raise ImageError(f"cannot open {source} as a video")
-        fps = capture.get(cv2.CAP_PROP_FPS) or FOLDER_FPS
-        return _video_frames(capture, source, every, max_frames, log), max(fps / every, MIN_FPS)
+        return _capture_frames(str(source), source, f"cannot open {source} as a video", every,
+                               max_frames, log)
     raise ImageError(f"video not found: {source}")
+
+
+def _capture_frames(target: int | str, name, failure: str, every: int, max_frames: int,
+                    log=print) -> tuple[Iterator[tuple[int, np.ndarray, str]], float]:
+    """open_frames' result for what cv2.VideoCapture opens (a file's path, a camera's number,
+    a stream's URL); ``name`` is how notes call it, ``failure`` the one-line error when it
+    does not open."""
+    # FFmpeg and OpenCV print their own lines ("moov atom not found", "can't open camera by
+    # index", "Connection refused") before the one-line error below says the same. OpenCV
+    # reads FFmpeg's level once, at its first use of FFmpeg; a user's own setting wins.
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")    # AV_LOG_QUIET
+    with _opencv_silent():
+        capture = cv2.VideoCapture(target)
+    if not capture.isOpened():
+        raise ImageError(failure)
+    fps = capture.get(cv2.CAP_PROP_FPS) or FOLDER_FPS
+    return _video_frames(capture, name, every, max_frames, log), max(fps / every, MIN_FPS)
 
 
 def _folder_frames(chosen, max_frames: int
@@ -175,7 +177,7 @@ def _folder_frames(chosen, max_frames: int
         yield n, frame, path.name
 
 
-def _video_frames(capture, source: Path, every: int, max_frames: int, log=print
+def _video_frames(capture, source, every: int, max_frames: int, log=print
                   ) -> Iterator[tuple[int, np.ndarray, str]]:
     """Every ``every``-th frame of an opened capture, at most ``max_frames`` (0: all); the
     frames between are grabbed, not converted to pictures. Frames are numbered as decoded:
