@@ -26,6 +26,16 @@ def _restore_process_settings():
         signal.signal(s, handler)
 
 
+@pytest.fixture
+def python_sigint():
+    """Python's own Ctrl-C handler for a test that sends itself a SIGINT, also where the tests
+    were started with SIGINT ignored (a script's ``cmd &``: the handlers under test keep an
+    ignored signal ignored, so the SIGINT would never arrive); the fixture above restores what
+    was there."""
+    import signal
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 @pytest.fixture(scope="session")
 def photo_bgr() -> np.ndarray:
     """scikit-image's astronaut photograph (512x512), BGR uint8."""

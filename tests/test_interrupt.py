@@ -13,10 +13,8 @@ from common.interrupt import StopRequest, interrupts_deferred, signals_ignored
 
 
 @pytest.fixture(autouse=True)
-def _python_sigint():
-    """Python's own Ctrl-C handler, also where the tests were started with SIGINT ignored (a
-    script's ``cmd &``); conftest restores what was there."""
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+def _python_sigint(python_sigint):
+    """Every test here sends itself signals (conftest's python_sigint)."""
 
 
 def test_the_first_ctrl_c_is_a_request_and_the_second_stops(capsys):

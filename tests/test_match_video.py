@@ -279,10 +279,12 @@ _REAL_CAPTURE = cv2.VideoCapture
 
 
 class _FakeCamera:
-    """cv2.VideoCapture for camera 0 only: the turning photo's frames without end; on the
-    read numbered ``interrupt_at`` this process gets a SIGINT (a user's Ctrl-C). A file
-    (the test reading the video written) opens in the real class."""
+    """cv2.VideoCapture for camera 0 only: the turning photo's frames, up to ``MAX_READS`` of
+    them (a stream that missed its Ctrl-C then ends, and the test fails instead of writing
+    frames without end); on the read numbered ``interrupt_at`` this process gets a SIGINT (a
+    user's Ctrl-C). A file (the test reading the video written) opens in the real class."""
     frames, interrupt_at, opened = [], None, []
+    MAX_READS = 20
 
     def __new__(cls, source):
         return super().__new__(cls) if isinstance(source, int) else _REAL_CAPTURE(source)
@@ -298,6 +300,8 @@ class _FakeCamera:
         return 30.0 if prop == cv2.CAP_PROP_FPS else -1.0     # a camera lists no frame count
 
     def read(self):
+        if self.reads >= self.MAX_READS:
+            return False, None
         if self.reads == _FakeCamera.interrupt_at:
             import os
             import signal
@@ -308,14 +312,14 @@ class _FakeCamera:
 
     def grab(self):
         self.reads += 1
-        return True
+        return self.reads <= self.MAX_READS
 
     def release(self):
         pass
 
 
 @pytest.fixture
-def camera(monkeypatch, photo_bgr):
+def camera(monkeypatch, photo_bgr, python_sigint):
     import matching.video as video
     monkeypatch.setattr(_FakeCamera, "frames", _frames(photo_bgr))
     monkeypatch.setattr(_FakeCamera, "interrupt_at", None)

@@ -667,12 +667,11 @@ def test_a_run_with_the_scale_input_from_an_xy_start(photo_folder, random_carhyn
 
 
 def test_ctrl_c_saves_the_step_it_stops_after_and_the_resume_equals_a_whole_run(
-        photo_folder, random_carhynet_dir, tmp_path, capsys, monkeypatch):
+        photo_folder, random_carhynet_dir, tmp_path, capsys, monkeypatch, python_sigint):
     """With --save_every 50 a bare KeyboardInterrupt at step 2 left nothing to resume from."""
     import os
     import signal
     from training import loop
-    signal.signal(signal.SIGINT, signal.default_int_handler)   # also under a script's `cmd &`
     common = [*GIMS, "--data", str(photo_folder), "--carhynet_weights", str(random_carhynet_dir),
               "--val_every", "100", *TINY, "--save_every", "50", "--max_steps", "3"]
     assert run([*common, "--output", str(tmp_path / "whole")], tmp_path) == 0
