@@ -18,6 +18,7 @@ or not at all: an error or Ctrl-C leaves none of them changed.
 A live source, a camera's number (``--video 0``) or a stream's URL (``rtsp://...``), has no
 end: it stops at ``--max_frames``, or at Ctrl-C after the frame being matched, and either way
 the frames matched so far are written (a second Ctrl-C stops at once and writes nothing).
+Its video plays at the rate the frames were matched (``_VideoOut``), not at the camera's.
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ VIDEO_CODECS = {".mp4": "mp4v", ".avi": "MJPG"}
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 FOLDER_FPS = 10.0          # an image sequence has no rate of its own
 MIN_FPS = 1.0              # a large --every: encoders refuse a rate near 0
+LIVE_RATE_FRAMES = 5       # a live source's video plays at the rate these first frames took
 CSV_FIELDS = ("frame", "source", "keypoints", "matches", "inliers", "homography", "time_s")
 
 
@@ -220,7 +222,8 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
 
     def write_video(tmp: str) -> None:
         nonlocal reference
-        writer, ref_features, size = None, None, None   # size: (W, H) of the first frame
+        video = _VideoOut(tmp, output, fps, live, log)
+        ref_features, size = None, None                  # size: (W, H) of the first frame
         # A live source's first Ctrl-C ends the stream after the frame being matched; a
         # second one stops at once, and nothing is written
         try:
@@ -242,16 +245,18 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
                             log("note: the reference has no keypoints: no frame can match it")
                     elif (frame.shape[1], frame.shape[0]) != size:
                         frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
-                    writer = _write_frame(writer, tmp, output, fps, summary, name, *_match_frame(
-                        matcher, ref_features, reference, frame, n, style))
-                    row = summary.rows[-1]
+                    picture, row, H = _match_frame(matcher, ref_features, reference, frame, n,
+                                                   style)
+                    video.add(picture)
+                    _add_row(summary, name, row, H)
                     log(f"frame {n}: {row['matches']} matches, {row['inliers']} inliers, "
                         f"{row['time_s']} s")
+                if summary.frames:
+                    video.finish()
         finally:
             frames.close()                             # a capture is released
-            if writer is not None:
-                writer.release()
-        if writer is None:
+            video.release()
+        if not summary.frames:
             raise ImageError(f"{source}: none of the chosen frames could be read")
 
     def write_table(tmp: str) -> None:     # runs after write_video: summary.rows is full
@@ -269,20 +274,57 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
     return summary
 
 
-def _write_frame(writer, tmp: str, output: Path, fps: float, summary: VideoSummary,
-                 name: str, picture: np.ndarray, row: dict, H: np.ndarray):
-    """Append one matched frame to the video (opened at the first) and its row and H to the
-    summary; returns the writer."""
-    picture = _even_size(picture)
-    if writer is None:
-        writer = _open_writer(tmp, output, fps, picture)
-    writer.write(picture)
+def _add_row(summary: VideoSummary, name: str, row: dict, H: np.ndarray) -> None:
+    """One matched frame's row and H in the summary."""
     row["source"] = name
     summary.frames += 1
     summary.with_homography += row["homography"]
     summary.homographies.append(H)
     summary.rows.append(row)
-    return writer
+
+
+class _VideoOut:
+    """The output video in ``tmp``, opened at its first picture's size. A file or a folder
+    plays at its own rate (``fps``). A live source has no rate that describes the pictures:
+    a camera delivers 30 frames a second and the matching keeps a few, so its video plays at
+    the rate they were matched, measured over the first LIVE_RATE_FRAMES (at most ``fps``),
+    and lasts about as long as the stream did."""
+
+    def __init__(self, tmp: str, output: Path, fps: float, live: bool, log=print):
+        self.tmp, self.output, self.fps, self.live, self.log = tmp, output, fps, live, log
+        self.writer, self.pending = None, []
+        self.started = time.perf_counter()
+
+    def add(self, picture: np.ndarray) -> None:
+        picture = _even_size(picture)
+        if self.writer is None and self.live:
+            self.pending.append(picture)
+            if len(self.pending) >= LIVE_RATE_FRAMES:
+                self.finish()
+            return
+        if self.writer is None:
+            self._open(self.fps, picture)
+        self.writer.write(picture)
+
+    def finish(self) -> None:
+        """Write the pictures a live source's rate was waiting for (the stream ended first)."""
+        if self.writer is not None or not self.pending:
+            return
+        seconds = time.perf_counter() - self.started
+        rate = min(max(len(self.pending) / max(seconds, 1e-6), MIN_FPS), self.fps)
+        self.log(f"note: the video plays at {rate:.1f} frames/s, the rate the stream's first "
+                 f"{len(self.pending)} frames were matched")
+        self._open(rate, self.pending[0])
+        for picture in self.pending:
+            self.writer.write(picture)
+        self.pending = []
+
+    def release(self) -> None:
+        if self.writer is not None:
+            self.writer.release()
+
+    def _open(self, fps: float, picture: np.ndarray) -> None:
+        self.writer = _open_writer(self.tmp, self.output, fps, picture)
 
 
 def _match_frame(matcher, ref_features, reference: np.ndarray, frame: np.ndarray, n: int,

@@ -1,5 +1,7 @@
 """match.py --video: a reference matched against every frame, written as a video."""
 import csv
+import re
+import time
 
 import cv2
 import numpy as np
@@ -283,7 +285,7 @@ class _FakeCamera:
     them (a stream that missed its Ctrl-C then ends, and the test fails instead of writing
     frames without end); on the read numbered ``interrupt_at`` this process gets a SIGINT (a
     user's Ctrl-C). A file (the test reading the video written) opens in the real class."""
-    frames, interrupt_at, opened = [], None, []
+    frames, interrupt_at, opened, read_seconds = [], None, [], 0.0
     MAX_READS = 20
 
     def __new__(cls, source):
@@ -306,6 +308,7 @@ class _FakeCamera:
             import os
             import signal
             os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(_FakeCamera.read_seconds)            # a slow network stream
         frame = _FakeCamera.frames[self.reads % len(_FakeCamera.frames)]
         self.reads += 1
         return True, frame
@@ -324,6 +327,7 @@ def camera(monkeypatch, photo_bgr, python_sigint):
     monkeypatch.setattr(_FakeCamera, "frames", _frames(photo_bgr))
     monkeypatch.setattr(_FakeCamera, "interrupt_at", None)
     monkeypatch.setattr(_FakeCamera, "opened", [])
+    monkeypatch.setattr(_FakeCamera, "read_seconds", 0.0)
     monkeypatch.setattr(video.cv2, "VideoCapture", _FakeCamera)
     return _FakeCamera
 
@@ -346,6 +350,19 @@ def test_a_camera_stops_at_max_frames(tmp_path, camera, capsys):
     z = np.load(tmp_path / "cam_frames.npz")
     assert z["frames"].tolist() == [0, 1, 2]
     assert "3 frames matched" in capsys.readouterr().out
+
+
+def test_a_live_video_plays_at_the_rate_its_frames_were_matched(tmp_path, camera, capsys):
+    """A camera lists 30 frames/s; played at that rate, frames matched 5 a second made a
+    video 6x too fast. Six frames: the first five set the rate, the sixth is written at it."""
+    camera.read_seconds = 0.2
+    out = tmp_path / "cam.avi"
+    assert run_cli("--video", "0", "--output_video", out, "--max_frames", 6, *FAST) == 0
+    assert len(_read_video(out)) == 6
+    fps = cv2.VideoCapture(str(out)).get(cv2.CAP_PROP_FPS)
+    assert 1.0 <= fps <= 5.0
+    said = re.search(r"the video plays at ([0-9.]+) frames/s", capsys.readouterr().out)
+    assert float(said.group(1)) == pytest.approx(fps, abs=0.06)
 
 
 def test_ctrl_c_ends_a_camera_stream_and_writes_the_frames_matched(tmp_path, camera, capsys):
