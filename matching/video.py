@@ -307,7 +307,8 @@ class _VideoOut:
         self.writer.write(picture)
 
     def finish(self) -> None:
-        """Write the pictures a live source's rate was waiting for (the stream ended first)."""
+        """Open a live source's video at the rate its pictures so far were matched and write
+        them: at the LIVE_RATE_FRAMES-th picture, or at the end of a shorter stream."""
         if self.writer is not None or not self.pending:
             return
         seconds = time.perf_counter() - self.started
