@@ -15,6 +15,7 @@ edge 80) finds more than 10k keypoints. Times are medians over --repeats runs (w
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import sys
 import time
@@ -124,15 +125,28 @@ def device_row(device: str, pyr, kpts, slow: np.ndarray, t_loop: float, repeats:
 
 
 def batch_size_table(net: CARHyNet, img: np.ndarray, sizes: list[int], repeats: int) -> None:
-    """CAR-HyNet inference time per patch for each batch size, same patches, same run."""
+    """CAR-HyNet inference time per patch for each batch size, same patches, same run: the
+    weights as CARHyNet() makes them (NCHW) and channels-last, as load_carhynet gives them on
+    the CPU (describe_patches makes every CPU batch channels-last). The layouts alternate
+    within each repeat, so that a busy spell of a shared machine falls on both."""
     patches = extract_patches_from_pyramid(build_pyramid(img), detect_sift(img, 2048))
-    print(f"{len(patches)} patches, torch threads {torch.get_num_threads()}")
-    print("| batch size | ms per patch |")
-    print("|---|---|")
-    describe_patches(net, patches[:256])                        # warm-up
+    nets = {"NCHW weights": net,
+            "channels-last weights": copy.deepcopy(net).to(memory_format=torch.channels_last)}
+    print(f"{len(patches)} patches, torch threads {torch.get_num_threads()}, median of "
+          f"{repeats}")
+    print("| batch size | " + " | ".join(f"ms per patch, {name}" for name in nets) + " |")
+    print("|---|" + "---|" * len(nets))
+    for model in nets.values():
+        describe_patches(model, patches[:256])                    # warm-up
     for size in sizes:
-        t, _ = median_time(lambda: describe_patches(net, patches, batch_size=size), repeats)
-        print(f"| {size} | {1000 * t / len(patches):.3f} |")
+        times = {name: [] for name in nets}
+        for _ in range(repeats):
+            for name, model in nets.items():
+                t = time.perf_counter()
+                describe_patches(model, patches, batch_size=size)
+                times[name].append(time.perf_counter() - t)
+        print(f"| {size} | " + " | ".join(f"{1000 * statistics.median(v) / len(patches):.3f}"
+                                         for v in times.values()) + " |")
 
 
 if __name__ == "__main__":

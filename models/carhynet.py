@@ -151,10 +151,11 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-# Patches per inference batch on the CPU. A 128-patch batch's activations (32x32x32 floats
-# each, ~16 MB) stay in cache across CAR-HyNet's many elementwise ops; 512 measured 2.2-2.6x
-# slower per patch (benchmarks/bench_frontend.py --batch_sizes). GPUs want big batches.
-CPU_BATCH = 128
+# Patches per inference batch on the CPU. A batch's activations (32x32x32 floats a patch,
+# 4 MB at 32) should stay in cache across CAR-HyNet's many elementwise ops: 512 measured
+# 2.2-2.6x slower per patch than 128 (session 15's host), and 128 1.3-1.8x slower than 32
+# (session 51's; benchmarks/bench_frontend.py --batch_sizes). GPUs want big batches.
+CPU_BATCH = 32
 GPU_BATCH = 1024
 
 
@@ -186,7 +187,10 @@ def describe_patches(model: CARHyNet, patches: np.ndarray, device: str = "cpu",
             batch = torch.as_tensor(np.ascontiguousarray(patches[start:start + batch_size])
                                     if isinstance(patches, np.ndarray)
                                     else patches[start:start + batch_size])
-            out.append(model(batch.to(device, torch.float32)).float().cpu())
+            batch = batch.to(device, torch.float32)
+            if batch.device.type == "cpu":    # oneDNN's convolutions skip two reorders a layer
+                batch = batch.contiguous(memory_format=torch.channels_last)
+            out.append(model(batch).float().cpu())
     finally:
         model.train(was_training)
     return torch.cat(out).numpy()

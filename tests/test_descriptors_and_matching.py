@@ -54,6 +54,24 @@ def test_carhynet_weights_round_trip(tmp_path):
         torch.testing.assert_close(net(x), loaded(x))
 
 
+def test_the_cpu_layout_for_speed_gives_the_same_descriptors(tmp_path):
+    """load_carhynet makes the CPU weights channels-last and describe_patches its batches
+    (1.3-1.8x faster); the descriptors are those of the plain NCHW network, in any batching."""
+    from models.carhynet import CPU_BATCH
+    torch.manual_seed(2)
+    net = CARHyNet().eval()
+    save_carhynet(net, tmp_path / "car_hynet.pt", half=False)
+    loaded = load_carhynet(tmp_path)
+    weight = next(p for p in loaded.parameters() if p.dim() == 4)
+    assert weight.is_contiguous(memory_format=torch.channels_last)
+    patches = torch.rand(2 * CPU_BATCH + 3, 3, 32, 32)        # two full batches and a short one
+    with torch.no_grad():
+        plain = net(patches).numpy()
+    np.testing.assert_allclose(describe_patches(loaded, patches.numpy()), plain, atol=1e-5)
+    np.testing.assert_allclose(describe_patches(loaded, patches, batch_size=len(patches)),
+                               plain, atol=1e-5)
+
+
 def test_nndr_on_hand_made_descriptors():
     d1 = np.eye(4, dtype=np.float32)
     d0 = np.array([[0.9, 0.1, 0, 0],      # clear nearest: row 0
