@@ -188,7 +188,7 @@ def describe_patches(model: CARHyNet, patches: np.ndarray, device: str = "cpu",
                                     if isinstance(patches, np.ndarray)
                                     else patches[start:start + batch_size])
             batch = batch.to(device, torch.float32)
-            if batch.device.type == "cpu":    # oneDNN's convolutions skip two reorders a layer
+            if batch.device.type == "cpu":   # oneDNN's convolutions are faster in this layout
                 batch = batch.contiguous(memory_format=torch.channels_last)
             out.append(model(batch).float().cpu())
     finally:

@@ -128,7 +128,8 @@ def load_carhynet(weights_dir: str | Path | None = None, device: str = "cpu",
                   trust_checkpoint: bool = False):
     """CAR-HyNet from a weights folder (fp32 on ``device``, eval mode; on the CPU its
     convolution weights channels-last, the layout describe_patches gives its batches there:
-    oneDNN then skips a reorder per layer, 1.4-1.7x faster, descriptors equal to 3e-7).
+    5-15 % faster than NCHW weights beside those batches, the same descriptors to 3e-7;
+    benchmarks/bench_frontend.py --batch_sizes).
 
     This project's car_hynet.pt, else the authors' car_hynet.pth (same keys; loaded strictly,
     see models/reference_checkpoints.py). ``model.meta`` says which ('format', 'weights').

@@ -56,7 +56,7 @@ def test_carhynet_weights_round_trip(tmp_path):
 
 def test_the_cpu_layout_for_speed_gives_the_same_descriptors(tmp_path):
     """load_carhynet makes the CPU weights channels-last and describe_patches its batches
-    (1.3-1.8x faster); the descriptors are those of the plain NCHW network, in any batching."""
+    (for speed); the descriptors are those of the plain NCHW network, in any batching."""
     from models.carhynet import CPU_BATCH
     torch.manual_seed(2)
     net = CARHyNet().eval()
