@@ -155,6 +155,8 @@ def count_parameters(model: nn.Module) -> int:
 # 4 MB at 32) should stay in cache across CAR-HyNet's many elementwise ops: 512 measured
 # 2.2-2.6x slower per patch than 128 (session 15's host), and 128 1.3-1.8x slower than 32
 # (session 51's; benchmarks/bench_frontend.py --batch_sizes). GPUs want big batches.
+# Inference only: channels-last made a training step (forward, backward, Adam; 512 patches)
+# 1.6x slower in fp32 and 2.7x in bf16 here, so train.py's models stay NCHW.
 CPU_BATCH = 32
 GPU_BATCH = 1024
 
