@@ -33,7 +33,7 @@ from features.sift import detect_sift  # noqa: E402
 from matching.cli import (OneLineErrorParser, at_least, check_ranges, device_error,  # noqa: E402
                           report_errors)
 from matching.io import load_image  # noqa: E402
-from models.carhynet import CARHyNet, describe_patches  # noqa: E402
+from models.carhynet import CARHyNet, cpu_inference_layout, describe_patches  # noqa: E402
 
 RANGES = {"repeats": at_least(1)}
 LIST_RANGES = {"batch_sizes": at_least(1)}
@@ -126,12 +126,12 @@ def device_row(device: str, pyr, kpts, slow: np.ndarray, t_loop: float, repeats:
 
 def batch_size_table(net: CARHyNet, img: np.ndarray, sizes: list[int], repeats: int) -> None:
     """CAR-HyNet inference time per patch for each batch size, same patches, same run: the
-    weights as CARHyNet() makes them (NCHW) and channels-last, as load_carhynet gives them on
-    the CPU (describe_patches makes every CPU batch channels-last). The layouts alternate
-    within each repeat, so that a busy spell of a shared machine falls on both."""
+    weights as CARHyNet() makes them (NCHW) and in cpu_inference_layout, as load_carhynet
+    gives them on the CPU (describe_patches makes every CPU batch channels-last). The layouts
+    alternate within each repeat, so that a busy spell of a shared machine falls on both."""
     patches = extract_patches_from_pyramid(build_pyramid(img), detect_sift(img, 2048))
     nets = {"NCHW weights": net,
-            "channels-last weights": copy.deepcopy(net).to(memory_format=torch.channels_last)}
+            "channels-last weights": cpu_inference_layout(copy.deepcopy(net))}
     print(f"{len(patches)} patches, torch threads {torch.get_num_threads()}, median of "
           f"{repeats}")
     print("| batch size | " + " | ".join(f"ms per patch, {name}" for name in nets) + " |")

@@ -251,8 +251,7 @@ def match_video(matcher, source: str | Path, output: str | Path, reference: np.n
                     _add_row(summary, name, row, H)
                     log(f"frame {n}: {row['matches']} matches, {row['inliers']} inliers, "
                         f"{row['time_s']} s")
-                if summary.frames:
-                    video.finish()
+                video.finish()               # a live stream shorter than LIVE_RATE_FRAMES
         finally:
             frames.close()                             # a capture is released
             video.release()

@@ -161,6 +161,13 @@ CPU_BATCH = 32
 GPU_BATCH = 1024
 
 
+def cpu_inference_layout(model: nn.Module) -> nn.Module:
+    """``model`` with its convolution weights channels-last (in place), the layout
+    describe_patches gives its CPU batches: 5-15 % faster than NCHW weights beside them, the
+    same descriptors to 3e-7 (benchmarks/bench_frontend.py --batch_sizes). Inference only."""
+    return model.to(memory_format=torch.channels_last)
+
+
 PATCH_SHAPE = (3, 32, 32)
 
 

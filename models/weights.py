@@ -126,10 +126,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu",
 
 def load_carhynet(weights_dir: str | Path | None = None, device: str = "cpu",
                   trust_checkpoint: bool = False):
-    """CAR-HyNet from a weights folder (fp32 on ``device``, eval mode; on the CPU its
-    convolution weights channels-last, the layout describe_patches gives its batches there:
-    5-15 % faster than NCHW weights beside those batches, the same descriptors to 3e-7;
-    benchmarks/bench_frontend.py --batch_sizes).
+    """CAR-HyNet from a weights folder (fp32 on ``device``, eval mode; on the CPU in
+    models.carhynet.cpu_inference_layout).
 
     This project's car_hynet.pt, else the authors' car_hynet.pth (same keys; loaded strictly,
     see models/reference_checkpoints.py). ``model.meta`` says which ('format', 'weights').
@@ -140,10 +138,9 @@ def load_carhynet(weights_dir: str | Path | None = None, device: str = "cpu",
     model = load_carhynet_file(found.path, load_checkpoint(found.path, "cpu", trust_checkpoint))
     if found.ignored:
         model.meta["ignored"] = str(found.ignored)
+    from models.carhynet import cpu_inference_layout
     model = model.to(device).eval()
-    if torch.device(device).type == "cpu":
-        model = model.to(memory_format=torch.channels_last)
-    return model
+    return cpu_inference_layout(model) if torch.device(device).type == "cpu" else model
 
 
 def carhynet_sha1(weights_dir) -> str | None:
