@@ -286,18 +286,20 @@ class _VideoOut:
     """The output video in ``tmp``, opened at its first picture's size. A file or a folder
     plays at its own rate (``fps``). A live source has no rate that describes the pictures:
     a camera delivers 30 frames a second and the matching keeps a few, so its video plays at
-    the rate they were matched, measured over the first LIVE_RATE_FRAMES (at most ``fps``),
-    and lasts about as long as the stream did."""
+    the rate they were matched, measured between the first LIVE_RATE_FRAMES pictures (at most
+    ``fps``), and lasts about as long as the stream did. The clock starts at the first
+    picture, not before it: the camera's start and the reference's description come once,
+    before any frame, and would make the rate read low."""
 
     def __init__(self, tmp: str, output: Path, fps: float, live: bool, log=print):
         self.tmp, self.output, self.fps, self.live, self.log = tmp, output, fps, live, log
-        self.writer, self.pending = None, []
-        self.started = time.perf_counter()
+        self.writer, self.pending, self.added_at = None, [], []
 
     def add(self, picture: np.ndarray) -> None:
         picture = _even_size(picture)
         if self.writer is None and self.live:
             self.pending.append(picture)
+            self.added_at.append(time.perf_counter())
             if len(self.pending) >= LIVE_RATE_FRAMES:
                 self.finish()
             return
@@ -310,14 +312,20 @@ class _VideoOut:
         them: at the LIVE_RATE_FRAMES-th picture, or at the end of a shorter stream."""
         if self.writer is not None or not self.pending:
             return
-        seconds = time.perf_counter() - self.started
-        rate = min(max(len(self.pending) / max(seconds, 1e-6), MIN_FPS), self.fps)
+        rate = min(max(self._matched_rate(), MIN_FPS), self.fps)
         self.log(f"note: the video plays at {rate:.1f} frames/s, the rate the stream's first "
                  f"{len(self.pending)} frames were matched")
         self._open(rate, self.pending[0])
         for picture in self.pending:
             self.writer.write(picture)
         self.pending = []
+
+    def _matched_rate(self) -> float:
+        """Pictures a second between the first pending picture and the last; a stream of one
+        picture has no interval, and plays at the source's rate (a single still)."""
+        if len(self.added_at) < 2:
+            return self.fps
+        return (len(self.added_at) - 1) / max(self.added_at[-1] - self.added_at[0], 1e-6)
 
     def release(self) -> None:
         if self.writer is not None:

@@ -365,6 +365,26 @@ def test_a_live_video_plays_at_the_rate_its_frames_were_matched(tmp_path, camera
     assert float(said.group(1)) == pytest.approx(fps, abs=0.06)
 
 
+def test_a_live_rate_is_timed_from_the_first_picture_not_from_the_start(tmp_path,
+                                                                         monkeypatch):
+    """The camera's start and the reference's description come before the first picture:
+    counted in, 5 pictures matched 2 a second after a 10 s start would play at 0.4
+    frames/s. A clock that gives the pictures 0.5 s apart says 2.0."""
+    import matching.video as video
+    now = [0.0]
+    monkeypatch.setattr(video.time, "perf_counter", lambda: now[0])
+    said = []
+    out = tmp_path / "live.avi"
+    writer = video._VideoOut(str(out), out, fps=30.0, live=True, log=said.append)
+    for k in range(video.LIVE_RATE_FRAMES):                # made at 0 s, pictures from 10 s
+        now[0] = 10.0 + 0.5 * k
+        writer.add(np.zeros((48, 64, 3), np.uint8))
+    writer.release()
+    assert said == ["note: the video plays at 2.0 frames/s, the rate the stream's first "
+                    "5 frames were matched"]
+    assert cv2.VideoCapture(str(out)).get(cv2.CAP_PROP_FPS) == pytest.approx(2.0)
+
+
 def test_ctrl_c_ends_a_camera_stream_and_writes_the_frames_matched(tmp_path, camera, capsys):
     """A camera has no end: Ctrl-C is how it stops, and it kept nothing (every output is
     written whole or not at all, and an interrupt discarded them)."""
