@@ -47,12 +47,13 @@ from evaluation.harness import (MethodSpec, Protocol, check_weights, find_pair, 
                                 on_common_pairs, summarize)
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, EvalSet, PairSpec, resolve_set  # noqa: E402
-from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least,  # noqa: E402
-                          check_folder_flags, check_ranges, report_errors)
+from matching.cli import (DefaultsHelpFormatter, OneLineErrorParser, above,  # noqa: E402
+                          at_least, check_folder_flags, check_ranges, report_errors)
+from matching.flags import add_match_flags, check_match_flags, match_options  # noqa: E402
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings  # noqa: E402
-from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, ESTIMATORS,  # noqa: E402
-                             RANSAC_SEED, RANSAC_THRESHOLD)
+from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, RANSAC_SEED,  # noqa: E402
+                             RANSAC_THRESHOLD)
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import WeightsNotFoundError  # noqa: E402
 from training.provenance import code_version  # noqa: E402
@@ -84,7 +85,7 @@ def _csv(kind):
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = OneLineErrorParser(description=__doc__.split("\n")[0],
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                           formatter_class=DefaultsHelpFormatter)
     p.add_argument("--set", required=True, choices=SET_NAMES, help="evaluation set")
     p.add_argument("--data_root", default=os.environ.get(DATA_ROOT_ENV),
                    help=f"folder holding the data sets (default ${DATA_ROOT_ENV})")
@@ -97,11 +98,6 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "or <output>/cache when --output is given)")
     p.add_argument("--overwrite", action="store_true", help="recompute cached predictions")
     p.add_argument("--max_keypoints", type=int, default=10_000, help="SIFT keypoints per image")
-    p.add_argument("--weights", help="folder with car_hynet.pt and gims_matcher.pt, or the "
-                   "authors' car_hynet.pth and gims_minloss_L.pt (default weights/)")
-    p.add_argument("--trust_checkpoint", action="store_true",
-                   help="allow a full unpickle of a weight file the safe loader refuses (it "
-                        "can run code from the file: only for files you trust)")
     p.add_argument("--pairs", help="pair list file ('name h00 ... h22' lines) to use instead")
     p.add_argument("--num_pairs", type=int,
                    help="pairs to draw when a set has no pair list (default: the paper's count)")
@@ -112,30 +108,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "(default auc,mn,pictures; oxford sets add oxford)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="device")
     g = p.add_argument_group("method settings")
-    g.add_argument("--beta", type=float, default=MatchOptions.beta, help="AGC radius β (px)")
-    g.add_argument("--alpha", type=float, default=MatchOptions.alpha, help="AGC percentile α")
-    g.add_argument("--theta", type=int, default=MatchOptions.theta,
-                   help="AGC minimum subgraph size θ")
-    g.add_argument("--match_threshold", type=float, help="GNN confidence (default: the weights')")
-    g.add_argument("--size_dustbin", type=float, nargs=2, metavar=("SLOPE", "FROM"),
-                   help="GNN: keypoint i's dustbin score + SLOPE x max(0, log2(size_i / "
-                        "FROM)) for its SIFT size in px (default: the weights' own; 0 8 is the "
-                        "paper's single dustbin score)")
-    g.add_argument("--ratio", type=float, default=0.8, help="NNDR ratio (ssn, scn)")
-    g.add_argument("--mutual", action="store_true", help="NNDR: mutual nearest neighbours only")
-    g.add_argument("--refit_px", type=float,
-                   help="after RANSAC, refit H twice on its inliers within this many px of the "
-                        "estimate (default: off, OpenCV's fit; the paper's protocol)")
-    g.add_argument("--refine", action="store_true",
-                   help="after RANSAC, move each match's image-1 point to its sub-pixel fit of "
-                        "image 0's patch, then RANSAC again (default: off, the paper's pipeline)")
-    g.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=tuple(ESTIMATORS),
-                   help="robust homography fit (default ransac: OpenCV's RANSAC, the paper's "
-                        "protocol; lo-ransac, gc-ransac, magsac: OpenCV's USAC estimators)")
-    g.add_argument("--ransac_threshold", type=float, default=RANSAC_THRESHOLD, metavar="PX",
-                   help=f"inlier threshold of the homography fit in px (default "
-                        f"{RANSAC_THRESHOLD:g}, the paper's protocol; glue-factory's HPatches "
-                        f"rows use others)")
+    add_match_flags(g)
     g.add_argument("--ransac_seed", type=int, default=RANSAC_SEED,
                    help="0 (the protocol's): RANSAC fits the matches in their given order; S: "
                         "in an order shuffled with S (OpenCV's own generator has a fixed state), "
@@ -204,6 +177,7 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         p.error(f"--num_pairs draws pairs (coco-test, rgbd-indoor, rgbd-outdoor, heldout, val); "
                 f"--set {args.set} has its own (--limit N evaluates the first N)")
     check_ranges(p, args, RANGES, LIST_RANGES)
+    check_match_flags(p, args)
     # A file where a folder goes is refused here, not later: --weights (every learned method
     # was "skipped"), --output (a bare Errno 17), --cache_dir (after every pair had run).
     check_folder_flags(p, args, ("weights", "output", "cache_dir"), written=("output",))
@@ -222,7 +196,7 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
 RANGES = {"limit": at_least(1), "workers": at_least(1), "num_pairs": at_least(1),
           "cgm_keypoints": at_least(1), "max_keypoints": at_least(0), "pictures": at_least(0),
           "latency_warmup": at_least(0), "seed": at_least(0), "ransac_seed": at_least(0),
-          "min_matches": at_least(0), "correct_threshold": above(0), **AGC_RANGES}
+          "min_matches": at_least(0), "correct_threshold": above(0)}
 LIST_RANGES = {"thresholds": above(0), "eval_size": at_least(64)}
 
 
@@ -234,14 +208,8 @@ def _device(name: str) -> str:
 
 
 def _options(args, device: str) -> MatchOptions:
-    opts = MatchOptions(method="ssn", max_keypoints=args.max_keypoints, resize=None,
-                        device=device, ratio=args.ratio, mutual=args.mutual, beta=args.beta,
-                        alpha=args.alpha, theta=args.theta, match_threshold=args.match_threshold,
-                        refit_px=args.refit_px, refine=args.refine, estimator=args.estimator,
-                        ransac_seed=args.ransac_seed, ransac_threshold=args.ransac_threshold,
-                        size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
-    opts.validate()
-    return opts
+    return match_options(args, method="ssn", max_keypoints=args.max_keypoints, resize=None,
+                         device=device, ransac_seed=args.ransac_seed)
 
 
 @dataclass

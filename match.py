@@ -35,10 +35,10 @@ from matching.cli import (OneLineErrorParser, check_file_flags, check_folder_fla
                           device_error, nearest_existing, report_errors, same_file_error,
                           unwritable_folder_error)
 from common.atomic_files import save_npz  # noqa: E402
+from matching.flags import add_match_flags, check_match_flags, match_options  # noqa: E402
 from matching.io import ImageError, load_image, save_image  # noqa: E402
-from matching.pipeline import METHODS, MatchOptions, MatchResult, Matcher  # noqa: E402
-from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATORS, RANSAC_THRESHOLD,  # noqa: E402
-                             THIN_INLIERS, inlier_spread)
+from matching.pipeline import METHODS, MatchResult, Matcher  # noqa: E402
+from matching.ransac import THIN_INLIERS, inlier_spread  # noqa: E402
 from matching.viz import VIZ_STYLES, draw_result, warp_overlay  # noqa: E402
 from models.reference_checkpoints import weights_lines  # noqa: E402
 from models.weights import PairingWarning  # noqa: E402
@@ -92,39 +92,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resize", type=int, nargs=2, metavar=("W", "H"),
                    help="match at this size (coordinates still reported in input pixels)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--weights", help="folder with the weight files: this project's car_hynet.pt "
-                   "and gims_matcher.pt, or the authors' car_hynet.pth and gims_minloss_L.pt "
-                   "(default: weights/)")
-    p.add_argument("--trust_checkpoint", action="store_true",
-                   help="allow a full unpickle of a weight file the safe loader refuses (it can "
-                        "run code from the file: only for files you trust)")
-    p.add_argument("--mutual", action="store_true", help="ssn/scn: mutual nearest neighbours only")
-    p.add_argument("--refit_px", type=float,
-                   help="after RANSAC, refit H twice on its inliers within this many px of the "
-                        "estimate (default: off, OpenCV's fit)")
-    p.add_argument("--refine", action="store_true",
-                   help="after RANSAC, move each match's image-1 point to its sub-pixel fit of "
-                        "image 0's patch, then RANSAC again (default: off)")
+    add_match_flags(p.add_argument_group("matching settings (evaluate.py takes the same)"))
     p.add_argument("--onnx", metavar="FILE",
                    help="gims/dgims: run the GNN matcher of this ONNX file (python "
                         "export_onnx.py) with onnxruntime instead of PyTorch (CPU)")
-    p.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=tuple(ESTIMATORS),
-                   help="robust homography fit (default ransac, OpenCV's RANSAC as the paper; "
-                        "lo-ransac, gc-ransac, magsac: OpenCV's USAC estimators)")
-    p.add_argument("--ransac_threshold", type=float, default=RANSAC_THRESHOLD, metavar="PX",
-                   help=f"inlier threshold of the homography fit in px (default "
-                        f"{RANSAC_THRESHOLD:g}, the paper's)")
-    p.add_argument("--beta", type=float, default=MatchOptions.beta,
-                   help=f"AGC radius in px (default {MatchOptions.beta:g})")
-    p.add_argument("--alpha", type=float, default=MatchOptions.alpha,
-                   help=f"AGC percentile (default {MatchOptions.alpha:g})")
-    p.add_argument("--theta", type=int, default=MatchOptions.theta,
-                   help=f"AGC minimum subgraph size (default {MatchOptions.theta})")
-    p.add_argument("--match_threshold", type=float, help="GNN match confidence threshold")
-    p.add_argument("--size_dustbin", type=float, nargs=2, metavar=("SLOPE", "FROM"),
-                   help="GNN: keypoint i's dustbin score + SLOPE x max(0, log2(size_i / "
-                        "FROM)) for its SIFT size in px (default: the weights' own; 0 8 is the "
-                        "paper's single dustbin score)")
     p.add_argument("--graph_viz", help="gims/dgims: write a picture of image0's graph")
     p.add_argument("--warp_viz", help="write image 0 warped by the estimated H onto image 1 "
                                       "(.png/.jpg): a check of H and the fused picture")
@@ -158,6 +129,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     if problem:
         p.error(problem)
     check_folder_flags(p, args, ("weights",))
+    check_match_flags(p, args)
     if args.output and not args.output.endswith(".npz"):
         p.error("--output must end in .npz")
     # Checked before any work, so that a bad picture name cannot leave the .npz
@@ -327,13 +299,8 @@ def make_matcher(args: argparse.Namespace, method: str) -> Matcher:
     """The Matcher the flags describe; prints which weight files it loaded."""
     if args.max_keypoints is None:
         args.max_keypoints = 10_000
-    opts = MatchOptions(method=method, max_keypoints=args.max_keypoints,
-                        resize=tuple(args.resize) if args.resize else None, device=args.device,
-                        mutual=args.mutual, beta=args.beta, alpha=args.alpha, theta=args.theta,
-                        match_threshold=args.match_threshold, refit_px=args.refit_px,
-                        refine=args.refine, estimator=args.estimator,
-                        ransac_threshold=args.ransac_threshold,
-                        size_dustbin=tuple(args.size_dustbin) if args.size_dustbin else None)
+    opts = match_options(args, method=method, max_keypoints=args.max_keypoints,
+                         resize=tuple(args.resize) if args.resize else None, device=args.device)
     with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
         warnings.simplefilter("ignore", PairingWarning)
         matcher = Matcher(opts, gnn=onnx_matcher(args.onnx, method), weights_dir=args.weights,

@@ -31,6 +31,19 @@ class OneLineErrorParser(argparse.ArgumentParser):
         self.exit(2, f"error: {message} (see {self.prog} --help)\n")
 
 
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """argparse's "(default: X)" after each flag's help, except where the help already says
+    its default in its own words ("default 0.8", "default: the weights' own"), which the
+    shared matching flags (matching.flags) do; "(default: None)" and "(default: False)" say
+    nothing a reader can use and are left out as well."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default is None or action.default is False:
+            return text
+        return super()._get_help_string(action)
+
+
 def typed_dests(parser: argparse.ArgumentParser, argv) -> set[str]:
     """The destinations that ``argv`` sets itself (abbreviated flags included), as opposed to
     those left at their defaults. ``argv`` must already parse."""

@@ -98,6 +98,42 @@ def test_evaluate_refuses_protocol_values_out_of_range(argv, capsys):
     assert err.startswith("error: --") and err.count("\n") == 1, err
 
 
+@pytest.mark.parametrize("module, required", [("match", []), ("evaluate", ["--set", "samples"])])
+def test_the_shared_matching_flags_are_refused_alike_before_any_work(module, required, capsys):
+    """match.py and evaluate.py take the matching flags from matching.flags: each value outside
+    its range is the same one-line usage error in both, naming the flag (match.py used to print
+    the demo's first line, then "AGC's beta must be ...")."""
+    from matching.flags import MATCH_RANGES
+    assert set(MATCH_RANGES) == {"ratio", "ransac_threshold", "refit_px", "match_threshold",
+                                 "beta", "alpha", "theta"}
+    bad = {"ratio": "1.5", "match_threshold": "1", "alpha": "101", "ransac_threshold": "inf"}
+    for name in MATCH_RANGES:
+        err = refusal(module, [*required, f"--{name}", bad.get(name, "-1")], capsys)
+        assert err.startswith(f"error: --{name} must be ") and err.count("\n") == 1, err
+    err = refusal(module, [*required, "--ratio", "nan"], capsys)
+    assert err.startswith("error: --ratio must be in (0, 1], got nan")
+    err = refusal(module, [*required, "--size_dustbin", "-1", "8"], capsys)
+    assert err.startswith("error: --size_dustbin needs slope >= 0 and from > 0 px, got (-1, 8)")
+    args = importlib.import_module(module).parse_args([*required, "--ratio", "1",
+                                                       "--match_threshold", "0"])
+    assert args.ratio == 1 and args.match_threshold == 0      # the edges still parse
+
+
+def test_match_and_evaluate_build_the_same_options_from_the_same_flags():
+    from matching.flags import match_options
+    import evaluate
+    import match
+    flags = ["--ratio", "0.7", "--mutual", "--beta", "20", "--alpha", "5", "--theta", "3",
+             "--match_threshold", "0.1", "--size_dustbin", "0.5", "16", "--estimator", "magsac",
+             "--ransac_threshold", "2", "--refit_px", "1.5", "--refine"]
+    fields = dict(method="gims", max_keypoints=512, device="cpu")
+    from_match = match_options(match.parse_args(flags), **fields)
+    from_evaluate = match_options(evaluate.parse_args(["--set", "samples", *flags]), **fields)
+    assert from_match == from_evaluate
+    assert (from_match.ratio, from_match.size_dustbin, from_match.estimator) == (0.7, (0.5, 16),
+                                                                                "magsac")
+
+
 def test_device_run_refuses_every_numeric_flag_out_of_range(capsys):
     """The same for the prepared GPU run's verbs: a bad value costs a line here, not a device
     start and a failed worker there."""
@@ -167,3 +203,14 @@ def test_output_file_error_says_why_a_path_cannot_be_written_as_a_file(tmp_path)
     assert output_file_error("out", tmp_path) == f"--out {tmp_path} is a folder; give a file name"
     assert output_file_error("out", tmp_path / "afile" / "x.npz") == \
         f"--out {tmp_path}/afile/x.npz: a parent of it is a file ({tmp_path}/afile)"
+
+
+def test_evaluate_help_says_each_default_once(capsys):
+    """argparse's ArgumentDefaultsHelpFormatter added "(default: 0.8)" after a help that says
+    "default 0.8", and "(default: None)" after one that says what None means."""
+    with pytest.raises(SystemExit):
+        importlib.import_module("evaluate").parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())     # argparse's line breaks undone
+    assert "(default: None)" not in text and "(default: False)" not in text
+    assert "second's (default 0.8) --mutual" in text          # matching.flags' own wording
+    assert "seed for drawn pair lists (default: 0)" in text   # argparse's, a 0 kept

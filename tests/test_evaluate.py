@@ -668,7 +668,9 @@ def test_the_ransac_threshold_is_a_flag_keyed_and_said(tmp_path, capsys):
     (settings,) = (out / "cache" / "predictions" / "ssn").glob("*/settings.json")
     assert json.loads(settings.read_text())["options"]["ransac_threshold"] == 1.0
     capsys.readouterr()
-    assert run("--set", "samples", "--methods", "ssn", "--output", out,
-               "--ransac_threshold", 0, *FAST) == 2
+    with pytest.raises(SystemExit) as exc:      # refused by the parser (matching.flags)
+        run("--set", "samples", "--methods", "ssn", "--output", out, "--ransac_threshold", 0,
+            *FAST)
+    assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "ransac_threshold must be" in err and err.count("\n") == 1
+    assert "--ransac_threshold must be > 0 and finite, got 0" in err and err.count("\n") == 1

@@ -1,4 +1,5 @@
 """match.py end to end, and every kind of bad input it must survive."""
+import json
 import re
 import subprocess
 import sys
@@ -235,13 +236,14 @@ def test_bad_flag_values_are_one_line_errors(tmp_path, pair_files, capsys):
     p0, p1, _ = pair_files
     assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--resize", 10, 10) == 2
     assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--max_keypoints", -3) == 2
-    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn",
-                   "--size_dustbin", -1, 8) == 2
-    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn",
-                   "--match_threshold", 1) == 2       # no probability reaches 1: no match ever
+    for flag, value in (("--size_dustbin", [-1, 8]),
+                        ("--match_threshold", [1])):  # no probability reaches 1: no match ever
+        with pytest.raises(SystemExit) as exc:        # refused by the parser (matching.flags)
+            run_cli("--image0", p0, "--image1", p1, "--method", "ssn", flag, *value)
+        assert exc.value.code == 2
     err = capsys.readouterr().err
     assert err.count("error:") == 4 and "Traceback" not in err
-    assert "match_threshold must be in [0, 1)" in err
+    assert "--match_threshold must be in [0, 1), got 1" in err
     with pytest.raises(SystemExit):                   # an output path that is a folder
         match.parse_args(["--image0", str(p0), "--image1", str(p1), "--output", str(tmp_path)])
 
@@ -405,15 +407,20 @@ def test_demo_runs_with_explicit_method_and_outputs(tmp_path):
     assert (tmp_path / "d.png").is_file() and (tmp_path / "d.npz").is_file()
 
 
-def test_the_ransac_threshold_reaches_the_fit(pair_files, tmp_path, capsys):
+# match.py had no --ratio although evaluate.py had one and MatchOptions reads it.
+@pytest.mark.parametrize("flag, low, high, counted", [
+    ("ransac_threshold", 0.5, 8, lambda saved: saved["inliers"].sum()),
+    ("ratio", 0.5, 0.95, lambda saved: (saved["matches"] >= 0).sum())])
+def test_a_matching_flag_reaches_its_step(pair_files, tmp_path, flag, low, high, counted):
+    """A tighter value keeps fewer inliers (the fit's threshold) or matches (the ratio test),
+    and the .npz's settings record the value used."""
     p0, p1, _ = pair_files
     counts = {}
-    for px in (0.5, 8):
-        out = tmp_path / f"m{px}.npz"
+    for value in (low, high):
+        out = tmp_path / f"m{value}.npz"
         assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--output", out,
-                       "--max_keypoints", 300, "--ransac_threshold", px) == 0
-        counts[px] = int(np.load(out)["inliers"].sum())
-    assert counts[0.5] < counts[8]
-    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn",
-                   "--ransac_threshold", "nan") == 2
-    assert "ransac_threshold must be" in capsys.readouterr().err
+                       "--max_keypoints", 300, f"--{flag}", value) == 0
+        saved = np.load(out)
+        counts[value] = int(counted(saved))
+        assert json.loads(str(saved["settings"]))[flag] == value
+    assert 0 < counts[low] < counts[high]
