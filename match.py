@@ -31,9 +31,9 @@ os.environ.setdefault("DGLBACKEND", "pytorch")
 
 from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
-from matching.cli import (OneLineErrorParser, check_file_flags, check_folder_flags,  # noqa: E402
-                          device_error, nearest_existing, report_errors, same_file_error,
-                          unwritable_folder_error)
+from matching.cli import (OneLineErrorParser, at_least, check_file_flags,  # noqa: E402
+                          check_folder_flags, check_ranges, device_error, nearest_existing,
+                          report_errors, same_file_error, unwritable_folder_error)
 from common.atomic_files import save_npz  # noqa: E402
 from matching.flags import add_match_flags, check_match_flags, match_options  # noqa: E402
 from matching.io import ImageError, load_image, save_image  # noqa: E402
@@ -129,6 +129,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     if problem:
         p.error(problem)
     check_folder_flags(p, args, ("weights",))
+    check_ranges(p, args, {"max_keypoints": at_least(0)}, {"resize": at_least(64)})
     check_match_flags(p, args)
     if args.output and not args.output.endswith(".npz"):
         p.error("--output must end in .npz")

@@ -234,15 +234,16 @@ def test_bad_flags_exit_with_usage_error(args):
 
 def test_bad_flag_values_are_one_line_errors(tmp_path, pair_files, capsys):
     p0, p1, _ = pair_files
-    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--resize", 10, 10) == 2
-    assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--max_keypoints", -3) == 2
-    for flag, value in (("--size_dustbin", [-1, 8]),
+    for flag, value in (("--resize", [10, 10]), ("--max_keypoints", [-3]),
+                        ("--size_dustbin", [-1, 8]),
                         ("--match_threshold", [1])):  # no probability reaches 1: no match ever
-        with pytest.raises(SystemExit) as exc:        # refused by the parser (matching.flags)
+        with pytest.raises(SystemExit) as exc:        # refused by the parser, naming the flag
             run_cli("--image0", p0, "--image1", p1, "--method", "ssn", flag, *value)
         assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert err.count("error:") == 4 and "Traceback" not in err
+    assert err.count("error: --") == 4 and "Traceback" not in err
+    assert "--resize: each value must be >= 64, got 10" in err
+    assert "--max_keypoints must be >= 0, got -3" in err
     assert "--match_threshold must be in [0, 1), got 1" in err
     with pytest.raises(SystemExit):                   # an output path that is a folder
         match.parse_args(["--image0", str(p0), "--image1", str(p1), "--output", str(tmp_path)])
