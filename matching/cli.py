@@ -227,14 +227,28 @@ def one_line_warnings(*_ignored) -> None:
     warnings.formatwarning = _warning_line
 
 
+# A message's first and last characters kept when it is shortened. Its end is kept because
+# that is where the advice stands ("give another --output_dir"), after the paths a message
+# names, which on a user's machine can take 300 characters on their own.
+MESSAGE_HEAD, MESSAGE_TAIL = 600, 300
+
+
+def shortened(text: str) -> str:
+    """``text``, or its first MESSAGE_HEAD and last MESSAGE_TAIL characters around " ... "
+    when it is longer (torch's report of a mismatched state_dict names every key)."""
+    if len(text) <= MESSAGE_HEAD + MESSAGE_TAIL + 5:
+        return text
+    return f"{text[:MESSAGE_HEAD]} ... {text[-MESSAGE_TAIL:]}"
+
+
 def report_errors(work, errors: tuple = (), debug: bool = False) -> int:
     """Run ``work()`` (returns the exit status) as a script's main body.
 
     ValueError, OSError, DatasetError (a file or folder that is missing, unreadable or of the
     wrong kind; the message names it) and ``errors`` are one line on stderr and exit 2; Ctrl-C
     is "interrupted" and 130. Any other exception is a bug and keeps its traceback. A message
-    that spans lines (torch's state_dict report) is joined into one line and cut at 300
-    characters. Warnings are one line too (``one_line_warnings``). ``debug`` (a script's
+    that spans lines (torch's state_dict report) is joined into one line and ``shortened``.
+    Warnings are one line too (``one_line_warnings``). ``debug`` (a script's
     --debug) lets every error and warning keep its traceback.
     """
     from datasets.errors import DatasetError
@@ -245,8 +259,7 @@ def report_errors(work, errors: tuple = (), debug: bool = False) -> int:
     except (ValueError, OSError, DatasetError, *errors) as exc:
         if debug:
             raise
-        text = " ".join(str(exc).split())
-        print(f"error: {text[:300]}", file=sys.stderr)
+        print(f"error: {shortened(' '.join(str(exc).split()))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

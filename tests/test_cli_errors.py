@@ -177,6 +177,27 @@ def test_report_errors_turns_expected_errors_into_one_line_and_keeps_bugs_loud(c
     assert report_errors(raising(KeyError("x")), errors=(KeyError,)) == 2
 
 
+def test_a_long_error_keeps_its_end_where_the_advice_stands(capsys):
+    """Messages were cut at 300 characters: one naming three paths under a deep folder lost
+    its "give another --output_dir" (the batch's refusal of a foreign .npz, seen under
+    pytest-xdist's longer temporary folders). The middle of a huge message goes instead."""
+    from matching.cli import MESSAGE_HEAD, MESSAGE_TAIL, report_errors, shortened
+    deep = "/home/someone/" + "projects/" * 20
+    message = f"{deep}out/a_b.npz holds the pair {deep}a.png {deep}b.png: give another --output_dir"
+    assert 300 < len(message) <= MESSAGE_HEAD + MESSAGE_TAIL
+    assert shortened(message) == message
+
+    def work():
+        raise ValueError(message)
+    report_errors(work)
+    assert capsys.readouterr().err == f"error: {message}\n"
+    keys = " ".join(f"layer{i}.weight" for i in range(2000))   # a state_dict report's size
+    short = shortened(f"missing keys: {keys}; the file is not a GIMS matcher")
+    assert len(short) == MESSAGE_HEAD + 5 + MESSAGE_TAIL
+    assert short.startswith("missing keys: layer0.weight") and " ... " in short
+    assert short.endswith("; the file is not a GIMS matcher")
+
+
 def test_a_script_shows_warnings_as_one_line():
     """In a process of its own: pytest records warnings itself, so none would be shown here."""
     code = ("import warnings\nfrom matching.cli import report_errors\n"
