@@ -7,8 +7,9 @@ decode x.png as an image") are single lines, so flag errors are made to look the
 Beside the parser, the checks every script shares, so that a flag means the same everywhere:
 value ranges (``check_ranges``, ``AGC_RANGES``, ``up_to_cores``), output paths
 (``check_file_flags``, ``check_folder_flags``), devices (``device_error``), a main body
-whose expected errors are one line (``report_errors``), and warnings that are one line too
-(``one_line_warnings``).
+whose expected errors are one line (``report_errors``, ``shortened``), warnings that are one
+line too (``one_line_warnings``), and help that says each default once
+(``DefaultsHelpFormatter``). The matching flags themselves are in matching.flags.
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 same in both: the weights, the ratio test, AGC's β/α/θ, the GNN's threshold and dustbin, and the
 homography fit.
 
-    add_match_flags(parser_or_group)        # --weights ... --size_dustbin
+    add_match_flags(parser_or_group)        # --weights, --ratio, ... --refine
     check_match_flags(parser, args)         # one-line usage error (exit 2) before any work
     options = match_options(args, method="gims", max_keypoints=2048, device="cpu")
 
