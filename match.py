@@ -36,7 +36,7 @@ from matching.cli import (OneLineErrorParser, at_least, check_file_flags,  # noq
                           report_errors, same_file_error, unwritable_folder_error)
 from common.atomic_files import save_npz  # noqa: E402
 from matching.flags import add_match_flags, check_match_flags, match_options  # noqa: E402
-from matching.io import ImageError, load_image, save_image  # noqa: E402
+from matching.io import MAX_SIDE, MIN_SIDE, ImageError, load_image, save_image  # noqa: E402
 from matching.pipeline import METHODS, MatchResult, Matcher  # noqa: E402
 from matching.ransac import THIN_INLIERS, inlier_spread  # noqa: E402
 from matching.viz import VIZ_STYLES, draw_result, warp_overlay  # noqa: E402
@@ -89,8 +89,13 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "by its confidence, blue 0 to red 1)")
     p.add_argument("--max_keypoints", type=int, default=None,
                    help="strongest SIFT keypoints kept; 0 keeps all (default 10000; demo 2048)")
-    p.add_argument("--resize", type=int, nargs=2, metavar=("W", "H"),
-                   help="match at this size (coordinates still reported in input pixels)")
+    p.add_argument("--resize", type=int, nargs="+", metavar="PX",
+                   help="match at this size: W H, or one number for the longer side (up or "
+                        "down, the aspect kept, as SuperGlue's --resize N); coordinates are "
+                        "still reported in input pixels")
+    p.add_argument("--max_side", type=int, metavar="PX",
+                   help=f"match an input whose longer side is over PX at that size (default "
+                        f"{MAX_SIDE}; 0 matches every input at its full size)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     add_match_flags(p.add_argument_group("matching settings (evaluate.py takes the same)"))
     p.add_argument("--onnx", metavar="FILE",
@@ -129,7 +134,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     if problem:
         p.error(problem)
     check_folder_flags(p, args, ("weights",))
-    check_ranges(p, args, {"max_keypoints": at_least(0)}, {"resize": at_least(64)})
+    check_ranges(p, args, {"max_keypoints": at_least(0)}, {"resize": at_least(MIN_SIDE)})
+    if args.resize is not None and len(args.resize) > 2:
+        p.error(f"--resize takes W H or one number (the longer side), not {len(args.resize)}")
+    if args.resize is not None and args.max_side is not None:
+        p.error("--max_side caps the inputs that --resize does not size; give one of them")
+    if args.max_side is not None and not (args.max_side == 0 or args.max_side >= MIN_SIDE):
+        p.error(f"--max_side must be 0 (no cap) or >= {MIN_SIDE}, got {args.max_side}")
     check_match_flags(p, args)
     if args.output and not args.output.endswith(".npz"):
         p.error("--output must end in .npz")
@@ -300,8 +311,10 @@ def make_matcher(args: argparse.Namespace, method: str) -> Matcher:
     """The Matcher the flags describe; prints which weight files it loaded."""
     if args.max_keypoints is None:
         args.max_keypoints = 10_000
+    resize = args.resize and (args.resize[0] if len(args.resize) == 1 else tuple(args.resize))
     opts = match_options(args, method=method, max_keypoints=args.max_keypoints,
-                         resize=tuple(args.resize) if args.resize else None, device=args.device)
+                         resize=resize or None, device=args.device,
+                         max_side=MAX_SIDE if args.max_side is None else args.max_side)
     with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
         warnings.simplefilter("ignore", PairingWarning)
         matcher = Matcher(opts, gnn=onnx_matcher(args.onnx, method), weights_dir=args.weights,

@@ -41,7 +41,9 @@ GRAPH_METHODS = {"gims": "agc", "dgims": "delaunay"}
 class MatchOptions:
     method: str = "gims"
     max_keypoints: int = DEFAULT_MAX_KEYPOINTS
-    resize: tuple[int, int] | None = None       # (W, H) to match at, like the paper's 800x600
+    # (W, H) to match at, like the paper's 800x600, or one int: the longer side's length
+    # (SuperGlue's --resize N), up or down, the aspect kept
+    resize: tuple[int, int] | int | None = None
     max_side: int = MAX_SIDE                    # larger inputs are downscaled (with a notice)
     device: str = "cpu"
     ratio: float = DEFAULT_RATIO                # NNDR methods
@@ -65,12 +67,16 @@ class MatchOptions:
                                                    and self.max_keypoints >= 0):
             raise ValueError(f"max_keypoints must be an integer >= 0 (0 keeps all), got "
                              f"{self.max_keypoints!r}")
-        if self.resize is not None and not (isinstance(self.resize, (tuple, list))
-                                            and len(self.resize) == 2
-                                            and all(is_whole_number(v) for v in self.resize)):
-            raise ValueError(f"resize must be (W, H) in whole px, got {self.resize!r}")
-        if self.resize is not None and min(self.resize) < 64:
-            raise ValueError("resize needs W and H of at least 64 px")
+        if self.resize is not None and not (is_whole_number(self.resize)
+                                            or (isinstance(self.resize, (tuple, list))
+                                                and len(self.resize) == 2
+                                                and all(is_whole_number(v)
+                                                        for v in self.resize))):
+            raise ValueError(f"resize must be (W, H) or the longer side, in whole px, got "
+                             f"{self.resize!r}")
+        if self.resize is not None and np.min(self.resize) < MIN_SIDE:
+            raise ValueError(f"resize needs W and H (or the longer side) of at least "
+                             f"{MIN_SIDE} px")
         if not 0 < self.ratio <= 1:
             raise ValueError("ratio must be in (0, 1]")
         problem = device_error("device", self.device)
@@ -204,18 +210,31 @@ class MatchResult:
 def _working_image(image: np.ndarray, opts: MatchOptions, notices: list, name: str):
     """Resize for matching; returns (image, (sx, sy) working->input scale)."""
     h, w = image.shape[:2]
-    if opts.resize is not None:
+    if isinstance(opts.resize, (tuple, list)):
         tw, th = opts.resize
+    elif opts.resize is not None:
+        tw, th = _longer_side_to(w, h, int(opts.resize))
     elif opts.max_side and max(w, h) > opts.max_side and min(w, h) > MIN_SIDE:
-        # One scale for both sides (a 2000x64 strip was matched at 1600x64, stretched), but
-        # never a short side under MIN_SIDE: a long strip stays longer than max_side instead.
-        s = max(opts.max_side / max(w, h), MIN_SIDE / min(w, h))
-        tw, th = int(round(w * s)), int(round(h * s))
-        notices.append(f"{name} is {w}x{h}: matched at {tw}x{th}, coordinates reported in {w}x{h}")
+        tw, th = _longer_side_to(w, h, opts.max_side)
+        notices.append(f"{name} is {w}x{h}: matched at {tw}x{th}, coordinates reported in "
+                       f"{w}x{h} (the {opts.max_side} px cap; max_side=0, match.py --max_side 0, "
+                       f"keeps the full size)")
     else:
+        return image, (1.0, 1.0)
+    if (tw, th) == (w, h):
         return image, (1.0, 1.0)
     interp = cv2.INTER_AREA if tw * th < w * h else cv2.INTER_LINEAR
     return cv2.resize(image, (tw, th), interpolation=interp), (w / tw, h / th)
+
+
+def _longer_side_to(w: int, h: int, side: int) -> tuple[int, int]:
+    """(W, H) of a w x h image scaled so that its longer side is ``side``: one scale for both
+    sides (a 2000x64 strip was once matched at 1600x64, stretched), but never a short side under
+    MIN_SIDE (a long strip stays longer than ``side`` instead) unless it was shorter already."""
+    s = side / max(w, h)
+    if min(w, h) >= MIN_SIDE:
+        s = max(s, MIN_SIDE / min(w, h))
+    return int(round(w * s)), int(round(h * s))
 
 
 class Matcher:

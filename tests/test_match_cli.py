@@ -199,15 +199,43 @@ def test_single_keypoint_gives_a_valid_result(tmp_path, pair_files, random_carhy
         assert (z["matches"] >= 0).sum() == 0   # a ratio test needs two candidates
 
 
-def test_very_large_image_is_downscaled_with_a_notice(tmp_path, photo_bgr, capsys):
+@pytest.mark.parametrize("flags, says, max_side", [
+    ([], "is 2400x1800: matched at 1600x1200", 1600),
+    (["--max_side", 2000], "is 2400x1800: matched at 2000x1500", 2000),
+    (["--max_side", 0], None, 0),              # a way to keep the full size
+    (["--resize", 800], None, 1600)])          # the longer side, as SuperGlue's --resize 800
+def test_very_large_image_is_downscaled_with_a_notice(tmp_path, photo_bgr, capsys, flags, says,
+                                                      max_side):
+    """The 1600 px cap had no flag: a user could not match a large photograph at full size."""
     big = cv2.resize(photo_bgr, (2400, 1800), interpolation=cv2.INTER_LINEAR)
     path = tmp_path / "big.jpg"
     cv2.imwrite(str(path), big)
     out = tmp_path / "big.npz"
     assert run_cli("--image0", path, "--image1", path, "--method", "ssn", "--output", out,
-                   "--max_keypoints", 1000) == 0
-    assert "matched at 1600x1200" in capsys.readouterr().out
-    assert np.load(out)["keypoints0"][:, 0].max() > 1700
+                   "--max_keypoints", 1000, *flags) == 0
+    printed = capsys.readouterr().out
+    assert (says in printed) if says else ("matched at" not in printed)
+    saved = np.load(out)
+    assert saved["keypoints0"][:, 0].max() > 1700          # in the input's pixels
+    assert json.loads(str(saved["settings"]))["max_side"] == max_side
+
+
+def test_the_working_size_of_each_resize_and_cap():
+    from matching.pipeline import _working_image
+    image = np.zeros((600, 800, 3), np.uint8)
+    for opts, size in ((MatchOptions(resize=640), (640, 480)),      # down to the longer side
+                       (MatchOptions(resize=1600), (1600, 1200)),   # and up
+                       (MatchOptions(resize=(320, 320)), (320, 320)),
+                       (MatchOptions(resize=800), (800, 600)),      # already that size
+                       (MatchOptions(max_side=400), (400, 300)),
+                       (MatchOptions(max_side=0), (800, 600))):
+        notices = []
+        work, scale = _working_image(image, opts, notices, "a.png")
+        assert work.shape[1::-1] == size
+        assert scale == pytest.approx((800 / size[0], 600 / size[1]))
+        assert bool(notices) == (opts.max_side == 400)
+    strip = np.zeros((100, 2000, 3), np.uint8)          # the short side stays >= 64 px
+    assert _working_image(strip, MatchOptions(resize=640), [], "s")[0].shape[:2] == (64, 1280)
 
 
 @pytest.mark.parametrize("args", [
@@ -225,6 +253,11 @@ def test_very_large_image_is_downscaled_with_a_notice(tmp_path, photo_bgr, capsy
     ["a.png", "b.png", "c.png"],
     ["a.png", "b.png", "--image0", "c.png"],                # both ways at once
     ["a.png", "b.png", "--pairs", "p.txt", "--output_dir", "o"],
+    ["--resize", "640", "480", "360"],
+    ["--resize", "32"],
+    ["--resize", "640", "--max_side", "800"],            # which one sizes the input?
+    ["--max_side", "10"],
+    ["--max_side", "-1"],
 ])
 def test_bad_flags_exit_with_usage_error(args):
     with pytest.raises(SystemExit) as exc:
@@ -294,14 +327,17 @@ def test_agc_settings_out_of_range_are_refused_by_the_matcher(setting, says):
     (dict(max_keypoints="1024"), "max_keypoints must be an integer >= 0 (0 keeps all), got '1024'"),
     (dict(max_keypoints=1.5), "max_keypoints must be an integer >= 0 (0 keeps all), got 1.5"),
     (dict(max_keypoints=True), "max_keypoints must be an integer"),
-    (dict(resize=(640,)), "resize must be (W, H) in whole px, got (640,)"),
-    (dict(resize=(640.5, 480)), "resize must be (W, H) in whole px"),
-    (dict(resize="640x480"), "resize must be (W, H) in whole px")])
+    (dict(resize=(640,)), "resize must be (W, H) or the longer side, in whole px, got (640,)"),
+    (dict(resize=(640.5, 480)), "resize must be (W, H) or the longer side, in whole px"),
+    (dict(resize=640.0), "resize must be (W, H) or the longer side, in whole px"),
+    (dict(resize=32), "resize needs W and H (or the longer side) of at least 64 px"),
+    (dict(resize="640x480"), "resize must be (W, H) or the longer side, in whole px")])
 def test_python_api_sizes_of_the_wrong_type_are_refused_by_name(setting, says):
     """They failed deep inside detection with a TypeError that named no option."""
     with pytest.raises(ValueError, match=re.escape(says)):
         MatchOptions(method="ssn", **setting).validate()
     MatchOptions(method="ssn", max_keypoints=np.int64(512), resize=[np.int32(640), 480]).validate()
+    MatchOptions(method="ssn", resize=np.int64(640)).validate()
 
 
 @pytest.mark.parametrize("setting, says", [
