@@ -311,9 +311,11 @@ def make_matcher(args: argparse.Namespace, method: str) -> Matcher:
     """The Matcher the flags describe; prints which weight files it loaded."""
     if args.max_keypoints is None:
         args.max_keypoints = 10_000
-    resize = args.resize and (args.resize[0] if len(args.resize) == 1 else tuple(args.resize))
+    resize = args.resize                 # None, [N] (the longer side) or [W, H]
+    if resize is not None:
+        resize = resize[0] if len(resize) == 1 else tuple(resize)
     opts = match_options(args, method=method, max_keypoints=args.max_keypoints,
-                         resize=resize or None, device=args.device,
+                         resize=resize, device=args.device,
                          max_side=MAX_SIDE if args.max_side is None else args.max_side)
     with warnings.catch_warnings():   # weights_lines prints the pairing warning as one line
         warnings.simplefilter("ignore", PairingWarning)

@@ -44,7 +44,7 @@ class MatchOptions:
     # (W, H) to match at, like the paper's 800x600, or one int: the longer side's length
     # (SuperGlue's --resize N), up or down, the aspect kept
     resize: tuple[int, int] | int | None = None
-    max_side: int = MAX_SIDE                    # larger inputs are downscaled (with a notice)
+    max_side: int = MAX_SIDE                    # larger inputs are downscaled (a notice); 0: none
     device: str = "cpu"
     ratio: float = DEFAULT_RATIO                # NNDR methods
     mutual: bool = False                        # NNDR methods: keep mutual nearest neighbours only
