@@ -134,13 +134,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     if problem:
         p.error(problem)
     check_folder_flags(p, args, ("weights",))
-    check_ranges(p, args, {"max_keypoints": at_least(0)}, {"resize": at_least(MIN_SIDE)})
+    check_ranges(p, args, RANGES, {"resize": at_least(MIN_SIDE)})
     if args.resize is not None and len(args.resize) > 2:
         p.error(f"--resize takes W H or one number (the longer side), not {len(args.resize)}")
     if args.resize is not None and args.max_side is not None:
         p.error("--max_side caps the inputs that --resize does not size; give one of them")
-    if args.max_side is not None and not (args.max_side == 0 or args.max_side >= MIN_SIDE):
-        p.error(f"--max_side must be 0 (no cap) or >= {MIN_SIDE}, got {args.max_side}")
     check_match_flags(p, args)
     if args.output and not args.output.endswith(".npz"):
         p.error("--output must end in .npz")
@@ -157,6 +155,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     if problem:
         p.error(problem)
     return args
+
+
+# The numeric flags' ranges (matching.cli.check_ranges: one line, exit 2, NaN refused too);
+# the matching flags have theirs in matching.flags.
+RANGES = {"max_keypoints": at_least(0),
+          "max_side": (lambda v: v == 0 or v >= MIN_SIDE, f"0 (no cap) or >= {MIN_SIDE}")}
 
 
 def _take_positional_images(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
