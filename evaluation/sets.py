@@ -317,10 +317,11 @@ def heldout_set(data_root: Path | None, seed: int, count: int | None = None,
     image it names must be one of the part's, so that a list cannot bring training images in."""
     from datasets.split import split_images
     if data_root is None or not Path(data_root).exists():   # a folder, COCO root or list file
-        raise DatasetError(f"{part}: give --data_root as the images the weights were trained "
-                           "from (e.g. ../shared/data/train-photos; a folder, COCO root or list "
-                           "file, as train.py --data); they are train.py's default split (200 "
-                           "held out, 50 validation, split seed 0)")
+        given = "" if data_root is None else f"--data_root {data_root} does not exist; "
+        raise DatasetError(f"{part}: {given}give --data_root as the images the weights were "
+                           "trained from (e.g. ../shared/data/train-photos; a folder, COCO root "
+                           "or list file, as train.py --data); they are train.py's default split "
+                           "(200 held out, 50 validation, split seed 0)")
     if part not in ("heldout", "val"):
         raise ValueError(f"part must be 'heldout' or 'val', got {part!r}")
     held = split_images(list_images(data_root).paths, heldout=heldout, val=val,

@@ -426,8 +426,10 @@ def test_heldout_set_is_exactly_the_training_split_heldout(tmp_path):
     b = resolve_set("heldout", tmp_path, seed=3, count=20)
     assert [p.name for p in a.pairs] == sorted(p.name for p in held)[:20]
     assert [p.H for p in a.pairs] == [p.H for p in b.pairs]          # seeded: identical
-    with pytest.raises(DatasetError, match="data_root"):
-        resolve_set("heldout", tmp_path / "missing")
+    with pytest.raises(DatasetError, match="--data_root .*missing does not exist; give"):
+        resolve_set("heldout", tmp_path / "missing")                # a typo is named as one
+    with pytest.raises(DatasetError, match="heldout: give --data_root as the images"):
+        resolve_set("heldout", None)
     val = resolve_set("val", tmp_path, seed=0)                        # what settings are tuned on
     expected = split_images(list_images(tmp_path).paths, heldout=200, val=50, seed=0)["val"]
     assert [p.name for p in val.pairs] == sorted(p.name for p in expected)
