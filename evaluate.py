@@ -48,7 +48,8 @@ from evaluation.harness import (MethodSpec, Protocol, check_weights, find_pair, 
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, EvalSet, PairSpec, resolve_set  # noqa: E402
 from matching.cli import (DefaultsHelpFormatter, OneLineErrorParser, above,  # noqa: E402
-                          at_least, check_folder_flags, check_ranges, report_errors)
+                          at_least, check_folder_flags, check_ranges, report_errors,
+                          up_to_cores)
 from matching.flags import add_match_flags, check_match_flags, match_options  # noqa: E402
 from matching.io import ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings  # noqa: E402
@@ -193,7 +194,7 @@ def _check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
 
 
 # The numeric flags' ranges (matching.cli.check_ranges: one line, exit 2, NaN refused too).
-RANGES = {"limit": at_least(1), "workers": at_least(1), "num_pairs": at_least(1),
+RANGES = {"limit": at_least(1), "workers": up_to_cores(), "num_pairs": at_least(1),
           "cgm_keypoints": at_least(1), "max_keypoints": at_least(0), "pictures": at_least(0),
           "latency_warmup": at_least(0), "seed": at_least(0), "ransac_seed": at_least(0),
           "min_matches": at_least(0), "correct_threshold": above(0)}

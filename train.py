@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, check_folder_flags,
-                         check_ranges, one_line_warnings, typed_dests)
+                         check_ranges, one_line_warnings, typed_dests, up_to_cores)
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
@@ -395,7 +395,7 @@ def _as_parsed(action: argparse.Action, value):
 # a value out of range stops with one line here, not with a traceback (or a running job)
 # minutes later. Each test is a comparison that NaN fails, so NaN is refused too.
 RANGES = {
-    "procs": at_least(1), "threads": at_least(0), "epochs": at_least(0),
+    "procs": up_to_cores(), "threads": up_to_cores(least=0), "epochs": at_least(0),
     "max_steps": at_least(0), "limit": at_least(0), "heldout": at_least(0),
     "val": at_least(1), "val_pairs": at_least(1), "split_seed": at_least(0),
     "seed": at_least(0), "lr": at_least(0), "weight_decay": at_least(0),
@@ -405,7 +405,7 @@ RANGES = {
     "max_keypoints": at_least(0), "val_keypoints": at_least(0), **AGC_RANGES,
     "match_threshold": (lambda v: 0 <= v < 1, "in [0, 1)"),
     "pair_workers": (lambda v: v in (0, 1), "0 or 1"), "init_scale": above(0),
-    "cache_workers": at_least(1), "log_every": at_least(1), "val_every": at_least(0),
+    "cache_workers": up_to_cores(), "log_every": at_least(1), "val_every": at_least(0),
     "save_every": at_least(1),
 }
 LIST_RANGES = {"val_seeds": at_least(0), "val_ransac_seeds": at_least(0),

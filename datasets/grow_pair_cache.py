@@ -32,7 +32,7 @@ from datasets.pair_cache import (cache_key, carhynet_fingerprint, describe_recor
                                  has_descriptors, pair_record, save_record, write_settings)
 from datasets.split import split_images  # noqa: E402
 from matching.cli import (OneLineErrorParser, at_least, check_folder_flags,  # noqa: E402
-                          check_ranges, one_line_warnings)
+                          check_ranges, one_line_warnings, up_to_cores)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -60,7 +60,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 # As train.py's ranges for the same flags (0 keypoints: all of them).
 RANGES = {"seed": at_least(0), "split_seed": at_least(0), "heldout": at_least(0),
-          "val": at_least(0), "max_keypoints": at_least(0), "threads": at_least(1),
+          "val": at_least(0), "max_keypoints": at_least(0), "threads": up_to_cores(),
           "hours": at_least(0), "limit": at_least(0)}
 
 

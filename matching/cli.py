@@ -70,11 +70,14 @@ def above(low):
     return lambda v: v > low, f"> {low}"
 
 
-def up_to_cores(per_core: int = 4):
-    """(test, wording) of a thread or worker count: 1 to ``per_core`` x this machine's cores.
-    torch.set_num_threads refuses 0 and hangs on an absurd count (100000)."""
+def up_to_cores(per_core: int = 4, least: int = 1):
+    """(test, wording) of a thread, process or worker count: ``least`` (1, or 0 where 0 means
+    'as many as the cores') to ``per_core`` x this machine's cores. torch.set_num_threads
+    refuses 0, and an absurd count (100000) of threads or processes exhausts the machine's
+    process limit, so that no command can start until they are killed."""
     most = per_core * (os.cpu_count() or 1)
-    return lambda v: 1 <= v <= most, f"in [1, {most}] ({per_core}x this machine's cores)"
+    return (lambda v: least <= v <= most,
+            f"in [{least}, {most}] ({per_core}x this machine's cores)")
 
 
 # The AGC settings a Matcher accepts (matching.pipeline.check_agc_settings); the scripts'

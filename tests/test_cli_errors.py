@@ -80,10 +80,17 @@ def test_train_refuses_every_numeric_flag_out_of_range(capsys):
                        ("val_ransac_seeds", ["-2"])):
         err = refusal("train", ["--model", "gims", "--data", "x", f"--{name}", *argv], capsys)
         assert err.startswith(f"error: --{name}: each value must be ") and err.count("\n") == 1
-    # the edges of the ranges still parse: lr 0 validates the start, val_every 0 never
+    # counts of threads and processes are capped: 100000 threads took the machine's whole
+    # process limit (no shell could fork until they were killed)
+    for name in ("threads", "procs", "cache_workers"):
+        err = refusal("train", ["--model", "gims", "--data", "x", f"--{name}", "100000"], capsys)
+        assert err.startswith(f"error: --{name} must be in [") and "cores" in err, err
+    # the edges of the ranges still parse: lr 0 validates the start, val_every 0 never,
+    # threads 0 is one a core
     args = train.parse_args(["--model", "gims", "--data", "x", "--lr", "0", "--val_every", "0",
-                             "--alpha", "100", "--match_threshold", "0", "--pair_workers", "0"])
-    assert args.lr == 0 and args.val_every == 0
+                             "--alpha", "100", "--match_threshold", "0", "--pair_workers", "0",
+                             "--threads", "0"])
+    assert args.lr == 0 and args.val_every == 0 and args.threads == 0
 
 
 @pytest.mark.parametrize("argv", [
@@ -91,7 +98,7 @@ def test_train_refuses_every_numeric_flag_out_of_range(capsys):
     ["--correct_threshold", "0"], ["--eval_size", "0", "0"], ["--grid_beta", "10,-1"],
     ["--grid_alpha", "200"], ["--grid_theta", "-1"],
     ["--beta", "nan"], ["--beta", "0"], ["--beta", "inf"], ["--alpha", "-1"],  # AGC_RANGES
-    ["--theta", "-1"],
+    ["--theta", "-1"], ["--workers", "100000"],
 ])
 def test_evaluate_refuses_protocol_values_out_of_range(argv, capsys):
     err = refusal("evaluate", ["--set", "samples", *argv], capsys)

@@ -38,7 +38,7 @@ import sys
 from pathlib import Path
 
 from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, check_ranges,
-                          device_error)
+                          device_error, up_to_cores)
 from training.device.pack import PACK_SIZE, pack
 from training.device.pairs import PairError
 from training.device.parts import join
@@ -48,7 +48,7 @@ from training.device.steps import train
 # `train`'s numeric flags, checked before a worker starts: on the device a bad value would
 # otherwise cost a start (minutes of the lent time) and fail in a worker or mid-run.
 TRAIN_RANGES = {
-    "minutes": above(0), "reserve_s": at_least(0), "workers": at_least(0), "lr": at_least(0),
+    "minutes": above(0), "reserve_s": at_least(0), "workers": up_to_cores(least=0), "lr": at_least(0),
     "weight_decay": at_least(0), "warmup": at_least(0), "max_steps": at_least(1),
     "clip_grad": at_least(0), "max_keypoints": at_least(0), "pairs_per_step": at_least(1),
     **AGC_RANGES,
