@@ -65,6 +65,11 @@ def at_least(low):
     return lambda v: v >= low, f">= {low}"
 
 
+def between(low, high):
+    """(test, its wording) of a range: low <= value <= high."""
+    return lambda v: low <= v <= high, f"in [{low}, {high}]"
+
+
 def above(low):
     """(test, its wording) of a range: value > low."""
     return lambda v: v > low, f"> {low}"
@@ -250,9 +255,10 @@ def report_errors(work, errors: tuple = (), debug: bool = False) -> int:
 
     ValueError, OSError, DatasetError (a file or folder that is missing, unreadable or of the
     wrong kind; the message names it) and ``errors`` are one line on stderr and exit 2; Ctrl-C
-    is "interrupted" and 130. Any other exception is a bug and keeps its traceback. A message
-    that spans lines (torch's state_dict report) is joined into one line and ``shortened``.
-    Warnings are one line too (``one_line_warnings``). ``debug`` (a script's
+    is "interrupted" and 130. A failed allocation (``out_of_memory``: too large an input or
+    setting) is one line and exit 2 too. Any other exception is a bug and keeps its traceback.
+    A message that spans lines (torch's state_dict report) is joined into one line and
+    ``shortened``. Warnings are one line too (``one_line_warnings``). ``debug`` (a script's
     --debug) lets every error and warning keep its traceback.
     """
     from datasets.errors import DatasetError
@@ -268,3 +274,21 @@ def report_errors(work, errors: tuple = (), debug: bool = False) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if debug or not out_of_memory(exc):
+            raise
+        print(f"error: out of memory ({shortened(' '.join(str(exc).split()) or type(exc).__name__)}"
+              "): fewer keypoints or a smaller size need less", file=sys.stderr)
+        return 2
+
+
+def out_of_memory(exc: BaseException) -> bool:
+    """Whether ``exc`` is an allocation that failed, Python's, OpenCV's or torch's (CPU or
+    CUDA): an input or setting too large for this machine, not a bug."""
+    text = str(exc)
+    if isinstance(exc, MemoryError):
+        return True
+    if type(exc).__module__ == "cv2":            # cv2.error, code -4 (StsNoMem)
+        return "Insufficient memory" in text
+    return isinstance(exc, RuntimeError) and ("can't allocate memory" in text
+                                              or "out of memory" in text)

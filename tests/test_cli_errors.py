@@ -155,7 +155,7 @@ def test_device_run_refuses_every_numeric_flag_out_of_range(capsys):
             assert err.startswith(f"error: --{name} must be ") and err.count("\n") == 1, err
     err = refusal("training.device_run", ["train", "--data", "x", "--out", "y", "--device",
                                           "cpu", "--size", "640", "32"], capsys)
-    assert err.startswith("error: --size: each value must be >= 64")
+    assert err.startswith("error: --size: each value must be in [64, 8192]")
     args = device_run.parse_args(["train", "--data", "x", "--out", "y", "--device", "cpu",
                                   "--workers", "0", "--reserve_s", "0", "--alpha", "0"])
     assert args.workers == 0 and args.alpha == 0         # the edges still parse
@@ -182,6 +182,33 @@ def test_report_errors_turns_expected_errors_into_one_line_and_keeps_bugs_loud(c
     with pytest.raises(ZeroDivisionError):                 # a bug: its traceback is kept
         report_errors(raising(ZeroDivisionError()))
     assert report_errors(raising(KeyError("x")), errors=(KeyError,)) == 2
+
+
+def test_a_failed_allocation_is_one_line_and_other_runtime_errors_stay_loud(capsys):
+    """match.py --resize 100000 ended in OpenCV's 'Insufficient memory' traceback: too large an
+    input or setting for the machine is the user's to change, not a bug."""
+    import cv2
+    from matching.cli import report_errors
+
+    def raising(exc):
+        def work():
+            raise exc
+        return work
+    for exc in (MemoryError(), cv2.error("OpenCV(4.11.0) alloc.cpp:73: error: (-4:Insufficient "
+                                         "memory) Failed to allocate 22500000000 bytes"),
+                RuntimeError("[enforce fail at alloc_cpu.cpp:83] data. DefaultCPUAllocator: "
+                             "can't allocate memory: you tried to allocate 40000000000 bytes."),
+                RuntimeError("CUDA out of memory. Tried to allocate 20.00 GiB")):
+        assert report_errors(raising(exc)) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: out of memory (") and err.count("\n") == 1, err
+        assert err.rstrip().endswith("fewer keypoints or a smaller size need less")
+    assert "(MemoryError)" in (report_errors(raising(MemoryError())), capsys.readouterr().err)[1]
+    for bug in (RuntimeError("shape mismatch"), cv2.error("(-215:Assertion failed) !empty()")):
+        with pytest.raises(type(bug)):                     # not an allocation: a bug, loud
+            report_errors(raising(bug))
+    with pytest.raises(MemoryError):                       # --debug keeps the traceback
+        report_errors(raising(MemoryError()), debug=True)
 
 
 def test_a_long_error_keeps_its_end_where_the_advice_stands(capsys):

@@ -267,15 +267,16 @@ def test_bad_flags_exit_with_usage_error(args):
 
 def test_bad_flag_values_are_one_line_errors(tmp_path, pair_files, capsys):
     p0, p1, _ = pair_files
-    for flag, value in (("--resize", [10, 10]), ("--max_keypoints", [-3]),
+    for flag, value in (("--resize", [10, 10]), ("--resize", [100000]), ("--max_keypoints", [-3]),
                         ("--size_dustbin", [-1, 8]),
                         ("--match_threshold", [1])):  # no probability reaches 1: no match ever
         with pytest.raises(SystemExit) as exc:        # refused by the parser, naming the flag
             run_cli("--image0", p0, "--image1", p1, "--method", "ssn", flag, *value)
         assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert err.count("error: --") == 4 and "Traceback" not in err
-    assert "--resize: each value must be >= 64, got 10" in err
+    assert err.count("error: --") == 5 and "Traceback" not in err
+    assert "--resize: each value must be in [64, 8192], got 10" in err
+    assert "--resize: each value must be in [64, 8192], got 100000" in err   # a 22.5 GB image
     assert "--max_keypoints must be >= 0, got -3" in err
     assert "--match_threshold must be in [0, 1), got 1" in err
     with pytest.raises(SystemExit):                   # an output path that is a folder
@@ -330,7 +331,8 @@ def test_agc_settings_out_of_range_are_refused_by_the_matcher(setting, says):
     (dict(resize=(640,)), "resize must be (W, H) or the longer side, in whole px, got (640,)"),
     (dict(resize=(640.5, 480)), "resize must be (W, H) or the longer side, in whole px"),
     (dict(resize=640.0), "resize must be (W, H) or the longer side, in whole px"),
-    (dict(resize=32), "resize needs W and H (or the longer side) of at least 64 px"),
+    (dict(resize=32), "resize needs W and H (or the longer side) of 64 to 8192 px, got 32"),
+    (dict(resize=(640, 10000)), "resize needs W and H (or the longer side) of 64 to 8192 px"),
     (dict(resize="640x480"), "resize must be (W, H) or the longer side, in whole px")])
 def test_python_api_sizes_of_the_wrong_type_are_refused_by_name(setting, says):
     """They failed deep inside detection with a TypeError that named no option."""

@@ -37,8 +37,9 @@ import json
 import sys
 from pathlib import Path
 
-from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, check_ranges,
-                          device_error, up_to_cores)
+from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, between,
+                          check_ranges, device_error, up_to_cores)
+from matching.io import MAX_RESIZE, MIN_SIDE
 from training.device.pack import PACK_SIZE, pack
 from training.device.pairs import PairError
 from training.device.parts import join
@@ -138,7 +139,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.pair_device = args.pair_device or args.device
         for flag in ("device", "pair_device"):
             check_device(p, flag, getattr(args, flag))
-        check_ranges(p, args, TRAIN_RANGES, {"size": at_least(64)})
+        check_ranges(p, args, TRAIN_RANGES, {"size": between(MIN_SIDE, MAX_RESIZE)})
         from models.losses import resolve_loss_weights
         try:
             args.pos_weight, args.neg_weight = resolve_loss_weights(args.pos_weight,
