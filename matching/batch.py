@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from common.atomic_files import save_csv, save_npz
+from matching.cli import out_of_memory
 from matching.io import ImageError, load_image, save_image
 from matching.viz import draw_result
 
@@ -150,7 +151,9 @@ def match_batch(matcher, jobs: list[PairJob], output_dir: str | Path, pictures: 
         try:
             result, image0, image1, seconds = _match_one(matcher, memory, job)
         except Exception as exc:
-            refused = isinstance(exc, (ImageError, ValueError, RuntimeError, OSError))
+            # a pair too large for the memory is refused like a bad input, not a bug
+            refused = (isinstance(exc, (ImageError, ValueError, RuntimeError, OSError))
+                       or out_of_memory(exc))
             summary.failed += refused
             summary.errors += not refused
             error = str(exc) if refused else f"{type(exc).__name__}: {exc}"

@@ -301,3 +301,24 @@ def test_a_pair_that_raises_is_an_error_and_the_others_still_run(image_dir, tmp_
     assert [r["status"] for r in rows] == ["error", "matched"]
     assert rows[0]["error"] == "IndexError: index 7 is out of bounds"
     assert not (out / "a_b_matches.npz").exists() and (out / "a_c_matches.npz").exists()
+
+
+def test_a_pair_too_large_for_the_memory_is_refused_not_a_bug(image_dir, tmp_path, capsys,
+                                                             monkeypatch):
+    """A failed allocation (MemoryError here; OpenCV's 'Insufficient memory' alike) is the
+    input's size, not a crash: status failed, exit 2, and the other pairs are still written."""
+    from matching.pipeline import Matcher as RealMatcher
+    real = RealMatcher.match_features
+    calls = []
+
+    def hungry(self, *args):
+        calls.append(1)
+        if len(calls) == 1:
+            raise MemoryError()
+        return real(self, *args)
+    monkeypatch.setattr(RealMatcher, "match_features", hungry)
+    (image_dir / "pairs.txt").write_text("a.png b.png\na.png c.png\n")
+    out = tmp_path / "out"
+    assert run_cli("--pairs", image_dir / "pairs.txt", "--output_dir", out, *FAST) == 2
+    capsys.readouterr()
+    assert [r["status"] for r in read_rows(out / "matches.csv")] == ["failed", "matched"]
