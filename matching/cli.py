@@ -277,8 +277,9 @@ def report_errors(work, errors: tuple = (), debug: bool = False) -> int:
     except Exception as exc:
         if debug or not out_of_memory(exc):
             raise
-        print(f"error: out of memory ({shortened(' '.join(str(exc).split()) or type(exc).__name__)}"
-              "): fewer keypoints or a smaller size need less", file=sys.stderr)
+        what = " ".join(str(exc).split()) or type(exc).__name__   # MemoryError() says nothing
+        print(f"error: out of memory ({shortened(what)}): fewer keypoints or a smaller size "
+              "need less", file=sys.stderr)
         return 2
 
 

@@ -21,8 +21,8 @@ from common.atomic_files import atomic_write
 MIN_SIDE = 64        # smaller images hold too little for a 64x64 patch recipe
 MAX_SIDE = 1600      # larger images are downscaled before matching (coordinates stay in input px)
 # The largest side one may ask to match or train at (--resize, --eval_size, --size). SIFT
-# doubles the image first: 4096 x 3072 peaks at 3.3 GB (ssn), so this is ~13 GB, and 100,000
-# was a 22.5 GB allocation.
+# doubles the image first: 4096 x 3072 peaks at 3.3 GB (ssn, measured), so 8192 x 6144 would
+# be about 13 GB (four times the area, extrapolated); --resize 100000 asked for 22.5 GB at once.
 MAX_RESIZE = 8192
 
 
