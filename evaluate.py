@@ -48,10 +48,10 @@ from evaluation.harness import (MethodSpec, Protocol, check_weights, find_pair, 
 from evaluation.latency import run_latency  # noqa: E402
 from evaluation.sets import DATA_ROOT_ENV, SET_NAMES, EvalSet, PairSpec, resolve_set  # noqa: E402
 from matching.cli import (DefaultsHelpFormatter, OneLineErrorParser, above,  # noqa: E402
-                          at_least, between, check_folder_flags, check_ranges, report_errors,
+                          at_least, check_folder_flags, check_ranges, report_errors,
                           up_to_cores)
 from matching.flags import add_match_flags, check_match_flags, match_options  # noqa: E402
-from matching.io import MAX_RESIZE, MIN_SIDE, ImageError  # noqa: E402
+from matching.io import SIDE_RANGE, ImageError  # noqa: E402
 from matching.pipeline import METHODS, MatchOptions, Matcher, check_agc_settings  # noqa: E402
 from matching.ransac import (DEFAULT_ESTIMATOR, ESTIMATOR_LABELS, RANSAC_SEED,  # noqa: E402
                              RANSAC_THRESHOLD)
@@ -198,7 +198,7 @@ RANGES = {"limit": at_least(1), "workers": up_to_cores(), "num_pairs": at_least(
           "cgm_keypoints": at_least(1), "max_keypoints": at_least(0), "pictures": at_least(0),
           "latency_warmup": at_least(0), "seed": at_least(0), "ransac_seed": at_least(0),
           "min_matches": at_least(0), "correct_threshold": above(0)}
-LIST_RANGES = {"thresholds": above(0), "eval_size": between(MIN_SIDE, MAX_RESIZE)}
+LIST_RANGES = {"thresholds": above(0), "eval_size": SIDE_RANGE}
 
 
 def _device(name: str) -> str:

@@ -31,12 +31,13 @@ os.environ.setdefault("DGLBACKEND", "pytorch")
 
 from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
-from matching.cli import (OneLineErrorParser, at_least, between, check_file_flags,  # noqa: E402
+from matching.cli import (OneLineErrorParser, at_least, check_file_flags,  # noqa: E402
                           check_folder_flags, check_ranges, device_error, nearest_existing,
                           report_errors, same_file_error, unwritable_folder_error)
 from common.atomic_files import save_npz  # noqa: E402
 from matching.flags import add_match_flags, check_match_flags, match_options  # noqa: E402
-from matching.io import MAX_RESIZE, MAX_SIDE, MIN_SIDE, ImageError, load_image, save_image  # noqa: E402
+from matching.io import (MAX_RESIZE, MAX_SIDE, MIN_SIDE, SIDE_RANGE, ImageError,  # noqa: E402
+                         load_image, save_image)
 from matching.pipeline import METHODS, MatchResult, Matcher  # noqa: E402
 from matching.ransac import THIN_INLIERS, inlier_spread  # noqa: E402
 from matching.viz import VIZ_STYLES, draw_result, warp_overlay  # noqa: E402
@@ -134,7 +135,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     if problem:
         p.error(problem)
     check_folder_flags(p, args, ("weights",))
-    check_ranges(p, args, RANGES, {"resize": between(MIN_SIDE, MAX_RESIZE)})
+    check_ranges(p, args, RANGES, {"resize": SIDE_RANGE})
     if args.resize is not None and len(args.resize) > 2:
         p.error(f"--resize takes W H or one number (the longer side), not {len(args.resize)}")
     if args.resize is not None and args.max_side is not None:

@@ -19,10 +19,9 @@ import os
 import sys
 from pathlib import Path
 
-from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, between,
-                          check_folder_flags, check_ranges, one_line_warnings, typed_dests,
-                          up_to_cores)
-from matching.io import MAX_RESIZE, MIN_SIDE
+from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, check_folder_flags,
+                          check_ranges, one_line_warnings, typed_dests, up_to_cores)
+from matching.io import SIDE_RANGE
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
@@ -411,7 +410,7 @@ RANGES = {
     "save_every": at_least(1),
 }
 LIST_RANGES = {"val_seeds": at_least(0), "val_ransac_seeds": at_least(0),
-               "size": between(MIN_SIDE, MAX_RESIZE)}
+               "size": SIDE_RANGE}
 
 
 def prepare_data(args, resumed_split: str | None = None) -> tuple[Path, Path]:

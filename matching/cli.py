@@ -269,7 +269,7 @@ def report_errors(work, errors: tuple = (), debug: bool = False) -> int:
     except (ValueError, OSError, DatasetError, *errors) as exc:
         if debug:
             raise
-        print(f"error: {shortened(' '.join(str(exc).split()))}", file=sys.stderr)
+        print(f"error: {shortened(_one_line(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
@@ -277,18 +277,23 @@ def report_errors(work, errors: tuple = (), debug: bool = False) -> int:
     except Exception as exc:
         if debug or not out_of_memory(exc):
             raise
-        what = " ".join(str(exc).split()) or type(exc).__name__   # MemoryError() says nothing
+        what = _one_line(exc) or type(exc).__name__     # MemoryError() says nothing
         print(f"error: out of memory ({shortened(what)}): fewer keypoints or a smaller size "
               "need less", file=sys.stderr)
         return 2
 
 
+def _one_line(exc: BaseException) -> str:
+    """The exception's message with its line breaks and runs of spaces made single spaces."""
+    return " ".join(str(exc).split())
+
+
 def out_of_memory(exc: BaseException) -> bool:
     """Whether ``exc`` is an allocation that failed, Python's, OpenCV's or torch's (CPU or
     CUDA): an input or setting too large for this machine, not a bug."""
-    text = str(exc)
     if isinstance(exc, MemoryError):
         return True
+    text = str(exc)
     if type(exc).__module__ == "cv2":            # cv2.error, code -4 (StsNoMem)
         return "Insufficient memory" in text
     return isinstance(exc, RuntimeError) and ("can't allocate memory" in text

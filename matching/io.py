@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from common.atomic_files import atomic_write
+from matching.cli import between
 
 MIN_SIDE = 64        # smaller images hold too little for a 64x64 patch recipe
 MAX_SIDE = 1600      # larger images are downscaled before matching (coordinates stay in input px)
@@ -24,6 +25,8 @@ MAX_SIDE = 1600      # larger images are downscaled before matching (coordinates
 # doubles the image first: 4096 x 3072 peaks at 3.3 GB (ssn, measured), so 8192 x 6144 would
 # be about 13 GB (four times the area, extrapolated); --resize 100000 asked for 22.5 GB at once.
 MAX_RESIZE = 8192
+# (test, wording) of a side length to match or train at: the flags' range (matching.cli)
+SIDE_RANGE = between(MIN_SIDE, MAX_RESIZE)
 
 
 READ_FLAGS = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR   # applies the EXIF orientation

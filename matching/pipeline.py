@@ -26,7 +26,7 @@ from features.patches import extract_patches
 from features.sift import DEFAULT_MAX_KEYPOINTS, Keypoints, create_sift, detect_sift, sift_descriptors
 from graph.agc import ALPHA, BETA, THETA
 from matching.cli import AGC_RANGES, device_error, is_whole_number
-from matching.io import MAX_RESIZE, MAX_SIDE, MIN_SIDE, check_size, to_bgr_uint8
+from matching.io import MAX_RESIZE, MAX_SIDE, MIN_SIDE, SIDE_RANGE, check_size, to_bgr_uint8
 from matching.nndr import DEFAULT_RATIO, nndr_match
 from matching.ransac import (DEFAULT_ESTIMATOR, RANSAC_SEED, RANSAC_THRESHOLD, RansacResult,
                              check_estimator, check_ransac_settings, ransac_homography,
@@ -74,8 +74,8 @@ class MatchOptions:
                                                         for v in self.resize))):
             raise ValueError(f"resize must be (W, H) or the longer side, in whole px, got "
                              f"{self.resize!r}")
-        if self.resize is not None and not MIN_SIDE <= np.min(self.resize) <= np.max(
-                self.resize) <= MAX_RESIZE:
+        if self.resize is not None and not all(SIDE_RANGE[0](v)
+                                               for v in np.atleast_1d(self.resize)):
             raise ValueError(f"resize needs W and H (or the longer side) of {MIN_SIDE} to "
                              f"{MAX_RESIZE} px, got {self.resize!r}")
         if not 0 < self.ratio <= 1:

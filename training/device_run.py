@@ -37,9 +37,9 @@ import json
 import sys
 from pathlib import Path
 
-from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, between,
-                          check_ranges, device_error, up_to_cores)
-from matching.io import MAX_RESIZE, MIN_SIDE
+from matching.cli import (AGC_RANGES, OneLineErrorParser, above, at_least, check_ranges,
+                          device_error, up_to_cores)
+from matching.io import SIDE_RANGE
 from training.device.pack import PACK_SIZE, pack
 from training.device.pairs import PairError
 from training.device.parts import join
@@ -49,7 +49,8 @@ from training.device.steps import train
 # `train`'s numeric flags, checked before a worker starts: on the device a bad value would
 # otherwise cost a start (minutes of the lent time) and fail in a worker or mid-run.
 TRAIN_RANGES = {
-    "minutes": above(0), "reserve_s": at_least(0), "workers": up_to_cores(least=0), "lr": at_least(0),
+    "minutes": above(0), "reserve_s": at_least(0), "workers": up_to_cores(least=0),
+    "lr": at_least(0),
     "weight_decay": at_least(0), "warmup": at_least(0), "max_steps": at_least(1),
     "clip_grad": at_least(0), "max_keypoints": at_least(0), "pairs_per_step": at_least(1),
     **AGC_RANGES,
@@ -139,7 +140,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.pair_device = args.pair_device or args.device
         for flag in ("device", "pair_device"):
             check_device(p, flag, getattr(args, flag))
-        check_ranges(p, args, TRAIN_RANGES, {"size": between(MIN_SIDE, MAX_RESIZE)})
+        check_ranges(p, args, TRAIN_RANGES, {"size": SIDE_RANGE})
         from models.losses import resolve_loss_weights
         try:
             args.pos_weight, args.neg_weight = resolve_loss_weights(args.pos_weight,
