@@ -33,7 +33,7 @@ from datasets.ground_truth import correct_ends  # noqa: E402
 from evaluation.metrics import corner_error  # noqa: E402
 from matching.cli import (OneLineErrorParser, at_least, check_file_flags,  # noqa: E402
                           check_folder_flags, check_ranges, device_error, nearest_existing,
-                          report_errors, same_file_error, unwritable_folder_error)
+                          report_errors, same_file_error, unwritable_folder_error, up_to_cores)
 from common.atomic_files import save_npz  # noqa: E402
 from matching.flags import add_match_flags, check_match_flags, match_options  # noqa: E402
 from matching.io import (MAX_RESIZE, MAX_SIDE, MIN_SIDE, SIDE_RANGE, ImageError,  # noqa: E402
@@ -98,6 +98,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help=f"match an input whose longer side is over PX at that size (default "
                         f"{MAX_SIDE}; 0 matches every input at its full size)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--threads", type=int, default=0,
+                   help="CPU threads of PyTorch and OpenCV (default 0: one a core); 1 when "
+                        "several matches run at once on the same cores")
     add_match_flags(p.add_argument_group("matching settings (evaluate.py takes the same)"))
     p.add_argument("--onnx", metavar="FILE",
                    help="gims/dgims: run the GNN matcher of this ONNX file (python "
@@ -160,7 +163,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 # The numeric flags' ranges (matching.cli.check_ranges: one line, exit 2, NaN refused too);
 # the matching flags have theirs in matching.flags.
-RANGES = {"max_keypoints": at_least(0),
+RANGES = {"max_keypoints": at_least(0), "threads": up_to_cores(least=0),
           "max_side": (lambda v: v == 0 or v >= MIN_SIDE, f"0 (no cap) or >= {MIN_SIDE}")}
 
 
@@ -263,7 +266,20 @@ def summary(result: MatchResult, true_H=None, size0=None) -> list[str]:
     return lines
 
 
+def use_threads(count: int) -> None:
+    """Run PyTorch and OpenCV on ``count`` threads (0: leave their default, one a core).
+
+    Why a flag: PyTorch's OpenMP threads spin while they wait for each other, so two demos at
+    once on two cores took 22.7 s for both with two threads each against 13.6 s with one
+    (medians of three rounds, session 55)."""
+    if count:
+        import torch
+        torch.set_num_threads(count)
+        cv2.setNumThreads(count)
+
+
 def run(args: argparse.Namespace) -> int:
+    use_threads(args.threads)
     true_H = None
     if args.pairs is not None:
         return run_pairs(args)

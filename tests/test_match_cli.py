@@ -73,6 +73,24 @@ def test_resize_reports_input_pixel_coordinates(tmp_path, pair_files):
     assert k[:, 0].max() > 300            # detected at 256 px, reported in the 512 px input
 
 
+def test_threads_sets_the_threads_of_torch_and_opencv(tmp_path, pair_files):
+    """Several matches at once on the same cores run faster on one thread each (match.py's
+    use_threads); the count must reach both libraries, and 0 must leave them as they were."""
+    import torch
+    p0, p1, _ = pair_files
+    before = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        torch.set_num_threads(2)            # not 1, so that a count that never arrives shows
+        cv2.setNumThreads(2)
+        assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--threads", 0) == 0
+        assert (torch.get_num_threads(), cv2.getNumThreads()) == (2, 2)
+        assert run_cli("--image0", p0, "--image1", p1, "--method", "ssn", "--threads", 1) == 0
+        assert (torch.get_num_threads(), cv2.getNumThreads()) == (1, 1)
+    finally:
+        torch.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
+
+
 def test_missing_weights_is_a_clear_error(tmp_path, pair_files, capsys):
     p0, p1, _ = pair_files
     out = tmp_path / "g.npz"
@@ -268,17 +286,18 @@ def test_bad_flags_exit_with_usage_error(args):
 def test_bad_flag_values_are_one_line_errors(tmp_path, pair_files, capsys):
     p0, p1, _ = pair_files
     for flag, value in (("--resize", [10, 10]), ("--resize", [100000]), ("--max_keypoints", [-3]),
-                        ("--size_dustbin", [-1, 8]),
+                        ("--size_dustbin", [-1, 8]), ("--threads", [-1]), ("--threads", [100000]),
                         ("--match_threshold", [1])):  # no probability reaches 1: no match ever
         with pytest.raises(SystemExit) as exc:        # refused by the parser, naming the flag
             run_cli("--image0", p0, "--image1", p1, "--method", "ssn", flag, *value)
         assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert err.count("error: --") == 5 and "Traceback" not in err
+    assert err.count("error: --") == 7 and "Traceback" not in err
     assert "--resize: each value must be in [64, 8192], got 10" in err
     assert "--resize: each value must be in [64, 8192], got 100000" in err   # a 22.5 GB image
     assert "--max_keypoints must be >= 0, got -3" in err
     assert "--match_threshold must be in [0, 1), got 1" in err
+    assert "--threads must be in [0, " in err and "got 100000" in err   # a machine's process limit
     with pytest.raises(SystemExit):                   # an output path that is a folder
         match.parse_args(["--image0", str(p0), "--image1", str(p1), "--output", str(tmp_path)])
 
