@@ -51,7 +51,7 @@ def _candidates(root: Path) -> list[Path]:
     if root.is_file():
         base = root.parent
         try:
-            text = root.read_text()
+            text = root.read_text(encoding="utf-8-sig")  # a BOM is not a path
         except UnicodeDecodeError:       # an image or other binary file given as the source
             raise DatasetError(f"{root} is not a text file of image paths (expected a folder "
                                f"of images, a COCO root with {COCO_SUBFOLDER}/, or a text file "

@@ -61,7 +61,7 @@ def read_pair_list(path: str | Path) -> list[PairEntry]:
         raise DatasetError(f"pair list not found: {path} (generate one with "
                            f"evaluation.pairlists.generate_pair_list)")
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # a BOM is not a name
     except UnicodeDecodeError:
         raise DatasetError(f"{path} is not a text pair list ('name h00 ... h22' lines)") from None
     entries, lines = [], {}

@@ -86,9 +86,13 @@ def read_pairs_file(path: str | Path, input_dir: str | Path | None = None,
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"pairs file not found: {path}")
+    try:                     # utf-8-sig: a byte-order mark (Windows Notepad) is not a path
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path} is not a text pairs file (two image paths per line)") from None
     root = Path(input_dir) if input_dir is not None else path.parent
     jobs, seen = [], {}
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         columns = line.split()

@@ -99,6 +99,11 @@ def test_list_images_coco_layout_and_list_file(tmp_path):
     listfile.write_text("# comment\ntrain2017/000002.jpg\n\ntrain2017/missing.jpg\n")
     listing = list_images(listfile)
     assert [p.name for p in listing.paths] == ["000002.jpg"] and listing.num_skipped == 1
+    # saved by Windows Notepad: a byte-order mark before the first path, CRLF line ends
+    listfile.write_bytes("\ufefftrain2017/000002.jpg\r\ntrain2017/000001.jpg\r\n".encode())
+    listing = list_images(listfile)
+    assert [p.name for p in listing.paths] == ["000002.jpg", "000001.jpg"]   # in the list's order
+    assert listing.num_skipped == 0
 
 
 def test_list_images_errors_clearly(tmp_path):

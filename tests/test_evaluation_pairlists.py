@@ -34,6 +34,13 @@ def test_round_trip_is_exact(tmp_path):
         np.testing.assert_array_equal(a.H, b.H)
 
 
+def test_a_list_with_a_byte_order_mark_keeps_its_first_name(tmp_path):
+    path = tmp_path / "pairs.txt"
+    write_pair_list(path, [PairEntry("img_1.jpg", np.eye(3))])
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes().replace(b"\n", b"\r\n"))
+    assert [e.name for e in read_pair_list(path)] == ["img_1.jpg"]
+
+
 def test_bad_lists_fail_clearly(tmp_path):
     with pytest.raises(DatasetError, match="not found"):
         read_pair_list(tmp_path / "missing.txt")

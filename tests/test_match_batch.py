@@ -103,16 +103,27 @@ def test_an_image_in_several_pairs_is_described_once(image_dir, tmp_path, monkey
     ("a.png\n", "expected two image paths"),
     ("# nothing\n\n", "lists no pair"),
     ("a.png b.png\nx/a.png y/b.png\n", "writes a_b_matches.npz, as line 1 does"),
+    (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", "is not a text pairs file"),  # an image given
 ])
 def test_bad_pairs_files_are_one_line_errors(tmp_path, capsys, text, message):
     pairs = tmp_path / "pairs.txt"
-    pairs.write_text(text)
+    pairs.write_bytes(text if isinstance(text, bytes) else text.encode())
     assert run_cli("--pairs", pairs, "--output_dir", tmp_path / "out", *FAST) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
     assert not (tmp_path / "out").exists()
     assert run_cli("--pairs", tmp_path / "absent.txt", "--output_dir", tmp_path / "out") == 2
     assert "pairs file not found" in capsys.readouterr().err
+
+
+def test_a_pairs_file_saved_by_windows_notepad_reads_as_its_text(tmp_path):
+    """A byte-order mark and CRLF line ends: the first path was read as '\ufeffa.png', an image
+    'not found' whose name printed exactly as the one that exists."""
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_bytes("\ufeffa.png b.png\r\nb.png c.png\r\n".encode("utf-8"))
+    jobs = read_pairs_file(pairs)
+    assert [(j.name0, j.name1) for j in jobs] == [("a.png", "b.png"), ("b.png", "c.png")]
+    assert jobs[0].image0 == tmp_path / "a.png"
 
 
 @pytest.mark.parametrize("args", [
