@@ -17,6 +17,7 @@ from typing import Iterable
 import cv2
 import numpy as np
 
+from common.atomic_files import save_text
 from datasets.errors import DatasetError
 from datasets.homographies import (TEST_PRESET, HomographyPreset, check_true_homography,
                                    sample_homography)
@@ -80,8 +81,8 @@ def read_pair_list(path: str | Path) -> list[PairEntry]:
 
 
 def write_pair_list(path: str | Path, entries: Iterable[PairEntry]) -> None:
-    """Write entries, one `name h00 … h22` line each."""
-    Path(path).write_text("".join(format_pair_line(e) + "\n" for e in entries))
+    """Write entries, one `name h00 … h22` line each, whole or not at all."""
+    save_text(path, "".join(format_pair_line(e) + "\n" for e in entries))
 
 
 def generate_pair_list(image_dir: str | Path, count: int | None, seed: int,

@@ -108,3 +108,44 @@ def test_load_eval_pair_resizes_and_rescales(image_dir):
     np.testing.assert_array_equal(native.H, entry.H)
     with pytest.raises(DatasetError):
         load_eval_pair(image_dir / "nope.png", entry.H)
+
+
+def test_rotated_pairs_turn_image_1_about_its_centre(image_dir, tmp_path, capsys):
+    """benchmarks/rotated_pairs.py: H' = R H, so the evaluation's image 1 of a turned list is
+    the original list's image 1 turned, and a quarter turn goes the way it says."""
+    from benchmark_scripts import load_benchmark
+    rotated = load_benchmark("rotated_pairs")
+    R = rotated.turn_about_centre(160, 120, 90)
+    right_of_centre = R @ np.array([79.5 + 10, 59.5, 1.0])
+    np.testing.assert_allclose(right_of_centre[:2], [79.5, 59.5 - 10], atol=1e-9)  # now above
+    np.testing.assert_allclose(rotated.turn_about_centre(160, 120, 180) @ [0, 0, 1],
+                               [159, 119, 1], atol=1e-9)
+    entries = generate_pair_list(image_dir, 3, seed=4)
+    original, turned = tmp_path / "pairs.txt", tmp_path / "turned.txt"
+    write_pair_list(original, entries)
+    assert rotated.main(["--pairs", str(original), "--data_root", str(image_dir), "--first", "2",
+                         "--degrees", "180", "--output", str(turned)]) == 0
+    assert "2 pairs, image 1 turned by 180 degrees" in capsys.readouterr().out
+    back = read_pair_list(turned)
+    assert [e.name for e in back] == [e.name for e in entries[:2]]
+    for entry, turned_entry in zip(entries, back):
+        plain = load_eval_pair(image_dir / entry.name, entry.H)
+        turn = load_eval_pair(image_dir / entry.name, turned_entry.H)
+        np.testing.assert_array_equal(turn.image0, plain.image0)
+        difference = np.abs(turn.image1.astype(int) - cv2.rotate(plain.image1, cv2.ROTATE_180))
+        assert difference.mean() < 0.5, difference.mean()
+
+
+def test_rotated_pairs_refuses_bad_flags_in_one_line(image_dir, tmp_path, capsys):
+    from benchmark_scripts import load_benchmark
+    rotated = load_benchmark("rotated_pairs")
+    pairs = tmp_path / "pairs.txt"
+    write_pair_list(pairs, generate_pair_list(image_dir, 1, seed=0))
+    for argv, says in ((["--degrees", "1000", "--output", "o.txt"], "--degrees must be in"),
+                       (["--degrees", "90", "--output", str(pairs)], "is the --pairs file")):
+        with pytest.raises(SystemExit) as exit_:
+            rotated.parse_args(["--pairs", str(pairs), "--data_root", str(image_dir), *argv])
+        assert exit_.value.code == 2 and says in capsys.readouterr().err
+    assert rotated.main(["--pairs", str(pairs), "--data_root", str(tmp_path / "none"),
+                         "--degrees", "90", "--output", str(tmp_path / "t.txt")]) == 2
+    assert capsys.readouterr().err.count("\n") == 1 and not (tmp_path / "t.txt").exists()
