@@ -80,9 +80,9 @@ class BatchSummary:
 
 def read_pairs_file(path: str | Path, input_dir: str | Path | None = None,
                     log=print) -> list[PairJob]:
-    """The pairs of a pairs file; raises ValueError (one line) for an absent file, a line with
-    fewer than two columns, no pair at all, or two different pairs that would write the same
-    output. A line that repeats an earlier pair is matched once, with a note."""
+    """The pairs of a pairs file; raises ValueError (one line) for an absent or binary file, a
+    line with fewer than two columns, no pair at all, or two different pairs that would write
+    the same output. A line that repeats an earlier pair is matched once, with a note."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"pairs file not found: {path}")
