@@ -26,6 +26,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 os.environ.setdefault("DGLBACKEND", "pytorch")
 
@@ -273,7 +274,6 @@ def use_threads(count: int) -> None:
     once on two cores took 22.7 s for both with two threads each against 13.6 s with one
     (medians of three rounds, session 55)."""
     if count:
-        import torch
         torch.set_num_threads(count)
         cv2.setNumThreads(count)
 

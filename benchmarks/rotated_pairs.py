@@ -26,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from datasets.homographies import about_centre, rotation_2x2  # noqa: E402
 from datasets.images import read_image  # noqa: E402
 from evaluation.pairlists import PairEntry, read_pair_list, write_pair_list  # noqa: E402
 from matching.cli import OneLineErrorParser, at_least, check_ranges, report_errors  # noqa: E402
@@ -37,13 +38,9 @@ RANGES = {"first": at_least(1),
 def turn_about_centre(width: int, height: int, degrees: float) -> np.ndarray:
     """(3, 3) the turn by ``degrees`` (counter-clockwise on the screen, y pointing down) about
     the centre of a width x height frame, in pixel-centre coordinates."""
-    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
-    c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
-    # y points down, so a counter-clockwise turn on the screen is x' = c x + s y, y' = -s x + c y
-    rotation = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-    to_centre = np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [0.0, 0.0, 1.0]])
-    back = np.array([[1.0, 0.0, cx], [0.0, 1.0, cy], [0.0, 0.0, 1.0]])
-    return back @ rotation @ to_centre
+    # y points down, so a counter-clockwise turn on the screen turns from x away from y
+    return about_centre(rotation_2x2(-math.radians(degrees)), (width - 1) / 2.0,
+                        (height - 1) / 2.0)
 
 
 def turned(entries: list[PairEntry], sizes: dict[str, tuple[int, int]],

@@ -125,7 +125,7 @@ def check_true_homography(H: np.ndarray, where: str) -> np.ndarray:
     return H
 
 
-def _about_centre(A: np.ndarray, cx: float, cy: float) -> np.ndarray:
+def about_centre(A: np.ndarray, cx: float, cy: float) -> np.ndarray:
     """3×3 form of the linear map A (2×2) that keeps the point (cx, cy) fixed."""
     M = np.eye(3)
     M[:2, :2] = A
@@ -133,7 +133,8 @@ def _about_centre(A: np.ndarray, cx: float, cy: float) -> np.ndarray:
     return M
 
 
-def _rotation(theta: float) -> np.ndarray:
+def rotation_2x2(theta: float) -> np.ndarray:
+    """(2, 2) the rotation by theta radians, from x towards y."""
     c, s = np.cos(theta), np.sin(theta)
     return np.array([[c, -s], [s, c]])
 
@@ -150,14 +151,15 @@ def _shear(preset: HomographyPreset, cx: float, cy: float, rng: np.random.Genera
     else:
         sx, sy = rng.uniform(1.0 - preset.shear, 1.0), 1.0
     a = np.deg2rad(rng.uniform(-preset.shear_angle_deg, preset.shear_angle_deg))
-    return _about_centre(_rotation(-a), cx, cy) @ np.diag([sx, sy, 1.0]) @ _about_centre(_rotation(a), cx, cy)
+    return (about_centre(rotation_2x2(-a), cx, cy) @ np.diag([sx, sy, 1.0])
+            @ about_centre(rotation_2x2(a), cx, cy))
 
 
 def _scaled_rotation(preset: HomographyPreset, cx: float, cy: float,
                      rng: np.random.Generator) -> np.ndarray:
     theta = np.deg2rad(rng.uniform(-preset.rotation_deg, preset.rotation_deg))
     zoom = rng.uniform(1.0, 1.0 + 2.0 * preset.scale)
-    return _about_centre(zoom * _rotation(theta), cx, cy)
+    return about_centre(zoom * rotation_2x2(theta), cx, cy)
 
 
 def _translation(preset: HomographyPreset, width: int, height: int, corners: np.ndarray,
